@@ -1,0 +1,270 @@
+"""The formation: agents, roles, communication graph and the weights of the paper's consensus law.
+
+Follower ``i`` has exactly three in-neighbours ``N_i``; its communication weights are the barycentric
+coordinates of its reference position with respect to theirs (DESIGN.md section 3, with the inverse the
+paper omits), so they are positive and sum to one. Stacking them gives ``W = [B A]`` with ``-1`` on each
+follower's own column; ``-A`` is a nonsingular M-matrix exactly when every follower is reached from a
+leader, and then ``-A⁻¹ B = α``, the followers' barycentric coordinates in the leading triangle.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from control.geometry import DEGENERACY, HomogeneousTransform, barycentric, degeneracy
+
+# A weight (barycentric coordinate) at or below this is "on the edge", not strictly inside.
+INSIDE_TOL = 1e-9
+
+
+class FormationError(ValueError):
+    """A violated assumption of the paper, with the agent and field it concerns.
+
+    Attributes
+    ----------
+    agent_id : int or None
+        The agent the error is about (None for the whole formation).
+    field : str or None
+        The scenario field at fault: ``"role"``, ``"position"`` or ``"in_neighbors"``.
+    """
+
+    def __init__(self, message: str, agent_id: int | None = None, field: str | None = None):
+        super().__init__(message)
+        self.agent_id = agent_id
+        self.field = field
+
+
+@dataclass(frozen=True)
+class Formation:
+    """Agents with reference positions, three leaders and the followers' in-neighbours.
+
+    Arrays are row-per-agent in ascending id order.
+
+    Parameters
+    ----------
+    ids : (N,) int
+        Agent ids (the paper's 1-based numbers), unique.
+    reference : (N, 2) float, [m]
+        Reference positions ``r_i,0`` (where the agents start, at rest).
+    leader_ids : sequence of 3 int
+        The leaders, vertices of the leading triangle, in the order of their plan's rows.
+    in_neighbors : mapping follower id -> sequence of 3 int
+        Communication graph: the agents follower ``i`` receives from.
+    """
+
+    ids: NDArray[np.int64]
+    reference: NDArray[np.float64]
+    leader_ids: tuple[int, int, int]
+    in_neighbors: Mapping[int, tuple[int, int, int]]
+    # derived, filled in __post_init__
+    leader_index: NDArray[np.int64] = field(init=False, repr=False)
+    follower_index: NDArray[np.int64] = field(init=False, repr=False)
+    weights: Mapping[int, NDArray[np.float64]] = field(init=False, repr=False)
+    W: NDArray[np.float64] = field(init=False, repr=False)
+    transform: HomogeneousTransform = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        ids = np.asarray(self.ids, dtype=np.int64)
+        ref = np.asarray(self.reference, dtype=np.float64)
+        if ids.ndim != 1 or ref.shape != (ids.size, 2):
+            raise ValueError(f"ids (N,) and reference (N, 2) expected, got {ids.shape} and {ref.shape}")
+        if len(set(ids.tolist())) != ids.size:
+            raise FormationError("agent ids are not unique")
+        if np.any(np.diff(ids) <= 0):
+            order = np.argsort(ids)
+            ids, ref = ids[order], ref[order]
+        if not np.all(np.isfinite(ref)):
+            raise FormationError("reference positions must be finite", field="position")
+        row = {int(a): k for k, a in enumerate(ids)}
+        leaders = tuple(int(a) for a in self.leader_ids)
+        if len(leaders) != 3 or len(set(leaders)) != 3:
+            raise FormationError(f"expected exactly three distinct leaders, got {list(leaders)}", field="role")
+        for a in leaders:
+            if a not in row:
+                raise FormationError(f"leader {a} is not an agent", agent_id=a, field="role")
+        leader_index = np.array([row[a] for a in leaders])
+        follower_index = np.array([k for k, a in enumerate(ids) if int(a) not in leaders], dtype=np.int64)
+        if follower_index.size == 0:
+            raise FormationError("a formation needs at least one follower")
+
+        triangle = ref[leader_index]
+        if degeneracy(triangle) < DEGENERACY:
+            raise FormationError(
+                f"leaders {', '.join(map(str, leaders))} do not form a triangle (they are collinear or nearly)",
+                field="position",
+            )
+        transform = HomogeneousTransform(triangle)
+
+        neighbors = {int(k): tuple(int(j) for j in v) for k, v in self.in_neighbors.items()}
+        weights: dict[int, NDArray[np.float64]] = {}
+        W = np.zeros((follower_index.size, ids.size))
+        for r, k in enumerate(follower_index):
+            i = int(ids[k])
+            nbrs = neighbors.get(i)
+            if nbrs is None:
+                raise FormationError(f"follower {i} has no in-neighbours", agent_id=i, field="in_neighbors")
+            weights[i] = self._follower_weights(i, nbrs, row, ref)
+            W[r, [row[j] for j in nbrs]] = weights[i]
+            W[r, k] = -1.0
+        for i in neighbors:
+            if i not in row or row[i] not in set(follower_index.tolist()):
+                raise FormationError(
+                    f"agent {i} has in-neighbours but is not a follower", agent_id=i, field="in_neighbors"
+                )
+
+        self._check_reachable(ids, leader_index, follower_index, neighbors)
+        alpha = barycentric(triangle, ref[follower_index])
+        outside = np.flatnonzero(np.min(alpha, axis=1) <= INSIDE_TOL)
+        if outside.size:
+            i = int(ids[follower_index[outside[0]]])
+            raise FormationError(
+                f"follower {i} is not strictly inside the leading triangle "
+                f"(barycentric coordinates {np.round(alpha[outside[0]], 6).tolist()})",
+                agent_id=i,
+                field="position",
+            )
+
+        ref.setflags(write=False)
+        W.setflags(write=False)
+        for name, value in [
+            ("ids", ids),
+            ("reference", ref),
+            ("leader_ids", leaders),
+            ("in_neighbors", neighbors),
+            ("leader_index", leader_index),
+            ("follower_index", follower_index),
+            ("weights", weights),
+            ("W", W),
+            ("transform", transform),
+        ]:
+            object.__setattr__(self, name, value)
+
+    @staticmethod
+    def _follower_weights(
+        i: int, nbrs: Sequence[int], row: Mapping[int, int], ref: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        if len(nbrs) != 3 or len(set(nbrs)) != 3:
+            raise FormationError(
+                f"follower {i} needs exactly three distinct in-neighbours, got {list(nbrs)}",
+                agent_id=i,
+                field="in_neighbors",
+            )
+        for j in nbrs:
+            if j == i:
+                raise FormationError(f"follower {i} lists itself as an in-neighbour", i, "in_neighbors")
+            if j not in row:
+                raise FormationError(f"in-neighbour {j} of follower {i} does not exist", i, "in_neighbors")
+        tri = ref[[row[j] for j in nbrs]]
+        if degeneracy(tri) < DEGENERACY:
+            raise FormationError(
+                f"in-neighbours {list(nbrs)} of follower {i} do not form a triangle", i, "in_neighbors"
+            )
+        w = barycentric(tri, ref[row[i]][None, :])[0]
+        if np.min(w) <= INSIDE_TOL:
+            raise FormationError(
+                f"follower {i} is not strictly inside the triangle of its in-neighbours {list(nbrs)} "
+                f"(weights {np.round(w, 6).tolist()}; all must be > 0)",
+                agent_id=i,
+                field="in_neighbors",
+            )
+        return w
+
+    @staticmethod
+    def _check_reachable(
+        ids: NDArray[np.int64],
+        leader_index: NDArray[np.int64],
+        follower_index: NDArray[np.int64],
+        neighbors: Mapping[int, tuple[int, ...]],
+    ) -> None:
+        # Breadth-first from the leaders along communication edges j -> i (i receives from j).
+        reached = {int(ids[k]) for k in leader_index}
+        frontier = set(reached)
+        while frontier:
+            frontier = {i for i, nbrs in neighbors.items() if i not in reached and frontier & set(nbrs)}
+            reached |= frontier
+        missing = [int(ids[k]) for k in follower_index if int(ids[k]) not in reached]
+        if missing:
+            raise FormationError(
+                f"followers {missing} are not reached from any leader through the communication graph "
+                "(-A is not a nonsingular M-matrix)",
+                agent_id=missing[0],
+                field="in_neighbors",
+            )
+
+    # --- the paper's matrices -------------------------------------------------------------------------
+    @property
+    def n_agents(self) -> int:
+        return int(self.ids.size)
+
+    @property
+    def follower_ids(self) -> NDArray[np.int64]:
+        return self.ids[self.follower_index]
+
+    @property
+    def B(self) -> NDArray[np.float64]:
+        """(N-3, 3) float: the columns of ``W`` of the leaders, in ``leader_ids`` order."""
+        return self.W[:, self.leader_index]
+
+    @property
+    def A(self) -> NDArray[np.float64]:
+        """(N-3, N-3) float: the columns of ``W`` of the followers; -1 on the diagonal."""
+        return self.W[:, self.follower_index]
+
+    @property
+    def alpha(self) -> NDArray[np.float64]:
+        """(N-3, 3) float: barycentric coordinates of the followers' reference positions in the leading
+        triangle (rows in follower order, columns in ``leader_ids`` order)."""
+        return barycentric(self.reference[self.leader_index], self.reference[self.follower_index])
+
+    def eig_A(self) -> NDArray[np.complex128]:
+        """Eigenvalues of ``A``; their real parts lie in [-2, 0) for barycentric weights."""
+        return np.linalg.eigvals(self.A)
+
+    @cached_property
+    def alpha_all(self) -> NDArray[np.float64]:
+        """(N, 3) float: barycentric coordinates of every agent in the leading triangle (unit rows for the
+        leaders), so that ``r_HT = alpha_all @ r_L`` for positions, velocities and accelerations alike."""
+        a = np.zeros((self.n_agents, 3))
+        a[self.leader_index, np.arange(3)] = 1.0
+        a[self.follower_index] = self.alpha
+        a.setflags(write=False)
+        return a
+
+    def desired_positions(self, leaders: ArrayLike) -> NDArray[np.float64]:
+        """``r_HT = Q r_0 + d`` of every agent given the leaders' positions.
+
+        Computed as the affine combination ``Σ_j α_ij r_j`` (equal to the homogeneous map, which
+        ``self.transform`` evaluates the paper's way); because it is linear in the leaders it serves
+        velocities and accelerations too.
+
+        Parameters
+        ----------
+        leaders : (..., 3, 2) float, [m] (or [m/s], [m/s^2])
+            Leader positions in ``leader_ids`` order.
+
+        Returns
+        -------
+        (..., N, 2) float, [m]
+        """
+        return np.einsum("nj,...jd->...nd", self.alpha_all, np.asarray(leaders, dtype=np.float64))
+
+    def containment(self, r: ArrayLike) -> NDArray[np.float64]:
+        """Smallest barycentric coordinate of each follower in the actual leading triangle.
+
+        Parameters
+        ----------
+        r : (..., N, 2) float, [m]
+            Positions of all agents.
+
+        Returns
+        -------
+        (..., N-3) float
+            Non-negative exactly when the follower lies in the triangle of the leaders (paper eq. Ω ≥ 0).
+        """
+        r = np.asarray(r, dtype=np.float64)
+        return np.min(barycentric(r[..., self.leader_index, :], r[..., self.follower_index, :]), axis=-1)
