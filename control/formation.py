@@ -83,7 +83,9 @@ class Formation:
         row = {int(a): k for k, a in enumerate(ids)}
         leaders = tuple(int(a) for a in self.leader_ids)
         if len(leaders) != 3 or len(set(leaders)) != 3:
-            raise FormationError(f"expected exactly three distinct leaders, got {list(leaders)}", field="role")
+            raise FormationError(
+                f"expected exactly three distinct leaders, got {list(leaders)}", field="role"
+            )
         for a in leaders:
             if a not in row:
                 raise FormationError(f"leader {a} is not an agent", agent_id=a, field="role")
@@ -101,23 +103,23 @@ class Formation:
         transform = HomogeneousTransform(triangle)
 
         neighbors = {int(k): tuple(int(j) for j in v) for k, v in self.in_neighbors.items()}
-        weights: dict[int, NDArray[np.float64]] = {}
-        W = np.zeros((follower_index.size, ids.size))
-        for r, k in enumerate(follower_index):
-            i = int(ids[k])
-            nbrs = neighbors.get(i)
-            if nbrs is None:
-                raise FormationError(f"follower {i} has no in-neighbours", agent_id=i, field="in_neighbors")
-            weights[i] = self._follower_weights(i, nbrs, row, ref)
-            W[r, [row[j] for j in nbrs]] = weights[i]
-            W[r, k] = -1.0
+        follower_rows = set(follower_index.tolist())
         for i in neighbors:
-            if i not in row or row[i] not in set(follower_index.tolist()):
+            if i not in row or row[i] not in follower_rows:
                 raise FormationError(
                     f"agent {i} has in-neighbours but is not a follower", agent_id=i, field="in_neighbors"
                 )
-
+        # graph first (counts, existence, reachability), geometry after: a wrong graph is the likelier
+        # mistake and its message is the more useful one
+        for k in follower_index:
+            i = int(ids[k])
+            if i not in neighbors:
+                raise FormationError(f"follower {i} has no in-neighbours", agent_id=i, field="in_neighbors")
+            self._check_neighbor_list(i, neighbors[i], row)
         self._check_reachable(ids, leader_index, follower_index, neighbors)
+
+        # implied by the in-neighbour triangles (the hull of all agents is the leading triangle), but
+        # checked before them because its message names the actual mistake
         alpha = barycentric(triangle, ref[follower_index])
         outside = np.flatnonzero(np.min(alpha, axis=1) <= INSIDE_TOL)
         if outside.size:
@@ -128,6 +130,15 @@ class Formation:
                 agent_id=i,
                 field="position",
             )
+
+        weights: dict[int, NDArray[np.float64]] = {}
+        W = np.zeros((follower_index.size, ids.size))
+        for r, k in enumerate(follower_index):
+            i = int(ids[k])
+            nbrs = neighbors[i]
+            weights[i] = self._follower_weights(i, nbrs, row, ref)
+            W[r, [row[j] for j in nbrs]] = weights[i]
+            W[r, k] = -1.0
 
         ref.setflags(write=False)
         W.setflags(write=False)
@@ -145,9 +156,7 @@ class Formation:
             object.__setattr__(self, name, value)
 
     @staticmethod
-    def _follower_weights(
-        i: int, nbrs: Sequence[int], row: Mapping[int, int], ref: NDArray[np.float64]
-    ) -> NDArray[np.float64]:
+    def _check_neighbor_list(i: int, nbrs: Sequence[int], row: Mapping[int, int]) -> None:
         if len(nbrs) != 3 or len(set(nbrs)) != 3:
             raise FormationError(
                 f"follower {i} needs exactly three distinct in-neighbours, got {list(nbrs)}",
@@ -159,6 +168,11 @@ class Formation:
                 raise FormationError(f"follower {i} lists itself as an in-neighbour", i, "in_neighbors")
             if j not in row:
                 raise FormationError(f"in-neighbour {j} of follower {i} does not exist", i, "in_neighbors")
+
+    @staticmethod
+    def _follower_weights(
+        i: int, nbrs: Sequence[int], row: Mapping[int, int], ref: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
         tri = ref[[row[j] for j in nbrs]]
         if degeneracy(tri) < DEGENERACY:
             raise FormationError(

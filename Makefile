@@ -1,0 +1,34 @@
+# Quick start (each target creates the environment in .venv when it is missing):
+#   make paper10   run scenarios/paper10.toml headless; outputs in runs/paper10/
+#   make test      run the test suite (what CI runs)
+PYTHON ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed
+
+.PHONY: paper10 test test-fast lint bench env
+
+env: $(STAMP)
+
+# Reinstall when the dependencies change; an editable install picks up code changes without it.
+$(STAMP): pyproject.toml
+	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(VENV)/bin/python -m pip install --quiet -e '.[dev]'
+	@touch $(STAMP)
+
+paper10: $(STAMP)
+	$(VENV)/bin/cdcl run scenarios/paper10.toml --out runs/paper10
+
+# pytest exits 5 when it collected no test: that must fail, never pass silently.
+test: $(STAMP)
+	@$(VENV)/bin/python -m pytest; rc=$$?; \
+	if [ $$rc -eq 5 ]; then echo "no tests were collected: failing"; exit 1; fi; exit $$rc
+
+test-fast: $(STAMP)
+	$(VENV)/bin/python -m pytest -m "not slow"
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+bench: $(STAMP)
+	@for b in bench/bench_*.py; do echo "== $$b"; $(VENV)/bin/python $$b || exit 1; done

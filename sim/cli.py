@@ -1,0 +1,212 @@
+"""The ``cdcl`` command line (DESIGN.md section 6).
+
+Exit codes: 0 done (an unsafe run is still done; ``--strict`` makes it 3), 2 bad input (one line on
+stderr, no traceback), 1 internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+from sim.episode import ESTIMATORS, PLANTS, RunOptions, Setup, run_episode
+from sim.outputs import summarize, to_json, write_json, write_trajectory
+from sim.scenario import ScenarioError, load_scenario
+
+EXIT_BAD_INPUT = 2
+EXIT_UNSAFE = 3
+
+
+class BadInput(Exception):
+    """A user error: printed as one line, exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line instead of usage + message
+        raise BadInput(f"{self.prog}: {message} (see {self.prog} --help)")
+
+
+def _positive(kind: type) -> Any:
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a {kind.__name__}, got '{text}'") from None
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"expected a value > 0, got '{text}'")
+        return value
+
+    return parse
+
+
+def _add_run_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, default=0, help="root seed of all randomness (default 0)")
+    p.add_argument("--plant", choices=PLANTS, help="plant kind (default: the scenario's [plant] kind)")
+    p.add_argument("--estimator", choices=ESTIMATORS, help="estimator (default: the scenario's)")
+    p.add_argument("--noise", choices=("on", "off"), help="process and measurement noise")
+    p.add_argument("--travel-time", type=_positive(float), metavar="T", help="travel time T [s]")
+    p.add_argument(
+        "--feedforward", action="store_true", help="add the plan's acceleration to the leaders' law"
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="cdcl",
+        description="Continuum deformation coordination with cooperative localization: the testbed.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("check", help="validate a scenario and print its formation's properties")
+    p.add_argument("scenario", type=Path)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("run", help="simulate one episode and write summary.json and trajectory.npz")
+    p.add_argument("scenario", type=Path)
+    p.add_argument("--out", type=Path, help="output folder (default runs/<scenario name>)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--strict", action="store_true", help="exit 3 when the run violated safety")
+    _add_run_flags(p)
+
+    p = sub.add_parser("tstar", help="find the minimum safe travel time T* by bisection")
+    p.add_argument("scenario", type=Path)
+    p.add_argument(
+        "--runs", type=_positive(int), default=1, help="seeded runs per candidate (all must be safe)"
+    )
+    p.add_argument(
+        "--tol", type=_positive(float), default=0.05, help="bisection tolerance [s] (default 0.05)"
+    )
+    p.add_argument("--out", type=Path, help="write tstar.json into this folder")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_run_flags(p)
+    return parser
+
+
+def _options(args: argparse.Namespace, noise_default: bool = True) -> RunOptions:
+    noise = noise_default if args.noise is None else args.noise == "on"
+    return RunOptions(
+        seed=args.seed,
+        plant=args.plant,
+        estimator=args.estimator,
+        noise=noise,
+        travel_time=args.travel_time,
+        feedforward=args.feedforward,
+    )
+
+
+def check_report(setup: Setup) -> dict[str, Any]:
+    """The ``cdcl check --json`` record."""
+    from control.laws import spectral_radius
+    from control.safety import certificate
+
+    s, f = setup.scenario, setup.formation
+    plan = setup.plan
+    t = np.linspace(0.0, plan.travel_time, 1001)
+    Q, _ = f.transform.solve(plan.state(t)[0])
+    cert = certificate(f, Q, s.safety.epsilon, s.safety.delta)
+    eig = f.eig_A()
+    return {
+        "scenario": s.name,
+        "agents": f.n_agents,
+        "leaders": [int(i) for i in f.leader_ids],
+        "followers": [int(i) for i in f.follower_ids],
+        "weights": {int(i): w.tolist() for i, w in f.weights.items()},
+        "eig_A": [[float(z.real), float(z.imag)] for z in eig],
+        "spectral_radius": spectral_radius(f, s.gains.g1, s.gains.g2, s.time.dt),
+        "lambda_min_UD": cert.lambda_min,
+        "certificate": {"collision": cert.collision, "containment": cert.containment},
+        "d_min_m": cert.d_min,
+        "h_min_m": cert.h_min,
+        "leader_trajectory": plan.kind,
+    }
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    report = check_report(Setup.from_scenario(load_scenario(args.scenario)))
+    if args.json:
+        print(to_json(report))
+        return 0
+    print(f"{report['scenario']}: {report['agents']} agents, leaders {report['leaders']}: valid")
+    print(f"  follower loop spectral radius at dt: {report['spectral_radius']:.4f} (< 1 is stable)")
+    print(f"  lambda_min(U_D) over the {report['leader_trajectory']} plan: {report['lambda_min_UD']:.4f}")
+    c = report["certificate"]
+    print(
+        f"  a-priori certificate: collision {'holds' if c['collision'] else 'not shown'} "
+        f"(d_min {report['d_min_m']:.3f} m), containment {'holds' if c['containment'] else 'not shown'} "
+        f"(h_min {report['h_min_m']:.3f} m), provided boundedness holds"
+    )
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    setup = Setup.from_scenario(scenario)
+    result = run_episode(setup, _options(args))
+    summary = summarize(setup, result)
+    out = args.out or Path("runs") / scenario.name
+    write_trajectory(out / "trajectory.npz", setup, result)
+    write_json(out / "summary.json", summary)
+    if args.json:
+        print(to_json(summary))
+    else:
+        safe = summary["safe"]
+        verdict = "SAFE" if safe["all"] else "UNSAFE (" + ", ".join(k for k, v in safe.items() if not v) + ")"
+        print(
+            f"{scenario.name}: T = {summary['travel_time']:g} s, {summary['plant']} plant, "
+            f"{summary['estimator']} estimator, noise {summary['noise']}: {verdict}\n"
+            f"  max tracking error {summary['max_tracking_error_m']:.4f} m, "
+            f"min separation {summary['min_separation_m']:.3f} m, min containment {summary['min_containment']:.4f}\n"
+            f"  wrote {out / 'summary.json'} and {out / 'trajectory.npz'}"
+        )
+    return EXIT_UNSAFE if args.strict and not summary["safe"]["all"] else 0
+
+
+def cmd_tstar(args: argparse.Namespace) -> int:
+    from sim.tstar import find_tstar
+
+    setup = Setup.from_scenario(load_scenario(args.scenario))
+    # the search without --noise is the paper's noise-free, full-state case unless an estimator is asked for
+    options = _options(args, noise_default=args.runs > 1)
+    if options.estimator is None and options.noise is False:
+        options = RunOptions(**{**options.__dict__, "estimator": "truth"})
+    start = time.perf_counter()
+    try:
+        record = find_tstar(setup, options, tol=args.tol, runs=args.runs)
+    except ValueError as err:
+        raise BadInput(f"{setup.scenario.source}: {err}") from None
+    record["wall_time_s"] = time.perf_counter() - start
+    if args.out:
+        write_json(args.out / "tstar.json", record)
+    if args.json:
+        print(to_json(record))
+    else:
+        print(
+            f"{record['scenario']}: T* = {record['tstar']:.3f} s (tolerance {args.tol:g} s, "
+            f"{len(record['history'])} candidates, {record['runs_per_candidate']} run(s) each)"
+        )
+    return 0
+
+
+COMMANDS = {"check": cmd_check, "run": cmd_run, "tstar": cmd_tstar}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``cdcl`` console script; returns the exit code."""
+    try:
+        args = build_parser().parse_args(argv)
+        return COMMANDS[args.command](args)
+    except (BadInput, ScenarioError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,256 @@
+"""One episode: plan, plant, sensors, estimator and control laws composed in the loop of DESIGN.md section 2.
+
+``Setup`` holds what does not change between runs of a scenario (the formation and the solved leader
+plan, which time scaling reuses for any travel time); ``run_episode`` simulates one run from a seed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.formation import Formation, FormationError
+from control.laws import follower_control, leader_control
+from control.planning import LeaderPlan, PlanningError, make_plan
+from control.safety import SafetyReport, monitor
+from estimator.base import Estimate, Estimator, FullState
+from estimator.truth import TruthEstimator
+from sim.plants import PointPlant
+from sim.scenario import Scenario, ScenarioError
+
+PLANTS = ("point", "mujoco")
+ESTIMATORS = ("joint", "decentralized", "naive", "truth")
+
+
+def build_formation(scenario: Scenario) -> Formation:
+    """The scenario's formation; a violated assumption becomes a ScenarioError naming file and key."""
+    try:
+        return Formation(
+            ids=scenario.ids,
+            reference=scenario.positions,
+            leader_ids=tuple(int(i) for i in scenario.leader_ids),
+            in_neighbors={a.id: a.in_neighbors for a in scenario.agents if a.role == "follower"},
+        )
+    except FormationError as err:
+        agent = next((a for a in scenario.agents if a.id == err.agent_id), None)
+        key = "agents" if agent is None else f"agents[{agent.index}]"
+        if err.field and agent is not None:
+            key += f".{err.field}"
+        raise ScenarioError(f"{scenario.source}: {key}: {err}") from None
+
+
+@dataclass(frozen=True)
+class Setup:
+    """A scenario made ready to run: its formation and leader plan.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    formation : Formation
+    plan : LeaderPlan
+        The leaders' plan at the scenario's travel time; ``plan_for(T)`` rescales it.
+    """
+
+    scenario: Scenario
+    formation: Formation
+    plan: LeaderPlan
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> Setup:
+        formation = build_formation(scenario)
+        start = formation.reference[formation.leader_index]
+        try:
+            plan = make_plan(
+                scenario.leaders.trajectory,
+                start,
+                scenario.leaders.final_positions,
+                scenario.time.travel_time,
+            )
+        except PlanningError as err:
+            raise ScenarioError(f"{scenario.source}: leaders: {err}") from None
+        return cls(scenario, formation, plan)
+
+    def plan_for(self, travel_time: float | None) -> LeaderPlan:
+        """The plan time-scaled to ``travel_time`` [s] (the scenario's when None); no re-solve."""
+        if travel_time is None or travel_time == self.plan.travel_time:
+            return self.plan
+        if not travel_time > 0:
+            raise ValueError(f"travel time must be > 0, got {travel_time}")
+        return self.plan.with_travel_time(float(travel_time))
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Choices of one run, overriding the scenario's where given.
+
+    Attributes
+    ----------
+    seed : int or numpy.random.SeedSequence
+        Root of all randomness of the run (plant, sensors and estimator each get a child stream).
+    plant, estimator : str or None
+        Plant kind and estimator kind; None takes the scenario's.
+    noise : bool
+        False switches off process and measurement noise (the paper's noise-free case).
+    travel_time : float or None
+        Travel time T in seconds; None takes the scenario's.
+    feedforward : bool
+        Add the plan's acceleration to the leaders' law (the paper has none).
+    """
+
+    seed: int | np.random.SeedSequence = 0
+    plant: str | None = None
+    estimator: str | None = None
+    noise: bool = True
+    travel_time: float | None = None
+    feedforward: bool = False
+
+    def resolved(self, scenario: Scenario) -> RunOptions:
+        return dataclasses.replace(
+            self,
+            plant=self.plant or scenario.plant.kind,
+            estimator=self.estimator or scenario.estimator.kind,
+            travel_time=self.travel_time or scenario.time.travel_time,
+        )
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """Everything one run produced; arrays are step-major, rows in id order.
+
+    Attributes
+    ----------
+    t : (K,) float, [s]
+    r, v : (K, N, 2) float, [m], [m/s]
+        True states.
+    r_hat, v_hat : (K, N, 2) float, [m], [m/s]
+        Posterior estimates used by the control laws.
+    P : (K, N, 2, 2) float, [m^2]
+        Position covariance (NaN where not estimated).
+    r_ht, v_ht : (K, N, 2) float, [m], [m/s]
+        Desired states of the homogeneous transformation.
+    u : (K, N, 2) float, [m/s^2]
+        Commanded accelerations.
+    safety : SafetyReport
+    wall_time_s : float
+        Wall time of the loop (set-up excluded), in seconds.
+    estimator_stats : dict
+        Whatever the estimator reports (gated measurements, ...); empty for ``truth``.
+    """
+
+    options: RunOptions
+    t: NDArray[np.float64]
+    r: NDArray[np.float64]
+    v: NDArray[np.float64]
+    r_hat: NDArray[np.float64]
+    v_hat: NDArray[np.float64]
+    P: NDArray[np.float64]
+    r_ht: NDArray[np.float64]
+    v_ht: NDArray[np.float64]
+    u: NDArray[np.float64]
+    safety: SafetyReport
+    wall_time_s: float
+    estimator_stats: dict[str, Any]
+
+
+class FullStateSensor:
+    """Delivers the exact state every step: the sensor of the ``truth`` estimator."""
+
+    def measure(self, k: int, r: NDArray[np.float64], v: NDArray[np.float64]) -> FullState:
+        return FullState(r, v)
+
+
+def make_estimation(setup: Setup, options: RunOptions, rng: np.random.Generator) -> tuple[Estimator, Any]:
+    """The estimator of ``options`` and the sensor suite that feeds it."""
+    if options.estimator == "truth":
+        return TruthEstimator(), FullStateSensor()
+    if options.estimator in ESTIMATORS:
+        raise ScenarioError(
+            f"{setup.scenario.source}: estimator.kind: '{options.estimator}' is not available yet in this "
+            "version (use --estimator truth)"
+        )
+    raise ScenarioError(
+        f"{setup.scenario.source}: estimator.kind: expected one of {', '.join(ESTIMATORS)}, got '{options.estimator}'"
+    )
+
+
+def make_plant(setup: Setup, options: RunOptions, rng: np.random.Generator) -> PointPlant:
+    scenario = setup.scenario
+    if options.plant != "point":
+        raise ScenarioError(
+            f"{scenario.source}: plant.kind: '{options.plant}' is not available yet (use --plant point)"
+        )
+    ref = setup.formation.reference
+    sigma = scenario.noise.process_accel_std if options.noise else 0.0
+    return PointPlant(ref, np.zeros_like(ref), scenario.time.dt, sigma, rng)
+
+
+def _seed_sequence(seed: int | np.random.SeedSequence) -> np.random.SeedSequence:
+    return seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+
+
+def step_times(travel_time: float, settle_time: float, dt: float) -> NDArray[np.float64]:
+    """Sample times 0, dt, ..., T + settle [s] (the last one rounded to the grid)."""
+    return dt * np.arange(int(round((travel_time + settle_time) / dt)) + 1)
+
+
+def run_episode(setup: Setup, options: RunOptions = RunOptions()) -> EpisodeResult:
+    """Simulate one run.
+
+    Parameters
+    ----------
+    setup : Setup
+    options : RunOptions
+
+    Returns
+    -------
+    EpisodeResult
+    """
+    options = options.resolved(setup.scenario)
+    scenario, formation = setup.scenario, setup.formation
+    plan = setup.plan_for(options.travel_time)
+    rng_plant, rng_sensor, rng_estimator = (
+        np.random.default_rng(s) for s in _seed_sequence(options.seed).spawn(3)
+    )
+    plant = make_plant(setup, options, rng_plant)
+    estimator, sensor = make_estimation(setup, options, rng_sensor)
+
+    dt, g1, g2 = scenario.time.dt, scenario.gains.g1, scenario.gains.g2
+    t = step_times(options.travel_time, scenario.time.settle_time, dt)
+    rL_ht, vL_ht, aL_ht = plan.state(t)  # (K, 3, 2) each
+    if not options.feedforward:
+        aL_ht = None
+    K, N = t.size, formation.n_agents
+    L, F = formation.leader_index, formation.follower_index
+
+    r, v, r_hat, v_hat, u = (np.empty((K, N, 2)) for _ in range(5))
+    P = np.empty((K, N, 2, 2))
+    uk = np.zeros((N, 2))
+
+    estimator.reset(plant.r, plant.v, rng_estimator)
+    start = time.perf_counter()
+    for k in range(K):
+        r[k], v[k] = plant.r, plant.v
+        estimator.update(sensor.measure(k, plant.r, plant.v))
+        est: Estimate = estimator.estimate()
+        r_hat[k], v_hat[k], P[k] = est.r, est.v, est.P
+        # leaders track the plan from GPS (their true state on the ideal plant)
+        uk[L] = leader_control(
+            plant.r[L], plant.v[L], rL_ht[k], vL_ht[k], g1, g2, None if aL_ht is None else aL_ht[k]
+        )
+        uk[F] = follower_control(formation, est.r, est.v, g1, g2)
+        u[k] = uk
+        if k + 1 < K:
+            plant.step(uk)
+            estimator.predict(uk, dt)
+    wall = time.perf_counter() - start
+
+    r_ht = formation.desired_positions(rL_ht)
+    v_ht = formation.desired_positions(vL_ht)
+    safety = monitor(formation, r, r_ht, scenario.safety.epsilon, scenario.safety.delta)
+    stats = dict(getattr(estimator, "stats", lambda: {})())
+    return EpisodeResult(options, t, r, v, r_hat, v_hat, P, r_ht, v_ht, u, safety, wall, stats)

@@ -1,0 +1,130 @@
+"""Run outputs (DESIGN.md section 6): ``summary.json`` and ``trajectory.npz``, written atomically.
+
+A file appears under its final name only once it is complete (written to a temporary file in the same
+folder, then renamed), so a crash or Ctrl-C never leaves half an output behind.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from sim.episode import EpisodeResult, Setup
+
+
+def atomic_write(path: str | Path, write: Callable[[IO[bytes]], None]) -> Path:
+    """Write a file through ``write(fileobj)`` into a temporary sibling, then rename it into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None  # JSON has no NaN/inf; null means "not defined for this run"
+    return x
+
+
+def to_json(obj: Any) -> str:
+    """Strict JSON (no NaN) of plain data and numpy scalars."""
+    return json.dumps(_jsonable(obj), indent=2, allow_nan=False)
+
+
+def write_json(path: str | Path, obj: Any) -> Path:
+    text = to_json(obj) + "\n"
+    return atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def path_lengths(r: np.ndarray) -> np.ndarray:
+    """Length of each agent's path, (K, N, 2) [m] -> (N,) [m]."""
+    return np.sum(np.linalg.norm(np.diff(r, axis=0), axis=-1), axis=0)
+
+
+def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
+    """The ``summary.json`` record of a run (contract keys of DESIGN.md section 6, then extras)."""
+    scenario, formation, o = setup.scenario, setup.formation, result.options
+    tracking = np.linalg.norm(result.r - result.r_ht, axis=-1)  # (K, N)
+    F = formation.follower_index
+    estimation = np.zeros_like(tracking)
+    estimation[:, F] = np.linalg.norm(result.r_hat[:, F] - result.r[:, F], axis=-1)
+    worst = np.maximum(tracking.max(axis=0), estimation.max(axis=0))
+    lengths = path_lengths(result.r_ht)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        fraction = np.where(lengths > 0, worst / lengths, np.inf)
+    simulated = float(result.t[-1] - result.t[0])
+    s = result.safety
+    summary: dict[str, Any] = {
+        "scenario": scenario.name,
+        "seed": o.seed
+        if isinstance(o.seed, int)
+        else {"entropy": o.seed.entropy, "spawn_key": o.seed.spawn_key},
+        "plant": o.plant,
+        "estimator": o.estimator,
+        "noise": "on" if o.noise else "off",
+        "travel_time": o.travel_time,
+        "dt": scenario.time.dt,
+        "max_tracking_error_m": float(tracking.max()),
+        "max_estimation_error_m": float(estimation[:, F].max()),
+        "min_separation_m": float(s.min_separation.min()),
+        "min_containment": float(s.min_containment.min()),
+        "safe": s.verdict(),
+        "max_error_fraction_of_distance": float(fraction.max()),
+        "anees": result.estimator_stats.get("anees"),
+        "wall_time_s": result.wall_time_s,
+        "real_time_factor": simulated / result.wall_time_s if result.wall_time_s > 0 else None,
+        # extras
+        "settle_time": scenario.time.settle_time,
+        "steps": int(result.t.size),
+        "first_violation": s.first_violation(result.t),
+        "max_deviation_m": float(s.max_deviation.max()),
+        "thresholds": {"collision_m": 2 * s.epsilon, "delta_m": s.delta},
+        "feedforward": o.feedforward,
+        "leader_trajectory": setup.plan.kind,
+        "path_length_m": {int(i): float(x) for i, x in zip(formation.ids, lengths, strict=True)},
+    }
+    summary.update({k: v for k, v in result.estimator_stats.items() if k != "anees"})
+    return summary
+
+
+def write_trajectory(path: str | Path, setup: Setup, result: EpisodeResult) -> Path:
+    """``trajectory.npz``: t, ids, r, r_hat, r_ht, P (contract) plus v, v_hat, v_ht, u, roles."""
+    f = setup.formation
+    roles = np.array(["follower"] * f.n_agents)
+    roles[f.leader_index] = "leader"
+    arrays = {
+        "t": result.t,
+        "ids": f.ids,
+        "r": result.r,
+        "r_hat": result.r_hat,
+        "r_ht": result.r_ht,
+        "P": result.P,
+        "v": result.v,
+        "v_hat": result.v_hat,
+        "v_ht": result.v_ht,
+        "u": result.u,
+        "roles": roles,
+    }
+    return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
