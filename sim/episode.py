@@ -178,15 +178,21 @@ def make_estimation(setup: Setup, options: RunOptions, rng: np.random.Generator)
     )
 
 
-def make_plant(setup: Setup, options: RunOptions, rng: np.random.Generator) -> PointPlant:
+def make_plant(
+    setup: Setup,
+    options: RunOptions,
+    r0: NDArray[np.float64],
+    v0: NDArray[np.float64],
+    rng: np.random.Generator,
+) -> PointPlant:
+    """The plant of ``options`` with agents at ``r0`` (N, 2) [m] moving at ``v0`` (N, 2) [m/s]."""
     scenario = setup.scenario
     if options.plant != "point":
         raise ScenarioError(
             f"{scenario.source}: plant.kind: '{options.plant}' is not available yet (use --plant point)"
         )
-    ref = setup.formation.reference
     sigma = scenario.noise.process_accel_std if options.noise else 0.0
-    return PointPlant(ref, np.zeros_like(ref), scenario.time.dt, sigma, rng)
+    return PointPlant(r0, v0, scenario.time.dt, sigma, rng)
 
 
 def _seed_sequence(seed: int | np.random.SeedSequence) -> np.random.SeedSequence:
@@ -213,15 +219,15 @@ def run_episode(setup: Setup, options: RunOptions = RunOptions()) -> EpisodeResu
     options = options.resolved(setup.scenario)
     scenario, formation = setup.scenario, setup.formation
     plan = setup.plan_for(options.travel_time)
-    rng_plant, rng_sensor, rng_estimator = (
-        np.random.default_rng(s) for s in _seed_sequence(options.seed).spawn(3)
-    )
-    plant = make_plant(setup, options, rng_plant)
-    estimator, sensor = make_estimation(setup, options, rng_sensor)
-
+    rng_plant, rng_sensor, rng_estimator = (np.random.default_rng(s) for s in _seed_sequence(options.seed).spawn(3))
     dt, g1, g2 = scenario.time.dt, scenario.gains.g1, scenario.gains.g2
     t = step_times(options.travel_time, scenario.time.settle_time, dt)
     rL_ht, vL_ht, aL_ht = plan.state(t)  # (K, 3, 2) each
+    r_ht = formation.desired_positions(rL_ht)
+    v_ht = formation.desired_positions(vL_ht)
+    # agents start on their desired state (for rest-to-rest plans: at rest on the reference positions)
+    plant = make_plant(setup, options, r_ht[0], v_ht[0], rng_plant)
+    estimator, sensor = make_estimation(setup, options, rng_sensor)
     if not options.feedforward:
         aL_ht = None
     K, N = t.size, formation.n_agents
@@ -239,9 +245,7 @@ def run_episode(setup: Setup, options: RunOptions = RunOptions()) -> EpisodeResu
         est: Estimate = estimator.estimate()
         r_hat[k], v_hat[k], P[k] = est.r, est.v, est.P
         # leaders track the plan from GPS (their true state on the ideal plant)
-        uk[L] = leader_control(
-            plant.r[L], plant.v[L], rL_ht[k], vL_ht[k], g1, g2, None if aL_ht is None else aL_ht[k]
-        )
+        uk[L] = leader_control(plant.r[L], plant.v[L], rL_ht[k], vL_ht[k], g1, g2, None if aL_ht is None else aL_ht[k])
         uk[F] = follower_control(formation, est.r, est.v, g1, g2)
         u[k] = uk
         if k + 1 < K:
@@ -249,8 +253,6 @@ def run_episode(setup: Setup, options: RunOptions = RunOptions()) -> EpisodeResu
             estimator.predict(uk, dt)
     wall = time.perf_counter() - start
 
-    r_ht = formation.desired_positions(rL_ht)
-    v_ht = formation.desired_positions(vL_ht)
     safety = monitor(formation, r, r_ht, scenario.safety.epsilon, scenario.safety.delta)
     stats = dict(getattr(estimator, "stats", lambda: {})())
     return EpisodeResult(options, t, r, v, r_hat, v_hat, P, r_ht, v_ht, u, safety, wall, stats)

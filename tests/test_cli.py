@@ -1,0 +1,113 @@
+"""The command line: contract outputs, and bad input as one line with exit code 2 and no traceback."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sim.cli import main
+from tests.conftest import PAPER10, ROOT
+
+
+def cdcl(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "sim.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+
+
+def test_check_json_contract(capsys):
+    assert main(["check", str(PAPER10), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    for key in ("agents", "weights", "eig_A", "spectral_radius", "lambda_min_UD", "certificate"):
+        assert key in report
+    assert report["agents"] == 10
+    assert set(report["weights"]) == {str(i) for i in range(4, 11)}
+    assert report["spectral_radius"] == pytest.approx(0.8146, abs=1e-4)
+    assert report["lambda_min_UD"] == pytest.approx(0.8, abs=1e-3)
+    assert set(report["certificate"]) == {"collision", "containment"}
+
+
+def test_run_writes_contract_outputs(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", str(PAPER10), "--estimator", "truth", "--noise", "off", "--out", str(out), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    summary = json.loads((out / "summary.json").read_text())
+    assert printed == summary
+    for key in ("scenario", "seed", "plant", "estimator", "noise", "travel_time", "dt", "max_tracking_error_m",
+                "max_estimation_error_m", "min_separation_m", "min_containment", "safe",
+                "max_error_fraction_of_distance", "anees", "wall_time_s", "real_time_factor"):  # fmt: skip
+        assert key in summary
+    assert set(summary["safe"]) == {"collision", "boundedness", "containment", "all"}
+    with np.load(out / "trajectory.npz") as z:
+        K = z["t"].size
+        assert z["r"].shape == z["r_hat"].shape == z["r_ht"].shape == (K, 10, 2)
+        assert z["P"].shape == (K, 10, 2, 2)
+        np.testing.assert_array_equal(z["ids"], np.arange(1, 11))
+        assert np.linalg.norm(z["r"] - z["r_ht"], axis=-1).max() == pytest.approx(
+            summary["max_tracking_error_m"], rel=1e-3
+        )
+    assert not list(out.glob(".*tmp"))  # no temporary left behind
+
+
+def test_strict_exit_code_for_unsafe_run(tmp_path):
+    args = ["run", str(PAPER10), "--estimator", "truth", "--noise", "off", "--travel-time", "4", "--out"]
+    assert main([*args, str(tmp_path / "a")]) == 0
+    assert main([*args, str(tmp_path / "b"), "--strict"]) == 3
+
+
+def test_tstar_json(tmp_path, capsys):
+    assert main(["tstar", str(PAPER10), "--json", "--tol", "0.1", "--out", str(tmp_path)]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert {"tstar", "runs_per_candidate", "history"} <= set(record)
+    assert json.loads((tmp_path / "tstar.json").read_text())["tstar"] == record["tstar"]
+    for h in record["history"]:
+        assert {"travel_time", "safe", "runs", "violations"} <= set(h)
+
+
+BAD_FILES = {
+    "syntax": ("name = 'x'\n[time\n", r"bad\.toml: line 2: TOML syntax error"),
+    "unknown": (PAPER10.read_text().replace("[gains]", "[gains]\ng3 = 1.0"), r"bad\.toml: gains\.g3: unknown key 'g3'"),
+    "type": (PAPER10.read_text().replace("g1 = 6.0", 'g1 = "six"'), r"bad\.toml: gains\.g1: "),
+    "range": (PAPER10.read_text().replace("dt = 0.1", "dt = -0.1"), r"bad\.toml: time\.dt: "),
+    "geometry": (
+        PAPER10.read_text().replace("in_neighbors = [2, 4, 6]", "in_neighbors = [4, 6, 7]", 2),
+        r"bad\.toml: agents\[\d\]\.in_neighbors: follower \d+ is not strictly inside",
+    ),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_FILES))
+def test_bad_scenario_is_one_line_exit_2(tmp_path, kind, capsys):
+    text, pattern = BAD_FILES[kind]
+    assert text != PAPER10.read_text()
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert re.search(pattern, err), err
+    assert not out.exists()  # nothing half-written
+
+
+@pytest.mark.parametrize(
+    ("args", "pattern"),
+    [
+        (["run", "missing.toml"], r"missing\.toml: no such scenario file"),
+        (["run", str(PAPER10), "--travel-time", "-3"], r"--travel-time: expected a value > 0"),
+        (["run", str(PAPER10), "--estimator", "kalman"], r"--estimator: invalid choice"),
+        (["tstar", str(PAPER10), "--tol", "zero"], r"--tol: expected a float"),
+        (["frobnicate"], r"invalid choice"),
+    ],
+)
+def test_bad_command_line_is_one_line_exit_2(args, pattern):
+    proc = cdcl(*args)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+    assert re.search(pattern, proc.stderr), proc.stderr
+    assert proc.stdout == ""

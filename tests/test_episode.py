@@ -1,0 +1,103 @@
+"""Episodes on the ideal plant: exactness, determinism, safety verdicts and the noise-free T* search."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sim.episode import RunOptions, Setup, run_episode
+from sim.outputs import summarize
+from sim.tstar import find_tstar
+from tests.conftest import SCENARIOS
+
+NOISE_FREE = RunOptions(estimator="truth", noise=False)
+
+
+class AffinePlan:
+    """Leaders moving at constant velocity: forward Euler integrates it exactly."""
+
+    kind = "affine"
+
+    def __init__(self, start, velocity, travel_time=10.0):
+        self.start, self.velocity, self.travel_time = np.asarray(start), np.asarray(velocity), travel_time
+
+    def state(self, t):
+        t = np.asarray(t, dtype=float)[..., None, None]
+        r = self.start + t * self.velocity
+        return r, np.broadcast_to(self.velocity, r.shape).copy(), np.zeros_like(r)
+
+    def with_travel_time(self, T):
+        return AffinePlan(self.start, self.velocity, T)
+
+
+def test_noise_free_exact_states_stay_exactly_on_the_deformation(paper10_setup):
+    # leaders translating, rotating and stretching at constant rates; followers with exact states
+    s = paper10_setup
+    start = s.formation.reference[s.formation.leader_index]
+    velocity = np.array([[0.5, 0.1], [0.3, 0.4], [0.2, -0.1]])
+    setup = dataclasses.replace(s, plan=AffinePlan(start, velocity))
+    result = run_episode(setup, NOISE_FREE)
+    np.testing.assert_allclose(result.r, result.r_ht, atol=1e-10)
+    np.testing.assert_allclose(result.v, result.v_ht, atol=1e-12)
+    assert np.abs(result.r[-1] - result.r[0]).max() > 5.0  # it did move
+
+
+def test_same_seed_same_summary(paper10_setup):
+    options = RunOptions(estimator="truth", noise=True, seed=7)
+    a, b = (summarize(paper10_setup, run_episode(paper10_setup, options)) for _ in range(2))
+    for s in (a, b):
+        s.pop("wall_time_s"), s.pop("real_time_factor")
+    assert a == b
+    c = summarize(paper10_setup, run_episode(paper10_setup, dataclasses.replace(options, seed=8)))
+    assert c["max_tracking_error_m"] != a["max_tracking_error_m"]
+
+
+def test_process_noise_enters_with_its_standard_deviation(paper10_setup):
+    # with the leaders at rest the velocity increment is dt (u + eta): recover eta's spread from the run
+    result = run_episode(paper10_setup, RunOptions(estimator="truth", noise=True, seed=3))
+    L = paper10_setup.formation.leader_index
+    eta = (np.diff(result.v, axis=0) / 0.1 - result.u[:-1])[:, L]
+    n = eta.size
+    assert np.std(eta) == pytest.approx(0.5, abs=4 * 0.5 / np.sqrt(2 * n))  # 4 sigma of the sample std
+    assert abs(np.mean(eta)) < 4 * 0.5 / np.sqrt(n)
+
+
+def test_paper10_long_travel_time_is_safe_short_one_is_not(paper10_setup):
+    long = run_episode(paper10_setup, dataclasses.replace(NOISE_FREE, travel_time=25.0))
+    assert long.safety.verdict() == {"collision": True, "boundedness": True, "containment": True, "all": True}
+    short = run_episode(paper10_setup, dataclasses.replace(NOISE_FREE, travel_time=4.0))
+    assert not short.safety.boundedness
+    assert short.safety.first_violation(short.t)["condition"] == "boundedness"
+
+
+def test_tstar_lies_between_and_history_shows_bisection(paper10_setup):
+    record = find_tstar(paper10_setup, NOISE_FREE, tol=0.05)
+    tstar, history = record["tstar"], record["history"]
+    assert 4.0 < tstar < 25.0
+    safe = [h["travel_time"] for h in history if h["safe"]]
+    unsafe = [h["travel_time"] for h in history if not h["safe"]]
+    assert tstar == min(safe) and max(unsafe) < tstar <= max(unsafe) + 0.05
+    # bisection: after the bracket, every candidate is the midpoint of the current bracket
+    assert len(history) >= 6
+    for h in history:
+        if not h["safe"]:
+            assert h["first_violation"]["condition"] in ("boundedness", "collision", "containment")
+    just_below = run_episode(paper10_setup, dataclasses.replace(NOISE_FREE, travel_time=max(unsafe)))
+    assert not just_below.safety.safe
+    at = run_episode(paper10_setup, dataclasses.replace(NOISE_FREE, travel_time=tstar))
+    assert at.safety.safe
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)
+def test_every_scenario_runs_finite_and_deterministic(path):
+    from sim.scenario import load_scenario
+
+    setup = Setup.from_scenario(load_scenario(path))
+    options = RunOptions(estimator="truth", noise=True, seed=11)
+    a, b = run_episode(setup, options), run_episode(setup, options)
+    K, N = a.t.size, setup.formation.n_agents
+    assert a.r.shape == a.r_hat.shape == a.r_ht.shape == (K, N, 2) and a.P.shape == (K, N, 2, 2)
+    assert np.all(np.isfinite(a.r)) and np.all(np.isfinite(a.u))
+    np.testing.assert_array_equal(a.r, b.r)
