@@ -175,15 +175,18 @@ def cmd_tstar(args: argparse.Namespace) -> int:
     if options.estimator is None and options.noise is False:
         options = RunOptions(**{**options.__dict__, "estimator": "truth"})
     start = time.perf_counter()
-    try:
-        record = find_tstar(setup, options, tol=args.tol, runs=args.runs)
-    except ValueError as err:
-        raise BadInput(f"{setup.scenario.source}: {err}") from None
+    record = find_tstar(setup, options, tol=args.tol, runs=args.runs)
     record["wall_time_s"] = time.perf_counter() - start
     if args.out:
         write_json(args.out / "tstar.json", record)
     if args.json:
         print(to_json(record))
+    elif record["tstar"] is None:
+        last = record["history"][-1]["first_violation"]
+        print(
+            f"{record['scenario']}: no safe travel time up to {record['history'][-1]['travel_time']:g} s "
+            f"(at the longest, {last['condition']} fails first, at t = {last['time_s']:.1f} s)"
+        )
     else:
         print(
             f"{record['scenario']}: T* = {record['tstar']:.3f} s (tolerance {args.tol:g} s, "

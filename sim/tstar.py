@@ -18,6 +18,14 @@ from sim.episode import RunOptions, Setup, run_episode
 MAX_TRAVEL_TIME = 2000.0  # [s] give up bracketing beyond this: the plan is unsafe at any speed
 
 
+class NoSafeTravelTime(Exception):
+    """No candidate up to ``MAX_TRAVEL_TIME`` was feasible; ``history`` holds the candidates tried."""
+
+    def __init__(self, history: list[dict[str, Any]]):
+        super().__init__(f"no safe travel time up to {MAX_TRAVEL_TIME:g} s")
+        self.history = history
+
+
 def evaluate(setup: Setup, options: RunOptions, travel_time: float, runs: int = 1) -> dict[str, Any]:
     """One candidate travel time: feasible when all ``runs`` seeded runs are safe.
 
@@ -57,7 +65,7 @@ def bisect_travel_time(
 
     Raises
     ------
-    ValueError
+    NoSafeTravelTime
         When no travel time up to ``MAX_TRAVEL_TIME`` is feasible.
     """
     if not (tol > 0 and start > 0 and floor > 0):
@@ -86,7 +94,7 @@ def bisect_travel_time(
         while hi is None:
             T = 2 * T
             if T > MAX_TRAVEL_TIME:
-                raise ValueError(f"no safe travel time up to {MAX_TRAVEL_TIME:g} s")
+                raise NoSafeTravelTime(history)
             if check(T):
                 hi = T
             else:
@@ -103,17 +111,22 @@ def bisect_travel_time(
 def find_tstar(setup: Setup, options: RunOptions, tol: float = 0.05, runs: int = 1) -> dict[str, Any]:
     """T* search from the scenario's travel time; the ``tstar.json`` record.
 
+    ``tstar`` is None when the plan is unsafe at every travel time up to ``MAX_TRAVEL_TIME``.
+
     With ``runs`` > 1 a candidate is feasible when every one of its seeded runs is safe.
     """
     if runs < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
     options = options.resolved(setup.scenario)
-    tstar, history = bisect_travel_time(
-        lambda T: evaluate(setup, options, T, runs),
-        start=float(options.travel_time),
-        tol=tol,
-        floor=setup.scenario.time.dt,
-    )
+    try:
+        tstar, history = bisect_travel_time(
+            lambda T: evaluate(setup, options, T, runs),
+            start=float(options.travel_time),
+            tol=tol,
+            floor=setup.scenario.time.dt,
+        )
+    except NoSafeTravelTime as none:
+        tstar, history = None, none.history
     return {
         "scenario": setup.scenario.name,
         "tstar": tstar,
