@@ -632,7 +632,8 @@ def min_effort_constant_area_plan(
     sqrt(area(start) / area(final)); ``plan.final`` is that triangle. Holding the start area to the last
     interior node and then jumping to a different final area would instead need accelerations ~δ/h³ in
     the last intervals, which the optimum spreads as a node-to-node zigzag: for the paper's δ = 2.4e-5 it
-    costs 13 % more effort at n = 100 and grows like n⁴.
+    raises the shape part of the effort by 15 % at n = 100 (5x the constant-area premium over the cubic),
+    growing like n⁴, and slows SLSQP down or makes it fail.
 
     Parameters
     ----------
