@@ -3,6 +3,8 @@
 #   make test      run the test suite (what CI runs)
 PYTHON ?= python3
 VENV := .venv
+export OPENBLAS_NUM_THREADS ?= 1
+export OMP_NUM_THREADS ?= 1
 STAMP := $(VENV)/.installed
 
 .PHONY: paper10 test test-fast lint bench env
