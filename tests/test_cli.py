@@ -74,6 +74,26 @@ BAD_FILES = {
     "unknown": (PAPER10.read_text().replace("[gains]", "[gains]\ng3 = 1.0"), r"bad\.toml: gains\.g3: unknown key 'g3'"),
     "type": (PAPER10.read_text().replace("g1 = 6.0", 'g1 = "six"'), r"bad\.toml: gains\.g1: "),
     "range": (PAPER10.read_text().replace("dt = 0.1", "dt = -0.1"), r"bad\.toml: time\.dt: "),
+    "collinear": (
+        PAPER10.read_text().replace("position = [10.0, 17.3205]", "position = [10.0, 1e-9]"),
+        r"bad\.toml: agents: leaders 1, 2, 3 do not form a triangle",
+    ),
+    "two_neighbours": (
+        PAPER10.read_text().replace("in_neighbors = [1, 5, 6]", "in_neighbors = [1, 5]", 1),
+        r"bad\.toml: agents\[3\]\.in_neighbors: expected exactly 3",
+    ),
+    "missing_neighbour": (
+        PAPER10.read_text().replace("in_neighbors = [1, 5, 6]", "in_neighbors = [1, 5, 66]", 1),
+        r"bad\.toml: agents\[3\]\.in_neighbors.*66",
+    ),
+    "self_neighbour": (
+        PAPER10.read_text().replace("in_neighbors = [1, 5, 6]", "in_neighbors = [1, 5, 4]", 1),
+        r"bad\.toml: agents\[3\]\.in_neighbors.*itself",
+    ),
+    "outside": (
+        PAPER10.read_text().replace("position = [4.5, 2.6]", "position = [-1.0, 1.0]"),
+        r"bad\.toml: agents\[3\]\.position: follower 4 is not strictly inside the leading triangle",
+    ),
     "geometry": (
         PAPER10.read_text().replace("in_neighbors = [2, 4, 6]", "in_neighbors = [4, 6, 7]", 2),
         r"bad\.toml: agents\[\d\]\.in_neighbors: follower \d+ is not strictly inside",
