@@ -1,0 +1,596 @@
+"""Cooperative-localization EKFs of the followers (the paper's section "Cooperative Localization").
+
+One class, three kinds, one interface (the :class:`estimator.base.Estimator` protocol):
+
+``joint``
+    The centralized-equivalent EKF over the stacked follower state ``X = [x_f1, ..., x_fn]`` (each
+    ``x = [x, y, vx, vy]``) with every cross-covariance. ``S = H P Hᵀ + R`` over the stacked state and
+    ``K = P Hᵀ S⁻¹`` for every follower, so cross-covariances carry each correction to followers that are
+    not in the measurement. Joseph form, symmetrized.
+``decentralized``
+    The paper's decentralized variant: the joint filter in which each follower keeps only its own
+    covariance and its cross-covariances with its localization-graph neighbours (the followers it measures
+    or is measured by, from the ``measures`` argument). After every predict and every update, each 4x4
+    block ``P_ij`` of two followers that are not neighbours is set to zero; nothing else is dropped.
+    (Cross-covariances with leaders do not exist in any kind: leaders are GPS anchors, see below.)
+    Dropping blocks is not a conservative approximation: the masked P can be overconfident, and even lose
+    positive definiteness, when a chain ``i - j - k`` of neighbours builds a large ``P_ik`` that is then
+    dropped.
+``naive``
+    The classical naive cooperative localization, the negative control: P is block-diagonal (no
+    cross-covariance is ever formed) and a measurement updates only its observer. The target's estimate is
+    treated as an exact anchor apart from its marginal position covariance, which is added to the
+    measurement noise (``R_eff = R + H_b P_bb H_bᵀ``). It drops (a) every cross-covariance, so the
+    correlation that repeated relative measurements build between observer and target is ignored and the
+    same information is counted again at every step (overconfidence), and (b) the correction of the target:
+    a follower that measures nobody is never updated. (If the observer is a leader, the target is updated
+    instead.)
+
+Leaders are anchors: their rows of :meth:`CooperativeEKF.estimate` are the latest GPS fix
+(``Measurements.gps_r``, ``gps_v`` in ``leader_index`` order) and their position covariance is NaN when
+``gps_std == 0``, else ``gps_std² I``. A relative measurement involving a leader uses the GPS position; the
+GPS noise enters R through the leader's Jacobian, ``R_eff = R + H_l (gps_std² I) H_lᵀ``.
+
+Each measurement is gated on its own normalized innovation squared ``NIS = yᵀ S⁻¹ y`` (2-D, computed with
+the prior P of the update): it is rejected when NIS exceeds the chi-square(2) quantile of
+``gate_probability``.
+
+Two update methods give the same filter:
+
+``batch`` (default)
+    All accepted measurements of one time in one stacked update (one 2M x 2M solve). The innovations of
+    different measurements are correlated through P (the paper's block-diagonal ``S_CL`` neglects that);
+    the stacked S keeps it.
+``sequential``
+    One 2-D filterpy ``ExtendedKalmanFilter.update`` per measurement, relinearized at the running estimate,
+    each gated with the running P. It is the reference implementation; it equals ``batch`` exactly for a
+    linear measurement model (joint kind) and to first order otherwise. The decentralized mask is applied
+    after every measurement there, so the two methods differ slightly for that kind.
+
+``batch`` bypasses filterpy's update because of its per-call cost: each call deep-copies z, copies x and
+P twice and forms the Joseph product over the full state, so nine 2-D calls cost several times one
+stacked update of the same nine measurements (see ``bench/bench_estimator.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
+from numpy.typing import ArrayLike, NDArray
+from scipy.stats import chi2
+
+from estimator import models
+from estimator.base import Estimate
+from estimator.measurements import Measurements
+
+KINDS = ("joint", "decentralized", "naive")
+UPDATE_METHODS = ("batch", "sequential")
+MEASUREMENT_MODELS = ("range_azimuth", "relative_position")
+
+_STATE = 4  # per-follower state [x, y, vx, vy]
+_XY = np.arange(2)
+
+
+def make_filter(kind: str, **kwargs: Any) -> CooperativeEKF:
+    """Build a cooperative-localization filter of the given kind.
+
+    Parameters
+    ----------
+    kind : {"joint", "decentralized", "naive"}
+        See the module docstring for what each keeps and drops.
+    **kwargs
+        The keyword arguments of :class:`CooperativeEKF`.
+
+    Raises
+    ------
+    ValueError
+        For an unknown kind (the message names the valid ones) or an invalid argument.
+    """
+    return CooperativeEKF(kind, **kwargs)
+
+
+def _rows(index: Sequence[int], n_agents: int, name: str) -> NDArray[np.int64]:
+    a = np.asarray(index)
+    if a.ndim != 1 or a.size == 0 or not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"{name}: expected a non-empty 1-D sequence of int rows, got {index!r}")
+    if a.min() < 0 or a.max() >= n_agents or np.unique(a).size != a.size:
+        raise ValueError(f"{name}: rows must be distinct and in [0, {n_agents}), got {list(a)}")
+    return a.astype(np.int64)
+
+
+def _const(value: NDArray[np.float64]) -> Callable[..., NDArray[np.float64]]:
+    """A function of the state returning ``value``: H and h are evaluated once, at the state filterpy uses."""
+    return lambda *_: value
+
+
+class CooperativeEKF:
+    """Cooperative-localization EKF of the followers' positions and velocities (double-integrator agents).
+
+    Parameters
+    ----------
+    kind : {"joint", "decentralized", "naive"}
+    n_agents : int
+        N, number of agents (rows of every per-agent array, in id order).
+    leader_index : sequence of int
+        Rows of the leaders (GPS anchors), in the order of ``Measurements.gps_r``.
+    follower_index : sequence of int
+        Rows of the followers, the estimated agents; their order is the order of the stacked state.
+    dt : float
+        Nominal sample time, in seconds (``predict`` takes its own ``dt``; this one sets F for the observer
+        check before the first predict).
+    process_accel_std : float
+        σ of the acceleration disturbance on each axis, in m/s².
+    range_std : float
+        Range noise standard deviation, in m (for ``measurement_model="relative_position"``: the noise on
+        each axis of the relative position, in m).
+    azimuth_std : float
+        Azimuth noise standard deviation, in rad (unused by the relative-position model).
+    gps_std : float
+        Leaders' GPS position noise on each axis, in m (0: exact).
+    initial_position_std, initial_velocity_std : float
+        Square roots of the diagonal of P0, in m and m/s (> 0).
+    gate_probability : float or None
+        Probability of the chi-square(2) gate on each measurement's NIS, in (0, 1); None disables gating.
+    measures : mapping of int to sequence of int, optional
+        The localization graph, observer row -> target rows. Required by ``decentralized`` (it fixes which
+        cross-covariances are kept), ignored by the other kinds.
+    measurement_model : {"range_azimuth", "relative_position"}
+        What ``RangeAzimuth.z`` holds: ``[ρ, world azimuth]`` (the paper) or the linear ``p_b - p_a``.
+    update_method : {"batch", "sequential"}
+        See the module docstring.
+
+    Attributes
+    ----------
+    name : str
+        The kind.
+    x : (4 n_f,) float, [m, m, m/s, m/s]
+        Stacked follower state; follower k (``follower_index[k]``) occupies ``x[4k:4k+4]``.
+    P : (4 n_f, 4 n_f) float
+        Its covariance.
+    mask : (4 n_f, 4 n_f) bool or None
+        Kept entries of P (decentralized: neighbour blocks; naive: diagonal blocks; joint: None).
+    gate_threshold : float
+        NIS above which a measurement is rejected (inf without gating).
+    used, gated : int
+        Measurements folded in and measurements rejected by the gate since ``reset``.
+    indefinite : int
+        Measurements rejected because their innovation covariance S was not positive definite (the NIS is
+        then meaningless). Never happens with ``joint`` or ``naive``; it does with ``decentralized`` once
+        the mask has made P indefinite. ``used + gated + indefinite`` counts every measurement that involves
+        a follower.
+    nis : (M,) float
+        NIS of each measurement of the last update with relative measurements (NaN for a measurement that
+        involves no follower); ``nis_history`` is the list of them, one per such update.
+    accepted : (M,) bool
+        Which measurements of the last update passed the gate.
+    sigma_max_obs : float
+        The paper's observer check ``σ_max(A_OBS)``, ``A_OBS = F - K_CL C_CL`` over the stacked follower
+        state for the measurements folded in at the last update (``K_CL C_CL = I - Π (I - K_m H_m)`` for
+        the sequential method, which equals the batch ``K H`` for linear models); ``sigma_max_obs_history``
+        holds one value per update with relative measurements.
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        *,
+        n_agents: int,
+        leader_index: Sequence[int],
+        follower_index: Sequence[int],
+        dt: float,
+        process_accel_std: float,
+        range_std: float,
+        azimuth_std: float,
+        gps_std: float = 0.0,
+        initial_position_std: float = 0.5,
+        initial_velocity_std: float = 0.1,
+        gate_probability: float | None = 0.9999,
+        measures: Mapping[int, Sequence[int]] | None = None,
+        measurement_model: str = "range_azimuth",
+        update_method: str = "batch",
+    ) -> None:
+        if kind not in KINDS:
+            raise ValueError(f"unknown filter kind {kind!r}; valid kinds: {', '.join(KINDS)}")
+        if update_method not in UPDATE_METHODS:
+            raise ValueError(f"unknown update_method {update_method!r}; valid: {', '.join(UPDATE_METHODS)}")
+        if measurement_model not in MEASUREMENT_MODELS:
+            raise ValueError(
+                f"unknown measurement_model {measurement_model!r}; valid: {', '.join(MEASUREMENT_MODELS)}"
+            )
+        self.name = kind
+        self.n_agents = int(n_agents)
+        if self.n_agents < 2:
+            raise ValueError(f"n_agents must be >= 2, got {n_agents!r}")
+        self.leader_index = _rows(leader_index, self.n_agents, "leader_index")
+        self.follower_index = _rows(follower_index, self.n_agents, "follower_index")
+        if np.intersect1d(self.leader_index, self.follower_index).size or (
+            self.leader_index.size + self.follower_index.size != self.n_agents
+        ):
+            raise ValueError("leader_index and follower_index must partition the rows 0..n_agents-1")
+        self.update_method = update_method
+        self.measurement_model = measurement_model
+        self._dt = models._positive(dt, "dt")
+        self._sigma_accel = models._positive(process_accel_std, "process_accel_std", allow_zero=True)
+        range_std = models._positive(range_std, "range_std")
+        if measurement_model == "range_azimuth":
+            self.R = np.diag([range_std**2, models._positive(azimuth_std, "azimuth_std") ** 2])
+            self._linearized, self._residual = models.range_azimuth_linearized, models.range_azimuth_residual
+        else:
+            self.R = range_std**2 * np.eye(2)
+            self._linearized, self._residual = models.relative_position_linearized, np.subtract
+        self.gps_std = models._positive(gps_std, "gps_std", allow_zero=True)
+        self._gps_cov = self.gps_std**2 * np.eye(2)
+        sp = models._positive(initial_position_std, "initial_position_std")
+        sv = models._positive(initial_velocity_std, "initial_velocity_std")
+        n_f = self.follower_index.size
+        self.n = _STATE * n_f
+        self._P0_diag = np.tile([sp**2, sp**2, sv**2, sv**2], n_f)  # P0, cross-covariances zero
+        if gate_probability is None:
+            self.gate_threshold = np.inf
+        else:
+            if not 0.0 < float(gate_probability) < 1.0:
+                raise ValueError(f"gate_probability must be in (0, 1) or None, got {gate_probability!r}")
+            self.gate_threshold = float(chi2.ppf(float(gate_probability), 2))
+
+        # Column offset of each agent's position in the stacked state; -1 for a leader (not estimated).
+        self._col = np.full(self.n_agents, -1, dtype=np.int64)
+        self._col[self.follower_index] = _STATE * np.arange(n_f)
+
+        self.mask = self._make_mask(kind, measures)
+        self._maskf = None if self.mask is None else self.mask.astype(np.float64)
+        self._models_cache: dict[float, tuple[NDArray[np.float64], ...]] = {}
+        self._patterns: dict[tuple[bytes, bytes], _Pattern] = {}
+        self._F_last = self._team_models(self._dt)[0]
+        self._I = np.eye(self.n)
+        self._ekf = ExtendedKalmanFilter(dim_x=self.n, dim_z=2) if update_method == "sequential" else None
+        self.x: NDArray[np.float64] | None = None
+        self.P: NDArray[np.float64] | None = None
+
+    # ------------------------------------------------------------------------------------------------------
+    # set-up
+
+    def _make_mask(self, kind: str, measures: Mapping[int, Sequence[int]] | None) -> NDArray[np.bool_] | None:
+        n_f = self.follower_index.size
+        if kind == "joint":
+            return None
+        blocks = np.eye(n_f, dtype=bool)
+        if kind == "decentralized":
+            if measures is None:
+                raise ValueError("the decentralized filter needs the localization graph: pass measures=")
+            k_of = {int(r): k for k, r in enumerate(self.follower_index)}
+            for observer, targets in measures.items():
+                for target in targets:
+                    for row in (observer, target):
+                        if not 0 <= int(row) < self.n_agents:
+                            raise ValueError(f"measures: row {row!r} not in [0, {self.n_agents})")
+                    # Edges to leaders keep nothing: leaders are anchors, not states.
+                    if int(observer) in k_of and int(target) in k_of:
+                        i, j = k_of[int(observer)], k_of[int(target)]
+                        blocks[i, j] = blocks[j, i] = True
+        return np.kron(blocks, np.ones((_STATE, _STATE), dtype=bool))
+
+    def _team_models(self, dt: float) -> tuple[NDArray[np.float64], ...]:
+        """(F_i, G_i, F_team, Q_team) for one sample time, cached: the loop uses one or two dt values."""
+        key = float(dt)
+        if key not in self._models_cache:
+            F_i, G_i = models.double_integrator(key)
+            F, _, Q = models.team_double_integrator(self.follower_index.size, key, self._sigma_accel)
+            self._models_cache[key] = (F_i, G_i, F, Q)
+        return self._models_cache[key]
+
+    def _check_ready(self) -> None:
+        if self.x is None:
+            raise RuntimeError("reset() the filter before using it")
+
+    # ------------------------------------------------------------------------------------------------------
+    # Estimator protocol
+
+    def reset(self, r0: ArrayLike, v0: ArrayLike, rng: np.random.Generator) -> None:
+        """Start an episode: draw ``x̂0 = x0 + N(0, P0)`` around the true followers' state.
+
+        Parameters
+        ----------
+        r0 : (N, 2) float, [m]
+            True initial positions of all agents (the leaders' rows are their estimate until the first GPS
+            fix arrives).
+        v0 : (N, 2) float, [m/s]
+            True initial velocities.
+        rng : numpy.random.Generator
+            Draws the initial estimation error (4 n_f standard normals).
+        """
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng)}")
+        r0 = self._agents_array(r0, "r0")
+        v0 = self._agents_array(v0, "v0")
+        f = self.follower_index
+        x_true = np.concatenate([r0[f], v0[f]], axis=1).ravel()
+        self.x = x_true + rng.standard_normal(self.n) * np.sqrt(self._P0_diag)
+        self.P = np.diag(self._P0_diag)
+        self._gps_r = r0[self.leader_index].copy()
+        self._gps_v = v0[self.leader_index].copy()
+        self.used = 0
+        self.gated = 0
+        self.indefinite = 0
+        self.nis = np.empty(0)
+        self.accepted = np.empty(0, dtype=bool)
+        self.nis_history: list[NDArray[np.float64]] = []
+        self.sigma_max_obs = np.nan
+        self.sigma_max_obs_history: list[float] = []
+
+    def predict(self, u: ArrayLike, dt: float) -> None:
+        """Propagate over ``dt``: ``x̂⁻ = F x̂⁺ + G u``, ``P⁻ = F P⁺ Fᵀ + Q`` with block-diagonal F, Q.
+
+        Blockwise this is ``P_ii⁻ = F P_ii Fᵀ + Q_i`` and ``P_ij⁻ = F P_ij Fᵀ`` (the paper writes
+        ``B P Bᵀ``, DESIGN.md section 3).
+
+        Parameters
+        ----------
+        u : (N, 2) float, [m/s²]
+            Applied inputs of all agents, id order (the followers' rows are used).
+        dt : float
+            Sample time, in seconds.
+        """
+        self._check_ready()
+        u = self._agents_array(u, "u")
+        F_i, G_i, F, Q = self._team_models(models._positive(dt, "dt"))
+        X = self.x.reshape(-1, _STATE)
+        self.x = (X @ F_i.T + u[self.follower_index] @ G_i.T).ravel()
+        self.P = F @ self.P @ F.T + Q
+        self._apply_mask()  # a no-op in exact arithmetic (F is block-diagonal), kept as the contract
+        self._F_last = F
+
+    def update(self, measurements: Measurements) -> None:
+        """Fold in the leaders' GPS fix and the relative measurements of one time.
+
+        Parameters
+        ----------
+        measurements : Measurements
+            ``gps_r``, ``gps_v`` : (L, 2) in ``leader_index`` order; ``relative``: a RangeAzimuth batch or
+            None.
+        """
+        self._check_ready()
+        if not isinstance(measurements, Measurements):
+            raise TypeError(f"{self.name} filter needs Measurements, got {type(measurements)}")
+        L = self.leader_index.size
+        gps_r = np.asarray(measurements.gps_r, dtype=np.float64)
+        gps_v = np.asarray(measurements.gps_v, dtype=np.float64)
+        if gps_r.shape != (L, 2) or gps_v.shape != (L, 2):
+            raise ValueError(f"gps_r, gps_v: expected ({L}, 2), got {gps_r.shape}, {gps_v.shape}")
+        self._gps_r, self._gps_v = gps_r.copy(), gps_v.copy()
+        rel = measurements.relative
+        if rel is None or len(rel) == 0:
+            return
+        obs = np.asarray(rel.observer, dtype=np.int64)
+        tgt = np.asarray(rel.target, dtype=np.int64)
+        z = np.asarray(rel.z, dtype=np.float64)
+        if obs.min() < 0 or tgt.min() < 0 or max(obs.max(), tgt.max()) >= self.n_agents:
+            raise ValueError(f"relative: observer/target rows must be in [0, {self.n_agents})")
+        if np.any(obs == tgt):
+            raise ValueError("relative: an agent cannot measure itself (observer == target)")
+        if self.update_method == "batch":
+            KH = self._update_batch(obs, tgt, z)
+        else:
+            KH = self._update_sequential(obs, tgt, z)
+        self.nis_history.append(self.nis)
+        # The paper's observer check, with P = I in its Lyapunov equation: sigma_max(A_CL - K_CL C_CL).
+        self.sigma_max_obs = float(np.linalg.norm(self._F_last - KH, 2))
+        self.sigma_max_obs_history.append(self.sigma_max_obs)
+
+    def estimate(self) -> Estimate:
+        """Current posterior estimate of all agents (leaders: the GPS fix).
+
+        Returns
+        -------
+        Estimate
+            ``r``, ``v`` (N, 2); ``P`` (N, 2, 2) position covariance: the followers' blocks of P, the
+            leaders' NaN (``gps_std == 0``) or ``gps_std² I``.
+        """
+        self._check_ready()
+        N = self.n_agents
+        X = self.x.reshape(-1, _STATE)
+        r, v = np.empty((N, 2)), np.empty((N, 2))
+        r[self.follower_index], v[self.follower_index] = X[:, :2], X[:, 2:]
+        r[self.leader_index], v[self.leader_index] = self._gps_r, self._gps_v
+        P = np.empty((N, 2, 2))
+        P[self.follower_index] = self.position_covariances()
+        P[self.leader_index] = self._gps_cov if self.gps_std > 0 else np.nan
+        return Estimate(r, v, P)
+
+    # ------------------------------------------------------------------------------------------------------
+    # helpers shared by both update methods
+
+    def position_covariances(self) -> NDArray[np.float64]:
+        """The followers' marginal position covariances.
+
+        Returns
+        -------
+        (n_f, 2, 2) float, [m²]
+            In ``follower_index`` order.
+        """
+        self._check_ready()
+        n_f = self.follower_index.size
+        return self.P.reshape(n_f, _STATE, n_f, _STATE)[np.arange(n_f), :2, np.arange(n_f), :2].copy()
+
+    def _agents_array(self, a: ArrayLike, name: str) -> NDArray[np.float64]:
+        out = np.asarray(a, dtype=np.float64)
+        if out.shape != (self.n_agents, 2):
+            raise ValueError(f"{name}: expected shape ({self.n_agents}, 2), got {out.shape}")
+        return out
+
+    def _apply_mask(self) -> None:
+        if self._maskf is not None:
+            self.P *= self._maskf
+
+    def _pattern(self, obs: NDArray[np.int64], tgt: NDArray[np.int64]) -> _Pattern:
+        """Index bookkeeping of a batch of observer/target rows, cached: the graph repeats every step."""
+        key = (obs.tobytes(), tgt.tobytes())
+        pattern = self._patterns.get(key)
+        if pattern is None:
+            if len(self._patterns) > 256:  # a changing graph (dropouts, faults): keep the cache small
+                self._patterns.clear()
+            pattern = self._patterns[key] = _Pattern(self, obs, tgt)
+        return pattern
+
+    def _linearize(
+        self, x: NDArray[np.float64], P: NDArray[np.float64], pattern: _Pattern
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Predicted measurements, their Jacobian over the stacked state and their effective noise.
+
+        Returns
+        -------
+        h : (M, 2) float
+        H : (M, 2, n) float
+            ``H[m]`` is the 2 x n Jacobian of measurement m, nonzero only in the columns of the followers
+            the measurement updates.
+        R_eff : (M, 2, 2) float
+            R plus the covariance of every endpoint that is not a state of this update, through its
+            Jacobian: a leader's GPS noise, and for ``naive`` the target's marginal position covariance.
+        """
+        pos = np.empty((self.n_agents, 2))
+        pos[self.follower_index] = x.reshape(-1, _STATE)[:, :2]
+        pos[self.leader_index] = self._gps_r
+        h, H_a, H_b = self._linearized(pos[pattern.obs], pos[pattern.tgt])
+        M = h.shape[0]
+        R_eff = np.broadcast_to(self.R, (M, 2, 2)).copy()
+        if self.gps_std > 0:
+            for sel, J in ((pattern.leader_a, H_a), (pattern.leader_b, H_b)):
+                if sel.size:
+                    R_eff[sel] = models.anchored_R(R_eff[sel], J[sel], self._gps_cov)
+        if pattern.exact_b.size:  # naive: the target follower's estimate taken as an anchor
+            cov = P.ravel()[pattern.exact_b_cov]
+            R_eff[pattern.exact_b] = models.anchored_R(R_eff[pattern.exact_b], H_b[pattern.exact_b], cov)
+        H = np.zeros(M * 2 * self.n)
+        H[pattern.H_index_a] = H_a[pattern.in_a].ravel()
+        H[pattern.H_index_b] = H_b[pattern.in_b].ravel()
+        return h, H.reshape(M, 2, self.n), R_eff
+
+    def _gate(
+        self, nis: NDArray[np.float64], informative: NDArray[np.bool_], valid: NDArray[np.bool_]
+    ) -> NDArray[np.bool_]:
+        """Accept informative measurements with a positive definite S and NIS under the gate; count them."""
+        with np.errstate(invalid="ignore"):  # NaN NIS of uninformative measurements compare False
+            accept = informative & valid & (nis <= self.gate_threshold)
+        self.used += int(accept.sum())
+        self.gated += int((informative & valid & ~accept).sum())
+        self.indefinite += int((informative & ~valid).sum())
+        return accept
+
+    # ------------------------------------------------------------------------------------------------------
+    # update methods; each returns K_CL C_CL for the observer check
+
+    def _update_batch(
+        self, obs: NDArray[np.int64], tgt: NDArray[np.int64], z: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        pattern = self._pattern(obs, tgt)
+        M = obs.size
+        h, H3, R_eff = self._linearize(self.x, self.P, pattern)
+        y = self._residual(z, h)
+        H = H3.reshape(2 * M, self.n)
+        PHt = self.P @ H.T
+        R_big = np.zeros(4 * M * M)
+        R_big[pattern.diag_blocks] = R_eff
+        R_big = R_big.reshape(2 * M, 2 * M)
+        S = H @ PHt + R_big
+        # Per-measurement NIS from the 2x2 diagonal blocks of the stacked S (the prior P of this update).
+        S_m = S.ravel()[pattern.diag_blocks]
+        self.nis = np.where(pattern.informative, _nis_2d(S_m, y), np.nan)
+        self.accepted = self._gate(self.nis, pattern.informative, _positive_definite_2d(S_m))
+        y = y.ravel()
+        if not self.accepted.all():
+            if not self.accepted.any():
+                return np.zeros((self.n, self.n))
+            rows = (2 * np.flatnonzero(self.accepted)[:, None] + _XY).ravel()
+            H, PHt, y = H[rows], PHt[:, rows], y[rows]
+            S, R_big = S[rows][:, rows], R_big[rows][:, rows]
+        # K = P Hᵀ S⁻¹ (S symmetric), via a solve rather than an inverse.
+        K = np.linalg.solve(S, PHt.T).T
+        self.x = self.x + K @ y
+        KH = K @ H
+        I_KH = self._I - KH
+        P = I_KH @ self.P @ I_KH.T + K @ R_big @ K.T  # Joseph form
+        self.P = 0.5 * (P + P.T)
+        self._apply_mask()
+        return KH
+
+    def _update_sequential(
+        self, obs: NDArray[np.int64], tgt: NDArray[np.int64], z: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        ekf = self._ekf
+        ekf.x, ekf.P = self.x.copy(), self.P.copy()
+        M = obs.size
+        nis = np.full(M, np.nan)
+        accepted = np.zeros(M, dtype=bool)
+        product = self._I.copy()  # Π (I - K_m H_m): the error transfer of the whole update
+        for m in range(M):
+            pattern = self._pattern(obs[m : m + 1], tgt[m : m + 1])
+            h, H3, R_eff = self._linearize(ekf.x, ekf.P, pattern)
+            H, R = H3[0], R_eff[0]
+            y = self._residual(z[m], h[0])
+            S = H @ ekf.P @ H.T + R
+            nis[m] = _nis_2d(S[None], y[None])[0] if pattern.informative[0] else np.nan
+            accepted[m] = self._gate(nis[m : m + 1], pattern.informative, _positive_definite_2d(S[None]))[0]
+            if not accepted[m]:
+                continue
+            ekf.update(z[m], HJacobian=_const(H), Hx=_const(h[0]), R=R, residual=self._residual)
+            product = (self._I - ekf.K @ H) @ product
+            ekf.P = 0.5 * (ekf.P + ekf.P.T)
+            if self._maskf is not None:
+                ekf.P = ekf.P * self._maskf
+        self.x, self.P = ekf.x.copy(), ekf.P.copy()
+        self.nis, self.accepted = nis, accepted
+        return self._I - product
+
+
+def _nis_2d(S: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``yᵀ S⁻¹ y`` of M 2-D innovations in closed form (a batched solve costs more at this size).
+
+    Parameters
+    ----------
+    S : (M, 2, 2) float
+    y : (M, 2) float
+    """
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    quad = S[:, 1, 1] * y[:, 0] ** 2 - (S[:, 0, 1] + S[:, 1, 0]) * y[:, 0] * y[:, 1] + S[:, 0, 0] * y[:, 1] ** 2
+    return quad / det
+
+
+def _positive_definite_2d(S: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Whether each of M symmetric 2x2 matrices (M, 2, 2) is positive definite (Sylvester's criterion)."""
+    return (S[:, 0, 0] > 0) & (S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0] > 0)
+
+
+class _Pattern:
+    """Which endpoints of a measurement batch are states, and the flat indices that place their blocks.
+
+    ``in_a``/``in_b``: the observer/target is a state of the update (a follower; for ``naive`` the target
+    only when the observer is a leader). ``leader_a``/``leader_b``: measurement indices whose observer/target
+    is a GPS anchor. ``exact_b``: naive measurements whose target is a follower taken as an anchor.
+    """
+
+    def __init__(self, f: CooperativeEKF, obs: NDArray[np.int64], tgt: NDArray[np.int64]) -> None:
+        M, n = obs.size, f.n
+        self.obs, self.tgt = obs.copy(), tgt.copy()
+        c_a, c_b = f._col[obs], f._col[tgt]
+        follower_a, follower_b = c_a >= 0, c_b >= 0
+        self.in_a = follower_a
+        self.in_b = follower_b & ~follower_a if f.name == "naive" else follower_b
+        self.informative = self.in_a | self.in_b
+        self.leader_a = np.flatnonzero(~follower_a)
+        self.leader_b = np.flatnonzero(~follower_b)
+        self.exact_b = np.flatnonzero(follower_b & ~self.in_b)
+        rows, cols = _XY[None, :, None], _XY[None, None, :]
+
+        def blocks(m: NDArray[np.int64], c: NDArray[np.int64]) -> NDArray[np.int64]:
+            # Flat index of entry (row r, column c + j) of measurement m in an (M, 2, n) array.
+            return ((m[:, None, None] * 2 + rows) * n + c[m][:, None, None] + cols).ravel()
+
+        self.H_index_a = blocks(np.flatnonzero(self.in_a), c_a)
+        self.H_index_b = blocks(np.flatnonzero(self.in_b), c_b)
+        m = np.arange(M)
+        # Flat indices of the 2x2 diagonal blocks of a (2M, 2M) matrix, shape (M, 2, 2).
+        self.diag_blocks = (2 * m[:, None, None] + rows) * 2 * M + 2 * m[:, None, None] + cols
+        cb = c_b[self.exact_b][:, None, None]
+        self.exact_b_cov = (cb + rows) * n + cb + cols  # the target's position block of P, (Mx, 2, 2)
