@@ -42,6 +42,7 @@ __all__ = [
     "PlantConfig",
     "SafetyConfig",
     "Scenario",
+    "SensorConfig",
     "ScenarioError",
     "TimeConfig",
     "load_scenario",
@@ -238,19 +239,56 @@ class NoiseConfig:
         Standard deviation of a lidar azimuth, in radians.
     measurement_period : float
         Time between measurements, in seconds; an integer multiple of ``TimeConfig.dt``.
+    gps_std : float
+        Standard deviation of a leader's GPS position on each axis, in metres (0: exact fixes).
     """
 
     process_accel_std: float = 0.5
     range_std: float = 0.03
     azimuth_std: float = 0.01
     measurement_period: float = 0.1
+    gps_std: float = 0.0
 
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Which localization filter runs: ``"joint"``, ``"decentralized"``, ``"naive"`` or ``"truth"``."""
+    """Which localization filter runs, and how it starts and gates.
+
+    Attributes
+    ----------
+    kind : str
+        ``"joint"``, ``"decentralized"``, ``"naive"`` or ``"truth"``.
+    initial_position_std, initial_velocity_std : float
+        Standard deviations of the initial estimate, in m and m/s: P0 is diagonal with their squares, and the
+        initial estimate is drawn from N(truth, P0).
+    gating : bool
+        Reject measurements whose normalized innovation squared exceeds the chi-square(2) quantile of
+        ``gate_probability``.
+    gate_probability : float
+        In (0, 1); the probability that a measurement consistent with the model passes the gate.
+    """
 
     kind: str = "joint"
+    initial_position_std: float = 0.5
+    initial_velocity_std: float = 0.1
+    gating: bool = True
+    gate_probability: float = 0.9999
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """The followers' relative range/azimuth sensor on the ideal plant.
+
+    Attributes
+    ----------
+    max_range : float or None
+        Pairs farther apart than this, in metres, give no measurement; None (key absent): unlimited.
+    occlusion : bool
+        A pair whose line of sight crosses a third agent's ε-disk gives no measurement.
+    """
+
+    max_range: float | None = None
+    occlusion: bool = False
 
 
 @dataclass(frozen=True)
@@ -289,6 +327,7 @@ class Scenario:
     noise: NoiseConfig = NoiseConfig()
     estimator: EstimatorConfig = EstimatorConfig()
     plant: PlantConfig = PlantConfig()
+    sensor: SensorConfig = SensorConfig()
     label: str = field(default="<scenario>", kw_only=True, repr=False, compare=False)
 
     @property
@@ -341,7 +380,8 @@ class Scenario:
         out: dict[str, Any] = {"name": self.name, "description": self.description}
         for key in _SECTIONS:
             section = getattr(self, key)
-            out[key] = {f.name: _plain(getattr(section, f.name)) for f in dataclasses.fields(section)}
+            values = {f.name: _plain(getattr(section, f.name)) for f in dataclasses.fields(section)}
+            out[key] = {k: v for k, v in values.items() if v is not None}  # None: the key was absent
         agents = []
         for a in sorted(self.agents, key=lambda a: a.index):
             entry: dict[str, Any] = {"id": a.id, "role": a.role, "position": a.position.tolist()}
@@ -433,11 +473,13 @@ class _Number:
     above: float | None = None  # strict lower bound
     at_least: float | None = None  # inclusive lower bound
     unit: str = ""
+    below: float | None = None  # strict upper bound
 
     @property
     def expects(self) -> str:
         bound = f" > {self.above:g}" if self.above is not None else ""
         bound += f" >= {self.at_least:g}" if self.at_least is not None else ""
+        bound += f"{' and' if bound else ''} < {self.below:g}" if self.below is not None else ""
         return f"a finite number{bound}{_unit(self.unit)}"
 
     def __call__(self, v: Any) -> float:
@@ -446,8 +488,10 @@ class _Number:
         x = float(v)
         if not math.isfinite(x):  # TOML has nan and inf literals
             raise _Invalid(f"expected {self.expects}, got {_describe(v)}")
-        if (self.above is not None and not x > self.above) or (
-            self.at_least is not None and x < self.at_least
+        if (
+            (self.above is not None and not x > self.above)
+            or (self.at_least is not None and x < self.at_least)
+            or (self.below is not None and not x < self.below)
         ):
             raise _Invalid(f"expected {self.expects}, got {_render(v)}")
         return x
@@ -472,6 +516,18 @@ class _Text:
             raise _Invalid(f"expected {prefix}{self.expects}, got {_describe(v)}")
         if (self.choices and v not in self.choices) or (self.nonempty and not v.strip()):
             raise _Invalid(f"expected {self.expects}, got {_render(v)}")
+        return v
+
+
+@dataclass(frozen=True)
+class _Bool:
+    """A TOML boolean (``true``/``false``; not 0/1 or a string)."""
+
+    expects: str = "true or false"
+
+    def __call__(self, v: Any) -> bool:
+        if not isinstance(v, bool):
+            raise _Invalid(f"expected {self.expects}, got {_describe(v)}")
         return v
 
 
@@ -627,11 +683,27 @@ _SECTIONS: dict[str, _Section] = {
             "range_std": _Key(_Number(at_least=0.0, unit="m")),
             "azimuth_std": _Key(_Number(at_least=0.0, unit="rad")),
             "measurement_period": _Key(_Number(above=0.0, unit="s")),
+            "gps_std": _Key(_Number(at_least=0.0, unit="m")),
         },
         required=False,
     ),
-    "estimator": _Section(EstimatorConfig, {"kind": _Key(_Text(ESTIMATORS))}, required=False),
+    "estimator": _Section(
+        EstimatorConfig,
+        {
+            "kind": _Key(_Text(ESTIMATORS)),
+            "initial_position_std": _Key(_Number(above=0.0, unit="m")),
+            "initial_velocity_std": _Key(_Number(above=0.0, unit="m/s")),
+            "gating": _Key(_Bool()),
+            "gate_probability": _Key(_Number(above=0.0, below=1.0)),
+        },
+        required=False,
+    ),
     "plant": _Section(PlantConfig, {"kind": _Key(_Text(PLANTS))}, required=False),
+    "sensor": _Section(
+        SensorConfig,
+        {"max_range": _Key(_Number(above=0.0, unit="m")), "occlusion": _Key(_Bool())},
+        required=False,
+    ),
 }
 
 # in_neighbors and measures are optional here; which role needs or forbids them is checked afterwards.
@@ -675,9 +747,7 @@ def _read_table(
         kp = _join(path, k)
         if k not in table:
             if row.required:
-                raise ScenarioError.at(
-                    source, kp, f"missing required key (expected {row.read.expects}){suffix}"
-                )
+                raise ScenarioError.at(source, kp, f"missing required key (expected {row.read.expects}){suffix}")
             continue
         try:
             out[k] = row.read(table[k])
@@ -763,16 +833,12 @@ def _read_agents(raw: Any, source: str) -> tuple[AgentSpec, ...]:
         )
 
     for a in agents:
-        _check_id_list(
-            a, "in_neighbors", first_index, source, count=NUM_IN_NEIGHBORS if a.role == "follower" else None
-        )
+        _check_id_list(a, "in_neighbors", first_index, source, count=NUM_IN_NEIGHBORS if a.role == "follower" else None)
         _check_id_list(a, "measures", first_index, source)
     return tuple(sorted(agents, key=lambda a: a.id))
 
 
-def _check_id_list(
-    a: AgentSpec, key: str, known: Mapping[int, int], source: str, count: int | None = None
-) -> None:
+def _check_id_list(a: AgentSpec, key: str, known: Mapping[int, int], source: str, count: int | None = None) -> None:
     ids = getattr(a, key)
     path, tag = f"{a.key}.{key}", f" (agent {a.id})"
     if count is not None and len(ids) != count:
@@ -789,9 +855,7 @@ def _check_id_list(
             raise ScenarioError.at(source, f"{path}[{k}]", f"an agent cannot list itself, got {j}{tag}")
         if j not in known:
             existing = ", ".join(map(str, sorted(known)))
-            raise ScenarioError.at(
-                source, f"{path}[{k}]", f"no agent has id {j} (existing ids: {existing}){tag}"
-            )
+            raise ScenarioError.at(source, f"{path}[{k}]", f"no agent has id {j} (existing ids: {existing}){tag}")
 
 
 def _check_measurement_period(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
@@ -812,9 +876,7 @@ def _check_measurement_period(data: Mapping[str, Any], sections: Mapping[str, An
 
 
 # Rules that involve more than one section; a later section adds its own here.
-_CROSS_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, Any], str], None], ...] = (
-    _check_measurement_period,
-)
+_CROSS_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, Any], str], None], ...] = (_check_measurement_period,)
 
 
 def _parse(data: Any, source: str, path: Path | None, label: str = "<scenario>") -> Scenario:

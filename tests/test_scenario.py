@@ -72,9 +72,7 @@ def test_paper10_matches_design_table() -> None:
     assert s.time == sc.TimeConfig(dt=0.1, travel_time=12.0, settle_time=15.0)
     assert s.gains == sc.Gains(g1=6.0, g2=9.0)
     assert s.safety == sc.SafetyConfig(epsilon=0.5, delta=0.5)
-    assert s.noise == NoiseConfig(
-        process_accel_std=0.5, range_std=0.03, azimuth_std=0.01, measurement_period=0.1
-    )
+    assert s.noise == NoiseConfig(process_accel_std=0.5, range_std=0.03, azimuth_std=0.01, measurement_period=0.1)
     assert s.estimator == EstimatorConfig("joint") and s.plant == PlantConfig("point")
     assert s.leaders.trajectory == "min_effort_constant_area"
     assert_array_equal(s.leaders.final_positions, FINAL_POSITIONS)
@@ -169,9 +167,7 @@ def test_replace_overrides_and_revalidates() -> None:
     t = s.replace(time=dataclasses.replace(s.time, travel_time=20.5))
     assert t.time.travel_time == 20.5 and s.time.travel_time == 12.0
     assert t.path == s.path and t.agents == s.agents
-    with pytest.raises(
-        ScenarioError, match=r"^paper10\.toml: time\.travel_time: expected a finite number > 0"
-    ):
+    with pytest.raises(ScenarioError, match=r"^paper10\.toml: time\.travel_time: expected a finite number > 0"):
         s.replace(time=dataclasses.replace(s.time, travel_time=-1.0))
 
 
@@ -190,7 +186,7 @@ def put(*path: str | int, value: Any) -> Mutation:
     def mutate(d: dict[str, Any]) -> None:
         *head, last = path
         for k in head:
-            d = d[k]
+            d = d.setdefault(k, {}) if isinstance(k, str) else d[k]
         d[last] = value
 
     return mutate
@@ -352,6 +348,14 @@ CASES = [
         r"time\.dt = 0\.03 \[s\]; "
         r"set measurement_period in \[noise\]$",
     ),
+    # estimator, GPS and sensor options
+    (put("noise", "gps_std", value=-1.0), rf"noise\.gps_std: {NUM} >= 0 \[m\], got -1\.0$"),
+    (put("estimator", "gate_probability", value=1.0), rf"estimator\.gate_probability: {NUM} > 0 and < 1, got 1\.0$"),
+    (put("estimator", "gating", value=1), r"estimator\.gating: expected true or false, got integer 1$"),
+    (put("estimator", "initial_position_std", value=0), rf"estimator\.initial_position_std: {NUM} > 0 \[m\]"),
+    (put("sensor", "max_range", value=-5.0), rf"sensor\.max_range: {NUM} > 0 \[m\], got -5\.0$"),
+    (put("sensor", "occlusion", value="yes"), r'sensor\.occlusion: expected true or false, got string "yes"$'),
+    (put("sensor", "fov", value=1.0), r"sensor\.fov: unknown key 'fov' \(expected one of: max_range, occlusion\)"),
     # finite numbers only (TOML has nan and inf)
     (put("time", "dt", value=math.nan), rf"time\.dt: {NUM} > 0 \[s\], got float nan$"),
     (put("time", "travel_time", value=math.inf), r"time\.travel_time: .*got float inf$"),
@@ -479,21 +483,15 @@ def write(tmp_path: Path, text: str, name: str = "bad.toml") -> Path:
 
 
 def test_error_in_a_file_names_the_file(tmp_path: Path) -> None:
-    text = PAPER10_TEXT.replace(
-        "in_neighbors = [3, 4, 5]\nmeasures = [3]", "in_neighbors = [3, 4]\nmeasures = [3]"
-    )
+    text = PAPER10_TEXT.replace("in_neighbors = [3, 4, 5]\nmeasures = [3]", "in_neighbors = [3, 4]\nmeasures = [3]")
     assert text != PAPER10_TEXT
-    with pytest.raises(
-        ScenarioError, match=r"^bad\.toml: agents\[5\]\.in_neighbors: expected exactly 3 agent ids"
-    ):
+    with pytest.raises(ScenarioError, match=r"^bad\.toml: agents\[5\]\.in_neighbors: expected exactly 3 agent ids"):
         load_scenario(write(tmp_path, text))
 
 
 def test_toml_nan_is_rejected_from_a_file(tmp_path: Path) -> None:
     text = PAPER10_TEXT.replace("delta = 0.5 ", "delta = nan ")
-    with pytest.raises(
-        ScenarioError, match=r"^bad\.toml: safety\.delta: expected a finite number .*got float nan$"
-    ):
+    with pytest.raises(ScenarioError, match=r"^bad\.toml: safety\.delta: expected a finite number .*got float nan$"):
         load_scenario(write(tmp_path, text))
 
 
@@ -526,9 +524,7 @@ def test_missing_file(tmp_path: Path) -> None:
 
 
 def test_directory_is_not_a_scenario(tmp_path: Path) -> None:
-    with pytest.raises(
-        ScenarioError, match=rf"^{re.escape(str(tmp_path))}: is a directory, not a scenario file$"
-    ):
+    with pytest.raises(ScenarioError, match=rf"^{re.escape(str(tmp_path))}: is a directory, not a scenario file$"):
         load_scenario(tmp_path)
 
 
