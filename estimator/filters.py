@@ -243,7 +243,7 @@ class CooperativeEKF:
         self._maskf = None if self.mask is None else self.mask.astype(np.float64)
         self._models_cache: dict[float, tuple[NDArray[np.float64], ...]] = {}
         self._patterns: dict[tuple[bytes, bytes], _Pattern] = {}
-        self._F_last = self._team_models(self._dt)[0]
+        self._F_last = self._team_models(self._dt)[2]
         self._I = np.eye(self.n)
         self._ekf = ExtendedKalmanFilter(dim_x=self.n, dim_z=2) if update_method == "sequential" else None
         self.x: NDArray[np.float64] | None = None
@@ -338,7 +338,8 @@ class CooperativeEKF:
         F_i, G_i, F, Q = self._team_models(models._positive(dt, "dt"))
         X = self.x.reshape(-1, _STATE)
         self.x = (X @ F_i.T + u[self.follower_index] @ G_i.T).ravel()
-        self.P = F @ self.P @ F.T + Q
+        P = F @ self.P @ F.T + Q
+        self.P = 0.5 * (P + P.T)  # rounding makes F P Fᵀ slightly asymmetric
         self._apply_mask()  # a no-op in exact arithmetic (F is block-diagonal), kept as the contract
         self._F_last = F
 
