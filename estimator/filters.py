@@ -13,9 +13,14 @@ One class, three kinds, one interface (the :class:`estimator.base.Estimator` pro
     or is measured by, from the ``measures`` argument). After every predict and every update, each 4x4
     block ``P_ij`` of two followers that are not neighbours is set to zero; nothing else is dropped.
     (Cross-covariances with leaders do not exist in any kind: leaders are GPS anchors, see below.)
-    Dropping blocks is not a conservative approximation: the masked P can be overconfident, and even lose
-    positive definiteness, when a chain ``i - j - k`` of neighbours builds a large ``P_ik`` that is then
-    dropped.
+    Dropping blocks is not a conservative approximation: zeroing entries of a positive definite matrix can
+    make it indefinite. On the paper's 10-agent graph (a tree over the followers) P is indefinite right
+    after the first update (follower 10 measures 6, 7 and 8, which correlates them, and those blocks are
+    dropped), the filter is grossly overconfident (average NEES ~40 per follower instead of 2 in a small
+    Monte Carlo), more than half of the measurements are rejected (by the gate, or because their S is not
+    positive definite), and without the gate it diverges. It
+    equals ``joint`` exactly when every connected component of the follower localization graph is a
+    clique, since then only blocks that are exactly zero are dropped.
 ``naive``
     The classical naive cooperative localization, the negative control: P is block-diagonal (no
     cross-covariance is ever formed) and a measurement updates only its observer. The target's estimate is
@@ -45,7 +50,8 @@ Two update methods give the same filter:
     One 2-D filterpy ``ExtendedKalmanFilter.update`` per measurement, relinearized at the running estimate,
     each gated with the running P. It is the reference implementation; it equals ``batch`` exactly for a
     linear measurement model (joint kind) and to first order otherwise. The decentralized mask is applied
-    after every measurement there, so the two methods differ slightly for that kind.
+    after every measurement there, and naive takes the target's running covariance, so the two methods
+    differ slightly for those kinds.
 
 ``batch`` bypasses filterpy's update because of its per-call cost: each call deep-copies z, copies x and
 P twice and forms the Joseph product over the full state, so nine 2-D calls cost several times one
@@ -170,7 +176,10 @@ class CooperativeEKF:
         The paper's observer check ``σ_max(A_OBS)``, ``A_OBS = F - K_CL C_CL`` over the stacked follower
         state for the measurements folded in at the last update (``K_CL C_CL = I - Π (I - K_m H_m)`` for
         the sequential method, which equals the batch ``K H`` for linear models); ``sigma_max_obs_history``
-        holds one value per update with relative measurements.
+        holds one value per update with relative measurements. The paper asks for ``σ_max < r2 < 1``, a
+        sufficient condition (its Lyapunov equation with P = I); on the paper's graph the consistent joint
+        filter gives about 2.4, while the spectral radius of the error transfer ``(I - K H) F`` is just
+        below 1 (velocities are observed only through positions).
     """
 
     def __init__(
