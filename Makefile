@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 paper10: $(STAMP)
-	$(VENV)/bin/cdcl run scenarios/paper10.toml --estimator truth --noise off --out runs/paper10
+	$(VENV)/bin/cdcl run scenarios/paper10.toml --out runs/paper10
 
 # pytest exits 5 when it collected no test: that must fail, never pass silently.
 test: $(STAMP)

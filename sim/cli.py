@@ -50,9 +50,7 @@ def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimator", choices=ESTIMATORS, help="estimator (default: the scenario's)")
     p.add_argument("--noise", choices=("on", "off"), help="process and measurement noise")
     p.add_argument("--travel-time", type=_positive(float), metavar="T", help="travel time T [s]")
-    p.add_argument(
-        "--feedforward", action="store_true", help="add the plan's acceleration to the leaders' law"
-    )
+    p.add_argument("--feedforward", action="store_true", help="add the plan's acceleration to the leaders' law")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -75,12 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("tstar", help="find the minimum safe travel time T* by bisection")
     p.add_argument("scenario", type=Path)
-    p.add_argument(
-        "--runs", type=_positive(int), default=1, help="seeded runs per candidate (all must be safe)"
-    )
-    p.add_argument(
-        "--tol", type=_positive(float), default=0.05, help="bisection tolerance [s] (default 0.05)"
-    )
+    p.add_argument("--runs", type=_positive(int), default=1, help="seeded runs per candidate (all must be safe)")
+    p.add_argument("--tol", type=_positive(float), default=0.05, help="bisection tolerance [s] (default 0.05)")
     p.add_argument("--out", type=Path, help="write tstar.json into this folder")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     _add_run_flags(p)

@@ -19,9 +19,11 @@ from control.laws import follower_control, leader_control
 from control.planning import LeaderPlan, PlanningError, make_plan
 from control.safety import SafetyReport, monitor
 from estimator.base import Estimate, Estimator, FullState
+from estimator.filters import make_filter
 from estimator.truth import TruthEstimator
 from sim.plants import PointPlant
 from sim.scenario import Scenario, ScenarioError
+from sim.sensors import RangeAzimuthSensor
 
 PLANTS = ("point", "mujoco")
 ESTIMATORS = ("joint", "decentralized", "naive", "truth")
@@ -164,18 +166,81 @@ class FullStateSensor:
         return FullState(r, v)
 
 
+def localization_pairs(setup: Setup) -> NDArray[np.int64]:
+    """(M, 2) int: ``(observer row, target row)`` of every edge of the scenario's localization graph."""
+    row = {int(i): k for k, i in enumerate(setup.formation.ids)}
+    pairs = [(row[a.id], row[j]) for a in setup.scenario.agents for j in a.measures]
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
 def make_estimation(setup: Setup, options: RunOptions, rng: np.random.Generator) -> tuple[Estimator, Any]:
-    """The estimator of ``options`` and the sensor suite that feeds it."""
+    """The estimator of ``options`` and the sensor suite that feeds it.
+
+    The filters always model the scenario's noise (``[noise]``); ``options.noise`` only decides whether the
+    simulated sensors add it, so ``--noise off`` with a filter is a noise-free world seen by a filter that
+    does not know it. The initial estimation error is drawn either way.
+    """
+    scenario, formation = setup.scenario, setup.formation
     if options.estimator == "truth":
         return TruthEstimator(), FullStateSensor()
-    if options.estimator in ESTIMATORS:
+    if options.estimator not in ESTIMATORS:
         raise ScenarioError(
-            f"{setup.scenario.source}: estimator.kind: '{options.estimator}' is not available yet in this "
-            "version (use --estimator truth)"
+            f"{scenario.source}: estimator.kind: expected one of {', '.join(ESTIMATORS)}, got '{options.estimator}'"
         )
-    raise ScenarioError(
-        f"{setup.scenario.source}: estimator.kind: expected one of {', '.join(ESTIMATORS)}, got '{options.estimator}'"
+    noise, est = scenario.noise, scenario.estimator
+    pairs = localization_pairs(setup)
+    try:
+        estimator = make_filter(
+            options.estimator,
+            n_agents=formation.n_agents,
+            leader_index=formation.leader_index,
+            follower_index=formation.follower_index,
+            dt=scenario.time.dt,
+            process_accel_std=noise.process_accel_std,
+            range_std=noise.range_std,
+            azimuth_std=noise.azimuth_std,
+            gps_std=noise.gps_std,
+            initial_position_std=est.initial_position_std,
+            initial_velocity_std=est.initial_velocity_std,
+            gate_probability=est.gate_probability if est.gating else None,
+            measures={int(o): [int(t) for t in pairs[pairs[:, 0] == o, 1]] for o in np.unique(pairs[:, 0])},
+        )
+    except ValueError as err:
+        raise ScenarioError(f"{scenario.source}: noise: the {options.estimator} estimator: {err}") from None
+    on = options.noise
+    sensor = RangeAzimuthSensor(
+        pairs,
+        formation.leader_index,
+        range_std=noise.range_std if on else 0.0,
+        azimuth_std=noise.azimuth_std if on else 0.0,
+        period_steps=int(round(noise.measurement_period / scenario.time.dt)),
+        rng=rng,
+        gps_std=noise.gps_std if on else 0.0,
+        max_range=scenario.sensor.max_range,
+        occlusion_radius=scenario.safety.epsilon if scenario.sensor.occlusion else None,
+        outlier_fraction=scenario.sensor.outlier_fraction,
+        outlier_range=scenario.sensor.outlier_range_m,
+        outlier_start_step=int(np.ceil(scenario.sensor.outlier_start_s / scenario.time.dt - 1e-9)),
     )
+    return estimator, sensor
+
+
+def estimator_stats(estimator: Estimator) -> dict[str, Any]:
+    """Counters a filter keeps (measurements used and gated, the paper's observer check)."""
+    if not hasattr(estimator, "used"):
+        return {}
+    history = np.asarray(getattr(estimator, "sigma_max_obs_history", []), dtype=np.float64)
+    return {
+        "measurements": {
+            "used": int(estimator.used),
+            "gated": int(estimator.gated),
+            "indefinite": int(getattr(estimator, "indefinite", 0)),
+        },
+        "sigma_max_obs": {
+            "mean": float(history.mean()) if history.size else None,
+            "max": float(history.max()) if history.size else None,
+        },
+    }
 
 
 def make_plant(
@@ -196,7 +261,11 @@ def make_plant(
 
 
 def _seed_sequence(seed: int | np.random.SeedSequence) -> np.random.SeedSequence:
-    return seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
+    # SeedSequence.spawn is stateful (each call yields new children): rebuild a fresh copy so that the same
+    # seed gives the same run however often it is used
+    if isinstance(seed, np.random.SeedSequence):
+        return np.random.SeedSequence(seed.entropy, spawn_key=seed.spawn_key, pool_size=seed.pool_size)
+    return np.random.SeedSequence(seed)
 
 
 def step_times(travel_time: float, settle_time: float, dt: float) -> NDArray[np.float64]:
@@ -254,5 +323,5 @@ def run_episode(setup: Setup, options: RunOptions = RunOptions()) -> EpisodeResu
     wall = time.perf_counter() - start
 
     safety = monitor(formation, r, r_ht, scenario.safety.epsilon, scenario.safety.delta)
-    stats = dict(getattr(estimator, "stats", lambda: {})())
+    stats = estimator_stats(estimator)
     return EpisodeResult(options, t, r, v, r_hat, v_hat, P, r_ht, v_ht, u, safety, wall, stats)

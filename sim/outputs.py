@@ -16,6 +16,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from estimator.consistency import average_bounds, nees
 from sim.episode import EpisodeResult, Setup
 
 
@@ -63,6 +64,37 @@ def path_lengths(r: np.ndarray) -> np.ndarray:
     return np.sum(np.linalg.norm(np.diff(r, axis=0), axis=-1), axis=0)
 
 
+def position_nees(result: EpisodeResult, follower_index: np.ndarray) -> np.ndarray | None:
+    """(K, N-3) NEES of each follower's 2-D position estimate, or None without covariances (truth)."""
+    P = result.P[:, follower_index]
+    if np.isnan(P).any():
+        return None
+    error = result.r_hat[:, follower_index] - result.r[:, follower_index]
+    return nees(error, P)
+
+
+def consistency(result: EpisodeResult, follower_index: np.ndarray) -> dict[str, Any]:
+    """ANEES of the position block and the fraction of steps inside its 95% interval.
+
+    ``anees`` is the NEES averaged over followers and steps, divided by its dimension 2 (1 is ideal).
+    At each step the followers' average NEES is compared with the two-sided 95% chi-square interval of an
+    average of ``N-3`` 2-D samples; the followers' errors are correlated through the cross-covariances, so
+    that interval is approximate (the mean is exact), which is why Monte Carlo tests judge consistency
+    over independent runs instead.
+    """
+    e = position_nees(result, follower_index)
+    if e is None:
+        return {"anees": None, "nees_in_bounds_fraction": None, "nees_bounds": None}
+    low, high = average_bounds(e.shape[1], dof=2)
+    per_step = e.mean(axis=1)
+    return {
+        "anees": float(per_step.mean() / 2.0),
+        "nees_in_bounds_fraction": float(np.mean((per_step >= low) & (per_step <= high))),
+        "nees_above_bounds_fraction": float(np.mean(per_step > high)),
+        "nees_bounds": [low, high],
+    }
+
+
 def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
     """The ``summary.json`` record of a run (contract keys of DESIGN.md section 6, then extras)."""
     scenario, formation, o = setup.scenario, setup.formation, result.options
@@ -78,9 +110,7 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
     s = result.safety
     summary: dict[str, Any] = {
         "scenario": scenario.name,
-        "seed": o.seed
-        if isinstance(o.seed, int)
-        else {"entropy": o.seed.entropy, "spawn_key": o.seed.spawn_key},
+        "seed": o.seed if isinstance(o.seed, int) else {"entropy": o.seed.entropy, "spawn_key": o.seed.spawn_key},
         "plant": o.plant,
         "estimator": o.estimator,
         "noise": "on" if o.noise else "off",
@@ -92,7 +122,7 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
         "min_containment": float(s.min_containment.min()),
         "safe": s.verdict(),
         "max_error_fraction_of_distance": float(fraction.max()),
-        "anees": result.estimator_stats.get("anees"),
+        "anees": None,  # filled in below
         "wall_time_s": result.wall_time_s,
         "real_time_factor": simulated / result.wall_time_s if result.wall_time_s > 0 else None,
         # extras
@@ -105,7 +135,8 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
         "leader_trajectory": setup.plan.kind,
         "path_length_m": {int(i): float(x) for i, x in zip(formation.ids, lengths, strict=True)},
     }
-    summary.update({k: v for k, v in result.estimator_stats.items() if k != "anees"})
+    summary.update(consistency(result, F))
+    summary.update(result.estimator_stats)
     return summary
 
 

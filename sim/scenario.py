@@ -269,8 +269,11 @@ class EstimatorConfig:
     """
 
     kind: str = "joint"
-    initial_position_std: float = 0.5
-    initial_velocity_std: float = 0.1
+    # The robots start at rest on surveyed reference positions, so the initial estimate is good; an initial
+    # error comparable to delta (0.5 m) would make the followers' first second violate boundedness whatever
+    # the travel time, and T* would not exist.
+    initial_position_std: float = 0.1
+    initial_velocity_std: float = 0.05
     gating: bool = True
     gate_probability: float = 0.9999
 
@@ -285,10 +288,19 @@ class SensorConfig:
         Pairs farther apart than this, in metres, give no measurement; None (key absent): unlimited.
     occlusion : bool
         A pair whose line of sight crosses a third agent's ε-disk gives no measurement.
+    outlier_fraction : float
+        Fault injection: this fraction of range measurements, chosen at random, is off by ``outlier_range_m``.
+    outlier_range_m : float
+        Size of an injected range outlier, in metres (added to the range).
+    outlier_start_s : float
+        Time from which outliers are injected, in seconds.
     """
 
     max_range: float | None = None
     occlusion: bool = False
+    outlier_fraction: float = 0.0
+    outlier_range_m: float = 2.0
+    outlier_start_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -701,7 +713,13 @@ _SECTIONS: dict[str, _Section] = {
     "plant": _Section(PlantConfig, {"kind": _Key(_Text(PLANTS))}, required=False),
     "sensor": _Section(
         SensorConfig,
-        {"max_range": _Key(_Number(above=0.0, unit="m")), "occlusion": _Key(_Bool())},
+        {
+            "max_range": _Key(_Number(above=0.0, unit="m")),
+            "occlusion": _Key(_Bool()),
+            "outlier_fraction": _Key(_Number(at_least=0.0, below=1.0)),
+            "outlier_range_m": _Key(_Number(unit="m")),
+            "outlier_start_s": _Key(_Number(at_least=0.0, unit="s")),
+        },
         required=False,
     ),
 }

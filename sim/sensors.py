@@ -65,6 +65,12 @@ class RangeAzimuthSensor:
     occlusion_radius : float or None
         When set, a pair whose line of sight passes within this distance [m] of a third agent's centre (the
         agents' ε-disks) gives no measurement.
+    outlier_fraction : float
+        Fault injection: each range is, with this probability, off by ``outlier_range`` [m].
+    outlier_range : float
+        Size of an injected range outlier [m].
+    outlier_start_step : int
+        First step at which outliers are injected.
     """
 
     def __init__(
@@ -78,6 +84,9 @@ class RangeAzimuthSensor:
         gps_std: float = 0.0,
         max_range: float | None = None,
         occlusion_radius: float | None = None,
+        outlier_fraction: float = 0.0,
+        outlier_range: float = 2.0,
+        outlier_start_step: int = 0,
     ) -> None:
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         if period_steps < 1:
@@ -89,6 +98,9 @@ class RangeAzimuthSensor:
         self.period_steps = int(period_steps)
         self.max_range = max_range
         self.occlusion_radius = occlusion_radius
+        self.outlier_fraction = float(outlier_fraction)
+        self.outlier_range = float(outlier_range)
+        self.outlier_start_step = int(outlier_start_step)
         self._rng = rng
         self._others: NDArray[np.int64] | None = None
 
@@ -100,8 +112,8 @@ class RangeAzimuthSensor:
             self._others = rows[keep].reshape(self.observer.size, n_agents - 2)
         return self._others
 
-    def relative(self, r: NDArray[np.float64]) -> RangeAzimuth:
-        """Range/azimuth of every visible pair at positions ``r`` (N, 2) [m], with noise."""
+    def relative(self, r: NDArray[np.float64], k: int = 0) -> RangeAzimuth:
+        """Range/azimuth of every visible pair at positions ``r`` (N, 2) [m] at step ``k``, with noise."""
         p_a, p_b = r[self.observer], r[self.target]
         delta = p_b - p_a
         z = np.column_stack([np.hypot(delta[:, 0], delta[:, 1]), np.arctan2(delta[:, 1], delta[:, 0])])
@@ -111,6 +123,8 @@ class RangeAzimuthSensor:
         if self.occlusion_radius is not None and r.shape[0] > 2:
             visible &= ~segment_blocked(p_a, p_b, r[self._blockers(r.shape[0])], self.occlusion_radius)
         z = z + self._rng.normal(size=z.shape) * self.std  # drawn for every pair: the stream stays aligned
+        if self.outlier_fraction > 0 and k >= self.outlier_start_step:
+            z[:, 0] += self.outlier_range * (self._rng.random(z.shape[0]) < self.outlier_fraction)
         z[:, 1] = wrap_angle(z[:, 1])
         return RangeAzimuth(self.observer[visible], self.target[visible], z[visible])
 
@@ -119,5 +133,5 @@ class RangeAzimuthSensor:
         gps_r = r[self.leader_index]
         if self.gps_std > 0:
             gps_r = gps_r + self._rng.normal(0.0, self.gps_std, gps_r.shape)
-        relative = self.relative(r) if k % self.period_steps == 0 and self.observer.size else None
+        relative = self.relative(r, k) if k % self.period_steps == 0 and self.observer.size else None
         return Measurements(gps_r=gps_r, gps_v=v[self.leader_index], relative=relative)

@@ -54,6 +54,14 @@ def test_same_seed_same_summary(paper10_setup):
     assert c["max_tracking_error_m"] != a["max_tracking_error_m"]
 
 
+def test_same_seed_sequence_same_run(paper10_setup):
+    # Monte Carlo runs are seeded with spawned SeedSequences; using one twice must give the same run
+    seed = np.random.SeedSequence(5).spawn(2)[1]
+    a, b = (run_episode(paper10_setup, RunOptions(seed=seed, estimator="joint")) for _ in range(2))
+    np.testing.assert_array_equal(a.r, b.r)
+    np.testing.assert_array_equal(a.r_hat, b.r_hat)
+
+
 def test_process_noise_enters_with_its_standard_deviation(paper10_setup):
     # with the leaders at rest the velocity increment is dt (u + eta): recover eta's spread from the run
     result = run_episode(paper10_setup, RunOptions(estimator="truth", noise=True, seed=3))
@@ -95,7 +103,7 @@ def test_every_scenario_runs_finite_and_deterministic(path):
     from sim.scenario import load_scenario
 
     setup = Setup.from_scenario(load_scenario(path))
-    options = RunOptions(estimator="truth", noise=True, seed=11)
+    options = RunOptions(noise=True, seed=11)  # the scenario's own estimator
     a, b = run_episode(setup, options), run_episode(setup, options)
     K, N = a.t.size, setup.formation.n_agents
     assert a.r.shape == a.r_hat.shape == a.r_ht.shape == (K, N, 2) and a.P.shape == (K, N, 2, 2)

@@ -355,7 +355,7 @@ CASES = [
     (put("estimator", "initial_position_std", value=0), rf"estimator\.initial_position_std: {NUM} > 0 \[m\]"),
     (put("sensor", "max_range", value=-5.0), rf"sensor\.max_range: {NUM} > 0 \[m\], got -5\.0$"),
     (put("sensor", "occlusion", value="yes"), r'sensor\.occlusion: expected true or false, got string "yes"$'),
-    (put("sensor", "fov", value=1.0), r"sensor\.fov: unknown key 'fov' \(expected one of: max_range, occlusion\)"),
+    (put("sensor", "fov", value=1.0), r"sensor\.fov: unknown key 'fov' \(expected one of: max_range, occlusion"),
     # finite numbers only (TOML has nan and inf)
     (put("time", "dt", value=math.nan), rf"time\.dt: {NUM} > 0 \[s\], got float nan$"),
     (put("time", "travel_time", value=math.inf), r"time\.travel_time: .*got float inf$"),
