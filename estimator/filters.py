@@ -8,19 +8,51 @@ One class, three kinds, one interface (the :class:`estimator.base.Estimator` pro
     ``K = P Hᵀ S⁻¹`` for every follower, so cross-covariances carry each correction to followers that are
     not in the measurement. Joseph form, symmetrized.
 ``decentralized``
-    The paper's decentralized variant: the joint filter in which each follower keeps only its own
-    covariance and its cross-covariances with its localization-graph neighbours (the followers it measures
-    or is measured by, from the ``measures`` argument). After every predict and every update, each 4x4
-    block ``P_ij`` of two followers that are not neighbours is set to zero; nothing else is dropped.
+    The paper's decentralized variant: each follower stores only its own 4x4 covariance block and its
+    cross-covariance blocks with its localization-graph neighbours (the followers it measures or is measured
+    by, from the ``measures`` argument). It runs the joint filter's predict and update on that sparse P;
+    after each of them, every block ``C = P_ij`` of two followers i, j that are not neighbours is dropped
+    (set to zero), and the two followers' own blocks are inflated so that the truncated matrix is an upper
+    bound of the full one in the positive semidefinite order, ``P' ⪰ P`` (:func:`conservative_truncation`).
+    For each dropped pair, with ``L_i L_iᵀ = P_ii`` (Cholesky) and the SVD of the whitened block
+    ``L_i⁻¹ C L_j⁻ᵀ = U Σ Vᵀ`` (Σ: the canonical correlations of the two followers, all <= 1)::
+
+        P'_ii += L_i U Σ Uᵀ L_iᵀ,    P'_jj += L_j V Σ Vᵀ L_jᵀ,    P'_ij = P'_ji = 0.
+
+    ``P' - P`` is then the sum over the dropped pairs of ``w wᵀ``, ``w = [L_i U Σ^½ ; -L_j V Σ^½]`` in the rows of
+    i and j (its off-diagonal block is ``-L_i U Σ Vᵀ L_jᵀ = -C``), so it is positive semidefinite whatever P is.
+    It is the bound ``[[0, C], [Cᵀ, 0]] ⪯ diag(t A, B/t)`` (A, B the two blocks) made directional: only the
+    correlated directions grow, each by its canonical correlation, and among all bounds of one pair it minimises
+    the relative growth ``tr(P_ii⁻¹ ΔP_ii) + tr(P_jj⁻¹ ΔP_jj)`` (= 2 Σσ, the nuclear norm of the whitened block),
+    whereas the scalar bound adds ``4 (t + 1/t) >= 8`` however weak the correlation (in a 20-run Monte Carlo it
+    gave an average NEES of 0.1 and naive's RMS error, with t = 1 or t = sqrt(tr B / tr A)). It is unchanged by a
+    change of units or coordinates of a follower, every pair is computed from the same P (the order of the pairs
+    does not matter, one batched Cholesky and SVD per truncation), each block grows by at most a factor
+    ``1 + d_i`` (d_i: its dropped nonzero blocks), and a block that is exactly zero costs nothing. Since the
+    predict and the Joseph-form update preserve the order for any gain, P stays an upper bound of the estimator's
+    actual error covariance (exactly for a linear measurement model, to first order for the EKF), and for a linear
+    model ``P ⪰ P_joint`` at every step (same measurements, no gate). It equals ``joint`` exactly when every
+    connected component of the follower localization graph is a clique (only zero blocks are dropped).
     (Cross-covariances with leaders do not exist in any kind: leaders are GPS anchors, see below.)
-    Dropping blocks is not a conservative approximation: zeroing entries of a positive definite matrix can
-    make it indefinite. On the paper's 10-agent graph (a tree over the followers) P is indefinite right
-    after the first update (follower 10 measures 6, 7 and 8, which correlates them, and those blocks are
-    dropped), the filter is grossly overconfident (average NEES ~40 per follower instead of 2 in a small
-    Monte Carlo), more than half of the measurements are rejected (by the gate, or because their S is not
-    positive definite), and without the gate it diverges. It
-    equals ``joint`` exactly when every connected component of the follower localization graph is a
-    clique, since then only blocks that are exactly zero are dropped.
+
+    On the paper's 10-agent graph (followers 4..10 form a tree of 6 edges; each batch update correlates all of
+    them, so 15 nonzero blocks are dropped per update) with the paper's noise (``bench/bench_estimator.py``, 50
+    runs x 300 steps of 0.1 s, 2 s burn-in, σ_a = 0.5 m/s², range 0.03 m, azimuth 0.01 rad, P0 from 0.5 m and
+    0.1 m/s): the average position NEES per follower is 1.14 (joint: 2.01; the 95% interval of the 50-run
+    average is [1.48, 2.59]), never above the interval and below it 97% of the time: pessimistic, as a bound
+    must be when it has to cover the dropped correlation. The RMS position error is 3.28 cm (joint 3.13 cm,
+    naive 4.99 cm); P stays positive definite, no measurement is indefinite, fewer than 0.05% are gated, and it
+    does not diverge without the gate. The largest canonical correlation dropped is typically 0.3-0.4 per
+    update. The truncation roughly doubles the cost of a step (see the benchmark; most of it is the batched 4x4
+    SVD).
+
+    ``truncation="plain"`` only zeroes the blocks (the paper's literal scheme). It is kept to reproduce
+    the paper and as a negative control, not for use: zeroing entries of a positive definite matrix can
+    make it indefinite, and on the paper's graph it does right after the first update (follower 10
+    measures 6, 7 and 8, which correlates them, and those blocks are dropped). In the same Monte Carlo its
+    average NEES is above the interval at 85% of the samples and below it (mostly negative, which no
+    covariance gives) at the rest, 13% of the measurements are rejected as indefinite and 42% by the
+    gate, the RMS error is 240 m, and without the gate it diverges.
 ``naive``
     The classical naive cooperative localization, the negative control: P is block-diagonal (no
     cross-covariance is ever formed) and a measurement updates only its observer. The target's estimate is
@@ -49,9 +81,9 @@ Two update methods give the same filter:
 ``sequential``
     One 2-D filterpy ``ExtendedKalmanFilter.update`` per measurement, relinearized at the running estimate,
     each gated with the running P. It is the reference implementation; it equals ``batch`` exactly for a
-    linear measurement model (joint kind) and to first order otherwise. The decentralized mask is applied
-    after every measurement there, and naive takes the target's running covariance, so the two methods
-    differ slightly for those kinds.
+    linear measurement model (joint kind) and to first order otherwise. The decentralized truncation is
+    applied after every measurement there, and naive takes the target's running covariance, so the two
+    methods differ slightly for those kinds.
 
 ``batch`` bypasses filterpy's update because of its per-call cost: each call deep-copies z, copies x and
 P twice and forms the Joseph product over the full state, so nine 2-D calls cost several times one
@@ -73,6 +105,7 @@ from estimator.base import Estimate
 from estimator.measurements import Measurements
 
 KINDS = ("joint", "decentralized", "naive")
+TRUNCATIONS = ("conservative", "plain")
 UPDATE_METHODS = ("batch", "sequential")
 MEASUREMENT_MODELS = ("range_azimuth", "relative_position")
 
@@ -143,6 +176,10 @@ class CooperativeEKF:
     measures : mapping of int to sequence of int, optional
         The localization graph, observer row -> target rows. Required by ``decentralized`` (it fixes which
         cross-covariances are kept), ignored by the other kinds.
+    truncation : {"conservative", "plain"}
+        How ``decentralized`` drops the blocks it does not keep (see the module docstring): with the
+        conservative bound (default), or by zeroing them only (the paper's literal scheme, inconsistent).
+        Ignored by the other kinds.
     measurement_model : {"range_azimuth", "relative_position"}
         What ``RangeAzimuth.z`` holds: ``[ρ, world azimuth]`` (the paper) or the linear ``p_b - p_a``.
     update_method : {"batch", "sequential"}
@@ -164,9 +201,9 @@ class CooperativeEKF:
         Measurements folded in and measurements rejected by the gate since ``reset``.
     indefinite : int
         Measurements rejected because their innovation covariance S was not positive definite (the NIS is
-        then meaningless). Never happens with ``joint`` or ``naive``; it does with ``decentralized`` once
-        the mask has made P indefinite. ``used + gated + indefinite`` counts every measurement that involves
-        a follower.
+        then meaningless). Never happens with ``joint``, ``naive`` or the conservative ``decentralized``; it
+        does with ``truncation="plain"`` once zeroing blocks has made P indefinite. ``used + gated +
+        indefinite`` counts every measurement that involves a follower.
     nis : (M,) float
         NIS of each measurement of the last update with relative measurements (NaN for a measurement that
         involves no follower); ``nis_history`` is the list of them, one per such update.
@@ -198,17 +235,18 @@ class CooperativeEKF:
         initial_velocity_std: float = 0.1,
         gate_probability: float | None = 0.9999,
         measures: Mapping[int, Sequence[int]] | None = None,
+        truncation: str = "conservative",
         measurement_model: str = "range_azimuth",
         update_method: str = "batch",
     ) -> None:
         if kind not in KINDS:
             raise ValueError(f"unknown filter kind {kind!r}; valid kinds: {', '.join(KINDS)}")
+        if truncation not in TRUNCATIONS:
+            raise ValueError(f"unknown truncation {truncation!r}; valid: {', '.join(TRUNCATIONS)}")
         if update_method not in UPDATE_METHODS:
             raise ValueError(f"unknown update_method {update_method!r}; valid: {', '.join(UPDATE_METHODS)}")
         if measurement_model not in MEASUREMENT_MODELS:
-            raise ValueError(
-                f"unknown measurement_model {measurement_model!r}; valid: {', '.join(MEASUREMENT_MODELS)}"
-            )
+            raise ValueError(f"unknown measurement_model {measurement_model!r}; valid: {', '.join(MEASUREMENT_MODELS)}")
         self.name = kind
         self.n_agents = int(n_agents)
         if self.n_agents < 2:
@@ -220,6 +258,7 @@ class CooperativeEKF:
         ):
             raise ValueError("leader_index and follower_index must partition the rows 0..n_agents-1")
         self.update_method = update_method
+        self.truncation = truncation
         self.measurement_model = measurement_model
         self._dt = models._positive(dt, "dt")
         self._sigma_accel = models._positive(process_accel_std, "process_accel_std", allow_zero=True)
@@ -250,6 +289,8 @@ class CooperativeEKF:
 
         self.mask = self._make_mask(kind, measures)
         self._maskf = None if self.mask is None else self.mask.astype(np.float64)
+        # The follower pairs (i < j) whose cross-covariance block decentralized drops.
+        self._dropped = np.nonzero(np.triu(~self.mask[::_STATE, ::_STATE], 1)) if kind == "decentralized" else None
         self._models_cache: dict[float, tuple[NDArray[np.float64], ...]] = {}
         self._patterns: dict[tuple[bytes, bytes], _Pattern] = {}
         self._F_last = self._team_models(self._dt)[2]
@@ -348,8 +389,9 @@ class CooperativeEKF:
         X = self.x.reshape(-1, _STATE)
         self.x = (X @ F_i.T + u[self.follower_index] @ G_i.T).ravel()
         P = F @ self.P @ F.T + Q
-        self.P = 0.5 * (P + P.T)  # rounding makes F P Fᵀ slightly asymmetric
-        self._apply_mask()  # a no-op in exact arithmetic (F is block-diagonal), kept as the contract
+        # Rounding makes F P Fᵀ slightly asymmetric. The truncation is a no-op here: F is block-diagonal, so
+        # the dropped blocks stay exactly zero (and exactly zero blocks cost no inflation).
+        self.P = self._truncate(0.5 * (P + P.T))
         self._F_last = F
 
     def update(self, measurements: Measurements) -> None:
@@ -430,9 +472,13 @@ class CooperativeEKF:
             raise ValueError(f"{name}: expected shape ({self.n_agents}, 2), got {out.shape}")
         return out
 
-    def _apply_mask(self) -> None:
-        if self._maskf is not None:
-            self.P *= self._maskf
+    def _truncate(self, P: NDArray[np.float64]) -> NDArray[np.float64]:
+        """P with the blocks this kind does not keep dropped (decentralized: conservatively by default)."""
+        if self._maskf is None:
+            return P
+        if self._dropped is not None and self.truncation == "conservative":
+            return _drop_blocks_conservatively(P, *self._dropped, _STATE)
+        return P * self._maskf
 
     def _pattern(self, obs: NDArray[np.int64], tgt: NDArray[np.int64]) -> _Pattern:
         """Index bookkeeping of a batch of observer/target rows, cached: the graph repeats every step."""
@@ -520,9 +566,10 @@ class CooperativeEKF:
         self.x = self.x + K @ y
         KH = K @ H
         I_KH = self._I - KH
-        P = I_KH @ self.P @ I_KH.T + K @ R_big @ K.T  # Joseph form
-        self.P = 0.5 * (P + P.T)
-        self._apply_mask()
+        # Joseph form: it keeps P an upper bound of the actual error covariance for any gain, which the
+        # conservative decentralized truncation relies on.
+        P = I_KH @ self.P @ I_KH.T + K @ R_big @ K.T
+        self.P = self._truncate(0.5 * (P + P.T))
         return KH
 
     def _update_sequential(
@@ -546,12 +593,88 @@ class CooperativeEKF:
                 continue
             ekf.update(z[m], HJacobian=_const(H), Hx=_const(h[0]), R=R, residual=self._residual)
             product = (self._I - ekf.K @ H) @ product
-            ekf.P = 0.5 * (ekf.P + ekf.P.T)
-            if self._maskf is not None:
-                ekf.P = ekf.P * self._maskf
+            ekf.P = self._truncate(0.5 * (ekf.P + ekf.P.T))
         self.x, self.P = ekf.x.copy(), ekf.P.copy()
         self.nis, self.accepted = nis, accepted
         return self._I - product
+
+
+def conservative_truncation(P: ArrayLike, keep: ArrayLike, block: int = _STATE) -> NDArray[np.float64]:
+    """Drop the off-diagonal blocks of a covariance not in ``keep`` and inflate the diagonal blocks so that
+    the result is an upper bound: ``P' ⪰ P`` in the positive semidefinite (Loewner) order.
+
+    For each dropped pair (i, j) with block ``C = P_ij`` (see the module docstring, ``decentralized``):
+    ``L_i⁻¹ C L_j⁻ᵀ = U Σ Vᵀ`` with ``L_i L_iᵀ = P_ii`` (Σ: the canonical correlations of the two blocks),
+    ``P'_ii += L_i U Σ Uᵀ L_iᵀ``, ``P'_jj += L_j V Σ Vᵀ L_jᵀ``, ``P'_ij = 0``, every pair computed from
+    ``P`` itself. A block that is exactly zero is left alone.
+
+    Parameters
+    ----------
+    P : (n, n) float
+        Symmetric covariance, ``n = n_b · block``; the diagonal blocks of the dropped pairs must be positive
+        definite.
+    keep : (n_b, n_b) bool
+        Symmetric block pattern, True on the diagonal: which blocks of ``P`` are kept.
+    block : int
+        Size of one block (4 for a follower's ``[x, y, vx, vy]``).
+
+    Returns
+    -------
+    (n, n) float
+        ``P'``: symmetric, zero outside ``keep``, ``P' - P`` positive semidefinite.
+
+    Raises
+    ------
+    ValueError
+        For inconsistent shapes, a ``keep`` that is not symmetric with a True diagonal, or a diagonal block
+        that is not positive definite.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    keep = np.asarray(keep, dtype=bool)
+    block = int(block)
+    if block < 1 or P.ndim != 2 or P.shape[0] != P.shape[1] or P.shape[0] % block:
+        raise ValueError(f"P: expected a square matrix of n_b blocks of {block}, got shape {P.shape}")
+    n_b = P.shape[0] // block
+    if keep.shape != (n_b, n_b) or not np.array_equal(keep, keep.T) or not keep.diagonal().all():
+        raise ValueError(f"keep: expected a symmetric ({n_b}, {n_b}) bool pattern with a True diagonal")
+    first, second = np.nonzero(np.triu(~keep, 1))
+    try:
+        return _drop_blocks_conservatively(P, first, second, block)
+    except np.linalg.LinAlgError:
+        raise ValueError("P: a diagonal block of a dropped pair is not positive definite") from None
+
+
+def _drop_blocks_conservatively(
+    P: NDArray[np.float64], first: NDArray[np.int64], second: NDArray[np.int64], block: int
+) -> NDArray[np.float64]:
+    """:func:`conservative_truncation` for the block pairs ``(first[p], second[p])``, ``first < second``."""
+    n_b = P.shape[0] // block
+    C = P.reshape(n_b, block, n_b, block)[first, :, second, :]  # (p, block, block)
+    nonzero = C.any(axis=(1, 2))
+    out = P.copy()
+    if not nonzero.any():
+        return out
+    first, second, C = first[nonzero], second[nonzero], C[nonzero]
+    blocks = out.reshape(n_b, block, n_b, block)  # a view of out
+    involved = np.unique(np.concatenate([first, second]))
+    L = np.zeros((n_b, block, block))
+    L[involved] = np.linalg.cholesky(blocks[involved, :, involved, :])  # L_i L_iᵀ = P_ii
+    L_inv = np.zeros_like(L)
+    L_inv[involved] = np.linalg.inv(L[involved])
+    K = L_inv[first] @ C @ L_inv[second].transpose(0, 2, 1)  # L_i⁻¹ C L_j⁻ᵀ, the whitened cross-covariance
+    U, sigma, Vt = np.linalg.svd(K)
+    # P' - P = Σ w wᵀ, w = [W_i; -W_j] in the rows of i and j: W_i W_jᵀ = L_i U Σ Vᵀ L_jᵀ = C.
+    root = np.sqrt(sigma)[:, None, :]
+    W_i = (L[first] @ U) * root
+    W_j = (L[second] @ Vt.transpose(0, 2, 1)) * root
+    inflation = np.zeros((n_b, block, block))
+    np.add.at(inflation, first, W_i @ W_i.transpose(0, 2, 1))
+    np.add.at(inflation, second, W_j @ W_j.transpose(0, 2, 1))
+    blocks[first, :, second, :] = 0.0
+    blocks[second, :, first, :] = 0.0
+    k = np.arange(n_b)
+    blocks[k, :, k, :] += inflation
+    return 0.5 * (out + out.T)
 
 
 def _nis_2d(S: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:

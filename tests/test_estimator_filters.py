@@ -16,7 +16,7 @@ from numpy.testing import assert_allclose
 from estimator import models
 from estimator.base import Estimate
 from estimator.consistency import average_bounds, follower_nees, nis_samples
-from estimator.filters import KINDS, CooperativeEKF, make_filter
+from estimator.filters import KINDS, CooperativeEKF, conservative_truncation, make_filter
 from estimator.measurements import Measurements, RangeAzimuth
 
 DT = 0.1  # [s]
@@ -25,7 +25,7 @@ SIGMA_ACCEL, RANGE_STD, AZIMUTH_STD = 0.5, 0.03, 0.01  # [m/s^2], [m], [rad]: th
 PAPER_POSITIONS = np.array(
     [[0, 0], [20, 0], [10, 17.3205], [4.5, 2.6], [15.5, 2.6], [10.0, 12.6], [7.0, 5.8], [13.0, 8.2], [12.9, 4.6],
      [9.8, 8.6]]
-)
+)  # fmt: skip
 LEADERS = [0, 1, 2]
 PAPER_FOLLOWERS = list(range(3, 10))
 PAPER_MEASURES = {3: [0], 4: [1], 5: [2], 6: [3], 7: [8], 8: [4], 9: [5, 6, 7]}
@@ -94,8 +94,10 @@ def simulate(
         z, outlier = z[seen], outlier[seen]
         m = Measurements(gps_r, v[LEADERS].copy(), RangeAzimuth(observer[seen], target[seen], z))
         # A PD law on the truth keeps the scene bounded, plus a slow excitation so the geometry changes.
-        u = 1.0 * (scene.positions - r) - 1.5 * v + 0.5 * np.column_stack(
-            [np.sin(0.05 * k + np.arange(scene.n)), np.cos(0.04 * k + np.arange(scene.n))]
+        u = (
+            1.0 * (scene.positions - r)
+            - 1.5 * v
+            + 0.5 * np.column_stack([np.sin(0.05 * k + np.arange(scene.n)), np.cos(0.04 * k + np.arange(scene.n))])
         )
         out.append(Step(m, u, r.copy(), v.copy(), outlier))
         r, v = r + DT * v, v + DT * (u + SIGMA_ACCEL * rng.standard_normal((scene.n, 2)))
@@ -104,8 +106,14 @@ def simulate(
 
 def new_filter(kind: str, scene: Scene = PAPER, **kwargs) -> CooperativeEKF:
     options = dict(
-        n_agents=scene.n, leader_index=LEADERS, follower_index=scene.followers, dt=DT,
-        process_accel_std=SIGMA_ACCEL, range_std=RANGE_STD, azimuth_std=AZIMUTH_STD, measures=scene.measures,
+        n_agents=scene.n,
+        leader_index=LEADERS,
+        follower_index=scene.followers,
+        dt=DT,
+        process_accel_std=SIGMA_ACCEL,
+        range_std=RANGE_STD,
+        azimuth_std=AZIMUTH_STD,
+        measures=scene.measures,
     )
     options.update(kwargs)
     return make_filter(kind, **options)
@@ -137,6 +145,7 @@ def test_unknown_kind_names_the_valid_ones():
         (dict(measures=None), "decentralized filter needs the localization graph"),
         (dict(measures={3: [12]}), r"measures: row 12 not in \[0, 10\)"),
         (dict(update_method="parallel"), "unknown update_method 'parallel'"),
+        (dict(truncation="exact"), "unknown truncation 'exact'; valid: conservative, plain"),
         (dict(measurement_model="bearing"), "unknown measurement_model 'bearing'"),
         (dict(gate_probability=1.0), r"gate_probability must be in \(0, 1\) or None"),
         (dict(follower_index=[3, 4]), "partition"),
@@ -290,8 +299,9 @@ def hand_written_kalman_filter(steps: list[Step], x0: np.ndarray, P0: np.ndarray
 def test_joint_filter_with_linear_measurements_equals_a_plain_kalman_filter(method):
     # random dropouts: the graph of the measurements changes from step to step
     steps = simulate(PAPER, 300, seed=4, model="relative_position", gps_std=0.05, dropout=0.2)
-    f = new_filter("joint", measurement_model="relative_position", gps_std=0.05, gate_probability=None,
-                   update_method=method)
+    f = new_filter(
+        "joint", measurement_model="relative_position", gps_std=0.05, gate_probability=None, update_method=method
+    )
     f.reset(steps[0].r, steps[0].v, np.random.default_rng(7))
     reference = hand_written_kalman_filter(steps, f.x, f.P, gps_std=0.05)
     for step, (x, P, sigma) in zip(steps, reference, strict=True):
@@ -326,10 +336,18 @@ def test_observer_check_is_recorded_before_the_first_predict():
 
 
 @pytest.mark.parametrize(
-    ("kind", "noise"),
-    [("joint", (RANGE_STD, AZIMUTH_STD)), ("joint", (1e-6, 1e-6)), ("naive", (RANGE_STD, AZIMUTH_STD))],
+    ("kind", "noise", "gate"),
+    [
+        ("joint", (RANGE_STD, AZIMUTH_STD), 0.9999),
+        ("joint", (1e-6, 1e-6), 0.9999),
+        ("naive", (RANGE_STD, AZIMUTH_STD), 0.9999),
+        ("decentralized", (RANGE_STD, AZIMUTH_STD), 0.9999),
+        # Ungated: with sensors this precise the EKF's first steps (0.5 m initial error) are far from linear
+        # and the gate can lock a follower out for good, in every kind (seed-dependent); not what this tests.
+        ("decentralized", (1e-6, 1e-6), None),
+    ],
 )
-def test_P_stays_symmetric_positive_definite_over_long_runs(kind, noise):
+def test_P_stays_symmetric_positive_definite_over_long_runs(kind, noise, gate):
     range_std, azimuth_std = noise
     steps = simulate(PAPER, 2000, seed=6, range_std=range_std, azimuth_std=azimuth_std)
     smallest = []
@@ -340,7 +358,7 @@ def test_P_stays_symmetric_positive_definite_over_long_runs(kind, noise):
             np.linalg.cholesky(f.P)  # raises unless positive definite
             smallest.append(np.linalg.eigvalsh(f.P)[0])
 
-    f = run(new_filter(kind, range_std=range_std, azimuth_std=azimuth_std), steps, each=check)
+    f = run(new_filter(kind, range_std=range_std, azimuth_std=azimuth_std, gate_probability=gate), steps, each=check)
     assert min(smallest) > 0
     assert f.indefinite == 0
     assert f.used >= 0.99 * 9 * 2000  # the gate did not starve the filter
@@ -434,7 +452,8 @@ def neighbour_blocks(followers: list[int], measures: dict[int, list[int]]) -> np
     return keep
 
 
-def test_decentralized_keeps_exactly_the_localization_graph_neighbour_blocks():
+@pytest.mark.parametrize("truncation", ["conservative", "plain"])
+def test_decentralized_keeps_exactly_the_localization_graph_neighbour_blocks(truncation):
     keep = neighbour_blocks(PAPER_FOLLOWERS, PAPER_MEASURES)
     assert keep.sum() == 7 + 2 * 6  # paper10: the follower graph is a tree with 6 edges
 
@@ -444,7 +463,7 @@ def test_decentralized_keeps_exactly_the_localization_graph_neighbour_blocks():
         if k > 0:
             assert np.all(blocks[keep] > 0.0)
 
-    run(new_filter("decentralized"), simulate(PAPER, 50, seed=10), each=check)
+    run(new_filter("decentralized", truncation=truncation), simulate(PAPER, 50, seed=10), each=check)
 
 
 def test_decentralized_equals_joint_when_nothing_nonzero_is_dropped():
@@ -467,6 +486,78 @@ def test_decentralized_equals_joint_when_nothing_nonzero_is_dropped():
     assert np.all(joint.P[0:8, 8:16] == 0.0)  # components {3, 4} and {5, 6} never correlate
     assert_allclose(dec.x, joint.x, atol=1e-12)
     assert_allclose(dec.P, joint.P, atol=1e-14)
+
+
+def random_covariance(rng: np.random.Generator, n: int, rank: int) -> np.ndarray:
+    """A random covariance, strongly correlated when ``rank`` < n (plus a small ridge to keep it definite)."""
+    A = rng.standard_normal((n, rank)) * rng.uniform(0.1, 3.0, n)[:, None]  # rows of different scales
+    return A @ A.T + 1e-6 * np.eye(n)
+
+
+@pytest.mark.parametrize("rank", [28, 10, 3])
+def test_conservative_truncation_is_an_upper_bound_with_the_kept_sparsity(rank):
+    keep = neighbour_blocks(PAPER_FOLLOWERS, PAPER_MEASURES)
+    keep4 = np.kron(keep, np.ones((4, 4), dtype=bool))
+    dropped_per_follower = (~keep).sum(axis=1)
+    rng = np.random.default_rng(rank)
+    for _ in range(20):
+        P = random_covariance(rng, 28, rank)
+        Pt = conservative_truncation(P, keep)
+        assert np.array_equal(Pt, Pt.T)
+        assert np.all(Pt[~keep4] == 0.0)
+        off_diagonal_kept = keep4 & ~np.kron(np.eye(7, dtype=bool), np.ones((4, 4), dtype=bool))
+        assert_allclose(Pt[off_diagonal_kept], P[off_diagonal_kept], rtol=0, atol=0)
+        scale = np.abs(P).max()
+        assert np.linalg.eigvalsh(Pt - P)[0] > -1e-12 * scale  # P' - P is PSD: the bound
+        np.linalg.cholesky(Pt)
+        # Each block grows by at most (1 + its number of dropped blocks): canonical correlations are <= 1.
+        for i, d in enumerate(dropped_per_follower):
+            b = slice(4 * i, 4 * i + 4)
+            assert np.linalg.eigvalsh((1 + d) * P[b, b] - Pt[b, b])[0] > -1e-12 * scale
+        # Zeroing alone is not a bound, and for correlated P not even a covariance: what the bound fixes.
+        if rank < 28:
+            assert np.linalg.eigvalsh(P * keep4 - P)[0] < -1e-3 * scale
+            assert np.linalg.eigvalsh(P * keep4)[0] < 0
+
+
+def test_conservative_truncation_leaves_zero_blocks_alone_and_rejects_bad_input():
+    keep = np.eye(3, dtype=bool)
+    keep[0, 1] = keep[1, 0] = True  # blocks (0, 2) and (1, 2) are dropped
+    P = random_covariance(np.random.default_rng(0), 12, 12)
+    P[0:8, 8:12] = P[8:12, 0:8] = 0.0  # the dropped blocks are already zero: nothing to inflate
+    assert np.array_equal(conservative_truncation(P, keep), P)
+    P[0:4, 8:12] = P[8:12, 0:4] = 0.01  # only block (0, 2) is nonzero: blocks 0 and 2 grow, 1 does not
+    Pt = conservative_truncation(P, keep)
+    assert np.array_equal(Pt[4:8, 4:8], P[4:8, 4:8]) and np.array_equal(Pt[0:4, 4:8], P[0:4, 4:8])
+    assert np.trace(Pt[0:4, 0:4]) > np.trace(P[0:4, 0:4]) and np.trace(Pt[8:12, 8:12]) > np.trace(P[8:12, 8:12])
+    with pytest.raises(ValueError, match="square matrix of n_b blocks of 4"):
+        conservative_truncation(P[:10, :10], keep)
+    with pytest.raises(ValueError, match="symmetric"):
+        conservative_truncation(P, np.triu(np.ones((3, 3), dtype=bool)))
+    with pytest.raises(ValueError, match="True diagonal"):
+        conservative_truncation(P, np.zeros((3, 3), dtype=bool))
+    P[8:12, 8:12] = 0.0  # a dropped pair's diagonal block that is not positive definite
+    with pytest.raises(ValueError, match="not positive definite"):
+        conservative_truncation(P, keep)
+
+
+def test_decentralized_covariance_dominates_the_joint_covariance_for_a_linear_model():
+    # The Riccati recursion is monotone in P and the truncation only adds a PSD term, so with the same
+    # (linear) measurements, P_decentralized - P_joint stays PSD at every step.
+    steps = simulate(PAPER, 300, seed=17, model="relative_position", dropout=0.2)
+    options = dict(measurement_model="relative_position", gate_probability=None)
+    joint, dec = new_filter("joint", **options), new_filter("decentralized", **options)
+    for f in (joint, dec):
+        f.reset(steps[0].r, steps[0].v, np.random.default_rng(0))
+    gaps = []
+    for step in steps:
+        for f in (joint, dec):
+            f.update(step.measurements)
+        gaps.append(np.linalg.eigvalsh(dec.P - joint.P)[0] / np.abs(joint.P).max())
+        for f in (joint, dec):
+            f.predict(step.u, DT)
+    assert min(gaps) > -1e-10
+    assert np.trace(dec.P) > np.trace(joint.P)  # and the bound is not the joint filter itself
 
 
 def test_naive_never_forms_a_cross_covariance():
@@ -513,6 +604,46 @@ def test_joint_is_consistent_and_naive_is_overconfident():
     # 2% for the EKF's linearization (innovations of the linear model would need no margin)
     nis_low, nis_high = average_bounds(joint_nis.size, dof=2, probability=0.999)
     assert 0.98 * nis_low < joint_nis.mean() < 1.02 * nis_high
+
+
+DEC_RUNS, DEC_STEPS = 20, 200
+
+
+def decentralized_monte_carlo(kind: str, **kwargs) -> tuple[np.ndarray, np.ndarray]:
+    """Per run, step and follower: the 2-D position NEES and the position error norm [m]."""
+    n_f = len(PAPER_FOLLOWERS)
+    nees, error = np.zeros((DEC_RUNS, DEC_STEPS, n_f)), np.zeros((DEC_RUNS, DEC_STEPS, n_f))
+    for run_index, seed in enumerate(np.random.SeedSequence(2025).spawn(DEC_RUNS)):
+        scene_seed, filter_seed = seed.generate_state(2)
+
+        def record(k, f, step, i=run_index):
+            truth = step.r[PAPER_FOLLOWERS]
+            nees[i, k] = follower_nees(f, truth).per_follower
+            error[i, k] = np.linalg.norm(f.x.reshape(n_f, 4)[:, :2] - truth, axis=1)
+
+        run(new_filter(kind, **kwargs), simulate(PAPER, DEC_STEPS, seed=int(scene_seed)), int(filter_seed), record)
+    return nees, error
+
+
+def consistent_or_pessimistic(anees: np.ndarray, high: float) -> np.ndarray:
+    """Average NEES samples in [0, upper bound]: an indefinite P gives negative NEES, which is no better."""
+    return (anees >= 0.0) & (anees <= high)
+
+
+@pytest.mark.slow
+def test_decentralized_is_consistent_or_pessimistic_and_does_not_diverge_without_the_gate():
+    low, high = average_bounds(DEC_RUNS, dof=2)
+    nees, error = decentralized_monte_carlo("decentralized", gate_probability=None)
+    anees = nees.mean(axis=0)[BURN_IN:]  # (steps, follower): average over the runs
+    assert consistent_or_pessimistic(anees, high).mean() >= 0.9  # measured: 1.0
+    assert 0.7 < anees.mean() < 2.5  # measured 1.13: pessimistic, but not uselessly so
+    assert error[:, BURN_IN:].max() < 0.3  # [m]: no divergence (measured: 0.11 m at most after the burn-in)
+    _, joint_error = decentralized_monte_carlo("joint", gate_probability=None)
+    rms, joint_rms = np.sqrt(np.mean(error[:, BURN_IN:] ** 2)), np.sqrt(np.mean(joint_error[:, BURN_IN:] ** 2))
+    assert rms < 1.15 * joint_rms  # measured 1.05
+    # The test can tell: zeroing the blocks alone fails it even with the gate (measured: 0.03).
+    plain, _ = decentralized_monte_carlo("decentralized", truncation="plain")
+    assert consistent_or_pessimistic(plain.mean(axis=0)[BURN_IN:], high).mean() < 0.5
 
 
 def test_nis_samples_collects_the_nis_of_every_update():
