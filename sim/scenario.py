@@ -53,6 +53,8 @@ ROLES = ("leader", "follower")
 TRAJECTORIES = ("min_effort_constant_area", "cubic")
 ESTIMATORS = ("joint", "decentralized", "naive", "truth")
 PLANTS = ("point", "mujoco")
+ROBOTS = ("diffdrive", "omni")  # folders of models/ (sim/mujoco_plant.py)
+ARENAS = ("floor", "walled")  # files of models/arenas/
 
 NUM_LEADERS = 3  # the leading triangle
 NUM_IN_NEIGHBORS = 3  # a follower's weights are barycentric coordinates in its in-neighbours' triangle
@@ -305,9 +307,53 @@ class SensorConfig:
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """Which plant is simulated: ``"point"`` (ideal double integrator) or ``"mujoco"``."""
+    """Which plant is simulated, and for ``kind = "mujoco"`` the robot, its rates and its lidar.
+
+    The keys after ``kind`` only matter for the MuJoCo plant (``sim/mujoco_plant.py``, ``sim/lidar.py``);
+    with it the lidar period ``1 / lidar_rate_hz`` takes the place of ``noise.measurement_period``.
+
+    Attributes
+    ----------
+    kind : str
+        ``"point"`` (the paper's ideal double integrator) or ``"mujoco"``.
+    robot : str
+        ``"diffdrive"`` (differential drive, look-ahead point controlled) or ``"omni"`` (holonomic base).
+    arena : str
+        ``"floor"`` (unbounded floor) or ``"walled"`` (the floor fenced around the paper10 workspace).
+    physics_rate_hz : float
+        Physics rate, in Hz (timestep ``1 / physics_rate_hz``).
+    control_rate_hz : float
+        Drive-loop rate, in Hz; ``time.dt * control_rate_hz`` and ``physics_rate_hz / control_rate_hz`` must be
+        integers.
+    lidar_rate_hz : float
+        Lidar scans per second, in Hz; ``1 / lidar_rate_hz`` must be an integer multiple of ``time.dt``.
+    lidar_rays : int
+        Rays per scan (a ring; angular resolution ``2π / lidar_rays``).
+    lidar_max_range : float
+        Longest lidar return, in metres.
+    lidar_min_hits : int
+        Rays that must hit a robot for it to be measured (>= 2: the circle fit needs two points).
+    all_detections : bool
+        Report every robot the lidars detect, not only the localization graph's pairs.
+    initial_heading : float
+        Heading of every robot at t = 0, in radians (x axis of the robot from the world x axis).
+    compass_std : float
+        Standard deviation of the heading reading that turns a body-frame bearing into a world-frame
+        azimuth, in radians (0: exact).
+    """
 
     kind: str = "point"
+    robot: str = "diffdrive"
+    arena: str = "floor"
+    physics_rate_hz: float = 500.0
+    control_rate_hz: float = 50.0
+    lidar_rate_hz: float = 10.0
+    lidar_rays: int = 360
+    lidar_max_range: float = 20.0
+    lidar_min_hits: int = 2
+    all_detections: bool = False
+    initial_heading: float = 0.0
+    compass_std: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -532,6 +578,24 @@ class _Text:
 
 
 @dataclass(frozen=True)
+class _Integer:
+    """An integer (not a float, not a boolean), at least ``at_least``."""
+
+    at_least: int = 0
+
+    @property
+    def expects(self) -> str:
+        return f"an integer >= {self.at_least}"
+
+    def __call__(self, v: Any) -> int:
+        if not _is_integer(v):
+            raise _Invalid(f"expected {self.expects}, got {_describe(v)}")
+        if v < self.at_least:
+            raise _Invalid(f"expected {self.expects}, got {int(v)}")
+        return int(v)
+
+
+@dataclass(frozen=True)
 class _Bool:
     """A TOML boolean (``true``/``false``; not 0/1 or a string)."""
 
@@ -710,7 +774,24 @@ _SECTIONS: dict[str, _Section] = {
         },
         required=False,
     ),
-    "plant": _Section(PlantConfig, {"kind": _Key(_Text(PLANTS))}, required=False),
+    "plant": _Section(
+        PlantConfig,
+        {
+            "kind": _Key(_Text(PLANTS)),
+            "robot": _Key(_Text(ROBOTS)),
+            "arena": _Key(_Text(ARENAS)),
+            "physics_rate_hz": _Key(_Number(above=0.0, unit="Hz")),
+            "control_rate_hz": _Key(_Number(above=0.0, unit="Hz")),
+            "lidar_rate_hz": _Key(_Number(above=0.0, unit="Hz")),
+            "lidar_rays": _Key(_Integer(at_least=3)),
+            "lidar_max_range": _Key(_Number(above=0.0, unit="m")),
+            "lidar_min_hits": _Key(_Integer(at_least=2)),
+            "all_detections": _Key(_Bool()),
+            "initial_heading": _Key(_Number(unit="rad")),
+            "compass_std": _Key(_Number(at_least=0.0, unit="rad")),
+        },
+        required=False,
+    ),
     "sensor": _Section(
         SensorConfig,
         {
@@ -893,8 +974,35 @@ def _check_measurement_period(data: Mapping[str, Any], sections: Mapping[str, An
     raise ScenarioError.at(source, key, detail)
 
 
+def _check_plant_rates(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
+    """The MuJoCo plant's drive ticks fit whole into dt and physics steps into ticks; scans fall on steps."""
+    plant, dt = sections["plant"], sections["time"].dt
+    if plant.kind != "mujoco":
+        return
+    given = data.get("plant", {})
+    for key, ratio, what in (
+        ("control_rate_hz", dt * plant.control_rate_hz, f"time.dt * control_rate_hz (dt = {dt:g} s)"),
+        (
+            "physics_rate_hz",
+            plant.physics_rate_hz / plant.control_rate_hz,
+            f"physics_rate_hz / control_rate_hz (control_rate_hz = {plant.control_rate_hz:g} Hz)",
+        ),
+        ("lidar_rate_hz", 1.0 / (plant.lidar_rate_hz * dt), f"1 / (lidar_rate_hz * time.dt) (dt = {dt:g} s)"),
+    ):
+        if round(ratio) >= 1 and abs(ratio - round(ratio)) <= PERIOD_RTOL * ratio:
+            continue
+        value = getattr(plant, key)
+        origin = "" if key in given else "the default "
+        raise ScenarioError.at(
+            source, f"plant.{key}", f"expected {what} to be a positive integer, got {ratio:.6g} ({origin}{value:g} Hz)"
+        )
+
+
 # Rules that involve more than one section; a later section adds its own here.
-_CROSS_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, Any], str], None], ...] = (_check_measurement_period,)
+_CROSS_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, Any], str], None], ...] = (
+    _check_measurement_period,
+    _check_plant_rates,
+)
 
 
 def _parse(data: Any, source: str, path: Path | None, label: str = "<scenario>") -> Scenario:

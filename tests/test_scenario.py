@@ -116,6 +116,18 @@ def test_optional_sections_and_keys_take_the_documented_defaults() -> None:
     assert s.path is None and s.source == "paper10.toml"
 
 
+def test_mujoco_plant_keys_are_read_and_rates_only_checked_for_the_mujoco_plant() -> None:
+    d = paper10()
+    d["plant"] = {"kind": "mujoco", "robot": "omni", "arena": "walled", "physics_rate_hz": 1000, "control_rate_hz": 100,
+                  "lidar_rate_hz": 5.0, "lidar_rays": 720, "lidar_max_range": 15.0, "lidar_min_hits": 3,
+                  "all_detections": True, "initial_heading": 0.5, "compass_std": 0.002}  # fmt: skip
+    assert parse_scenario(d).plant == PlantConfig("mujoco", "omni", "walled", 1000.0, 100.0, 5.0, 720, 15.0, 3, True,
+                                                  0.5, 0.002)  # fmt: skip
+    assert PlantConfig().robot == "diffdrive" and PlantConfig().control_rate_hz == 50.0
+    d["plant"] = {"kind": "point", "control_rate_hz": 25.0}  # the point plant has no drive loop to check
+    assert parse_scenario(d).plant.control_rate_hz == 25.0
+
+
 def test_empty_optional_sections_and_lists_are_allowed() -> None:
     d = paper10()
     d["noise"], d["estimator"] = {}, {}
@@ -223,7 +235,7 @@ CASES = [
         r"time\.dtt: unknown key 'dtt' \(expected one of: dt, travel_time, settle_time\)",
     ),
     (put("noise", "range", value=0.1), r"noise\.range: unknown key 'range' .*did you mean 'range_std'\?"),
-    (put("plant", "model", value="x"), r"plant\.model: unknown key 'model' \(expected one of: kind\)"),
+    (put("plant", "model", value="x"), r"plant\.model: unknown key 'model' \(expected one of: kind, robot, arena,"),
     (
         put("agents", 3, "in_neighbours", value=[1, 5, 6]),
         r"agents\[3\]\.in_neighbours: unknown key 'in_neighbours' \(expected one of: id, role, position, "
@@ -382,6 +394,33 @@ CASES = [
         r'estimator\.kind: expected one of "joint", "decentralized", "naive", "truth", got "ekf"$',
     ),
     (put("plant", "kind", value="gazebo"), r'plant\.kind: expected one of "point", "mujoco", got "gazebo"$'),
+    # the MuJoCo plant's keys
+    (put("plant", "robot", value="tank"), r'plant\.robot: expected one of "diffdrive", "omni", got "tank"$'),
+    (put("plant", "arena", value="maze"), r'plant\.arena: expected one of "floor", "walled", got "maze"$'),
+    (put("plant", "physics_rate_hz", value=0), rf"plant\.physics_rate_hz: {NUM} > 0 \[Hz\], got 0$"),
+    (put("plant", "lidar_rays", value=360.0), r"plant\.lidar_rays: expected an integer >= 3, got float 360\.0$"),
+    (put("plant", "lidar_rays", value=2), r"plant\.lidar_rays: expected an integer >= 3, got 2$"),
+    (put("plant", "lidar_min_hits", value=1), r"plant\.lidar_min_hits: expected an integer >= 2, got 1$"),
+    (put("plant", "lidar_min_hits", value=True), r"plant\.lidar_min_hits: expected an integer >= 2, got boolean"),
+    (put("plant", "lidar_max_range", value=-1.0), rf"plant\.lidar_max_range: {NUM} > 0 \[m\], got -1\.0$"),
+    (put("plant", "all_detections", value=1), r"plant\.all_detections: expected true or false, got integer 1$"),
+    (put("plant", "compass_std", value=-0.1), rf"plant\.compass_std: {NUM} >= 0 \[rad\], got -0\.1$"),
+    (put("plant", "initial_heading", value="north"), rf"plant\.initial_heading: {NUM} \[rad\], got string"),
+    (
+        both(put("plant", "kind", value="mujoco"), put("plant", "control_rate_hz", value=25.0)),
+        r"plant\.control_rate_hz: expected time\.dt \* control_rate_hz \(dt = 0\.1 s\) to be a positive integer, "
+        r"got 2\.5 \(25 Hz\)$",
+    ),
+    (
+        both(put("plant", "kind", value="mujoco"), put("plant", "control_rate_hz", value=60)),
+        r"plant\.physics_rate_hz: expected physics_rate_hz / control_rate_hz \(control_rate_hz = 60 Hz\) to be a "
+        r"positive integer, got 8\.33333 \(the default 500 Hz\)$",
+    ),
+    (
+        both(put("plant", "kind", value="mujoco"), put("plant", "lidar_rate_hz", value=3)),
+        r"plant\.lidar_rate_hz: expected 1 / \(lidar_rate_hz \* time\.dt\) \(dt = 0\.1 s\) to be a positive "
+        r"integer, got 3\.33333 \(3 Hz\)$",
+    ),
     # ids
     (put("agents", 2, "id", value=0), r"agents\[2\]\.id: expected a positive integer agent id, got 0$"),
     (put("agents", 2, "id", value=-3), r"agents\[2\]\.id: expected a positive integer agent id, got -3$"),
