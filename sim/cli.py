@@ -7,6 +7,8 @@ stderr, no traceback), 1 internal error.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -15,7 +17,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from sim.episode import ESTIMATORS, PLANTS, RunOptions, Setup, run_episode
-from sim.outputs import summarize, to_json, write_json, write_trajectory
+from sim.outputs import atomic_write, summarize, to_json, write_json, write_trajectory
 from sim.scenario import ScenarioError, load_scenario
 
 EXIT_BAD_INPUT = 2
@@ -69,16 +71,69 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="output folder (default runs/<scenario name>)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--strict", action="store_true", help="exit 3 when the run violated safety")
+    p.add_argument(
+        "--run",
+        type=int,
+        metavar="M",
+        help="reproduce Monte Carlo run M of --seed (seed SeedSequence(seed).spawn()[M])",
+    )
     _add_run_flags(p)
 
     p = sub.add_parser("tstar", help="find the minimum safe travel time T* by bisection")
     p.add_argument("scenario", type=Path)
     p.add_argument("--runs", type=_positive(int), default=1, help="seeded runs per candidate (all must be safe)")
     p.add_argument("--tol", type=_positive(float), default=0.05, help="bisection tolerance [s] (default 0.05)")
-    p.add_argument("--out", type=Path, help="write tstar.json into this folder")
+    p.add_argument(
+        "--confidence",
+        type=_fraction,
+        help="feasible when the upper Wilson bound (at this confidence) of the violation probability < --max-violation",
+    )
+    p.add_argument("--max-violation", type=_fraction, default=0.05, help="with --confidence (default 0.05)")
+    p.add_argument("--out", type=Path, help="write tstar.json (and the run journal, for resuming) into this folder")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     _add_run_flags(p)
+    _add_execution_flags(p)
+
+    p = sub.add_parser("montecarlo", help="statistics of seeded runs at one travel time")
+    p.add_argument("scenario", type=Path)
+    p.add_argument("--runs", type=_positive(int), required=True, help="number of seeded runs")
+    p.add_argument("--out", type=Path, help="output folder (default runs/<scenario name>-montecarlo)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    _add_run_flags(p)
+    _add_execution_flags(p)
     return parser
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got '{text}'") from None
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got '{text}'")
+    return value
+
+
+def _add_execution_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=_positive(int), help="local worker processes (default: all cores)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster (tcp://host:port)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+
+
+def _executor(args: argparse.Namespace) -> Any:
+    from sim.montecarlo import make_executor
+
+    try:
+        return make_executor(args.workers, args.scheduler)
+    except OSError as err:  # an unreachable scheduler
+        raise BadInput(f"--scheduler {args.scheduler}: cannot connect ({err})") from None
+
+
+def _progress(args: argparse.Namespace, total: int | None, unit: str = "run") -> Any:
+    from tqdm import tqdm
+
+    # disable=None: no bar when stderr is not a terminal (CI, pipes); --json keeps stdout clean either way
+    return tqdm(total=total, unit=unit, disable=True if args.no_progress else None, file=sys.stderr)
 
 
 def _options(args: argparse.Namespace, noise_default: bool = True) -> RunOptions:
@@ -140,7 +195,14 @@ def cmd_check(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     setup = Setup.from_scenario(scenario)
-    result = run_episode(setup, _options(args))
+    options = _options(args)
+    if args.run is not None:
+        from sim.montecarlo import run_seed
+
+        if args.run < 0:
+            raise BadInput(f"cdcl run: --run: expected a run index >= 0, got {args.run}")
+        options = dataclasses.replace(options, seed=run_seed(args.seed, args.run + 1, args.run))
+    result = run_episode(setup, options)
     summary = summarize(setup, result)
     out = args.out or Path("runs") / scenario.name
     write_trajectory(out / "trajectory.npz", setup, result)
@@ -161,16 +223,26 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_tstar(args: argparse.Namespace) -> int:
+    from sim.montecarlo import Feasibility
     from sim.tstar import find_tstar
 
     setup = Setup.from_scenario(load_scenario(args.scenario))
-    # the search without --noise is the paper's noise-free, full-state case unless an estimator is asked for
-    options = _options(args, noise_default=args.runs > 1)
+    # without --noise the search is the paper's noise-free, full-state case unless runs or an estimator are asked
+    options = _options(args, noise_default=args.runs > 1 or args.estimator not in (None, "truth"))
     if options.estimator is None and options.noise is False:
-        options = RunOptions(**{**options.__dict__, "estimator": "truth"})
+        options = dataclasses.replace(options, estimator="truth")
+    rule = Feasibility(args.confidence, args.max_violation)
     start = time.perf_counter()
-    record = find_tstar(setup, options, tol=args.tol, runs=args.runs)
+    executor = _executor(args)
+    try:
+        with _progress(args, None) as bar:
+            record = find_tstar(
+                setup, options, tol=args.tol, runs=args.runs, executor=executor, rule=rule, out=args.out, progress=bar
+            )
+    finally:
+        executor.close()
     record["wall_time_s"] = time.perf_counter() - start
+    record["workers"] = args.workers or (None if args.scheduler else os.cpu_count())
     if args.out:
         write_json(args.out / "tstar.json", record)
     if args.json:
@@ -184,12 +256,47 @@ def cmd_tstar(args: argparse.Namespace) -> int:
     else:
         print(
             f"{record['scenario']}: T* = {record['tstar']:.3f} s (tolerance {args.tol:g} s, "
-            f"{len(record['history'])} candidates, {record['runs_per_candidate']} run(s) each)"
+            f"{len(record['history'])} candidates, {record['runs_per_candidate']} run(s) each, "
+            f"{record['wall_time_s']:.1f} s)"
         )
     return 0
 
 
-COMMANDS = {"check": cmd_check, "run": cmd_run, "tstar": cmd_tstar}
+def cmd_montecarlo(args: argparse.Namespace) -> int:
+    from sim.montecarlo import monte_carlo
+
+    scenario = load_scenario(args.scenario)
+    setup = Setup.from_scenario(scenario)
+    options = _options(args)
+    start = time.perf_counter()
+    executor = _executor(args)
+    try:
+        with _progress(args, args.runs) as bar:
+            summary, envelope = monte_carlo(setup, options, args.runs, executor, progress=bar)
+    finally:
+        executor.close()
+    summary["wall_time_s"] = time.perf_counter() - start
+    out = args.out or Path("runs") / f"{scenario.name}-montecarlo"
+    atomic_write(out / "envelope.npz", lambda f: np.savez_compressed(f, **envelope))
+    write_json(out / "montecarlo.json", summary)
+    if args.json:
+        print(to_json(summary))
+    else:
+        lo, hi = summary["violation_probability_interval_95"]
+        a = summary["anees"]
+        print(
+            f"{scenario.name}: {args.runs} runs at T = {summary['travel_time']:g} s: "
+            f"{summary['violations']} unsafe, violation probability {summary['violation_probability']:.3f} "
+            f"(95% interval [{lo:.3f}, {hi:.3f}])\n"
+            f"  max tracking error: median {summary['max_tracking_error_m']['quantiles']['50%']:.3f} m, "
+            f"max {summary['max_tracking_error_m']['max']:.3f} m"
+            + ("" if a is None else f"; ANEES {a['value']:.3f}, in bounds {a['in_bounds_fraction']:.0%} of steps")
+            + f"\n  wrote {out / 'montecarlo.json'} and {out / 'envelope.npz'}"
+        )
+    return 0
+
+
+COMMANDS = {"check": cmd_check, "run": cmd_run, "tstar": cmd_tstar, "montecarlo": cmd_montecarlo}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,19 +1,20 @@
 """The minimum safe travel time T* (paper eq. min_T) by bisection on the travel time.
 
 A candidate T is feasible when its episode is safe at every step from 0 to T + settle (DESIGN.md
-section 3; feasibility is monotone in T in every case we tried, which bisection relies on). This module is
-the noise-free search; Monte Carlo feasibility builds on ``evaluate``.
+section 3; feasibility is monotone in T in every case we tried, which bisection relies on). With M Monte
+Carlo runs a candidate is feasible when all M runs are safe, or, with a confidence level, when the upper
+Wilson bound of the violation probability is below a stated level (``sim.montecarlo.Feasibility``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from sim.episode import RunOptions, Setup, run_episode
+from sim.episode import RunOptions, Setup
+from sim.montecarlo import Feasibility, Job, Journal, LocalExecutor, evaluate_candidate, prime
 
 MAX_TRAVEL_TIME = 2000.0  # [s] give up bracketing beyond this: the plan is unsafe at any speed
 
@@ -24,35 +25,6 @@ class NoSafeTravelTime(Exception):
     def __init__(self, history: list[dict[str, Any]]):
         super().__init__(f"no safe travel time up to {MAX_TRAVEL_TIME:g} s")
         self.history = history
-
-
-def evaluate(setup: Setup, options: RunOptions, travel_time: float, runs: int = 1) -> dict[str, Any]:
-    """One candidate travel time: feasible when all ``runs`` seeded runs are safe.
-
-    Run ``m`` uses ``SeedSequence(options.seed).spawn(runs)[m]``, so the verdict depends only on the seed.
-    The candidate stops at its first unsafe run.
-
-    Returns
-    -------
-    dict
-        ``{travel_time, safe, runs, violations, first_violation}``; ``runs`` counts the runs simulated and
-        ``first_violation`` (with the failing ``run`` index) is None when all were safe.
-    """
-    seeds = np.random.SeedSequence(options.seed).spawn(runs) if runs > 1 else [options.seed]
-    done = 0
-    for m, seed in enumerate(seeds):
-        result = run_episode(setup, dataclasses.replace(options, travel_time=travel_time, seed=seed))
-        done += 1
-        first = result.safety.first_violation(result.t)
-        if first is not None:
-            return {
-                "travel_time": travel_time,
-                "safe": False,
-                "runs": done,
-                "violations": 1,
-                "first_violation": {"run": m, **first},
-            }
-    return {"travel_time": travel_time, "safe": True, "runs": done, "violations": 0, "first_violation": None}
 
 
 def bisect_travel_time(
@@ -108,22 +80,61 @@ def bisect_travel_time(
     return hi, history
 
 
-def find_tstar(setup: Setup, options: RunOptions, tol: float = 0.05, runs: int = 1) -> dict[str, Any]:
+def find_tstar(
+    setup: Setup,
+    options: RunOptions,
+    tol: float = 0.05,
+    runs: int = 1,
+    executor: Any = None,
+    rule: Feasibility = Feasibility(),
+    out: Path | None = None,
+    progress: Any = None,
+) -> dict[str, Any]:
     """T* search from the scenario's travel time; the ``tstar.json`` record.
 
-    ``tstar`` is None when the plan is unsafe at every travel time up to ``MAX_TRAVEL_TIME``.
+    Parameters
+    ----------
+    setup : Setup
+    options : RunOptions
+        ``seed`` is the root of the runs' seeds (run m: ``SeedSequence(seed).spawn(runs)[m]``).
+    tol : float
+        Bisection tolerance [s].
+    runs : int
+        Monte Carlo runs per candidate.
+    executor : LocalExecutor or DaskExecutor, optional
+        Where runs execute (default: in this process).
+    rule : Feasibility
+        All runs safe (default), or a Wilson bound on the violation probability.
+    out : Path, optional
+        Folder of the run journal: finished runs are kept there and not redone when the search is resumed.
+    progress : tqdm-like, optional
+        Updated once per finished run; its description names the candidate.
 
-    With ``runs`` > 1 a candidate is feasible when every one of its seeded runs is safe.
+    Returns
+    -------
+    dict
+        ``tstar`` (None when the plan is unsafe at every travel time up to ``MAX_TRAVEL_TIME``),
+        ``runs_per_candidate`` and ``history`` (one record per candidate, in the order tried).
     """
     if runs < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
     options = options.resolved(setup.scenario)
+    job = Job.from_scenario(setup.scenario, dataclasses.replace(options, travel_time=None), runs)
+    prime(setup, job)
+    journal = Journal(out, job)
+    executor = executor or LocalExecutor(1)
+
+    def feasible(T: float) -> dict[str, Any]:
+        if progress is not None:
+            progress.set_description(f"candidate {len(history_box) + 1}: T = {T:.3f} s")
+        record = evaluate_candidate(executor, job, T, rule, journal, progress)
+        history_box.append(record)
+        return record
+
+    history_box: list[dict[str, Any]] = []
     try:
         tstar, history = bisect_travel_time(
-            lambda T: evaluate(setup, options, T, runs),
-            start=float(options.travel_time),
-            tol=tol,
-            floor=setup.scenario.time.dt,
+            feasible, start=float(options.travel_time), tol=tol, floor=setup.scenario.time.dt
         )
     except NoSafeTravelTime as none:
         tstar, history = None, none.history
@@ -132,10 +143,14 @@ def find_tstar(setup: Setup, options: RunOptions, tol: float = 0.05, runs: int =
         "tstar": tstar,
         "runs_per_candidate": runs,
         "tol": tol,
+        "feasibility": "all runs safe"
+        if rule.confidence is None
+        else f"upper {rule.confidence:g} Wilson bound of the violation probability < {rule.max_violation:g}",
         "plant": options.plant,
         "estimator": options.estimator,
         "noise": "on" if options.noise else "off",
         "seed": options.seed,
         "leader_trajectory": setup.plan.kind,
         "history": history,
+        "resumed_runs": journal.resumed,
     }

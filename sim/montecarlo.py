@@ -1,0 +1,531 @@
+"""Seeded Monte Carlo runs on a local process pool or a Dask cluster, with a resumable journal.
+
+Run ``m`` of ``M`` at any travel time uses ``SeedSequence(seed).spawn(M)[m]`` (common random numbers across
+candidate travel times), so a run's result depends only on (scenario, options, travel time, m): never on
+the worker count, the backend or the order in which runs finish. Verdicts are taken over results in seed
+order, so early stopping is deterministic too: a candidate stops at its first unsafe run *in seed order*
+(runs after it are cancelled, runs before it are still awaited).
+
+Workers receive the scenario as plain data and rebuild (and cache) the solved plan once per process.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import hashlib
+import json
+import math
+import multiprocessing
+import os
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.stats import norm
+from threadpoolctl import threadpool_limits
+
+from sim.episode import RunOptions, Setup, run_episode
+from sim.outputs import consistency, position_nees
+from sim.scenario import Scenario, parse_scenario
+
+# ----------------------------------------------------------------------------------------------------------
+# One run, as a worker sees it
+
+
+@dataclass(frozen=True)
+class Job:
+    """What every run of a Monte Carlo job shares; small and picklable.
+
+    Attributes
+    ----------
+    scenario : dict
+        ``Scenario.to_dict()`` of the scenario.
+    source : str
+        Its file name, for messages.
+    options : RunOptions
+        Plant, estimator, noise, feed-forward; ``seed`` is the root seed (an int) and ``travel_time`` unused.
+    runs : int
+        M, the number of runs per candidate (fixes the seeds: ``SeedSequence(seed).spawn(M)``).
+    arrays : bool
+        Return per-step arrays (NEES, error envelopes) with each run, for statistics.
+    fault_marker : str or None
+        Test hook: a worker that finds no file at this path creates it and dies, once.
+    """
+
+    scenario: dict[str, Any]
+    source: str
+    options: RunOptions
+    runs: int
+    arrays: bool = False
+    fault_marker: str | None = None
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, options: RunOptions, runs: int, **kw: Any) -> Job:
+        if not isinstance(options.seed, int):
+            raise ValueError("a Monte Carlo job needs an int root seed")
+        return cls(scenario.to_dict(), scenario.source, options, int(runs), **kw)
+
+    def key(self) -> str:
+        """Digest of everything that determines the runs' results (for the journal)."""
+        o = dataclasses.asdict(self.options)
+        o.pop("travel_time")
+        text = json.dumps([self.scenario, o, self.runs], sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+_SETUPS: dict[str, Setup] = {}  # per process: the plan is solved once per scenario
+
+
+def _setup(job: Job) -> Setup:
+    digest = hashlib.sha256(json.dumps(job.scenario, sort_keys=True, default=str).encode()).hexdigest()
+    if digest not in _SETUPS:
+        _SETUPS[digest] = Setup.from_scenario(parse_scenario(job.scenario, job.source))
+    return _SETUPS[digest]
+
+
+def run_seed(seed: int, runs: int, m: int) -> np.random.SeedSequence:
+    """The seed of run ``m`` of ``runs``: ``SeedSequence(seed).spawn(runs)[m]``, without building them all."""
+    return np.random.SeedSequence(seed, spawn_key=(m,))
+
+
+def run_one(job: Job, travel_time: float, m: int) -> dict[str, Any]:
+    """Simulate run ``m`` at ``travel_time`` [s]; a small record (plus per-step arrays when asked).
+
+    BLAS runs single-threaded here whatever the calling process set up: a multi-threaded BLAS sums in a
+    different order, and a run must give the same bits in a worker, inline, or on a Dask cluster.
+    """
+    if job.fault_marker is not None and not os.path.exists(job.fault_marker):
+        Path(job.fault_marker).touch()
+        os._exit(17)  # a worker dying mid-job, for the retry test
+    with threadpool_limits(limits=1):
+        return _run_one(job, travel_time, m)
+
+
+def _run_one(job: Job, travel_time: float, m: int) -> dict[str, Any]:
+    setup = _setup(job)
+    options = dataclasses.replace(job.options, travel_time=travel_time, seed=run_seed(job.options.seed, job.runs, m))
+    result = run_episode(setup, options)
+    F = setup.formation.follower_index
+    tracking = np.linalg.norm(result.r - result.r_ht, axis=-1)  # (K, N)
+    estimation = np.linalg.norm(result.r_hat[:, F] - result.r[:, F], axis=-1)  # (K, N-3)
+    s = result.safety
+    record: dict[str, Any] = {
+        "m": m,
+        "travel_time": travel_time,
+        "safe": s.verdict(),
+        "first_violation": s.first_violation(result.t),
+        "max_tracking_error_m": float(tracking.max()),
+        "max_estimation_error_m": float(estimation.max()),
+        "min_separation_m": float(s.min_separation.min()),
+        "min_containment": float(s.min_containment.min()),
+        "anees": consistency(result, F)["anees"],
+    }
+    if job.arrays:
+        nees = position_nees(result, F)
+        record["arrays"] = {
+            "t": result.t,
+            "tracking": tracking.max(axis=1),
+            "estimation": estimation.max(axis=1),
+            "min_separation": s.min_separation,
+            "nees": nees,  # (K, N-3) or None
+        }
+    return record
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Executors: yield (task index, record) as runs finish; retry runs whose worker died
+
+
+class LocalExecutor:
+    """Runs tasks in this process (``workers == 1``) or on a process pool that is rebuilt when a worker dies.
+
+    Parameters
+    ----------
+    workers : int
+        Number of worker processes; 1 runs inline.
+    max_retries : int
+        How often a task whose worker died is resubmitted before the job fails.
+    """
+
+    def __init__(self, workers: int = 1, max_retries: int = 3) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers = int(workers)
+        self.max_retries = int(max_retries)
+        self.retried = 0
+        self._pool: cf.ProcessPoolExecutor | None = None
+
+    def _new_pool(self) -> cf.ProcessPoolExecutor:
+        # spawn, not fork: the parent may run threads (progress bar, Dask), and fork copies them badly
+        return cf.ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+
+    def run(self, fn: Callable[..., Any], tasks: list[tuple], stop: Callable[[], bool]) -> Iterator[tuple[int, Any]]:
+        if self.workers == 1:
+            for i, args in enumerate(tasks):
+                if stop():
+                    return
+                yield i, fn(*args)
+            return
+        pending = dict(enumerate(tasks))
+        attempts = dict.fromkeys(pending, 0)
+        while pending:
+            if self._pool is None:
+                self._pool = self._new_pool()
+            futures = {self._pool.submit(fn, *args): i for i, args in pending.items()}
+            try:
+                for fut in cf.as_completed(futures):
+                    i = futures[fut]
+                    result = fut.result()
+                    del pending[i]
+                    yield i, result
+                    if stop():
+                        for f in futures:
+                            f.cancel()
+                        return
+            except cf.process.BrokenProcessPool:
+                # a worker died: every unfinished task of the broken pool goes to a new pool
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = None
+                for i in pending:
+                    attempts[i] += 1
+                    if attempts[i] > self.max_retries:
+                        raise RuntimeError(f"a Monte Carlo run failed {attempts[i]} times (worker died)") from None
+                self.retried += 1
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
+class DaskExecutor:
+    """Runs tasks on a Dask distributed cluster; Dask resubmits a task whose worker died (``retries``).
+
+    Parameters
+    ----------
+    address : str
+        The scheduler, e.g. ``tcp://127.0.0.1:8786`` (start one with ``dask scheduler`` and
+        ``dask worker tcp://...``), or a ``distributed.Client`` to use.
+    retries : int
+        Resubmissions of a task that failed (a lost worker counts).
+    """
+
+    def __init__(self, address: Any, retries: int = 3) -> None:
+        from distributed import Client
+
+        self.client = address if isinstance(address, Client) else Client(address, timeout="20s")
+        self._own = not isinstance(address, Client)
+        self.retries = int(retries)
+        self.retried = 0
+
+    def run(self, fn: Callable[..., Any], tasks: list[tuple], stop: Callable[[], bool]) -> Iterator[tuple[int, Any]]:
+        from distributed import as_completed
+
+        futures = {self.client.submit(fn, *args, pure=False, retries=self.retries): i for i, args in enumerate(tasks)}
+        for fut in as_completed(list(futures)):
+            yield futures[fut], fut.result()
+            if stop():
+                self.client.cancel(list(futures))
+                return
+
+    def close(self) -> None:
+        if self._own:
+            self.client.close()
+
+
+def make_executor(workers: int | None = None, scheduler: str | None = None) -> LocalExecutor | DaskExecutor:
+    """A Dask executor for ``scheduler``, else a local pool of ``workers`` (default: all cores)."""
+    if scheduler:
+        return DaskExecutor(scheduler)
+    return LocalExecutor(workers or os.cpu_count() or 1)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The journal: finished runs survive an interruption
+
+
+class Journal:
+    """Append-only record of finished runs of one job, ``OUT/runs-<job key>.jsonl`` (one JSON line a run).
+
+    A line is written whole and flushed as soon as its run finishes; a torn last line (an interrupted write)
+    is ignored on reading. Per-step arrays are not journaled.
+    """
+
+    def __init__(self, folder: Path | None, job: Job) -> None:
+        self.path = None if folder is None else Path(folder) / f"runs-{job.key()}.jsonl"
+        self.done: dict[tuple[str, int], dict[str, Any]] = {}
+        if self.path is not None and self.path.exists():
+            for line in self.path.read_text().splitlines():
+                try:
+                    rec = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                self.done[(_tkey(rec["travel_time"]), int(rec["m"]))] = rec
+        self.resumed = len(self.done)
+
+    def get(self, travel_time: float, m: int) -> dict[str, Any] | None:
+        return self.done.get((_tkey(travel_time), m))
+
+    def add(self, record: dict[str, Any]) -> None:
+        rec = {k: v for k, v in record.items() if k != "arrays"}
+        self.done[(_tkey(rec["travel_time"]), int(rec["m"]))] = rec
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with open(self.path, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+                f.flush()
+
+
+def _tkey(travel_time: float) -> str:
+    return f"{float(travel_time):.9g}"
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Verdicts over runs in seed order
+
+
+def wilson_interval(violations: int, runs: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Two-sided Wilson score interval of a violation probability from ``violations`` of ``runs``."""
+    if runs <= 0:
+        return 0.0, 1.0
+    z = float(norm.ppf(0.5 + confidence / 2.0))
+    p = violations / runs
+    denom = 1.0 + z * z / runs
+    centre = (p + z * z / (2 * runs)) / denom
+    half = z * math.sqrt(p * (1 - p) / runs + z * z / (4 * runs * runs)) / denom
+    # exact ends at 0 and M violations (the closed form gives them only up to round-off)
+    low = 0.0 if violations == 0 else max(0.0, centre - half)
+    high = 1.0 if violations == runs else min(1.0, centre + half)
+    return low, high
+
+
+@dataclass(frozen=True)
+class Feasibility:
+    """When a candidate travel time counts as safe.
+
+    ``confidence`` None: every one of the M runs must be safe (the candidate stops at its first unsafe
+    run). Otherwise: the upper end of the two-sided Wilson interval of the violation probability, at this
+    confidence, must be below ``max_violation`` after all M runs (the candidate stops as soon as that is
+    out of reach).
+    """
+
+    confidence: float | None = None
+    max_violation: float = 0.05
+
+    def decided(self, violations: int, seen: int, runs: int) -> bool | None:
+        """The verdict once it is certain from the first ``seen`` runs (in seed order), else None."""
+        if self.confidence is None:
+            if violations:
+                return False
+            return True if seen == runs else None
+        # the final upper bound is smallest if every remaining run is safe
+        if wilson_interval(violations, runs, self.confidence)[1] >= self.max_violation:
+            return False
+        return (wilson_interval(violations, runs, self.confidence)[1] < self.max_violation) if seen == runs else None
+
+
+def evaluate_candidate(
+    executor: Any,
+    job: Job,
+    travel_time: float,
+    rule: Feasibility,
+    journal: Journal,
+    progress: Any = None,
+) -> dict[str, Any]:
+    """All (or enough) of a candidate's M runs; the ``history`` record of ``tstar.json``.
+
+    ``runs`` and ``violations`` count the runs in seed order up to the verdict, so they are the same for any
+    executor; ``runs_executed`` is what this call actually simulated (it varies with parallelism).
+    """
+    M = job.runs
+    results: dict[int, dict[str, Any]] = {}
+    verdict: list[bool | None] = [None]
+    state = {"seen": 0, "violations": 0, "first": None}
+
+    def advance() -> None:
+        # fold in results in seed order until the verdict is certain
+        while verdict[0] is None and state["seen"] in results:
+            rec = results[state["seen"]]
+            if not rec["safe"]["all"]:
+                state["violations"] += 1
+                if state["first"] is None:
+                    state["first"] = {"run": rec["m"], **rec["first_violation"]}
+            state["seen"] += 1
+            verdict[0] = rule.decided(state["violations"], state["seen"], M)
+
+    todo = []
+    for m in range(M):
+        rec = journal.get(travel_time, m)
+        if rec is None:
+            todo.append((job, travel_time, m))
+        else:
+            results[m] = rec
+    advance()
+    executed = 0
+    if verdict[0] is None and todo:
+        index = [args[2] for args in todo]
+        for i, rec in executor.run(run_one, todo, stop=lambda: verdict[0] is not None):
+            executed += 1
+            results[index[i]] = rec
+            journal.add(rec)
+            if progress is not None:
+                progress.update(1)
+            advance()
+    seen = state["seen"]
+    low, high = wilson_interval(state["violations"], seen)
+    return {
+        "travel_time": travel_time,
+        "safe": bool(verdict[0]),
+        "runs": seen,
+        "violations": state["violations"],
+        "first_violation": state["first"],
+        "violation_probability_interval": [low, high],
+        "runs_executed": executed,
+    }
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Statistics at one travel time
+
+
+class RunningStats:
+    """Streaming summary of runs: memory independent of their number (per-step sums, not trajectories)."""
+
+    def __init__(self) -> None:
+        self.records: list[dict[str, Any]] = []  # small per-run records
+        self.t: np.ndarray | None = None
+        self._sums: dict[str, np.ndarray] = {}
+        self._max: dict[str, np.ndarray] = {}
+        self.n = 0
+
+    def add(self, record: dict[str, Any]) -> None:
+        arrays = record.pop("arrays", None)
+        self.records.append(record)
+        if arrays is None:
+            return
+        self.n += 1
+        self.t = arrays["t"]
+        for name in ("tracking", "estimation", "min_separation", "nees"):
+            a = arrays[name]
+            if a is None:
+                continue
+            if name not in self._sums:
+                self._sums[name] = np.zeros_like(a)
+                self._sums[name + "_sq"] = np.zeros_like(a)
+                self._max[name] = np.full_like(a, -np.inf)
+            self._sums[name] += a
+            self._sums[name + "_sq"] += a * a
+            self._max[name] = np.maximum(self._max[name], a)
+
+    def mean(self, name: str) -> np.ndarray | None:
+        return self._sums[name] / self.n if name in self._sums else None
+
+    def std(self, name: str) -> np.ndarray | None:
+        if name not in self._sums:
+            return None
+        m = self._sums[name] / self.n
+        return np.sqrt(np.maximum(self._sums[name + "_sq"] / self.n - m * m, 0.0))
+
+    def maximum(self, name: str) -> np.ndarray | None:
+        return self._max.get(name)
+
+
+def _distribution(values: Iterable[float]) -> dict[str, Any]:
+    v = np.asarray([x for x in values if x is not None], dtype=np.float64)
+    if v.size == 0:
+        return {"n": 0}
+    q = np.quantile(v, [0.05, 0.5, 0.95])
+    counts, edges = np.histogram(v, bins=min(20, max(5, v.size // 5)))
+    return {
+        "n": int(v.size),
+        "mean": float(v.mean()),
+        "std": float(v.std()),
+        "min": float(v.min()),
+        "max": float(v.max()),
+        "quantiles": {"5%": float(q[0]), "50%": float(q[1]), "95%": float(q[2])},
+        "histogram": {"counts": counts.tolist(), "edges": edges.tolist()},
+    }
+
+
+def prime(setup: Setup, job: Job) -> None:
+    """Let in-process runs reuse an already solved setup instead of solving the plan again."""
+    digest = hashlib.sha256(json.dumps(job.scenario, sort_keys=True, default=str).encode()).hexdigest()
+    _SETUPS.setdefault(digest, setup)
+
+
+def monte_carlo(
+    setup: Setup,
+    options: RunOptions,
+    runs: int,
+    executor: Any,
+    progress: Any = None,
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Statistics of ``runs`` seeded runs at one travel time (``options.travel_time``).
+
+    Returns
+    -------
+    summary : dict
+        The ``montecarlo.json`` record: violation probability with its 95% Wilson interval, distributions of
+        the maximum tracking and estimation errors and of the minimum separation, ANEES over runs with the
+        chi-square bounds of an average over ``runs``.
+    envelope : dict of arrays
+        Per-step mean, std and maximum over runs of the tracking and estimation errors and the minimum
+        separation, and the run-averaged NEES (K, N-3), for figures.
+    """
+    from estimator.consistency import average_bounds
+
+    options = options.resolved(setup.scenario)
+    job = Job.from_scenario(setup.scenario, dataclasses.replace(options, travel_time=None), runs, arrays=True)
+    prime(setup, job)
+    stats = RunningStats()
+    tasks = [(job, float(options.travel_time), m) for m in range(runs)]
+    for _, rec in executor.run(run_one, tasks, stop=lambda: False):
+        stats.add(rec)
+        if progress is not None:
+            progress.update(1)
+    records = sorted(stats.records, key=lambda r: r["m"])
+    violations = sum(not r["safe"]["all"] for r in records)
+    low, high = wilson_interval(violations, runs)
+    by_condition = {c: sum(not r["safe"][c] for r in records) for c in ("collision", "boundedness", "containment")}
+    summary: dict[str, Any] = {
+        "scenario": setup.scenario.name,
+        "runs": runs,
+        "seed": options.seed,
+        "travel_time": options.travel_time,
+        "plant": options.plant,
+        "estimator": options.estimator,
+        "noise": "on" if options.noise else "off",
+        "violations": violations,
+        "violations_by_condition": by_condition,
+        "violation_probability": violations / runs,
+        "violation_probability_interval_95": [low, high],
+        "first_violations": [{"run": r["m"], **r["first_violation"]} for r in records if r["first_violation"]][:20],
+        "max_tracking_error_m": _distribution(r["max_tracking_error_m"] for r in records),
+        "max_estimation_error_m": _distribution(r["max_estimation_error_m"] for r in records),
+        "min_separation_m": _distribution(r["min_separation_m"] for r in records),
+        "anees_per_run": _distribution(r["anees"] for r in records),
+    }
+    envelope: dict[str, np.ndarray] = {"t": stats.t}
+    for name in ("tracking", "estimation", "min_separation"):
+        envelope[f"{name}_mean"], envelope[f"{name}_std"] = stats.mean(name), stats.std(name)
+        envelope[f"{name}_max"] = stats.maximum(name)
+    nees = stats.mean("nees")
+    if nees is not None:
+        lo, hi = average_bounds(runs, dof=2)
+        inside = (nees >= lo) & (nees <= hi)
+        envelope["nees_mean"] = nees
+        summary["anees"] = {
+            "value": float(nees.mean() / 2.0),
+            "bounds_of_run_average": [lo, hi],
+            "in_bounds_fraction": float(inside.mean()),
+            "in_bounds_fraction_per_follower": {
+                int(i): float(f) for i, f in zip(setup.formation.follower_ids, inside.mean(axis=0), strict=True)
+            },
+            "above_bounds_fraction": float((nees > hi).mean()),
+        }
+    else:
+        summary["anees"] = None
+    return summary, {k: v for k, v in envelope.items() if v is not None}
