@@ -86,7 +86,7 @@ def find_tstar(
     tol: float = 0.05,
     runs: int = 1,
     executor: Any = None,
-    rule: Feasibility = Feasibility(),
+    rule: Feasibility | None = None,
     out: Path | None = None,
     progress: Any = None,
 ) -> dict[str, Any]:
@@ -103,7 +103,7 @@ def find_tstar(
         Monte Carlo runs per candidate.
     executor : LocalExecutor or DaskExecutor, optional
         Where runs execute (default: in this process).
-    rule : Feasibility
+    rule : Feasibility, optional
         All runs safe (default), or a Wilson bound on the violation probability.
     out : Path, optional
         Folder of the run journal: finished runs are kept there and not redone when the search is resumed.
@@ -118,6 +118,7 @@ def find_tstar(
     """
     if runs < 1:
         raise ValueError(f"runs must be >= 1, got {runs}")
+    rule = rule or Feasibility()
     options = options.resolved(setup.scenario)
     job = Job.from_scenario(setup.scenario, dataclasses.replace(options, travel_time=None), runs)
     prime(setup, job)
