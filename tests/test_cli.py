@@ -122,6 +122,8 @@ def test_bad_scenario_is_one_line_exit_2(tmp_path, kind, capsys):
         (["run", str(PAPER10), "--travel-time", "-3"], r"--travel-time: expected a value > 0"),
         (["run", str(PAPER10), "--estimator", "kalman"], r"--estimator: invalid choice"),
         (["tstar", str(PAPER10), "--tol", "zero"], r"--tol: expected a float"),
+        (["tstar", str(PAPER10), "--confidence", "1.5"], r"--confidence: expected a number in \(0, 1\)"),
+        (["montecarlo", str(PAPER10)], r"the following arguments are required: --runs"),
         (["frobnicate"], r"invalid choice"),
     ],
 )
@@ -131,3 +133,33 @@ def test_bad_command_line_is_one_line_exit_2(args, pattern):
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
     assert re.search(pattern, proc.stderr), proc.stderr
     assert proc.stdout == ""
+
+
+def test_montecarlo_command(tmp_path, capsys):
+    args = ["montecarlo", str(PAPER10), "--runs", "4", "--travel-time", "20", "--workers", "1", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path), "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == json.loads((tmp_path / "montecarlo.json").read_text())
+    assert printed["runs"] == 4 and printed["estimator"] == "joint"
+    with np.load(tmp_path / "envelope.npz") as z:
+        assert z["nees_mean"].shape == (z["t"].size, 7)
+
+
+def test_tstar_with_runs_and_confidence(tmp_path, capsys):
+    args = ["tstar", str(PAPER10), "--runs", "3", "--tol", "0.5", "--workers", "1", "--no-progress", "--json"]
+    assert main([*args, "--confidence", "0.9", "--max-violation", "0.6", "--out", str(tmp_path)]) == 0
+    record = json.loads(capsys.readouterr().out)
+    assert record["runs_per_candidate"] == 3 and "Wilson" in record["feasibility"]
+    assert list(tmp_path.glob("runs-*.jsonl")) and (tmp_path / "tstar.json").exists()
+
+
+def test_run_reproduces_a_monte_carlo_run(tmp_path, capsys):
+    from sim.episode import RunOptions, Setup, run_episode
+    from sim.montecarlo import run_seed
+    from sim.scenario import load_scenario
+
+    assert main(["run", str(PAPER10), "--seed", "4", "--run", "2", "--out", str(tmp_path), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    setup = Setup.from_scenario(load_scenario(PAPER10))
+    direct = run_episode(setup, RunOptions(seed=run_seed(4, 10, 2)))
+    assert summary["min_separation_m"] == direct.safety.min_separation.min()
