@@ -1,0 +1,339 @@
+"""The paper's figures, drawn from a run's files alone: the only module that imports ``matplotlib``.
+
+``draw_figures(run_dir)`` reads ``trajectory.npz`` (and ``summary.json`` when present, for the thresholds,
+the NEES interval and the titles) and writes PNGs into ``run_dir/figures/``:
+
+- ``paths.png``: true, desired and estimated paths of all agents, the leading triangle at start and end;
+- ``estimation_error.png``: followers' position estimation errors in x and y;
+- ``tracking_error.png``: every agent's tracking error ``r - r_HT`` in x and y, with ±δ;
+- ``nees.png``: the followers' mean position NEES with its 95% interval (runs with covariances only);
+- ``safety.png``: minimum separation, maximum deviation and minimum containment over time, with 2ε, δ, 0.
+
+Nothing is re-simulated, so ``cdcl plot RUN_DIR`` re-draws a finished run. Figures use matplotlib's
+object API with the Agg canvas (no pyplot, no global backend switch).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Circle
+from numpy.typing import NDArray
+
+from control.geometry import barycentric
+from control.safety import pairwise_distances
+from estimator.consistency import average_bounds, nees
+from sim.outputs import atomic_write
+
+FIGSIZE = (8.0, 6.0)  # [in]
+DPI = 120  # so every figure is 960 x 720 pixels
+AGENT_COLORS = "tab10"  # colour of agent k: the k-th of this colormap (cycled)
+THRESHOLD = {"color": "tab:red", "linestyle": "--", "linewidth": 1.2}
+
+
+class FiguresError(ValueError):
+    """The run folder has no usable ``trajectory.npz`` (one line, for the CLI)."""
+
+
+@dataclass(frozen=True)
+class RunFiles:
+    """What a run folder holds, as arrays (DESIGN.md section 6).
+
+    Attributes
+    ----------
+    t : (K,) float, [s]
+    ids : (N,) int
+    roles : (N,) str
+        ``"leader"`` or ``"follower"``.
+    r, r_hat, r_ht : (K, N, 2) float, [m]
+        True, estimated and desired positions.
+    P : (K, N, 2, 2) float, [m^2]
+        Position covariances, NaN where not estimated.
+    summary : dict or None
+        ``summary.json``, when present.
+    """
+
+    t: NDArray[np.float64]
+    ids: NDArray[np.int64]
+    roles: NDArray[np.str_]
+    r: NDArray[np.float64]
+    r_hat: NDArray[np.float64]
+    r_ht: NDArray[np.float64]
+    P: NDArray[np.float64]
+    summary: dict[str, Any] | None
+
+    @property
+    def leaders(self) -> NDArray[np.int64]:
+        return np.flatnonzero(self.roles == "leader")
+
+    @property
+    def followers(self) -> NDArray[np.int64]:
+        return np.flatnonzero(self.roles != "leader")
+
+    def get(self, *keys: str) -> Any:
+        """A value of the summary by its key path, or None (no summary, or no such key)."""
+        value: Any = self.summary
+        for key in keys:
+            if not isinstance(value, dict) or key not in value:
+                return None
+            value = value[key]
+        return value
+
+    def title(self, what: str) -> str:
+        s = self.summary or {}
+        parts = [str(s[k]) for k in ("scenario",) if k in s]
+        if "travel_time" in s:
+            parts.append(f"T = {s['travel_time']:g} s")
+        if "estimator" in s:
+            parts.append(f"{s['estimator']} estimator")
+        if "noise" in s:
+            parts.append(f"noise {s['noise']}")
+        return what + (f"\n{', '.join(parts)}" if parts else "")
+
+
+def load_run(run_dir: str | Path) -> RunFiles:
+    """Read ``trajectory.npz`` and, if present, ``summary.json`` of a run folder."""
+    run_dir = Path(run_dir)
+    path = run_dir / "trajectory.npz"
+    if not path.is_file():
+        raise FiguresError(f"{path}: no such file (is {run_dir} the output folder of `cdcl run`?)")
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in ("t", "ids", "r", "r_hat", "r_ht", "P")}
+            roles = z["roles"] if "roles" in z.files else None
+    except (OSError, ValueError, KeyError) as err:
+        raise FiguresError(f"{path}: not a trajectory file of cdcl ({err})") from None
+    if roles is None:  # older files: the paper's convention, three leaders first
+        roles = np.array(["leader"] * 3 + ["follower"] * (arrays["ids"].size - 3))
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text(encoding="utf-8")) if summary_path.is_file() else None
+    return RunFiles(roles=np.asarray(roles).astype(str), summary=summary, **arrays)
+
+
+# --- helpers -----------------------------------------------------------------------------------------------
+def _new_figure(rows: int = 1) -> tuple[Figure, list[Axes]]:
+    fig = Figure(figsize=FIGSIZE, dpi=DPI, layout="constrained")
+    axes = fig.subplots(rows, 1, sharex=rows > 1, squeeze=False)[:, 0]
+    return fig, list(axes)
+
+
+def _color(k: int) -> Any:
+    cmap = matplotlib.colormaps[AGENT_COLORS]
+    return cmap(k % cmap.N)
+
+
+def _end_of_travel(ax: Axes, run: RunFiles) -> None:
+    T = run.get("travel_time")
+    if T is not None and run.t[0] <= T <= run.t[-1]:
+        ax.axvline(T, color="0.5", linestyle=":", linewidth=1.0)
+
+
+def _time_axes(axes: list[Axes], run: RunFiles) -> None:
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.set_xlim(run.t[0], run.t[-1])
+        _end_of_travel(ax, run)
+    axes[-1].set_xlabel("time t [s]  (dotted: end of travel, t = T)" if run.get("travel_time") else "time t [s]")
+
+
+def _agent_legend(fig: Figure, run: RunFiles, rows: NDArray[np.int64], extra: list[Line2D] | None = None) -> None:
+    handles = [Line2D([], [], color=_color(k), label=f"agent {int(run.ids[k])}") for k in rows]
+    handles += extra or []
+    fig.legend(handles=handles, loc="outside right center", fontsize=8, frameon=False)
+
+
+# --- the figures -------------------------------------------------------------------------------------------
+def figure_paths(run: RunFiles) -> Figure:
+    """True (solid), desired (dashed) and estimated (dotted) paths; leading triangle at start and end."""
+    fig, (ax,) = _new_figure()
+    eps = run.get("thresholds", "collision_m")
+    eps = None if eps is None else eps / 2.0
+    for k in range(run.ids.size):
+        c = _color(k)
+        ax.plot(run.r_ht[:, k, 0], run.r_ht[:, k, 1], color=c, linestyle="--", linewidth=0.9, alpha=0.7)
+        if k in run.followers:
+            ax.plot(run.r_hat[:, k, 0], run.r_hat[:, k, 1], color=c, linestyle=":", linewidth=1.0)
+        ax.plot(run.r[:, k, 0], run.r[:, k, 1], color=c, linewidth=1.4)
+        ax.annotate(str(int(run.ids[k])), run.r[0, k], xytext=(-4, 4), textcoords="offset points", fontsize=8,
+                    ha="right", color=c)  # fmt: skip
+        if eps is not None:
+            ax.add_patch(Circle(tuple(run.r[-1, k]), eps, facecolor=c, alpha=0.25, edgecolor=c))
+    L = np.append(run.leaders, run.leaders[:1])
+    for step, alpha in ((0, 0.5), (-1, 0.8)):
+        ax.plot(run.r[step, L, 0], run.r[step, L, 1], color="0.3", linewidth=0.8, alpha=alpha)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.3)
+    fig.suptitle(run.title("Paths of all agents"), fontsize=10)
+    styles = [
+        Line2D([], [], color="k", linewidth=1.4, label="true"),
+        Line2D([], [], color="k", linestyle="--", linewidth=0.9, label="desired r_HT"),
+        Line2D([], [], color="k", linestyle=":", linewidth=1.0, label="estimated"),
+        Line2D([], [], color="0.3", linewidth=0.8, label="leading triangle"),
+    ]
+    if eps is not None:
+        styles.append(Line2D([], [], marker="o", linestyle="", color="0.5", alpha=0.5, label="ε-disk at the end"))
+    _agent_legend(fig, run, np.arange(run.ids.size), styles)
+    return fig
+
+
+def _xy_figure(run: RunFiles, error: NDArray[np.float64], rows: NDArray[np.int64], what: str) -> Figure:
+    fig, axes = _new_figure(2)
+    for axis, (ax, name) in enumerate(zip(axes, ("x", "y"), strict=True)):
+        for k in rows:
+            ax.plot(run.t, error[:, k, axis], color=_color(k), linewidth=1.0)
+        ax.set_ylabel(f"{what} in {name} [m]")
+    _time_axes(axes, run)
+    return fig
+
+
+def figure_estimation_error(run: RunFiles) -> Figure:
+    """Followers' position estimation errors ``r̂ - r`` in x and y."""
+    F = run.followers
+    fig = _xy_figure(run, run.r_hat - run.r, F, "estimation error")
+    fig.suptitle(run.title("Position estimation errors of the followers"), fontsize=10)
+    _agent_legend(fig, run, F)
+    return fig
+
+
+def figure_tracking_error(run: RunFiles) -> Figure:
+    """Every agent's tracking error ``r - r_HT`` in x and y, with the boundedness margin ±δ."""
+    rows = np.arange(run.ids.size)
+    fig = _xy_figure(run, run.r - run.r_ht, rows, "tracking error")
+    delta = run.get("thresholds", "delta_m")
+    extra = []
+    if delta is not None:
+        for ax in fig.axes:
+            ax.axhline(delta, **THRESHOLD)
+            ax.axhline(-delta, **THRESHOLD)
+        extra.append(Line2D([], [], **THRESHOLD, label=f"±δ = ±{delta:g} m"))
+    fig.suptitle(run.title("Tracking errors r - r_HT"), fontsize=10)
+    _agent_legend(fig, run, rows, extra)
+    return fig
+
+
+def nees_bounds(run: RunFiles) -> tuple[float, float]:
+    """The 95% interval of the followers' mean NEES (from the summary, else computed)."""
+    bounds = run.get("nees_bounds")
+    if bounds is not None:
+        return float(bounds[0]), float(bounds[1])
+    return average_bounds(run.followers.size, dof=2)
+
+
+def figure_nees(run: RunFiles) -> Figure | None:
+    """The followers' NEES (each, faint; and their mean) with the 95% interval; None without covariances."""
+    F = run.followers
+    P = run.P[:, F]
+    if np.isnan(P).any():
+        return None
+    e = nees(run.r_hat[:, F] - run.r[:, F], P)  # (K, F)
+    mean = e.mean(axis=1)
+    low, high = nees_bounds(run)
+    fig, (ax,) = _new_figure()
+    for c, k in enumerate(F):
+        ax.plot(run.t, e[:, c], color=_color(k), linewidth=0.6, alpha=0.35)
+    ax.plot(run.t, mean, color="k", linewidth=1.4)
+    ax.axhline(low, **THRESHOLD)
+    ax.axhline(high, **THRESHOLD)
+    ax.axhline(2.0, color="0.4", linestyle=":", linewidth=1.0)
+    # single followers' NEES (χ²₂ samples) spike far above the mean; clip them so the mean stays readable
+    ax.set_ylim(0.0, 1.15 * max(2.0 * high, float(mean.max())))
+    ax.set_ylabel("position NEES  eᵀ P⁻¹ e  [-]")
+    _time_axes([ax], run)
+    inside = np.mean((mean >= low) & (mean <= high))
+    fig.suptitle(run.title(f"Followers' position NEES (mean inside its 95% interval at {100 * inside:.0f}% of steps)"),
+                 fontsize=10)  # fmt: skip
+    extra = [
+        Line2D([], [], color="k", linewidth=1.4, label=f"mean of {F.size} followers"),
+        Line2D([], [], **THRESHOLD, label=f"95% interval of the mean\n[{low:.2f}, {high:.2f}]"),
+        Line2D([], [], color="0.4", linestyle=":", label="expected value 2"),
+    ]
+    _agent_legend(fig, run, F, extra)
+    return fig
+
+
+def safety_margins(run: RunFiles) -> dict[str, NDArray[np.float64]]:
+    """Per-step margins of DESIGN.md section 3 recomputed from the trajectory: (K,) each."""
+    L, F = run.leaders, run.followers
+    alpha = barycentric(run.r[:, L], run.r[:, F])  # (K, F, 3)
+    return {
+        "min_separation": np.min(pairwise_distances(run.r), axis=-1),
+        "max_deviation": np.max(np.linalg.norm(run.r - run.r_ht, axis=-1), axis=-1),
+        "min_containment": np.min(alpha, axis=(-1, -2)),
+    }
+
+
+def figure_safety(run: RunFiles) -> Figure:
+    """Minimum separation (with 2ε), maximum deviation (with δ) and minimum containment (with 0)."""
+    m = safety_margins(run)
+    fig, axes = _new_figure(3)
+    rows = [
+        ("min_separation", "min separation [m]", run.get("thresholds", "collision_m"), "collision: 2ε = {:g} m"),
+        ("max_deviation", "max deviation [m]", run.get("thresholds", "delta_m"), "boundedness: δ = {:g} m"),
+        ("min_containment", "min containment [-]", 0.0, "containment: {:g}"),
+    ]
+    for ax, (key, label, threshold, name) in zip(axes, rows, strict=True):
+        ax.plot(run.t, m[key], color="k", linewidth=1.2)
+        if threshold is not None:
+            ax.axhline(threshold, **THRESHOLD, label=name.format(threshold))
+            ax.legend(loc="best", fontsize=8, frameon=False)
+        ax.set_ylabel(label)
+    _time_axes(axes, run)
+    verdict = run.get("safe", "all")
+    state = "" if verdict is None else (": safe" if verdict else ": UNSAFE")
+    fig.suptitle(run.title("Safety margins" + state), fontsize=10)
+    return fig
+
+
+FIGURES: dict[str, Callable[[RunFiles], Figure | None]] = {
+    "paths": figure_paths,
+    "estimation_error": figure_estimation_error,
+    "tracking_error": figure_tracking_error,
+    "nees": figure_nees,
+    "safety": figure_safety,
+}
+
+
+def draw_figures(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
+    """Draw every figure of a finished run from its files; each PNG is written atomically.
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        Output folder of ``cdcl run`` (``trajectory.npz`` required, ``summary.json`` optional).
+    out_dir : str or Path, optional
+        Where to write the PNGs (default ``run_dir/figures``).
+
+    Returns
+    -------
+    list of Path
+        The files written, in the order of :data:`FIGURES` (``nees.png`` only when the run has covariances).
+
+    Raises
+    ------
+    FiguresError
+        When ``trajectory.npz`` is missing or unreadable.
+    """
+    run = load_run(run_dir)
+    out = Path(out_dir) if out_dir is not None else Path(run_dir) / "figures"
+    written = []
+    for name, draw in FIGURES.items():
+        fig = draw(run)
+        if fig is None:
+            continue
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=DPI)
+        data = buffer.getvalue()
+        written.append(atomic_write(out / f"{name}.png", lambda f, data=data: f.write(data)))
+    return written

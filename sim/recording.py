@@ -1,0 +1,619 @@
+"""Rerun recording of a finished episode (DESIGN.md section 6): the only module that imports ``rerun``.
+
+Everything is logged after the loop, from the :class:`~sim.episode.EpisodeResult`, with the columnar API:
+one ``send_columns`` call per entity sends a whole time series on the ``sim_time`` timeline (a duration,
+in seconds) and the ``step`` sequence. Growing paths are logged as one segment per agent and step and the
+default blueprint shows those entities over the visible time range "from the start to the cursor", which
+is how Rerun draws trails without resending the whole path at every step.
+
+Entity paths (the contract of issue 5):
+
+- ``world/agents/true`` ε-disks coloured by role, labelled by id; ``world/agents/estimated``;
+- ``world/paths/{true,estimated,desired}`` one segment per agent and step (a growing strip in the viewer);
+- ``world/leading_triangle/{actual,desired}``;
+- ``world/graph/communication`` (arrows j → i, i receives from j) and ``world/graph/localization``
+  (observer → target, only at steps when that measurement arrived);
+- ``world/covariance/<id>`` the 95% ellipse of each follower's position covariance (closed line strip);
+- ``world/lidar/<id>`` lidar hit points, when given;
+- ``plots/tracking_error/<id>``, ``plots/estimation_error/<id>`` (x, y, norm), ``plots/nees`` (followers'
+  mean NEES and its 95% interval), ``plots/safety/{min_separation,min_containment,max_deviation}`` (value
+  and threshold);
+- ``run/scenario`` (the TOML text) and ``run/summary`` (``summary.json``) as static text documents.
+
+Adding a stream is one function ``(rec, ctx) -> None`` appended to :data:`STREAMS`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import uuid
+from collections.abc import Callable, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.blueprint as rrb
+from numpy.typing import NDArray
+
+from estimator.consistency import average_bounds, nees
+from sim.episode import EpisodeResult, Setup, localization_pairs
+from sim.sensors import segment_blocked
+
+CHI2_2DOF_95 = 5.991  # 95% quantile of the chi-square distribution with 2 degrees of freedom
+ELLIPSE_POINTS = 21  # vertices of a covariance ellipse, the first repeated at the end (closed strip)
+APPLICATION_ID = "cdcl"
+
+# colours, RGBA 0-255
+LEADER = (214, 39, 40)
+FOLLOWER = (31, 119, 180)
+ESTIMATE = (255, 127, 14)
+DESIRED = (127, 127, 127)
+COMMUNICATION = (90, 90, 90, 110)
+LOCALIZATION = (44, 160, 44, 220)
+LIDAR = (23, 190, 207)
+XY_NORM = [(31, 119, 180), (255, 127, 14), (40, 40, 40)]
+VALUE_LOW_HIGH = [(40, 40, 40), (214, 39, 40), (214, 39, 40)]
+
+DISK_ALPHA = 110  # the ε-disks are translucent so paths and edges under them stay visible
+ESTIMATE_RADIUS = 0.12  # [m] marker of an estimated position
+LIDAR_RADIUS = 0.04  # [m]
+
+
+class RecordingError(RuntimeError):
+    """A recording could not be written or streamed, or the viewer could not be started (one line)."""
+
+
+@dataclass(frozen=True)
+class Context:
+    """What the stream functions read: the run and how its rows map to agents.
+
+    Attributes
+    ----------
+    setup : Setup
+    result : EpisodeResult
+    summary : mapping
+        The ``summary.json`` record of the run.
+    index : list of rerun.TimeColumn
+        ``sim_time`` [s] and ``step`` of every step, for ``send_columns``.
+    measured : (K, M) bool
+        Which localization pair (rows of ``localization_pairs``) delivered a measurement at each step.
+    lidar : mapping agent id -> (K, R, 2) float, [m]
+        World-frame lidar hit points of each agent, NaN rows where a ray hit nothing.
+    """
+
+    setup: Setup
+    result: EpisodeResult
+    summary: Mapping[str, Any]
+    index: list[rr.TimeColumn]
+    measured: NDArray[np.bool_]
+    lidar: Mapping[int, NDArray[np.float64]]
+
+    @property
+    def ids(self) -> NDArray[np.int64]:
+        return self.setup.formation.ids
+
+    def columns(self, steps: NDArray[np.int64]) -> list[rr.TimeColumn]:
+        """Time columns of a subset of the steps."""
+        return [
+            rr.TimeColumn("sim_time", duration=self.result.t[steps]),
+            rr.TimeColumn("step", sequence=steps),
+        ]
+
+
+# --- geometry ----------------------------------------------------------------------------------------------
+def covariance_ellipses(
+    centre: NDArray[np.float64], P: NDArray[np.float64], n_points: int = ELLIPSE_POINTS
+) -> NDArray[np.float64]:
+    """Closed polygons of the 95% confidence ellipses ``(x - c)ᵀ P⁻¹ (x - c) = χ²₂(0.95)``.
+
+    Parameters
+    ----------
+    centre : (..., 2) float, [m]
+        Ellipse centres (the position estimates).
+    P : (..., 2, 2) float, [m^2]
+        Position covariances, symmetric positive semi-definite.
+    n_points : int
+        Vertices per ellipse, the first one repeated at the end.
+
+    Returns
+    -------
+    (..., n_points, 2) float, [m]
+    """
+    centre = np.asarray(centre, dtype=np.float64)
+    P = np.asarray(P, dtype=np.float64)
+    if P.shape != centre.shape + (2,) or centre.shape[-1:] != (2,):
+        raise ValueError(f"centre (..., 2) and P (..., 2, 2) expected, got {centre.shape} and {P.shape}")
+    # x = c + sqrt(χ²) L [cos θ, sin θ] with L Lᵀ = P (Cholesky, in closed form for 2x2) sweeps the
+    # ellipse; the last θ equals the first, so the strip closes
+    a, b, c = P[..., 0, 0, None], P[..., 0, 1, None], P[..., 1, 1, None]
+    l11 = np.sqrt(np.clip(a, 0.0, None))
+    l21 = np.divide(b, l11, out=np.zeros_like(b), where=l11 > 0)
+    l22 = np.sqrt(np.clip(c - l21**2, 0.0, None))
+    theta = np.linspace(0.0, 2.0 * np.pi, n_points)
+    cos, sin = np.sqrt(CHI2_2DOF_95) * np.cos(theta), np.sqrt(CHI2_2DOF_95) * np.sin(theta)
+    out = np.empty(centre.shape[:-1] + (n_points, 2))
+    out[..., 0] = centre[..., 0, None] + l11 * cos
+    out[..., 1] = centre[..., 1, None] + l21 * cos + l22 * sin
+    return out
+
+
+def measurement_mask(setup: Setup, result: EpisodeResult) -> NDArray[np.bool_]:
+    """(K, M) bool: localization pairs that delivered a measurement at each step.
+
+    Reconstructed from the scenario: measurements arrive every ``noise.measurement_period`` from step 0,
+    for the pairs within ``sensor.max_range`` whose line of sight no third ε-disk blocks (when
+    ``sensor.occlusion``); none with the ``truth`` estimator. Visibility depends only on the true positions,
+    so this is what the synthetic sensor delivered; a plant with its own sensor passes its mask instead.
+    """
+    scenario = setup.scenario
+    pairs = localization_pairs(setup)
+    K, M = result.t.size, pairs.shape[0]
+    if result.options.estimator == "truth" or M == 0:
+        return np.zeros((K, M), dtype=bool)
+    period = int(round(scenario.noise.measurement_period / scenario.time.dt))
+    mask = np.zeros((K, M), dtype=bool)
+    mask[::period] = True
+    p_a, p_b = result.r[:, pairs[:, 0]], result.r[:, pairs[:, 1]]  # (K, M, 2)
+    if scenario.sensor.max_range is not None:
+        mask &= np.linalg.norm(p_b - p_a, axis=-1) <= scenario.sensor.max_range
+    N = result.r.shape[1]
+    if scenario.sensor.occlusion and N > 2:
+        rows = np.broadcast_to(np.arange(N), (M, N))
+        others = rows[(rows != pairs[:, :1]) & (rows != pairs[:, 1:])].reshape(M, N - 2)
+        blocked = segment_blocked(
+            p_a.reshape(-1, 2),
+            p_b.reshape(-1, 2),
+            result.r[:, others].reshape(K * M, N - 2, 2),
+            scenario.safety.epsilon,
+        )
+        mask &= ~blocked.reshape(K, M)
+    return mask
+
+
+# --- streams -----------------------------------------------------------------------------------------------
+# Arrow type of a batch of 2-D line strips, taken from the SDK itself (list of fixed-size lists of float32)
+_STRIPS_TYPE = rr.components.LineStrip2DBatch([[[0.0, 0.0], [1.0, 1.0]]]).as_arrow_array().type
+
+
+def strips_array(points: NDArray[np.float64]) -> pa.Array:
+    """Equal-length line strips as one Arrow array, without the SDK's per-strip Python loop.
+
+    Parameters
+    ----------
+    points : (S, n, 2) float, [m]
+        S strips of n points each.
+    """
+    S, n = points.shape[0], points.shape[1]
+    flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).reshape(-1), type=_STRIPS_TYPE.value_type.value_type)
+    inner = pa.FixedSizeListArray.from_arrays(flat, type=_STRIPS_TYPE.value_type)
+    return pa.ListArray.from_arrays(pa.array(n * np.arange(S + 1, dtype=np.int32)), inner, type=_STRIPS_TYPE)
+
+
+def _role_colors(ctx: Context, alpha: int = 255) -> NDArray[np.uint8]:
+    colors = np.tile(np.array([*FOLLOWER, alpha], dtype=np.uint8), (ctx.ids.size, 1))
+    colors[ctx.setup.formation.leader_index] = (*LEADER, alpha)
+    return colors
+
+
+def log_agents(rec: rr.RecordingStream, ctx: Context) -> None:
+    """``world/agents/true`` (ε-disks by role, labelled) and ``world/agents/estimated``."""
+    res, N, K = ctx.result, ctx.ids.size, ctx.result.t.size
+    labels = [str(int(i)) for i in ctx.ids]
+    eps = ctx.setup.scenario.safety.epsilon
+    rec.log(
+        "world/agents/true",
+        rr.Points2D.from_fields(radii=eps, colors=_role_colors(ctx, DISK_ALPHA), labels=labels, show_labels=True),
+        static=True,
+    )
+    rec.send_columns(
+        "world/agents/true", ctx.index, rr.Points2D.columns(positions=res.r.reshape(-1, 2)).partition([N] * K)
+    )
+    rec.log("world/agents/estimated", rr.Points2D.from_fields(radii=ESTIMATE_RADIUS, colors=ESTIMATE), static=True)
+    rec.send_columns(
+        "world/agents/estimated", ctx.index, rr.Points2D.columns(positions=res.r_hat.reshape(-1, 2)).partition([N] * K)
+    )
+
+
+def log_paths(rec: rr.RecordingStream, ctx: Context) -> None:
+    """``world/paths/{true,estimated,desired}``: at step k the segment k-1 → k of every agent."""
+    res, N, K = ctx.result, ctx.ids.size, ctx.result.t.size
+    if K < 2:
+        return
+    steps = np.arange(1, K)
+    for name, r, color in [("true", res.r, None), ("estimated", res.r_hat, ESTIMATE), ("desired", res.r_ht, DESIRED)]:
+        path = f"world/paths/{name}"
+        colors = _role_colors(ctx) if color is None else color
+        rec.log(path, rr.LineStrips2D.from_fields(colors=colors), static=True)
+        segments = np.stack([r[:-1], r[1:]], axis=2).reshape(-1, 2, 2)  # (K-1)·N strips of two points
+        rec.send_columns(
+            path, ctx.columns(steps), rr.LineStrips2D.columns(strips=strips_array(segments)).partition([N] * (K - 1))
+        )
+
+
+def log_leading_triangle(rec: rr.RecordingStream, ctx: Context) -> None:
+    """``world/leading_triangle/{actual,desired}``: the closed triangle of the leaders."""
+    L, K = ctx.setup.formation.leader_index, ctx.result.t.size
+    closed = np.append(L, L[0])
+    for name, r, color in [("actual", ctx.result.r, LEADER), ("desired", ctx.result.r_ht, DESIRED)]:
+        path = f"world/leading_triangle/{name}"
+        rec.log(path, rr.LineStrips2D.from_fields(colors=color), static=True)
+        rec.send_columns(path, ctx.index, rr.LineStrips2D.columns(strips=strips_array(r[:, closed])).partition([1] * K))
+
+
+def log_graphs(rec: rr.RecordingStream, ctx: Context) -> None:
+    """``world/graph/communication`` every step; ``world/graph/localization`` only when measured."""
+    f, r, K = ctx.setup.formation, ctx.result.r, ctx.result.t.size
+    row = {int(i): k for k, i in enumerate(f.ids)}
+    edges = np.array([(row[j], row[i]) for i, nbrs in f.in_neighbors.items() for j in nbrs], dtype=np.int64)
+    rec.log("world/graph/communication", rr.Arrows2D.from_fields(colors=COMMUNICATION), static=True)
+    rec.send_columns(
+        "world/graph/communication",
+        ctx.index,
+        rr.Arrows2D.columns(
+            origins=r[:, edges[:, 0]].reshape(-1, 2), vectors=(r[:, edges[:, 1]] - r[:, edges[:, 0]]).reshape(-1, 2)
+        ).partition([edges.shape[0]] * K),
+    )
+    pairs = localization_pairs(ctx.setup)
+    k, m = np.nonzero(ctx.measured)  # row-major: grouped by step, as the partition needs
+    rec.log("world/graph/localization", rr.Arrows2D.from_fields(colors=LOCALIZATION), static=True)
+    rec.send_columns(
+        "world/graph/localization",
+        ctx.index,
+        rr.Arrows2D.columns(
+            origins=r[k, pairs[m, 0]].reshape(-1, 2), vectors=(r[k, pairs[m, 1]] - r[k, pairs[m, 0]]).reshape(-1, 2)
+        ).partition(ctx.measured.sum(axis=1)),
+    )
+
+
+def log_covariance(rec: rr.RecordingStream, ctx: Context) -> None:
+    """``world/covariance/<id>``: each follower's 95% position ellipse (nothing without covariances)."""
+    F, K = ctx.setup.formation.follower_index, ctx.result.t.size
+    P = ctx.result.P[:, F]
+    if np.isnan(P).all():
+        return
+    ellipses = covariance_ellipses(ctx.result.r_hat[:, F], np.nan_to_num(P))  # (K, F, n, 2)
+    style = rr.LineStrips2D.from_fields(colors=ESTIMATE)
+    for c, k in enumerate(F):
+        path = f"world/covariance/{int(ctx.ids[k])}"
+        rec.log(path, style, static=True)
+        rec.send_columns(
+            path, ctx.index, rr.LineStrips2D.columns(strips=strips_array(ellipses[:, c])).partition([1] * K)
+        )
+
+
+def log_lidar(rec: rr.RecordingStream, ctx: Context) -> None:
+    """``world/lidar/<id>``: hit points of each agent's lidar (misses, NaN rows, dropped)."""
+    K = ctx.result.t.size
+    for agent, hits in ctx.lidar.items():
+        hits = np.asarray(hits, dtype=np.float64)
+        if hits.ndim != 3 or hits.shape[0] != K or hits.shape[2] != 2:
+            raise ValueError(f"lidar of agent {agent}: expected (K={K}, R, 2), got {hits.shape}")
+        hit = np.all(np.isfinite(hits), axis=-1)  # (K, R)
+        path = f"world/lidar/{int(agent)}"
+        rec.log(path, rr.Points2D.from_fields(radii=LIDAR_RADIUS, colors=LIDAR), static=True)
+        rec.send_columns(path, ctx.index, rr.Points2D.columns(positions=hits[hit]).partition(hit.sum(axis=1)))
+
+
+def _series(
+    rec: rr.RecordingStream, ctx: Context, path: str, values: NDArray[np.float64], style: rr.SeriesLines
+) -> None:
+    # one entity, several lines: Scalars with one instance per line, named by a static SeriesLines
+    rec.log(path, style, static=True)
+    rec.send_columns(path, ctx.index, rr.Scalars.columns(scalars=values))
+
+
+def _xy_norm(e: NDArray[np.float64]) -> NDArray[np.float64]:
+    return np.concatenate([e, np.linalg.norm(e, axis=-1, keepdims=True)], axis=-1)
+
+
+def log_errors(rec: rr.RecordingStream, ctx: Context) -> None:
+    """``plots/tracking_error/<id>`` (every agent) and ``plots/estimation_error/<id>`` (followers) [m]."""
+    res, f = ctx.result, ctx.setup.formation
+    tracking = _xy_norm(res.r - res.r_ht)  # (K, N, 3)
+    estimation = _xy_norm(res.r_hat - res.r)
+    style = rr.SeriesLines(names=["x [m]", "y [m]", "norm [m]"], colors=XY_NORM)
+    for k, i in enumerate(f.ids):
+        _series(rec, ctx, f"plots/tracking_error/{int(i)}", tracking[:, k], style)
+    for k in f.follower_index:
+        _series(rec, ctx, f"plots/estimation_error/{int(f.ids[k])}", estimation[:, k], style)
+
+
+def log_nees(rec: rr.RecordingStream, ctx: Context) -> None:
+    """``plots/nees``: the followers' mean position NEES and its two-sided 95% interval."""
+    F, res = ctx.setup.formation.follower_index, ctx.result
+    P = res.P[:, F]
+    if np.isnan(P).any():
+        return
+    mean = nees(res.r_hat[:, F] - res.r[:, F], P).mean(axis=1)
+    low, high = average_bounds(F.size, dof=2)
+    values = np.column_stack([mean, np.full_like(mean, low), np.full_like(mean, high)])
+    style = rr.SeriesLines(names=["mean NEES of followers", "95% low", "95% high"], colors=VALUE_LOW_HIGH)
+    _series(rec, ctx, "plots/nees", values, style)
+
+
+SAFETY_COLORS = {"min_separation": (31, 119, 180), "max_deviation": (255, 127, 14), "min_containment": (44, 160, 44)}
+
+
+def log_safety(rec: rr.RecordingStream, ctx: Context) -> None:
+    """``plots/safety/*``: the per-step margins with their thresholds as constant (thin) series."""
+    s = ctx.result.safety
+    for name, values, threshold, label in [
+        ("min_separation", s.min_separation, 2.0 * s.epsilon, "collision threshold 2ε [m]"),
+        ("max_deviation", s.max_deviation, s.delta, "boundedness threshold δ [m]"),
+        ("min_containment", s.min_containment, 0.0, "containment threshold 0"),
+    ]:
+        unit = "" if name == "min_containment" else " [m]"
+        color = SAFETY_COLORS[name]
+        style = rr.SeriesLines(names=[name.replace("_", " ") + unit, label], colors=[color, color], widths=[2.0, 1.0])
+        v = np.column_stack([values, np.full_like(values, threshold)])
+        _series(rec, ctx, f"plots/safety/{name}", v, style)
+
+
+def scenario_text(setup: Setup) -> str:
+    """The scenario as TOML text (the file itself when there is one, else its data as JSON)."""
+    s = setup.scenario
+    if s.path is not None and Path(s.path).is_file():
+        return Path(s.path).read_text(encoding="utf-8")
+    return json.dumps(s.to_dict(), indent=2)
+
+
+def log_documents(rec: rr.RecordingStream, ctx: Context) -> None:
+    """``run/scenario`` and ``run/summary``: static markdown, so that a recording explains itself."""
+    s = ctx.setup.scenario
+    language = "toml" if s.path is not None else "json"
+    rec.log(
+        "run/scenario",
+        rr.TextDocument(f"# {s.name}\n\n{s.description}\n\n```{language}\n{scenario_text(ctx.setup)}\n```\n",
+                        media_type=rr.MediaType.MARKDOWN),
+        static=True,
+    )  # fmt: skip
+    summary = json.dumps(_plain(ctx.summary), indent=2)
+    rec.log("run/summary", rr.TextDocument(f"```json\n{summary}\n```\n", media_type=rr.MediaType.MARKDOWN), static=True)
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+STREAMS: tuple[Callable[[rr.RecordingStream, Context], None], ...] = (
+    log_documents,
+    log_agents,
+    log_paths,
+    log_leading_triangle,
+    log_graphs,
+    log_covariance,
+    log_lidar,
+    log_errors,
+    log_nees,
+    log_safety,
+)
+
+
+# --- blueprint and sinks -----------------------------------------------------------------------------------
+def default_blueprint() -> rrb.Blueprint:
+    """A 2-D map of the world (paths drawn as trails) beside tabs of time series and the run's documents.
+
+    Kept small on purpose: every view and container is a few more chunks to encode, and the blueprint is
+    a fixed cost of each recording.
+    """
+    start, end = rrb.TimeRangeBoundary.infinite(), rrb.TimeRangeBoundary.cursor_relative()
+    trail = rrb.VisibleTimeRanges([rrb.VisibleTimeRange(t, start=start, end=end) for t in ("sim_time", "step")])
+    world = rrb.Spatial2DView(
+        name="world",
+        origin="world",
+        overrides={f"world/paths/{kind}": trail for kind in ("true", "estimated", "desired")},
+    )
+    plots = rrb.Vertical(
+        rrb.Tabs(
+            rrb.TimeSeriesView(name="tracking error", origin="plots/tracking_error"),
+            rrb.TimeSeriesView(name="estimation error", origin="plots/estimation_error"),
+            rrb.TimeSeriesView(name="NEES", origin="plots/nees"),
+        ),
+        rrb.Tabs(
+            rrb.TimeSeriesView(name="safety margins", origin="plots/safety"),
+            rrb.TextDocumentView(name="summary", origin="run/summary"),
+            rrb.TextDocumentView(name="scenario", origin="run/scenario"),
+        ),
+    )
+    return rrb.Blueprint(rrb.Horizontal(world, plots, column_shares=[3, 2]))
+
+
+def _context(
+    setup: Setup,
+    result: EpisodeResult,
+    summary: Mapping[str, Any],
+    measured: NDArray[np.bool_] | None,
+    lidar: Mapping[int, NDArray[np.float64]] | None,
+) -> Context:
+    K = result.t.size
+    if measured is None:
+        measured = measurement_mask(setup, result)
+    measured = np.asarray(measured, dtype=bool)
+    M = localization_pairs(setup).shape[0]
+    if measured.shape != (K, M):
+        raise ValueError(f"measured: expected (K={K}, M={M}) bool over the localization pairs, got {measured.shape}")
+    index = [rr.TimeColumn("sim_time", duration=result.t), rr.TimeColumn("step", sequence=np.arange(K))]
+    return Context(setup, result, summary, index, measured, dict(lidar or {}))
+
+
+def _log_all(rec: rr.RecordingStream, ctx: Context) -> None:
+    for stream in STREAMS:
+        stream(rec, ctx)
+
+
+def record_episode(
+    path: str | Path,
+    setup: Setup,
+    result: EpisodeResult,
+    summary: Mapping[str, Any],
+    *,
+    measured: NDArray[np.bool_] | None = None,
+    lidar: Mapping[int, NDArray[np.float64]] | None = None,
+) -> Path:
+    """Write the run's recording to ``path`` (``run.rrd``), atomically, with the default blueprint.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.rrd`` file; it appears only once complete (written to a temporary sibling, then renamed).
+    setup : Setup
+    result : EpisodeResult
+    summary : mapping
+        The run's ``summary.json`` record (``sim.outputs.summarize``).
+    measured : (K, M) bool, optional
+        Which localization pair (``sim.episode.localization_pairs`` rows) delivered a measurement at each
+        step; reconstructed from the scenario when None (:func:`measurement_mask`).
+    lidar : mapping agent id -> (K, R, 2) float, [m], optional
+        World-frame lidar hit points, NaN rows where a ray hit nothing.
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    ctx = _context(setup, result, summary, measured, lidar)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
+        rec.save(tmp, default_blueprint=default_blueprint())
+        with rec:  # leaving the block flushes and finalizes the file sink (footer written)
+            _log_all(rec, ctx)
+        rec.disconnect()
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def record_in_background(
+    path: str | Path,
+    setup: Setup,
+    result: EpisodeResult,
+    summary: Mapping[str, Any],
+    *,
+    measured: NDArray[np.bool_] | None = None,
+    lidar: Mapping[int, NDArray[np.float64]] | None = None,
+) -> Future[Path]:
+    """:func:`record_episode` in a worker thread; ``.result()`` waits for the file (and re-raises its errors).
+
+    Writing ``trajectory.npz`` (zlib) and drawing figures overlap with the recording this way: both spend
+    most of their time outside the GIL, as rerun's encoder does.
+    """
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cdcl-rrd")
+    future = pool.submit(record_episode, path, setup, result, summary, measured=measured, lidar=lidar)
+    pool.shutdown(wait=False)  # the worker finishes its one job; the interpreter joins it at exit
+    return future
+
+
+def _display_available() -> bool:
+    if sys.platform != "linux":
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+VIEWER_PORT = 9876  # rerun's default: a viewer already open there receives the stream
+FLUSH_TIMEOUT_S = 30.0  # [s]
+NO_DISPLAY = "no display to open the Rerun viewer on (DISPLAY and WAYLAND_DISPLAY are unset)"
+
+
+def spawn_episode(
+    setup: Setup,
+    result: EpisodeResult,
+    summary: Mapping[str, Any],
+    *,
+    measured: NDArray[np.bool_] | None = None,
+    lidar: Mapping[int, NDArray[np.float64]] | None = None,
+) -> None:
+    """Stream the run to a live Rerun viewer (started if none is running); arguments as :func:`record_episode`.
+
+    Raises
+    ------
+    RecordingError
+        When no viewer can be started (no display, no ``rerun`` executable, or the spawn fails).
+    """
+    if not _display_available():
+        raise RecordingError(f"--spawn: {NO_DISPLAY}; record a file instead and open it elsewhere")
+    ctx = _context(setup, result, summary, measured, lidar)
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
+    try:
+        rr.spawn(
+            port=VIEWER_PORT, executable_path=viewer_executable(), default_blueprint=default_blueprint(), recording=rec
+        )
+    except Exception as err:  # the bindings raise assorted errors with paragraphs of advice; keep the first line
+        first = " ".join(str(err).split()).split(". ")[0].rstrip(".")
+        raise RecordingError(f"--spawn: could not start the Rerun viewer: {first}") from None
+    # a viewer that dies on start-up (no usable display or GPU) still lets spawn() return, and flushing to it
+    # would then wait forever: check that something listens before sending
+    try:
+        socket.create_connection(("127.0.0.1", VIEWER_PORT), timeout=1.0).close()
+    except OSError:
+        rec.disconnect()
+        raise RecordingError(
+            f"--spawn: the Rerun viewer did not start (nothing listens on port {VIEWER_PORT}; see its message above)"
+        ) from None
+    _log_all(rec, ctx)
+    try:
+        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+    except Exception as err:
+        raise RecordingError(f"--spawn: streaming to the Rerun viewer failed: {' '.join(str(err).split())}") from None
+
+
+def viewer_executable() -> str | None:
+    """The ``rerun`` executable: on PATH, else next to this Python (an unactivated venv); None if neither."""
+    exe = shutil.which("rerun")
+    if exe is None and Path(sys.executable).with_name("rerun").is_file():
+        exe = str(Path(sys.executable).with_name("rerun"))
+    return exe
+
+
+def viewer_command(rrd: str | Path) -> list[str]:
+    """The command that opens ``rrd`` in the native Rerun viewer (the ``rerun`` CLI of rerun-sdk)."""
+    exe = viewer_executable()
+    return [exe, str(rrd)] if exe is not None else [sys.executable, "-m", "rerun", str(rrd)]
+
+
+def view(run_dir: str | Path) -> int:
+    """Open ``run_dir/run.rrd`` (or an ``.rrd`` file given directly) in the Rerun viewer; wait for it to close.
+
+    Returns
+    -------
+    int
+        The viewer's exit code.
+
+    Raises
+    ------
+    RecordingError
+        When the recording is missing or no viewer can be started (headless machine).
+    """
+    run_dir = Path(run_dir)
+    rrd = run_dir if run_dir.suffix == ".rrd" else run_dir / "run.rrd"
+    if not rrd.is_file():
+        raise RecordingError(f"{rrd}: no recording (run `cdcl run` without --no-rrd first)")
+    if not _display_available():
+        raise RecordingError(f"{NO_DISPLAY}; copy {rrd} to a machine with a display and run `rerun {rrd.name}`")
+    try:
+        return subprocess.run(viewer_command(rrd), check=False).returncode
+    except OSError as err:
+        raise RecordingError(f"could not start the Rerun viewer: {err}") from None
