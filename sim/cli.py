@@ -71,6 +71,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="output folder (default runs/<scenario name>)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--strict", action="store_true", help="exit 3 when the run violated safety")
+    rec = p.add_mutually_exclusive_group()
+    rec.add_argument("--rrd", type=Path, metavar="FILE", help="Rerun recording file (default DIR/run.rrd)")
+    rec.add_argument("--no-rrd", action="store_true", help="no Rerun recording")
+    rec.add_argument("--spawn", action="store_true", help="stream to a live Rerun viewer instead of a file")
+    p.add_argument("--no-figures", action="store_true", help="no PNG figures")
     p.add_argument(
         "--run",
         type=int,
@@ -78,6 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="reproduce Monte Carlo run M of --seed (seed SeedSequence(seed).spawn()[M])",
     )
     _add_run_flags(p)
+
+    p = sub.add_parser("plot", help="re-draw a run's figures from its trajectory.npz (no re-simulation)")
+    p.add_argument("run_dir", type=Path)
+
+    p = sub.add_parser("view", help="open a run's run.rrd in the Rerun viewer")
+    p.add_argument("run_dir", type=Path)
 
     p = sub.add_parser("tstar", help="find the minimum safe travel time T* by bisection")
     p.add_argument("scenario", type=Path)
@@ -205,8 +216,27 @@ def cmd_run(args: argparse.Namespace) -> int:
     result = run_episode(setup, options)
     summary = summarize(setup, result)
     out = args.out or Path("runs") / scenario.name
+    rrd = None if args.no_rrd or args.spawn else (args.rrd or out / "run.rrd")
+    pending = None
+    if rrd is not None:  # recorded in a thread while the arrays and figures are written
+        from sim.recording import record_in_background
+
+        pending = record_in_background(rrd, setup, result, summary)
     write_trajectory(out / "trajectory.npz", setup, result)
     write_json(out / "summary.json", summary)
+    if args.spawn:
+        from sim.recording import spawn_episode
+
+        spawn_episode(setup, result, summary)
+    figures = []
+    if not args.no_figures:
+        from sim.figures import draw_figures
+
+        figures = draw_figures(out)
+    if pending is not None:
+        pending.result()
+    written = ["summary.json", "trajectory.npz"] + ([str(rrd)] if rrd else [])
+    written += [f"figures/ ({len(figures)} PNG)"] if figures else []
     if args.json:
         print(to_json(summary))
     else:
@@ -217,7 +247,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             f"{summary['estimator']} estimator, noise {summary['noise']}: {verdict}\n"
             f"  max tracking error {summary['max_tracking_error_m']:.4f} m, "
             f"min separation {summary['min_separation_m']:.3f} m, min containment {summary['min_containment']:.4f}\n"
-            f"  wrote {out / 'summary.json'} and {out / 'trajectory.npz'}"
+            f"  wrote in {out}: {', '.join(written)}"
         )
     return EXIT_UNSAFE if args.strict and not summary["safe"]["all"] else 0
 
@@ -296,7 +326,28 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"check": cmd_check, "run": cmd_run, "tstar": cmd_tstar, "montecarlo": cmd_montecarlo}
+def cmd_plot(args: argparse.Namespace) -> int:
+    from sim.figures import draw_figures
+
+    paths = draw_figures(args.run_dir)
+    print(f"wrote {len(paths)} figures in {paths[0].parent if paths else args.run_dir}")
+    return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    from sim.recording import view
+
+    return view(args.run_dir)
+
+
+COMMANDS = {
+    "check": cmd_check,
+    "run": cmd_run,
+    "plot": cmd_plot,
+    "view": cmd_view,
+    "tstar": cmd_tstar,
+    "montecarlo": cmd_montecarlo,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -305,6 +356,12 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         return COMMANDS[args.command](args)
     except (BadInput, ScenarioError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as err:
+        # the recording and figure modules' user errors (no run folder, no viewer), caught without importing them
+        if type(err).__name__ not in ("RecordingError", "FiguresError"):
+            raise
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

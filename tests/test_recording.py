@@ -334,12 +334,10 @@ def test_viewer_command_opens_the_file():
 
 
 NO_IMPORT = """
-import argparse, sys
+import sys
 import sim.episode, sim.outputs, sim.cli
-from sim.cli import build_parser, main
-sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-off = [f for f in ("--no-rrd", "--no-figures") if f in sub.choices["run"]._option_string_actions]
-code = main(["run", sys.argv[1], "--travel-time", "5", "--out", sys.argv[2], *off])
+from sim.cli import main
+code = main(["run", sys.argv[1], "--travel-time", "5", "--out", sys.argv[2], "--no-rrd", "--no-figures"])
 assert code == 0, code
 heavy = sorted(m for m in ("rerun", "matplotlib") if m in sys.modules)
 print(",".join(heavy) or "none")
@@ -347,10 +345,11 @@ print(",".join(heavy) or "none")
 
 
 def test_a_run_without_recording_or_figures_imports_neither(tmp_path):
-    """``cdcl run --no-rrd --no-figures`` (the flags are used once the CLI has them) imports no rerun/matplotlib."""
+    """``cdcl run --no-rrd --no-figures`` imports neither rerun nor matplotlib."""
     done = subprocess.run(
         [sys.executable, "-c", NO_IMPORT, str(PAPER10), str(tmp_path / "out")],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip().splitlines()[-1] == "none"
+    assert not (tmp_path / "out" / "run.rrd").exists() and not (tmp_path / "out" / "figures").exists()
