@@ -60,6 +60,15 @@ class DiffDriveGeometry:
             raise ValueError(f"every DiffDriveGeometry field must be > 0, got {self}")
 
 
+SIDES = np.array([-1.0, 1.0])  # wheel columns (left, right): v ∓ ω L/2
+
+
+def _to_body(x: NDArray[np.float64], c: NDArray[np.float64], s: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+    """World-frame planar vectors (N, 2) as (along e1, along e2) components for headings (cos, sin)."""
+    x0, x1 = x[:, 0], x[:, 1]
+    return x0 * c + x1 * s, x1 * c - x0 * s
+
+
 def lookahead_rates(
     a: NDArray[np.float64], heading: NDArray[np.float64], v: NDArray[np.float64], omega: NDArray[np.float64], b: float
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -82,9 +91,7 @@ def lookahead_rates(
     v_dot : (N,) float, [m/s^2]
     omega_dot : (N,) float, [rad/s^2]
     """
-    c, s = np.cos(heading), np.sin(heading)
-    along = a[:, 0] * c + a[:, 1] * s
-    across = a[:, 1] * c - a[:, 0] * s
+    along, across = _to_body(a, np.cos(heading), np.sin(heading))
     return along + b * omega * omega, (across - v * omega) / b
 
 
@@ -93,15 +100,16 @@ def lookahead_velocity(
 ) -> NDArray[np.float64]:
     """``ṗ = v e1 + b ω e2`` (N, 2) [m/s] of the look-ahead point."""
     c, s = np.cos(heading), np.sin(heading)
-    return np.column_stack([v * c - b * omega * s, v * s + b * omega * c])
+    side = b * omega
+    return np.stack((v * c - side * s, v * s + side * c), axis=1)
 
 
 def wheel_speeds(
     v: NDArray[np.float64], omega: NDArray[np.float64], geometry: DiffDriveGeometry
 ) -> NDArray[np.float64]:
     """Wheel speeds (N, 2) [rad/s], columns (left, right), for body rates ``v`` [m/s] and ``ω`` [rad/s]."""
-    half = 0.5 * geometry.track * omega
-    return np.column_stack([v - half, v + half]) / geometry.wheel_radius
+    half = (0.5 * geometry.track / geometry.wheel_radius) * omega
+    return (v / geometry.wheel_radius)[:, None] + half[:, None] * SIDES
 
 
 def body_rates(
@@ -176,17 +184,15 @@ class Odometry:
     def control_points(self) -> NDArray[np.float64]:
         """Dead-reckoned look-ahead points ``c + b e1(θ)`` (N, 2) [m]."""
         b, th = self.geometry.lookahead, self.pose[:, 2]
-        return self.pose[:, :2] + b * np.column_stack([np.cos(th), np.sin(th)])
+        return self.pose[:, :2] + b * np.stack((np.cos(th), np.sin(th)), axis=1)
 
 
 def point_velocity_to_wheels(
     pdot: NDArray[np.float64], heading: NDArray[np.float64], geometry: DiffDriveGeometry
 ) -> NDArray[np.float64]:
     """Wheel speeds (N, 2) [rad/s] that move the look-ahead points at ``pdot`` (N, 2) [m/s], world frame."""
-    c, s = np.cos(heading), np.sin(heading)
-    v = pdot[:, 0] * c + pdot[:, 1] * s
-    omega = (pdot[:, 1] * c - pdot[:, 0] * s) / geometry.lookahead
-    return wheel_speeds(v, omega, geometry)
+    v, side = _to_body(pdot, np.cos(heading), np.sin(heading))
+    return wheel_speeds(v, side / geometry.lookahead, geometry)
 
 
 def wheels_to_point_velocity(
@@ -217,6 +223,8 @@ class DiffDriveDrive:
         Desired point velocities, the drive's state.
     speed_saturated_ticks, torque_saturated_ticks : (N,) int
         Ticks at which a robot's wheel speed limit, or a wheel's torque limit, cut the desired motion.
+    last_torque_limited : (N,) bool
+        Which robots the torque limit cut at the last tick.
     """
 
     def __init__(
@@ -235,6 +243,7 @@ class DiffDriveDrive:
         self.torque_band = torque_band
         self.speed_saturated_ticks = np.zeros(n, dtype=np.int64)
         self.torque_saturated_ticks = np.zeros(n, dtype=np.int64)
+        self.last_torque_limited = np.zeros(n, dtype=bool)
 
     def tick(
         self,
@@ -256,21 +265,27 @@ class DiffDriveDrive:
         wheel_speeds_now : (N, 2) float, [rad/s]
             From the wheel encoders.
         """
-        g, h = self.geometry, self.control_dt
-        target = point_velocity_to_wheels(self.pdot_des, heading, g)
-        peak = np.max(np.abs(target), axis=1)
+        g, h, b = self.geometry, self.control_dt, self.geometry.lookahead
+        c, s = np.cos(heading), np.sin(heading)
+        v, side = _to_body(self.pdot_des, c, s)  # side = b ω
+        target = wheel_speeds(v, side / b, g)
+        peak = np.abs(target).max(axis=1)
         over = peak > g.max_wheel_speed
-        cut = over.copy()
-        if np.any(over):  # keep the direction of motion, scale its speed
+        if over.any():  # keep the direction of motion, scale its speed
             target = target * np.where(over, g.max_wheel_speed / np.maximum(peak, 1e-300), 1.0)[:, None]
             self.speed_saturated_ticks += over
-        reachable = np.clip(target, wheel_speeds_now - self.torque_band, wheel_speeds_now + self.torque_band)
-        torque = np.any(reachable != target, axis=1)
-        if np.any(torque):
+        band = self.torque_band
+        reachable = np.minimum(np.maximum(target, wheel_speeds_now - band), wheel_speeds_now + band)
+        torque = (reachable != target).any(axis=1)
+        if torque.any():
             self.torque_saturated_ticks += torque
-            cut |= torque
-        if np.any(cut):  # anti-windup: the desired motion restarts from what the wheels can do
-            self.pdot_des = np.where(cut[:, None], wheels_to_point_velocity(reachable, heading, g), self.pdot_des)
-        accel = wheel_accelerations(a, heading, reachable, g) + (reachable - setpoints) / h
+        cut = over | torque
+        v, omega = body_rates(reachable, g)
+        if cut.any():  # anti-windup: the desired motion restarts from what the wheels can do
+            self.pdot_des = np.where(cut[:, None], lookahead_velocity(heading, v, omega, b), self.pdot_des)
+        # the feedback-linearizing rates, as wheel accelerations, plus reaching `reachable` within the tick
+        along, across = _to_body(a, c, s)
+        accel = wheel_speeds(along + b * omega * omega, (across - v * omega) / b, g) + (reachable - setpoints) / h
         self.pdot_des = self.pdot_des + h * a
+        self.last_torque_limited = torque
         return accel

@@ -113,9 +113,6 @@ class Lidar:
         self.max_range = float(max_range)
         self.directions = ring_directions(self.rays, elevation)
         self.geomgroup = np.asarray(geomgroup, dtype=np.uint8)
-        n = physics.n_robots
-        self._dist = np.empty((n, self.rays))
-        self._geom = np.empty((n, self.rays), dtype=np.int32)
         self._bodies = [int(b) for b in physics.base_body]
         m = physics.model
         group = m.geom_group
@@ -161,34 +158,33 @@ class Lidar:
         m, d, p = self.physics.model, self.physics.data, self.physics
         origin = d.site_xpos[p.lidar_site]  # (N, 3)
         rot = d.site_xmat[p.lidar_site].reshape(-1, 3, 3)  # sensor -> world
-        vec = self.directions @ rot.transpose(0, 2, 1)  # (N, K, 3) world frame, C-contiguous rows
-        dist, geom = self._dist, self._geom
+        n, k = p.n_robots, self.rays
         if self.cull:
-            dist.fill(-1.0)
-            geom.fill(-1)
-            needed = self.needed_rays()
-            robot, ray = np.nonzero(needed)  # sorted by robot
-            bounds = np.searchsorted(robot, np.arange(p.n_robots + 1))
-            vec_needed = vec[robot, ray]  # (R, 3)
+            dist, geom = np.full((n, k), -1.0), np.full((n, k), -1, dtype=np.int32)
+            robot, ray = np.nonzero(self.needed_rays())  # sorted by robot
+            bounds = np.searchsorted(robot, np.arange(n + 1))
+            vec = (rot[robot] @ self.directions[ray, :, None]).reshape(-1, 3)  # (R, 3) world frame
             dist_needed, geom_needed = np.empty(ray.size), np.empty(ray.size, dtype=np.int32)
             for i, body in enumerate(self._bodies):
                 a, b = bounds[i], bounds[i + 1]
                 if b > a:
                     mujoco.mj_multiRay(
-                        m, d, origin[i], vec_needed[a:b].reshape(-1), self.geomgroup, 1, body, geom_needed[a:b],
+                        m, d, origin[i], vec[a:b].reshape(-1), self.geomgroup, 1, body, geom_needed[a:b],
                         dist_needed[a:b], None, int(b - a), self.max_range,
                     )  # fmt: skip
             dist[robot, ray], geom[robot, ray] = dist_needed, geom_needed
         else:
+            dist, geom = np.empty((n, k)), np.empty((n, k), dtype=np.int32)
+            vec = self.directions @ rot.transpose(0, 2, 1)  # (N, K, 3) world frame, C-contiguous rows
             for i, body in enumerate(self._bodies):
                 mujoco.mj_multiRay(
-                    m, d, origin[i], vec[i].reshape(-1), self.geomgroup, 1, body, geom[i], dist[i], None, self.rays,
+                    m, d, origin[i], vec[i].reshape(-1), self.geomgroup, 1, body, geom[i], dist[i], None, k,
                     self.max_range,
                 )  # fmt: skip
         far = dist > self.max_range
-        if np.any(far):
+        if far.any():
             dist[far], geom[far] = -1.0, -1
-        return Scan(dist.copy(), geom.copy(), self.directions, origin.copy())
+        return Scan(dist, geom, self.directions, origin.copy())
 
 
 @dataclass(frozen=True)
@@ -270,7 +266,8 @@ def detect_robots(scan: Scan, geom_robot: NDArray[np.int64], radius: float, min_
     key = obs * n + target[obs, ray]
     order = np.argsort(key, kind="stable")
     key, obs, ray = key[order], obs[order], ray[order]
-    pairs, counts = np.unique(key, return_counts=True)
+    starts = np.flatnonzero(np.diff(key, prepend=-1))  # first hit of each (observer, target)
+    pairs, counts = key[starts], np.diff(starts, append=key.size)
     keep = counts >= min_hits
     if not np.all(keep):
         hit_kept = np.repeat(keep, counts)

@@ -162,6 +162,10 @@ class Physics:
 
     def __init__(self, model: mujoco.MjModel, ids: NDArray[np.int64], robot: str) -> None:
         self.model, self.data = model, mujoco.MjData(model)
+        # MjData's arrays never move: keep the views (each attribute access builds a new wrapper)
+        d = self.data
+        self._sensordata, self._act, self._ctrl, self._qvel = d.sensordata, d.act, d.ctrl, d.qvel
+        self._actuator_force = d.actuator_force
         self.ids = np.asarray(ids, dtype=np.int64)
         self.robot = robot
         self.n_robots = self.ids.size
@@ -213,8 +217,7 @@ class Physics:
             # The slide axes turn with the attachment frame's yaw: (N, 2, 2) frame -> world rotations.
             w, z = model.body_quat[self.base_body, 0], model.body_quat[self.base_body, 3]
             yaw = 2.0 * np.arctan2(z, w)
-            c, s = np.cos(yaw), np.sin(yaw)
-            self._planar_rotation = np.stack([np.column_stack([c, -s]), np.column_stack([s, c])], axis=1)
+            self._frame_cos, self._frame_sin = np.cos(yaw), np.sin(yaw)  # frame -> world rotation per robot
             self.mass = model.body_subtreemass[self.base_body].copy()  # (N,) [kg]
             self.planar_damping = model.dof_damping[self._planar_dof].copy()  # (N, 2) [N s/m]
         else:
@@ -279,20 +282,20 @@ class Physics:
 
     def control_points(self) -> NDArray[np.float64]:
         """Control-point positions (N, 2) [m], world frame."""
-        return self.data.sensordata[self._cp_pos[:, :2]]
+        return self._sensordata[self._cp_pos[:, :2]]
 
     def control_point_velocities(self) -> NDArray[np.float64]:
         """Control-point velocities (N, 2) [m/s], world frame."""
-        return self.data.sensordata[self._cp_vel[:, :2]]
+        return self._sensordata[self._cp_vel[:, :2]]
 
     def headings(self) -> NDArray[np.float64]:
         """Yaw of each robot from its heading sensor (N,) [rad], in [-π, π)."""
-        w, x, y, z = self.data.sensordata[self._heading_quat_t]
+        w, x, y, z = self._sensordata[self._heading_quat_t]
         return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
     def yaw_rates(self) -> NDArray[np.float64]:
         """Body-frame z angular velocity from each gyro (N,) [rad/s]."""
-        return self.data.sensordata[self._gyro[:, 2]]
+        return self._sensordata[self._gyro[:, 2]]
 
     def robot_pose(self, i: int) -> NDArray[np.float64]:
         """(x, y, θ) [m, m, rad] of robot row ``i``'s control point and heading."""
@@ -310,38 +313,41 @@ class Physics:
 
     def wheel_angles(self) -> NDArray[np.float64]:
         """Wheel encoder angles (N, 2) [rad], (left, right); diffdrive only."""
-        return self.data.sensordata[self._wheel_angle]
+        return self._sensordata[self._wheel_angle]
 
     def wheel_speeds(self, i: int | None = None) -> NDArray[np.float64]:
         """Wheel encoder speeds [rad/s], (left, right): (N, 2), or (2,) for row ``i``; diffdrive only."""
-        speeds = self.data.sensordata[self._wheel_speed]
+        speeds = self._sensordata[self._wheel_speed]
         return speeds if i is None else speeds[i]
 
     def wheel_setpoints(self) -> NDArray[np.float64]:
         """Wheel speed setpoints (N, 2) [rad/s] held by the wheel servos, (left, right); diffdrive only."""
-        return self.data.act[self._wheel_setpoint]
+        return self._act[self._wheel_setpoint]
 
     def set_wheel_setpoints(self, setpoints: NDArray[np.float64]) -> None:
         """Overwrite the wheel servos' speed setpoints (N, 2) [rad/s]; diffdrive only."""
-        self.data.act[self._wheel_setpoint] = setpoints
+        self._act[self._wheel_setpoint] = setpoints
 
     def planar_velocities(self) -> NDArray[np.float64]:
         """Velocities of the omni bases' slide joints (N, 2) [m/s], world frame; omni only."""
-        return np.einsum("nij,nj->ni", self._planar_rotation, self.data.qvel[self._planar_dof])
+        q = self._qvel[self._planar_dof]
+        c, s = self._frame_cos, self._frame_sin
+        return np.stack((c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1]), axis=1)
 
     def planar_forces_to_joints(self, force: NDArray[np.float64]) -> NDArray[np.float64]:
         """World-frame planar forces (N, 2) [N] as forces along each omni base's slide joints (N, 2) [N]."""
-        return np.einsum("nji,nj->ni", self._planar_rotation, force)
+        c, s = self._frame_cos, self._frame_sin
+        return np.stack((c * force[:, 0] + s * force[:, 1], c * force[:, 1] - s * force[:, 0]), axis=1)
 
     def actuator_forces(self) -> NDArray[np.float64]:
         """Actuator forces (N, k) [N or N m] of the last physics step, columns as ``actuators``."""
-        return self.data.actuator_force[self.actuators]
+        return self._actuator_force[self.actuators]
 
     # ---- commands and stepping --------------------------------------------------------------------------
 
     def set_controls(self, ctrl: NDArray[np.float64]) -> None:
         """Write actuator commands (N, k), columns as ``actuators``."""
-        self.data.ctrl[self.actuators] = ctrl
+        self._ctrl[self.actuators] = ctrl
 
     def forward(self) -> None:
         """Recompute kinematics and sensors for the current state (``mj_forward``)."""
@@ -440,9 +446,9 @@ class MujocoPlant:
     odometry : Odometry or None
         The diffdrive robots' dead reckoning from encoders and heading sensor, updated once per ``step``.
     force_saturated_ticks : (N,) int
-        Drive ticks at which any of a robot's actuators was at its force/torque limit (omni: the commanded
-        planar force was scaled down to a push limit; diffdrive: a wheel servo's torque was at its limit,
-        or the commanded wheel acceleration at its control range).
+        Drive ticks at which a robot's actuators were at their force limit (omni: the commanded planar
+        force was scaled down to a push limit; diffdrive: a wheel speed setpoint was pulled back to what the
+        servo's torque limit can reach).
     """
 
     kind = "mujoco"
@@ -541,8 +547,8 @@ class MujocoPlant:
             self.geometry = None
             self.drive = None
             d.qvel[p._planar_dof] = p.planar_forces_to_joints(v0)  # the same rotation takes velocities
-            self._yaw_setpoint = np.zeros(n)  # the yaw joint's zero is the attachment heading
-            p.set_controls(np.column_stack([np.zeros((n, 2)), self._yaw_setpoint]))
+            self._omni_ctrl = np.zeros((n, 3))  # force_x, force_y [N]; yaw 0: the attachment heading
+            p.set_controls(self._omni_ctrl)
         p.forward()
         if not np.any(speed > 0):
             # seat the wheels (free bodies start touching the floor, not pressed into it)
@@ -566,19 +572,17 @@ class MujocoPlant:
         p, sub = self.physics, self.rates.physics_per_tick
         for _ in range(self.rates.ticks_per_step):
             if self.drive is not None:
-                setpoints = p.wheel_setpoints()
-                accel = self.drive.tick(u, p.headings(), setpoints, p.wheel_speeds())
-                p.set_controls(accel)
-                at_limit = (np.abs(p.actuator_forces()) >= p.force_limit) | (np.abs(accel) > p.ctrl_limit)
+                p.set_controls(self.drive.tick(u, p.headings(), p.wheel_setpoints(), p.wheel_speeds()))
+                # the drive pulls a setpoint back exactly when its servo would be at the torque limit
+                self.force_saturated_ticks += self.drive.last_torque_limited
             else:
                 # omni: F = m u plus what the planar joints' damping takes away, along the slide axes
                 force = p.planar_forces_to_joints(p.mass[:, None] * u + p.planar_damping * p.planar_velocities())
                 # beyond the push limits, scale the force (its direction is the command's)
                 over = np.max(np.abs(force) / p.ctrl_limit[:, :2], axis=1)
-                at_limit = (over > 1.0)[:, None]
-                clipped = force / np.maximum(over, 1.0)[:, None]
-                p.set_controls(np.column_stack([clipped, self._yaw_setpoint]))
-            self.force_saturated_ticks += np.any(at_limit, axis=1)
+                self.force_saturated_ticks += over > 1.0
+                self._omni_ctrl[:, :2] = force / np.maximum(over, 1.0)[:, None]
+                p.set_controls(self._omni_ctrl)
             p.advance(sub)
         self._ticks += self.rates.ticks_per_step
         if self.odometry is not None:
@@ -590,10 +594,9 @@ class MujocoPlant:
     def stats(self) -> dict[str, Any]:
         """Saturation per robot and MuJoCo warnings, for the run's summary.
 
-        Fractions are of drive ticks, lists in id order: ``force_saturation_fraction`` (an actuator was at
-        its force limit), and for diffdrive ``speed_saturation_fraction`` (the wheel speed limit cut the
-        commanded motion) and ``torque_limited_fraction`` (the drive pulled a wheel setpoint back to what
-        the torque limit can reach). ``mujoco_warnings``: non-zero warning counters by name.
+        Fractions are of drive ticks, lists in id order: ``force_saturation_fraction`` (a force or torque
+        limit cut the commanded motion) and, for diffdrive, ``speed_saturation_fraction`` (the wheel speed
+        limit did). ``mujoco_warnings``: non-zero warning counters by name.
         """
         ticks = max(self._ticks, 1)
         out: dict[str, Any] = {
@@ -604,5 +607,4 @@ class MujocoPlant:
         }
         if self.drive is not None:
             out["speed_saturation_fraction"] = (self.drive.speed_saturated_ticks / ticks).tolist()
-            out["torque_limited_fraction"] = (self.drive.torque_saturated_ticks / ticks).tolist()
         return out

@@ -122,9 +122,8 @@ def test_diffdrive_saturation_is_reported_not_hidden() -> None:
     stats = p.stats()
     speed = np.linalg.norm(p.v, axis=1)
     assert speed[0] == pytest.approx(2.0, abs=0.01)  # the wheel speed limit, 20 rad/s x 0.1 m
-    assert stats["speed_saturation_fraction"][0] > 0.5 and stats["torque_limited_fraction"][0] > 0.2
-    assert stats["force_saturation_fraction"][0] > 0.2
-    assert stats["speed_saturation_fraction"][1] == stats["torque_limited_fraction"][1] == 0.0
+    assert stats["speed_saturation_fraction"][0] > 0.5 and stats["force_saturation_fraction"][0] > 0.2
+    assert stats["speed_saturation_fraction"][1] == stats["force_saturation_fraction"][1] == 0.0
     assert stats["drive_ticks"] == 20 * 5 and stats["mujoco_warnings"] == {}
 
 
