@@ -108,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("montecarlo", help="statistics of seeded runs at one travel time")
     p.add_argument("scenario", type=Path)
     p.add_argument("--runs", type=_positive(int), required=True, help="number of seeded runs")
+    p.add_argument("--no-figures", action="store_true", help="no histogram and envelope PNGs")
     p.add_argument("--out", type=Path, help="output folder (default runs/<scenario name>-montecarlo)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     _add_run_flags(p)
@@ -309,6 +310,10 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / f"{scenario.name}-montecarlo"
     atomic_write(out / "envelope.npz", lambda f: np.savez_compressed(f, **envelope))
     write_json(out / "montecarlo.json", summary)
+    if not args.no_figures:
+        from sim.figures import draw_montecarlo_figures
+
+        draw_montecarlo_figures(out)
     if args.json:
         print(to_json(summary))
     else:
@@ -321,7 +326,8 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
             f"  max tracking error: median {summary['max_tracking_error_m']['quantiles']['50%']:.3f} m, "
             f"max {summary['max_tracking_error_m']['max']:.3f} m"
             + ("" if a is None else f"; ANEES {a['value']:.3f}, in bounds {a['in_bounds_fraction']:.0%} of steps")
-            + f"\n  wrote {out / 'montecarlo.json'} and {out / 'envelope.npz'}"
+            + f"\n  wrote in {out}: montecarlo.json, envelope.npz"
+            + ("" if args.no_figures else ", figures/")
         )
     return 0
 

@@ -337,3 +337,103 @@ def draw_figures(run_dir: str | Path, out_dir: str | Path | None = None) -> list
         data = buffer.getvalue()
         written.append(atomic_write(out / f"{name}.png", lambda f, data=data: f.write(data)))
     return written
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Monte Carlo statistics (``cdcl montecarlo``): histograms and the error envelope over time
+
+
+def _histogram(ax: Axes, dist: dict[str, Any], label: str, threshold: float | None, threshold_label: str) -> None:
+    h = dist.get("histogram")
+    if not h:
+        ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
+        return
+    edges = np.asarray(h["edges"])
+    ax.bar(edges[:-1], h["counts"], width=np.diff(edges), align="edge", color="tab:blue", alpha=0.7)
+    if threshold is not None:
+        ax.axvline(threshold, label=threshold_label, **THRESHOLD)
+        ax.legend(loc="upper right", fontsize=8)
+    ax.set_xlabel(label)
+    ax.set_ylabel("runs")
+    ax.grid(alpha=0.3)
+
+
+def figure_mc_histograms(summary: dict[str, Any], thresholds: dict[str, float]) -> Figure:
+    """Distributions over runs of the maximum tracking and estimation errors and the minimum separation."""
+    fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * 1.3))
+    axes = fig.subplots(3, 1)
+    _histogram(axes[0], summary["max_tracking_error_m"], "maximum tracking error over a run [m]",
+               thresholds.get("delta_m"), "δ")  # fmt: skip
+    _histogram(axes[1], summary["max_estimation_error_m"], "maximum estimation error over a run [m]", None, "")
+    _histogram(axes[2], summary["min_separation_m"], "minimum separation over a run [m]",
+               thresholds.get("collision_m"), "2ε")  # fmt: skip
+    lo, hi = summary["violation_probability_interval_95"]
+    fig.suptitle(
+        f"{summary['scenario']}: {summary['runs']} runs at T = {summary['travel_time']:g} s, {summary['estimator']} "
+        f"estimator\nviolation probability {summary['violation_probability']:.3f} (95% interval [{lo:.3f}, {hi:.3f}])"
+    )
+    fig.tight_layout()
+    return fig
+
+
+def figure_mc_envelope(
+    summary: dict[str, Any], env: dict[str, NDArray[np.float64]], thresholds: dict[str, float]
+) -> Figure:
+    """Per-step mean ± std and the extreme over runs of the errors, and the smallest separation."""
+    t = env["t"]
+    fig = Figure(figsize=(FIGSIZE[0], FIGSIZE[1] * 1.3))
+    axes = fig.subplots(3, 1, sharex=True)
+    for ax, name, what in [
+        (axes[0], "tracking", "tracking error [m]"),
+        (axes[1], "estimation", "estimation error [m]"),
+    ]:
+        mean, std = env[f"{name}_mean"], env[f"{name}_std"]
+        ax.fill_between(
+            t, np.maximum(mean - std, 0), mean + std, color="tab:blue", alpha=0.3, label="mean ± std over runs"
+        )
+        ax.plot(t, mean, color="tab:blue", linewidth=1.2, label="mean over runs")
+        ax.plot(t, env[f"{name}_max"], color="black", linewidth=0.8, label="maximum over runs")
+        ax.set_ylabel(f"largest agent {what}")
+        ax.grid(alpha=0.3)
+    axes[0].axhline(thresholds.get("delta_m", np.nan), label="δ", **THRESHOLD)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[2].plot(t, env["min_separation_min"], color="black", linewidth=0.8, label="minimum over runs")
+    axes[2].plot(t, env["min_separation_mean"], color="tab:blue", linewidth=1.2, label="mean over runs")
+    axes[2].axhline(thresholds.get("collision_m", np.nan), label="2ε", **THRESHOLD)
+    axes[2].set_ylabel("minimum separation [m]")
+    axes[2].set_xlabel("time t [s]  (dotted: end of travel, t = T)")
+    axes[2].legend(loc="lower right", fontsize=8)
+    axes[2].grid(alpha=0.3)
+    for ax in axes:
+        ax.axvline(summary["travel_time"], color="grey", linestyle=":", linewidth=1.0)
+    fig.suptitle(f"{summary['scenario']}: error envelope over {summary['runs']} runs, T = {summary['travel_time']:g} s")
+    fig.tight_layout()
+    return fig
+
+
+def draw_montecarlo_figures(out_dir: str | Path) -> list[Path]:
+    """``histograms.png`` and ``envelope.png`` of a ``cdcl montecarlo`` folder, from its files alone.
+
+    Raises
+    ------
+    FiguresError
+        When ``montecarlo.json`` or ``envelope.npz`` is missing or unreadable.
+    """
+    out = Path(out_dir)
+    try:
+        summary = json.loads((out / "montecarlo.json").read_text())
+        with np.load(out / "envelope.npz") as z:
+            env = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as err:
+        raise FiguresError(f"{out}: not a cdcl montecarlo folder ({err})") from None
+    thresholds = summary.get("thresholds", {})
+    written = []
+    for name, fig in [
+        ("histograms", figure_mc_histograms(summary, thresholds)),
+        ("envelope", figure_mc_envelope(summary, env, thresholds)),
+    ]:
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=DPI)
+        data = buffer.getvalue()
+        written.append(atomic_write(out / "figures" / f"{name}.png", lambda f, data=data: f.write(data)))
+    return written

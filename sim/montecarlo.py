@@ -399,6 +399,7 @@ class RunningStats:
         self.t: np.ndarray | None = None
         self._sums: dict[str, np.ndarray] = {}
         self._max: dict[str, np.ndarray] = {}
+        self._min: dict[str, np.ndarray] = {}
         self.n = 0
 
     def add(self, record: dict[str, Any]) -> None:
@@ -416,9 +417,11 @@ class RunningStats:
                 self._sums[name] = np.zeros_like(a)
                 self._sums[name + "_sq"] = np.zeros_like(a)
                 self._max[name] = np.full_like(a, -np.inf)
+                self._min[name] = np.full_like(a, np.inf)
             self._sums[name] += a
             self._sums[name + "_sq"] += a * a
             self._max[name] = np.maximum(self._max[name], a)
+            self._min[name] = np.minimum(self._min[name], a)
 
     def mean(self, name: str) -> np.ndarray | None:
         return self._sums[name] / self.n if name in self._sums else None
@@ -431,6 +434,9 @@ class RunningStats:
 
     def maximum(self, name: str) -> np.ndarray | None:
         return self._max.get(name)
+
+    def minimum(self, name: str) -> np.ndarray | None:
+        return self._min.get(name)
 
 
 def _distribution(values: Iterable[float]) -> dict[str, Any]:
@@ -472,8 +478,8 @@ def monte_carlo(
         the maximum tracking and estimation errors and of the minimum separation, ANEES over runs with the
         chi-square bounds of an average over ``runs``.
     envelope : dict of arrays
-        Per-step mean, std and maximum over runs of the tracking and estimation errors and the minimum
-        separation, and the run-averaged NEES (K, N-3), for figures.
+        Per-step mean, std, minimum and maximum over runs of the tracking and estimation errors and of the
+        minimum separation, and the run-averaged NEES (K, N-3), for figures.
     """
     from estimator.consistency import average_bounds
 
@@ -498,6 +504,7 @@ def monte_carlo(
         "plant": options.plant,
         "estimator": options.estimator,
         "noise": "on" if options.noise else "off",
+        "thresholds": {"collision_m": 2 * setup.scenario.safety.epsilon, "delta_m": setup.scenario.safety.delta},
         "violations": violations,
         "violations_by_condition": by_condition,
         "violation_probability": violations / runs,
@@ -512,6 +519,7 @@ def monte_carlo(
     for name in ("tracking", "estimation", "min_separation"):
         envelope[f"{name}_mean"], envelope[f"{name}_std"] = stats.mean(name), stats.std(name)
         envelope[f"{name}_max"] = stats.maximum(name)
+        envelope[f"{name}_min"] = stats.minimum(name)
     nees = stats.mean("nees")
     if nees is not None:
         lo, hi = average_bounds(runs, dof=2)

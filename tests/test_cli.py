@@ -143,6 +143,10 @@ def test_montecarlo_command(tmp_path, capsys):
     assert printed["runs"] == 4 and printed["estimator"] == "joint"
     with np.load(tmp_path / "envelope.npz") as z:
         assert z["nees_mean"].shape == (z["t"].size, 7)
+        assert np.all(z["min_separation_min"] <= z["min_separation_mean"])
+    for name in ("histograms", "envelope"):
+        png = (tmp_path / "figures" / f"{name}.png").read_bytes()
+        assert png.startswith(b"\x89PNG") and len(png) > 20_000
 
 
 def test_tstar_with_runs_and_confidence(tmp_path, capsys):
