@@ -128,6 +128,14 @@ def test_mujoco_plant_keys_are_read_and_rates_only_checked_for_the_mujoco_plant(
     assert parse_scenario(d).plant.control_rate_hz == 25.0
 
 
+def test_paper10_mujoco_is_paper10_on_the_mujoco_plant() -> None:
+    s = load_scenario(PAPER10.with_name("paper10_mujoco.toml"))
+    assert s.plant == PlantConfig(kind="mujoco")
+    base = load_scenario(PAPER10)
+    same_but_plant = s.replace(plant=base.plant, name=base.name, description=base.description, path=None)
+    assert same_but_plant == base.replace(path=None)
+
+
 def test_empty_optional_sections_and_lists_are_allowed() -> None:
     d = paper10()
     d["noise"], d["estimator"] = {}, {}
