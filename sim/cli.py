@@ -214,21 +214,25 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.run < 0:
             raise BadInput(f"cdcl run: --run: expected a run index >= 0, got {args.run}")
         options = dataclasses.replace(options, seed=run_seed(args.seed, args.run + 1, args.run))
+    options = dataclasses.replace(options, record_lidar=not args.no_rrd)
     result = run_episode(setup, options)
     summary = summarize(setup, result)
     out = args.out or Path("runs") / scenario.name
     rrd = None if args.no_rrd or args.spawn else (args.rrd or out / "run.rrd")
+    lidar = None
+    if result.lidar_hits is not None:
+        lidar = {int(i): result.lidar_hits[:, k] for k, i in enumerate(setup.formation.ids)}
     pending = None
     if rrd is not None:  # recorded in a thread while the arrays and figures are written
         from sim.recording import record_in_background
 
-        pending = record_in_background(rrd, setup, result, summary)
+        pending = record_in_background(rrd, setup, result, summary, lidar=lidar)
     write_trajectory(out / "trajectory.npz", setup, result)
     write_json(out / "summary.json", summary)
     if args.spawn:
         from sim.recording import spawn_episode
 
-        spawn_episode(setup, result, summary)
+        spawn_episode(setup, result, summary, lidar=lidar)
     figures = []
     if not args.no_figures:
         from sim.figures import draw_figures

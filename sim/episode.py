@@ -102,6 +102,8 @@ class RunOptions:
         Travel time T in seconds; None takes the scenario's.
     feedforward : bool
         Add the plan's acceleration to the leaders' law (the paper has none).
+    record_lidar : bool
+        Keep every lidar scan's world-frame hit points (MuJoCo plant), for the recording.
     """
 
     seed: int | np.random.SeedSequence = 0
@@ -110,6 +112,7 @@ class RunOptions:
     noise: bool = True
     travel_time: float | None = None
     feedforward: bool = False
+    record_lidar: bool = False
 
     def resolved(self, scenario: Scenario) -> RunOptions:
         return dataclasses.replace(
@@ -142,6 +145,12 @@ class EpisodeResult:
         Wall time of the loop (set-up excluded), in seconds.
     estimator_stats : dict
         Whatever the estimator reports (gated measurements, ...); empty for ``truth``.
+    plant_stats : dict
+        What the plant and its sensors report (actuator saturation, lidar pairs missed, MuJoCo warnings);
+        empty for the ideal plant.
+    lidar_hits : (K, N, R, 2) float32 or None, [m]
+        World-frame lidar hit points when ``options.record_lidar`` and the sensor scans (NaN where a ray
+        hit nothing or no scan was taken at that step).
     """
 
     options: RunOptions
@@ -157,6 +166,8 @@ class EpisodeResult:
     safety: SafetyReport
     wall_time_s: float
     estimator_stats: dict[str, Any]
+    plant_stats: dict[str, Any] = dataclasses.field(default_factory=dict)
+    lidar_hits: NDArray[np.float32] | None = None
 
 
 class FullStateSensor:
@@ -173,7 +184,9 @@ def localization_pairs(setup: Setup) -> NDArray[np.int64]:
     return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
 
-def make_estimation(setup: Setup, options: RunOptions, rng: np.random.Generator) -> tuple[Estimator, Any]:
+def make_estimation(
+    setup: Setup, options: RunOptions, rng: np.random.Generator, plant: Any = None
+) -> tuple[Estimator, Any]:
     """The estimator of ``options`` and the sensor suite that feeds it.
 
     The filters always model the scenario's noise (``[noise]``); ``options.noise`` only decides whether the
@@ -208,6 +221,13 @@ def make_estimation(setup: Setup, options: RunOptions, rng: np.random.Generator)
     except ValueError as err:
         raise ScenarioError(f"{scenario.source}: noise: the {options.estimator} estimator: {err}") from None
     on = options.noise
+    if getattr(plant, "kind", "point") == "mujoco":
+        from sim.lidar import LidarSensor  # imports mujoco: only when the MuJoCo plant runs
+
+        sensor = LidarSensor.from_config(
+            plant.physics, pairs, formation.leader_index, noise, scenario.plant, scenario.time.dt, rng, noise_on=on
+        )
+        return estimator, sensor
     sensor = RangeAzimuthSensor(
         pairs,
         formation.leader_index,
@@ -252,11 +272,18 @@ def make_plant(
 ) -> PointPlant:
     """The plant of ``options`` with agents at ``r0`` (N, 2) [m] moving at ``v0`` (N, 2) [m/s]."""
     scenario = setup.scenario
+    sigma = scenario.noise.process_accel_std if options.noise else 0.0
+    if options.plant == "mujoco":
+        from sim.mujoco_plant import MujocoPlant  # imports mujoco: only when asked for
+
+        try:
+            return MujocoPlant.from_config(r0, v0, scenario.time.dt, sigma, rng, scenario.plant, setup.formation.ids)
+        except ValueError as err:  # rates that do not divide dt (a --plant mujoco override), overlapping robots
+            raise ScenarioError(f"{scenario.source}: plant: {err}") from None
     if options.plant != "point":
         raise ScenarioError(
-            f"{scenario.source}: plant.kind: '{options.plant}' is not available yet (use --plant point)"
+            f"{scenario.source}: plant.kind: expected one of {', '.join(PLANTS)}, got '{options.plant}'"
         )
-    sigma = scenario.noise.process_accel_std if options.noise else 0.0
     return PointPlant(r0, v0, scenario.time.dt, sigma, rng)
 
 
@@ -296,7 +323,7 @@ def run_episode(setup: Setup, options: RunOptions = RunOptions()) -> EpisodeResu
     v_ht = formation.desired_positions(vL_ht)
     # agents start on their desired state (for rest-to-rest plans: at rest on the reference positions)
     plant = make_plant(setup, options, r_ht[0], v_ht[0], rng_plant)
-    estimator, sensor = make_estimation(setup, options, rng_sensor)
+    estimator, sensor = make_estimation(setup, options, rng_sensor, plant)
     if not options.feedforward:
         aL_ht = None
     K, N = t.size, formation.n_agents
@@ -305,12 +332,18 @@ def run_episode(setup: Setup, options: RunOptions = RunOptions()) -> EpisodeResu
     r, v, r_hat, v_hat, u = (np.empty((K, N, 2)) for _ in range(5))
     P = np.empty((K, N, 2, 2))
     uk = np.zeros((N, 2))
+    hits = None
+    if options.record_lidar and hasattr(sensor, "world_hits"):
+        hits = np.full((K, N, sensor.lidar.rays, 2), np.nan, dtype=np.float32)
 
     estimator.reset(plant.r, plant.v, rng_estimator)
     start = time.perf_counter()
     for k in range(K):
         r[k], v[k] = plant.r, plant.v
-        estimator.update(sensor.measure(k, plant.r, plant.v))
+        measurements = sensor.measure(k, plant.r, plant.v)
+        if hits is not None and measurements.relative is not None:
+            hits[k] = sensor.world_hits()
+        estimator.update(measurements)
         est: Estimate = estimator.estimate()
         r_hat[k], v_hat[k], P[k] = est.r, est.v, est.P
         # leaders track the plan from GPS (their true state on the ideal plant)
@@ -324,4 +357,9 @@ def run_episode(setup: Setup, options: RunOptions = RunOptions()) -> EpisodeResu
 
     safety = monitor(formation, r, r_ht, scenario.safety.epsilon, scenario.safety.delta)
     stats = estimator_stats(estimator)
-    return EpisodeResult(options, t, r, v, r_hat, v_hat, P, r_ht, v_ht, u, safety, wall, stats)
+    hardware = {**_stats(plant), **_stats(sensor)}
+    return EpisodeResult(options, t, r, v, r_hat, v_hat, P, r_ht, v_ht, u, safety, wall, stats, hardware, hits)
+
+
+def _stats(component: Any) -> dict[str, Any]:
+    return dict(component.stats()) if hasattr(component, "stats") else {}

@@ -420,6 +420,20 @@ class LidarSensor:
         relative = self.relative() if k % self.period_steps == 0 else None
         return Measurements(gps_r=gps_r, gps_v=v[self.leader_index], relative=relative)
 
+    def world_hits(self) -> NDArray[np.float32]:
+        """(N, R, 2) world-frame points of the last scan's hits [m], NaN where a ray hit nothing.
+
+        Call it before the plant steps again: it rotates the sensor-frame rays by the current headings.
+        """
+        if self.last_scan is None:
+            raise RuntimeError("no scan yet")
+        scan, yaw = self.last_scan, self.physics.headings()
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        dx, dy = scan.directions[:, 0], scan.directions[:, 1]
+        points = scan.origin[:, None, :2] + scan.dist[..., None] * np.stack([c * dx - s * dy, s * dx + c * dy], -1)
+        points[scan.dist < 0] = np.nan
+        return points.astype(np.float32)
+
     def stats(self) -> dict[str, Any]:
         """Scans taken and localization-graph pairs missed (as a fraction of pair-scans)."""
         total = max(self.scans * self.n_pairs, 1)

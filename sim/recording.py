@@ -31,7 +31,6 @@ import shutil
 import socket
 import subprocess
 import sys
-import tempfile
 import uuid
 from collections.abc import Callable, Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -47,6 +46,7 @@ from numpy.typing import NDArray
 
 from estimator.consistency import average_bounds, nees
 from sim.episode import EpisodeResult, Setup, localization_pairs
+from sim.outputs import atomic_path
 from sim.sensors import segment_blocked
 
 CHI2_2DOF_95 = 5.991  # 95% quantile of the chi-square distribution with 2 degrees of freedom
@@ -492,18 +492,12 @@ def record_episode(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     ctx = _context(setup, result, summary, measured, lidar)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
-        rec.save(tmp, default_blueprint=default_blueprint())
+        rec.save(str(tmp), default_blueprint=default_blueprint())
         with rec:  # leaving the block flushes and finalizes the file sink (footer written)
             _log_all(rec, ctx)
         rec.disconnect()
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 
