@@ -104,6 +104,8 @@ class RunOptions:
         Add the plan's acceleration to the leaders' law (the paper has none).
     record_lidar : bool
         Keep every lidar scan's world-frame hit points (MuJoCo plant), for the recording.
+    duration : float or None
+        Stop after this simulated time [s] instead of at ``travel_time + settle_time`` (short episodes).
     """
 
     seed: int | np.random.SeedSequence = 0
@@ -113,6 +115,7 @@ class RunOptions:
     travel_time: float | None = None
     feedforward: bool = False
     record_lidar: bool = False
+    duration: float | None = None
 
     def resolved(self, scenario: Scenario) -> RunOptions:
         return dataclasses.replace(
@@ -318,6 +321,8 @@ def run_episode(setup: Setup, options: RunOptions = RunOptions()) -> EpisodeResu
     rng_plant, rng_sensor, rng_estimator = (np.random.default_rng(s) for s in _seed_sequence(options.seed).spawn(3))
     dt, g1, g2 = scenario.time.dt, scenario.gains.g1, scenario.gains.g2
     t = step_times(options.travel_time, scenario.time.settle_time, dt)
+    if options.duration is not None:
+        t = t[: int(round(options.duration / dt)) + 1]
     rL_ht, vL_ht, aL_ht = plan.state(t)  # (K, 3, 2) each
     r_ht = formation.desired_positions(rL_ht)
     v_ht = formation.desired_positions(vL_ht)

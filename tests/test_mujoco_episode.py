@@ -1,0 +1,50 @@
+"""paper10 closed through the MuJoCo plant: lidar -> joint filter -> consensus -> wheels (issue 4)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sim.episode import RunOptions, Setup, run_episode
+from sim.outputs import summarize
+from sim.scenario import load_scenario
+from tests.conftest import SCENARIOS
+
+TRAVEL_TIME = 30.0  # [s] within the diffdrive's 2 m/s (paper10's 12 s needs 3.96 m/s)
+
+
+@pytest.fixture(scope="module")
+def mujoco10():
+    return Setup.from_scenario(load_scenario(SCENARIOS / "paper10_mujoco.toml"))
+
+
+def test_first_five_seconds_closed_loop_is_safe_and_deterministic(mujoco10):
+    options = RunOptions(seed=21, estimator="joint", travel_time=TRAVEL_TIME, duration=5.0)
+    a, b = run_episode(mujoco10, options), run_episode(mujoco10, options)
+    assert a.t[-1] == pytest.approx(5.0) and a.r.shape == (51, 10, 2)
+    np.testing.assert_array_equal(a.r, b.r)
+    np.testing.assert_array_equal(a.r_hat, b.r_hat)
+    assert a.safety.safe, a.safety.first_violation(a.t)
+    s = summarize(mujoco10, a)
+    assert s["plant"] == "mujoco" and s["plant_stats"]["lidar_missed_pairs"] == 0
+    assert s["plant_stats"]["mujoco_warnings"] == {}
+    assert 0 < s["max_estimation_error_m"] < 0.2  # the lidar-fed filter tracks the robots
+    assert s["measurements"]["used"] > 0
+    # the robots moved along the plan
+    assert np.linalg.norm(a.r[-1] - a.r[0], axis=-1).min() > 0.3
+
+
+@pytest.mark.slow
+def test_full_episode_is_safe_and_close_to_the_point_plant(mujoco10):
+    options = RunOptions(seed=0, estimator="joint", travel_time=TRAVEL_TIME)
+    physical = summarize(mujoco10, run_episode(mujoco10, options))
+    point_setup = dataclasses.replace(mujoco10, scenario=load_scenario(SCENARIOS / "paper10.toml"))
+    ideal = summarize(point_setup, run_episode(point_setup, options))
+    assert physical["safe"]["all"], physical["first_violation"]
+    assert physical["plant_stats"]["speed_saturation_fraction"] == [0.0] * 10
+    # the physics adds servo lag and wheel slip to the paper's model: errors stay within 1.5x of the ideal
+    assert physical["max_tracking_error_m"] < 1.5 * ideal["max_tracking_error_m"]
+    assert physical["max_estimation_error_m"] < 1.5 * ideal["max_estimation_error_m"]
+    assert 0.3 < physical["anees"] < 3.0
