@@ -1,0 +1,286 @@
+"""The MRCLAM loader and replay (sim/mrclam.py).
+
+The real-data tests read Dataset 7 from ``../shared/data/mrclam/MRCLAM_Dataset7`` relative to the repository
+(the project never copies it) and are skipped, saying so, where it is absent. The loader's format handling
+is also tested on a small synthetic folder written here, which needs no dataset.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from sim import mrclam
+
+ROOT = Path(__file__).resolve().parents[1]
+DATASET7 = ROOT.parent / "shared" / "data" / "mrclam" / "MRCLAM_Dataset7"
+needs_dataset = pytest.mark.skipif(
+    not DATASET7.is_dir(), reason=f"MRCLAM Dataset 7 not found at {DATASET7} (the project does not copy it)"
+)
+CONTRACT_KEYS = {"dataset", "duration_s", "estimator", "rmse_m", "mean_rmse_m", "heading_error_rad", "anees",
+                 "measurements", "wall_time_s"}  # fmt: skip
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the loader on a synthetic folder
+
+BARCODES = {s: 100 + s for s in range(1, 21)}  # subject -> barcode
+
+
+def write_folder(path: Path) -> Path:
+    path.mkdir()
+    header = "# a header line\n# another\n"
+    (path / "Barcodes.dat").write_text(header + "".join(f"{s}\t{b}\n" for s, b in BARCODES.items()))
+    (path / "Landmark_Groundtruth.dat").write_text(
+        header + "".join(f"{s} {s * 0.1} {-s * 0.1} 0.001 0.002\n" for s in range(6, 21))
+    )
+    t0 = 1000.0
+    for r in range(1, 6):
+        # Heading crosses ±π between the 2nd and 3rd samples; robot 5 starts 0.5 s late.
+        start = t0 + (0.5 if r == 5 else 0.0)
+        rows = [
+            (start, 0.0, 0.0, 3.0),
+            (start + 1, 1.0, 0.0, 3.1),
+            (start + 2, 2.0, 0.0, -3.1),
+            (start + 3, 3.0, 1.0, -3.0),
+        ]
+        (path / f"Robot{r}_Groundtruth.dat").write_text(header + "".join(" ".join(map(str, x)) + "\n" for x in rows))
+        (path / f"Robot{r}_Odometry.dat").write_text(header + f"{t0 + 0.2} 0.1 0.0\n{t0 + 1.2} 0.1 0.05\n")
+        meas = [
+            f"{t0 + 1.5} {BARCODES[7]} 2.0 0.1",
+            f"{t0 + 1.5} 999 1.0 0.0",
+            f"{t0 + 2.5} {BARCODES[r % 5 + 1]} 1.5 -0.2",
+        ]
+        (path / f"Robot{r}_Measurement.dat").write_text(header + "\n".join(meas) + "\n")
+    return path
+
+
+def test_loader_maps_barcodes_aligns_clocks_and_interpolates(tmp_path):
+    data = mrclam.load_dataset(write_folder(tmp_path / "MRCLAM_Dataset0"))
+    assert data.name == "MRCLAM_Dataset0"
+    assert data.t0 == 1000.0 and data.start == 0.5 and data.end == 3.0
+    assert_allclose(data.duration, 2.5)
+    assert data.landmark_ids.tolist() == list(range(6, 21))
+    assert_allclose(data.landmark(7), [0.7, -0.7])
+    for r in data.robots:
+        # barcode 999 belongs to no subject: dropped and counted; the others mapped to subjects
+        assert r.unknown_barcodes == 1
+        assert r.measurements[:, 1].tolist() == [7, r.id % 5 + 1]
+        assert_allclose(r.measurements[:, 0], [1.5, 2.5])
+        assert_allclose(r.odometry[:, 0], [0.2, 1.2])
+    r1 = data.robot(1)
+    # Between 3.1 and -3.1 rad the heading passes through ±π (the short arc), not through 0.
+    pose = r1.pose_at([1.5, 0.5, -1.0, 10.0])
+    assert_allclose(pose[0, :2], [1.5, 0.0])
+    assert abs(mrclam._wrap(pose[0, 2] - np.pi)) < 1e-9
+    assert_allclose(pose[1], [0.5, 0.0, 3.05])
+    assert_allclose(pose[2:, :2], [[0.0, 0.0], [3.0, 1.0]])  # the end samples are held outside the span
+    with pytest.raises(KeyError, match="no robot 6"):
+        data.robot(6)
+
+
+def test_loader_errors_name_the_file(tmp_path):
+    folder = write_folder(tmp_path / "d")
+    with pytest.raises(mrclam.DatasetError, match="not a folder"):
+        mrclam.load_dataset(tmp_path / "missing")
+    (folder / "Robot3_Odometry.dat").write_text("1.0 2.0\n")
+    with pytest.raises(mrclam.DatasetError, match=r"Robot3_Odometry.dat: expected 3 columns, got 2"):
+        mrclam.load_dataset(folder)
+    (folder / "Robot3_Odometry.dat").unlink()
+    with pytest.raises(mrclam.DatasetError, match=r"Robot3_Odometry.dat: missing"):
+        mrclam.load_dataset(folder)
+    (folder / "Barcodes.dat").write_text("1 x\n")
+    with pytest.raises(mrclam.DatasetError, match=r"Barcodes.dat: not a table of numbers"):
+        mrclam.load_dataset(folder)
+    assert issubclass(mrclam.DatasetError, mrclam.MrclamError)
+
+
+def test_repeats_count_the_pair_in_the_window():
+    t = np.array([0.0, 0.5, 1.0, 1.2, 1.2, 5.0, 0.7])
+    pair = np.array([1, 1, 1, 2, 1, 1, 2])
+    assert mrclam._repeats(t, pair, 1.0).tolist() == [1, 2, 2, 2, 3, 1, 1]
+    assert mrclam._repeats(t, pair, 0.0).tolist() == [1] * 7
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Dataset 7
+
+
+@pytest.fixture(scope="module")
+def d7() -> mrclam.Dataset:
+    if not DATASET7.is_dir():
+        pytest.skip(f"MRCLAM Dataset 7 not found at {DATASET7} (the project does not copy it)")
+    return mrclam.load_dataset(DATASET7)
+
+
+@pytest.fixture(scope="module")
+def runs(d7):
+    """The first 600 s of Dataset 7 (never seen by the noise fit), replayed once per configuration."""
+    cache: dict[tuple, dict] = {}
+
+    def get(estimator="joint", measurements="all", anchor=None, noise=None):
+        key = (estimator, measurements, anchor, None if noise is None else noise.fitted_on)
+        if key not in cache:
+            cache[key] = mrclam.run_mrclam(d7, estimator, measurements, anchor, 600.0, noise=noise)
+        return cache[key]
+
+    return get
+
+
+@needs_dataset
+def test_dataset7_counts_and_time_spans(d7):
+    assert [r.id for r in d7.robots] == [1, 2, 3, 4, 5]
+    assert d7.landmark_ids.tolist() == list(range(6, 21))
+    assert d7.t0 == pytest.approx(1248446182.116)
+    assert d7.start == 0.0 and d7.duration == pytest.approx(899.99, abs=0.01)
+    counts = {r.id: (r.groundtruth.shape[0], r.odometry.shape[0], r.measurements.shape[0]) for r in d7.robots}
+    assert counts == {1: (58389, 58598, 3228), 2: (56529, 60936, 4518), 3: (53545, 55085, 5390),
+                      4: (63081, 62207, 2377), 5: (58414, 59787, 4760)}  # fmt: skip
+    robot_measurements = {r.id: int((r.measurements[:, 1] <= 5).sum()) for r in d7.robots}
+    assert robot_measurements == {1: 650, 2: 700, 3: 965, 4: 555, 5: 1336}
+    assert {r.id: r.unknown_barcodes for r in d7.robots} == {1: 0, 2: 0, 3: 9, 4: 0, 5: 0}
+    for r in d7.robots:
+        for stream in (r.groundtruth, r.odometry, r.measurements):
+            assert np.all(np.diff(stream[:, 0]) >= 0)
+            assert 0.0 <= stream[0, 0] < 11.0 and 893.0 < stream[-1, 0] <= 900.0
+        assert set(np.unique(r.measurements[:, 1]).astype(int)) <= set(range(1, 21)) - {r.id}
+
+
+@needs_dataset
+def test_a_landmark_measurement_agrees_with_ground_truth_geometry(d7):
+    """Robot 1 sees barcode 90 (landmark 15) at 7.592 s: 1.613 m at 0.045 rad; ground truth says 1.553 m at
+    0.044 rad: within the range error (4.2% of the range, 0.07 m here) and the bearing error (about 0.01 rad)."""
+    r = d7.robot(1)
+    m = r.measurements[np.flatnonzero(np.isclose(r.measurements[:, 0], 7.592, atol=5e-4))[0]]
+    assert d7.barcodes[90] == 15 and m[1] == 15
+    pose = r.pose_at(m[0])[0]
+    d = d7.landmark(15) - pose[:2]
+    assert m[2] - np.hypot(*d) == pytest.approx(0.06, abs=0.01)
+    assert abs(mrclam._wrap(m[3] - np.arctan2(d[1], d[0]) + pose[2])) < 0.01
+    # All landmark measurements: centred, and 95% inside the noise model's 3-sigma box.
+    res = mrclam.measurement_residuals(d7, (0.0, 900.0))
+    res = res[res[:, 2] >= 6]
+    assert abs(np.median(res[:, 3])) < 0.03 and abs(np.median(res[:, 4])) < 0.005
+    sigma_r = mrclam.NOISE.range_std + mrclam.NOISE.range_std_per_m * res[:, 5]
+    sigma_b = np.asarray(mrclam.NOISE.bearing_std)[res[:, 1].astype(int) - 1]
+    inside = (np.abs(res[:, 3]) < 3 * sigma_r) & (np.abs(res[:, 4]) < 3 * sigma_b)
+    assert inside.mean() > 0.95
+
+
+@needs_dataset
+def test_calibration_reproduces_the_default_noise_model(d7):
+    fitted = mrclam.calibrate(d7)
+    for key, value in mrclam.NOISE.as_dict().items():
+        if key == "fitted_on":
+            assert fitted.fitted_on == "MRCLAM_Dataset7 600-900 s, odometry horizon 16 s, inflation 2"
+        else:
+            assert_allclose(getattr(fitted, key), value, rtol=2e-3, atol=1e-6, err_msg=key)
+
+
+@needs_dataset
+def test_joint_filter_on_the_first_600_s(runs):
+    """Landmarks and robots: mean RMSE at most 0.12 m, consistent (ANEES at most 3), clearly below landmarks
+    only; dead reckoning is off by metres."""
+    full, landmarks, dead = runs("joint", "all"), runs("joint", "landmarks"), runs("odometry", "all")
+    assert CONTRACT_KEYS <= set(full)
+    assert full["duration_s"] == pytest.approx(600.0)
+    assert full["mean_rmse_m"] <= 0.12
+    assert max(full["rmse_m"].values()) <= 0.15
+    assert full["anees"] <= 3.0
+    assert landmarks["mean_rmse_m"] >= 1.25 * full["mean_rmse_m"]
+    assert dead["mean_rmse_m"] > 1.0 and min(dead["rmse_m"].values()) > 0.5
+    assert dead["measurements"] == {"used": 0, "gated": 0}
+    # Nearly every measurement passes the gate (misreads of barcodes are the few that do not).
+    m = full["measurements"]
+    assert m["gated"] < 0.01 * m["used"] and m["used"] > 13000
+
+
+@needs_dataset
+def test_straightforward_ekf_is_overconfident_and_the_fitted_model_is_not(runs):
+    """The before/after of the consistency work on the scored window (the noise fit never saw it)."""
+    before, after = runs("joint", "all", noise=mrclam.STRAIGHTFORWARD), runs("joint", "all")
+    assert before["anees"] > 8.0
+    assert after["anees"] <= 3.0
+    assert after["mean_rmse_m"] < before["mean_rmse_m"]
+
+
+@needs_dataset
+def test_robots_only_with_a_gps_anchor_stays_bounded(runs):
+    anchored, dead = runs("joint", "robots", anchor=1), runs("odometry", "all")
+    assert anchored["anchor"] == 1 and anchored["gps"]["fixes"] == 600
+    assert anchored["rmse_m"][1] < 0.06  # the anchor: its GPS, 0.05 m per axis
+    for rid in (2, 3, 4, 5):
+        assert anchored["rmse_m"][rid] < 0.3
+        assert anchored["rmse_m"][rid] < dead["rmse_m"][rid] / 5
+    assert anchored["max_error_m"] < 1.0
+    assert anchored["anees"] <= 3.0
+
+
+@needs_dataset
+def test_decentralized_is_conservative_and_naive_overconfident(runs):
+    joint, dec, naive = runs("joint", "all"), runs("decentralized", "all"), runs("naive", "all")
+    assert dec["mean_rmse_m"] <= 0.12
+    assert dec["anees"] < joint["anees"]
+    assert naive["anees"] > 1.5 * joint["anees"] and naive["mean_rmse_m"] > joint["mean_rmse_m"]
+    # Without landmarks the robots measure each other over and over: naive counts it again every time.
+    assert runs("naive", "robots")["anees"] > 5 * runs("joint", "robots")["anees"]
+
+
+@needs_dataset
+def test_outputs_follow_the_contract(runs, tmp_path):
+    summary = runs("joint", "robots", anchor=1)
+    paths = mrclam.write_outputs(summary, tmp_path / "out")
+    record = json.loads(paths["summary"].read_text())
+    assert CONTRACT_KEYS <= set(record) and "arrays" not in record
+    assert record["estimator"] == "joint" and record["dataset"] == "MRCLAM_Dataset7"
+    assert set(record["rmse_m"]) == {"1", "2", "3", "4", "5"}
+    assert set(record["measurements"]) == {"used", "gated"}
+    with np.load(paths["trajectory"]) as npz:
+        K = npz["t"].size
+        assert K == 6000
+        assert npz["r"].shape == npz["r_hat"].shape == (K, 5, 2)
+        assert npz["P"].shape == (K, 5, 2, 2) and npz["theta_hat"].shape == (K, 5)
+        assert npz["meas_z"].shape == (npz["meas_t"].size, 2) and npz["meas_accepted"].dtype == bool
+        assert npz["gps_z"].shape == (600, 2) and npz["landmarks"].shape == (15, 2)
+        assert npz["meas_accepted"].sum() + npz["gps_accepted"].sum() == record["measurements"]["used"]
+    assert "MRCLAM_Dataset7: 600 s, joint filter, robots measurements, anchor 1" in mrclam.describe(summary)
+
+
+@needs_dataset
+def test_bad_input_is_rejected(d7):
+    for kwargs, match in [
+        (dict(estimator="ukf"), "unknown estimator 'ukf'; valid: joint, decentralized, naive, odometry"),
+        (dict(measurements="gps"), "unknown measurement set 'gps'"),
+        (dict(anchor=6), r"anchor must be a robot id in \[1, 2, 3, 4, 5\], got 6"),
+        (dict(duration=0.0), "duration must be > 0 s"),
+        (dict(start=900.0), "start must be in"),
+        (dict(duration=0.05), "shorter than one sample period"),
+    ]:
+        with pytest.raises(mrclam.MrclamError, match=match):
+            mrclam.run_mrclam(d7, **kwargs)
+
+
+@needs_dataset
+def test_gps_noise_depends_only_on_the_seed(d7):
+    a = mrclam.run_mrclam(d7, "joint", "robots", anchor=2, duration=30.0, seed=5, keep_arrays=False)
+    b = mrclam.run_mrclam(d7, "joint", "robots", anchor=2, duration=30.0, seed=5, keep_arrays=False)
+    c = mrclam.run_mrclam(d7, "joint", "robots", anchor=2, duration=30.0, seed=6, keep_arrays=False)
+    assert a["rmse_m"] == b["rmse_m"] and a["anees"] == b["anees"]
+    assert a["rmse_m"] != c["rmse_m"]
+
+
+@needs_dataset
+@pytest.mark.slow
+def test_the_full_dataset_runs_in_under_30_s():
+    import time
+
+    t = time.perf_counter()
+    summary = mrclam.run_mrclam(DATASET7, "joint", "all", keep_arrays=False)
+    elapsed = time.perf_counter() - t
+    assert summary["duration_s"] == pytest.approx(899.99, abs=0.01)
+    assert elapsed < 30.0, f"{elapsed:.1f} s (loading included)"
+    assert summary["mean_rmse_m"] <= 0.12 and summary["anees"] <= 3.0
