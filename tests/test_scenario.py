@@ -132,7 +132,11 @@ def test_paper10_mujoco_is_paper10_on_the_mujoco_plant() -> None:
     s = load_scenario(PAPER10.with_name("paper10_mujoco.toml"))
     assert s.plant == PlantConfig(kind="mujoco")
     base = load_scenario(PAPER10)
-    same_but_plant = s.replace(plant=base.plant, name=base.name, description=base.description, path=None)
+    # the same but for the plant and the travel time (12 s asks twice the diffdrive's top speed)
+    assert s.time.travel_time == 30.0
+    same_but_plant = s.replace(
+        plant=base.plant, time=base.time, name=base.name, description=base.description, path=None
+    )
     assert same_but_plant == base.replace(path=None)
 
 
