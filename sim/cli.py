@@ -84,6 +84,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_run_flags(p)
 
+    p = sub.add_parser("mrclam", help="replay a UTIAS MRCLAM dataset through a cooperative-localization filter")
+    p.add_argument("dataset_dir", type=Path)
+    p.add_argument("--estimator", choices=("joint", "decentralized", "naive", "odometry"), default="joint")
+    p.add_argument("--measurements", choices=("landmarks", "robots", "all"), default="all")
+    p.add_argument(
+        "--anchor", type=_positive(int), metavar="ROBOT", help="GPS-equipped leader fed from its ground truth"
+    )
+    p.add_argument("--duration", type=_positive(float), metavar="S", help="replay only the first S seconds")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--out", type=Path, help="write summary.json and trajectory.npz into this folder")
+
     p = sub.add_parser("plot", help="re-draw a run's figures from its trajectory.npz (no re-simulation)")
     p.add_argument("run_dir", type=Path)
 
@@ -336,6 +347,27 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_mrclam(args: argparse.Namespace) -> int:
+    from sim import mrclam
+
+    try:
+        summary = mrclam.run_mrclam(
+            args.dataset_dir,
+            args.estimator,
+            args.measurements,
+            args.anchor,
+            args.duration,
+            keep_arrays=args.out is not None,
+        )
+    except mrclam.MrclamError as err:
+        raise BadInput(str(err)) from None
+    if args.out:
+        mrclam.write_outputs(summary, args.out)
+    report = {k: v for k, v in summary.items() if k != "arrays"}
+    print(to_json(report) if args.json else mrclam.describe(summary))
+    return 0
+
+
 def cmd_plot(args: argparse.Namespace) -> int:
     from sim.figures import draw_figures
 
@@ -357,6 +389,7 @@ COMMANDS = {
     "view": cmd_view,
     "tstar": cmd_tstar,
     "montecarlo": cmd_montecarlo,
+    "mrclam": cmd_mrclam,
 }
 
 

@@ -779,7 +779,7 @@ def run_mrclam(
     ids = np.array([r.id for r in data.robots])
     N = ids.size
     if anchor is not None and int(anchor) not in ids:
-        raise MrclamError(f"anchor must be a robot id in {ids.tolist()}, got {anchor!r}")
+        raise MrclamError(f"{data.name}: anchor: expected a robot id in {ids.tolist()}, got {anchor!r}")
     if duration is not None and not float(duration) > 0:
         raise MrclamError(f"duration must be > 0 s, got {duration!r}")
     if not 0.0 <= float(start) < data.duration:

@@ -167,3 +167,20 @@ def test_run_reproduces_a_monte_carlo_run(tmp_path, capsys):
     setup = Setup.from_scenario(load_scenario(PAPER10))
     direct = run_episode(setup, RunOptions(seed=run_seed(4, 10, 2)))
     assert summary["min_separation_m"] == direct.safety.min_separation.min()
+
+
+MRCLAM7 = ROOT.parent / "shared" / "data" / "mrclam" / "MRCLAM_Dataset7"
+
+
+@pytest.mark.skipif(not MRCLAM7.is_dir(), reason=f"MRCLAM Dataset 7 not found at {MRCLAM7} (not copied here)")
+def test_mrclam_command(tmp_path, capsys):
+    assert main(["mrclam", str(MRCLAM7), "--duration", "60", "--out", str(tmp_path), "--json"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    for key in ("dataset", "duration_s", "estimator", "rmse_m", "mean_rmse_m", "heading_error_rad", "anees",
+                "measurements", "wall_time_s"):  # fmt: skip
+        assert key in record
+    assert record["duration_s"] == 60 and set(record["rmse_m"]) == {"1", "2", "3", "4", "5"}
+    assert json.loads((tmp_path / "summary.json").read_text())["mean_rmse_m"] == record["mean_rmse_m"]
+    assert (tmp_path / "trajectory.npz").exists()
+    assert main(["mrclam", str(MRCLAM7), "--anchor", "9"]) == 2
+    assert "anchor" in capsys.readouterr().err
