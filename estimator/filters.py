@@ -477,7 +477,7 @@ class CooperativeEKF:
         if self._maskf is None:
             return P
         if self._dropped is not None and self.truncation == "conservative":
-            return _drop_blocks_conservatively(P, *self._dropped, _STATE)
+            return drop_blocks_conservatively(P, *self._dropped, _STATE)
         return P * self._maskf
 
     def _pattern(self, obs: NDArray[np.int64], tgt: NDArray[np.int64]) -> _Pattern:
@@ -552,7 +552,7 @@ class CooperativeEKF:
         S = H @ PHt + R_big
         # Per-measurement NIS from the 2x2 diagonal blocks of the stacked S (the prior P of this update).
         S_m = S.ravel()[pattern.diag_blocks]
-        self.nis = np.where(pattern.informative, _nis_2d(S_m, y), np.nan)
+        self.nis = np.where(pattern.informative, nis_2d(S_m, y), np.nan)
         self.accepted = self._gate(self.nis, pattern.informative, _positive_definite_2d(S_m))
         y = y.ravel()
         if not self.accepted.all():
@@ -587,7 +587,7 @@ class CooperativeEKF:
             H, R = H3[0], R_eff[0]
             y = self._residual(z[m], h[0])
             S = H @ ekf.P @ H.T + R
-            nis[m] = _nis_2d(S[None], y[None])[0] if pattern.informative[0] else np.nan
+            nis[m] = nis_2d(S[None], y[None])[0] if pattern.informative[0] else np.nan
             accepted[m] = self._gate(nis[m : m + 1], pattern.informative, _positive_definite_2d(S[None]))[0]
             if not accepted[m]:
                 continue
@@ -639,15 +639,19 @@ def conservative_truncation(P: ArrayLike, keep: ArrayLike, block: int = _STATE) 
         raise ValueError(f"keep: expected a symmetric ({n_b}, {n_b}) bool pattern with a True diagonal")
     first, second = np.nonzero(np.triu(~keep, 1))
     try:
-        return _drop_blocks_conservatively(P, first, second, block)
+        return drop_blocks_conservatively(P, first, second, block)
     except np.linalg.LinAlgError:
         raise ValueError("P: a diagonal block of a dropped pair is not positive definite") from None
 
 
-def _drop_blocks_conservatively(
+def drop_blocks_conservatively(
     P: NDArray[np.float64], first: NDArray[np.int64], second: NDArray[np.int64], block: int
 ) -> NDArray[np.float64]:
-    """:func:`conservative_truncation` for the block pairs ``(first[p], second[p])``, ``first < second``."""
+    """:func:`conservative_truncation` for the block pairs ``(first[p], second[p])``, ``first < second``.
+
+    Shared with the unicycle filter (``block`` = 3 there); the diagonal blocks involved must be positive
+    definite (``numpy.linalg.LinAlgError`` otherwise).
+    """
     n_b = P.shape[0] // block
     C = P.reshape(n_b, block, n_b, block)[first, :, second, :]  # (p, block, block)
     nonzero = C.any(axis=(1, 2))
@@ -677,7 +681,7 @@ def _drop_blocks_conservatively(
     return 0.5 * (out + out.T)
 
 
-def _nis_2d(S: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+def nis_2d(S: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
     """``yᵀ S⁻¹ y`` of M 2-D innovations in closed form (a batched solve costs more at this size).
 
     Parameters

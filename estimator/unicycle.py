@@ -50,6 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.stats import chi2
 
 from estimator import models
+from estimator.filters import drop_blocks_conservatively, nis_2d
 
 KINDS = ("joint", "decentralized", "naive", "odometry")
 
@@ -231,43 +232,6 @@ def odometry_increments(
 
 # ----------------------------------------------------------------------------------------------------------
 # the filter
-
-
-def _drop_blocks(P: NDArray[np.float64], first: NDArray[np.int64], second: NDArray[np.int64]) -> NDArray[np.float64]:
-    """Zero the 3x3 blocks (first[p], second[p]) of P and inflate the diagonal blocks so that the result is
-    an upper bound of P (module docstring, ``decentralized``)."""
-    n = P.shape[0] // 3
-    blocks = P.reshape(n, 3, n, 3)
-    C = blocks[first, :, second, :]
-    nonzero = C.any(axis=(1, 2))
-    if not nonzero.any():
-        return P
-    first, second, C = first[nonzero], second[nonzero], C[nonzero]
-    out = P.copy()
-    ob = out.reshape(n, 3, n, 3)
-    L_i = np.linalg.cholesky(blocks[first, :, first, :])
-    L_j = np.linalg.cholesky(blocks[second, :, second, :])
-    W = np.linalg.solve(L_i, C)
-    W = np.linalg.solve(L_j, W.transpose(0, 2, 1)).transpose(0, 2, 1)  # L_i⁻¹ C L_j⁻ᵀ
-    U, sigma, Vt = np.linalg.svd(W)
-    root = np.sqrt(sigma)[:, None, :]
-    a = (L_i @ U) * root
-    b = (L_j @ Vt.transpose(0, 2, 1)) * root
-    ob[first, :, second, :] = 0.0
-    ob[second, :, first, :] = 0.0
-    inflation = np.zeros((n, 3, 3))
-    np.add.at(inflation, first, a @ a.transpose(0, 2, 1))
-    np.add.at(inflation, second, b @ b.transpose(0, 2, 1))
-    k = np.arange(n)
-    ob[k, :, k, :] += inflation
-    return 0.5 * (out + out.T)
-
-
-def _nis_2d(S: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``yᵀ S⁻¹ y`` of M 2-D innovations, S (M, 2, 2), y (M, 2)."""
-    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-    quad = S[:, 1, 1] * y[:, 0] ** 2 - (S[:, 0, 1] + S[:, 1, 0]) * y[:, 0] * y[:, 1] + S[:, 0, 0] * y[:, 1] ** 2
-    return quad / det
 
 
 class UnicycleCL:
@@ -553,7 +517,7 @@ class UnicycleCL:
         M = y.shape[0]
         PHt3 = np.einsum("ij,mrj->mir", self.P, H3)  # (M, n, 2): P H_mᵀ
         S_m = np.einsum("mrj,mjs->mrs", H3, PHt3) + R
-        nis = _nis_2d(S_m, y)
+        nis = nis_2d(S_m, y)
         self.nis.append(nis)
         with np.errstate(invalid="ignore"):
             accept = nis <= self.gate_threshold
@@ -579,6 +543,6 @@ class UnicycleCL:
             N = self.n_robots
             P = P * np.kron(np.eye(N), np.ones((3, 3)))  # only observers were in H: this drops nothing
         elif self._dropped is not None:
-            P = _drop_blocks(P, *self._dropped)
+            P = drop_blocks_conservatively(P, *self._dropped, 3)
         self.P = P
         return accept

@@ -13,10 +13,10 @@ from scipy.stats import chi2
 
 from estimator import models
 from estimator.consistency import average_bounds, nees
+from estimator.filters import drop_blocks_conservatively
 from estimator.unicycle import (
     KINDS,
     UnicycleCL,
-    _drop_blocks,
     compound,
     compound_jacobians,
     odometry_increments,
@@ -242,12 +242,12 @@ def test_odometry_kind_ignores_measurements():
     assert (f.used, f.gated) == (0, 0)
 
 
-def test_drop_blocks_is_an_upper_bound_with_zero_dropped_blocks():
+def test_3x3_block_truncation_is_an_upper_bound_with_zero_dropped_blocks():
     rng = np.random.default_rng(4)
     A = rng.normal(size=(12, 12))
     P = A @ A.T + 0.1 * np.eye(12)
     first, second = np.array([0, 1, 0]), np.array([2, 3, 3])
-    out = _drop_blocks(P, first, second)
+    out = drop_blocks_conservatively(P, first, second, 3)
     blocks = out.reshape(4, 3, 4, 3)
     for i, j in zip(first, second, strict=True):
         assert_allclose(blocks[i, :, j, :], 0.0)

@@ -255,7 +255,7 @@ def test_bad_input_is_rejected(d7):
     for kwargs, match in [
         (dict(estimator="ukf"), "unknown estimator 'ukf'; valid: joint, decentralized, naive, odometry"),
         (dict(measurements="gps"), "unknown measurement set 'gps'"),
-        (dict(anchor=6), r"anchor must be a robot id in \[1, 2, 3, 4, 5\], got 6"),
+        (dict(anchor=6), r"MRCLAM_Dataset7: anchor: expected a robot id in \[1, 2, 3, 4, 5\], got 6"),
         (dict(duration=0.0), "duration must be > 0 s"),
         (dict(start=900.0), "start must be in"),
         (dict(duration=0.05), "shorter than one sample period"),
