@@ -9,6 +9,9 @@ the NEES interval and the titles) and writes PNGs into ``run_dir/figures/``:
 - ``nees.png``: the followers' mean position NEES with its 95% interval (runs with covariances only);
 - ``safety.png``: minimum separation, maximum deviation and minimum containment over time, with 2ε, δ, 0.
 
+``draw_mrclam_figures(run_dir)`` draws ``paths.png``, ``position_error.png``, ``heading_error.png`` and
+``nees.png`` of a ``cdcl mrclam`` output folder (``summary.json`` and ``trajectory.npz``).
+
 Nothing is re-simulated, so ``cdcl plot RUN_DIR`` re-draws a finished run. Figures use matplotlib's
 object API with the Agg canvas (no pyplot, no global backend switch).
 """
@@ -29,6 +32,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
 from numpy.typing import NDArray
+from scipy.ndimage import uniform_filter1d
 
 from control.geometry import barycentric
 from control.safety import pairwise_distances
@@ -45,8 +49,23 @@ class FiguresError(ValueError):
     """The run folder has no usable ``trajectory.npz`` (one line, for the CLI)."""
 
 
+class _Summary:
+    """Looks values up in the ``summary`` attribute of a run's files."""
+
+    summary: dict[str, Any] | None
+
+    def get(self, *keys: str) -> Any:
+        """A value of the summary by its key path, or None (no summary, or no such key)."""
+        value: Any = self.summary
+        for key in keys:
+            if not isinstance(value, dict) or key not in value:
+                return None
+            value = value[key]
+        return value
+
+
 @dataclass(frozen=True)
-class RunFiles:
+class RunFiles(_Summary):
     """What a run folder holds, as arrays (DESIGN.md section 6).
 
     Attributes
@@ -79,15 +98,6 @@ class RunFiles:
     @property
     def followers(self) -> NDArray[np.int64]:
         return np.flatnonzero(self.roles != "leader")
-
-    def get(self, *keys: str) -> Any:
-        """A value of the summary by its key path, or None (no summary, or no such key)."""
-        value: Any = self.summary
-        for key in keys:
-            if not isinstance(value, dict) or key not in value:
-                return None
-            value = value[key]
-        return value
 
     def title(self, what: str) -> str:
         s = self.summary or {}
@@ -127,18 +137,25 @@ def _new_figure(rows: int = 1) -> tuple[Figure, list[Axes]]:
     return fig, list(axes)
 
 
+def _write_png(fig: Figure, path: Path) -> Path:
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=DPI)
+    data = buffer.getvalue()
+    return atomic_write(path, lambda f: f.write(data))
+
+
 def _color(k: int) -> Any:
     cmap = matplotlib.colormaps[AGENT_COLORS]
     return cmap(k % cmap.N)
 
 
-def _end_of_travel(ax: Axes, run: RunFiles) -> None:
+def _end_of_travel(ax: Axes, run: RunFiles | MrclamFiles) -> None:
     T = run.get("travel_time")
     if T is not None and run.t[0] <= T <= run.t[-1]:
         ax.axvline(T, color="0.5", linestyle=":", linewidth=1.0)
 
 
-def _time_axes(axes: list[Axes], run: RunFiles) -> None:
+def _time_axes(axes: list[Axes], run: RunFiles | MrclamFiles) -> None:
     for ax in axes:
         ax.grid(True, alpha=0.3)
         ax.set_xlim(run.t[0], run.t[-1])
@@ -146,8 +163,15 @@ def _time_axes(axes: list[Axes], run: RunFiles) -> None:
     axes[-1].set_xlabel("time t [s]  (dotted: end of travel, t = T)" if run.get("travel_time") else "time t [s]")
 
 
-def _agent_legend(fig: Figure, run: RunFiles, rows: NDArray[np.int64], extra: list[Line2D] | None = None) -> None:
-    handles = [Line2D([], [], color=_color(k), label=f"agent {int(run.ids[k])}") for k in rows]
+def _agent_legend(
+    fig: Figure,
+    run: RunFiles | MrclamFiles,
+    rows: NDArray[np.int64],
+    extra: list[Line2D] | None = None,
+    labels: list[str] | None = None,
+) -> None:
+    labels = [f"agent {int(run.ids[k])}" for k in rows] if labels is None else labels
+    handles = [Line2D([], [], color=_color(k), label=label) for k, label in zip(rows, labels, strict=True)]
     handles += extra or []
     fig.legend(handles=handles, loc="outside right center", fontsize=8, frameon=False)
 
@@ -332,10 +356,7 @@ def draw_figures(run_dir: str | Path, out_dir: str | Path | None = None) -> list
         fig = draw(run)
         if fig is None:
             continue
-        buffer = io.BytesIO()
-        fig.savefig(buffer, format="png", dpi=DPI)
-        data = buffer.getvalue()
-        written.append(atomic_write(out / f"{name}.png", lambda f, data=data: f.write(data)))
+        written.append(_write_png(fig, out / f"{name}.png"))
     return written
 
 
@@ -432,8 +453,238 @@ def draw_montecarlo_figures(out_dir: str | Path) -> list[Path]:
         ("histograms", figure_mc_histograms(summary, thresholds)),
         ("envelope", figure_mc_envelope(summary, env, thresholds)),
     ]:
-        buffer = io.BytesIO()
-        fig.savefig(buffer, format="png", dpi=DPI)
-        data = buffer.getvalue()
-        written.append(atomic_write(out / "figures" / f"{name}.png", lambda f, data=data: f.write(data)))
+        written.append(_write_png(fig, out / "figures" / f"{name}.png"))
+    return written
+
+
+# ----------------------------------------------------------------------------------------------------------
+# MRCLAM real-data runs (``cdcl mrclam``): paths, errors and NEES over time
+
+NEES_SMOOTHING_S = 10.0  # [s] width of the moving average drawn over the per-sample NEES
+MEASUREMENT_SETS = {
+    "landmarks": "landmark measurements",
+    "robots": "robot-to-robot measurements",
+    "all": "landmark and robot-to-robot measurements",
+}
+
+
+@dataclass(frozen=True)
+class MrclamFiles(_Summary):
+    """What a ``cdcl mrclam`` output folder holds (``sim.mrclam.write_outputs``), as arrays.
+
+    Attributes
+    ----------
+    t : (K,) float, [s]
+        Sample times on the dataset clock (seconds since its first ground-truth sample).
+    ids : (N,) int
+        Robot subjects.
+    r, r_hat : (K, N, 2) float, [m]
+        True (interpolated Vicon) and estimated positions.
+    theta, theta_hat : (K, N) float, [rad]
+        True and estimated headings.
+    nees : (K, N) float
+        Position NEES of each robot at each sample (2 dof).
+    landmark_ids : (L,) int
+    landmarks : (L, 2) float, [m]
+    summary : dict
+        ``summary.json``.
+    """
+
+    t: NDArray[np.float64]
+    ids: NDArray[np.int64]
+    r: NDArray[np.float64]
+    r_hat: NDArray[np.float64]
+    theta: NDArray[np.float64]
+    theta_hat: NDArray[np.float64]
+    nees: NDArray[np.float64]
+    landmark_ids: NDArray[np.int64]
+    landmarks: NDArray[np.float64]
+    summary: dict[str, Any] | None
+
+    def title(self, what: str) -> str:
+        s = self.summary or {}
+        parts = [str(s.get("dataset", "MRCLAM"))]
+        if s.get("duration_s") is not None:
+            parts.append(f"{s.get('start_s') or 0.0:g}-{(s.get('start_s') or 0.0) + s['duration_s']:g} s")
+        if s.get("estimator") == "odometry":
+            parts.append("dead reckoning (odometry only)")
+        elif "estimator" in s:
+            parts.append(f"{s['estimator']} filter")
+            if "measurement_set" in s:
+                parts.append(MEASUREMENT_SETS.get(s["measurement_set"], f"{s['measurement_set']} measurements"))
+        if s.get("anchor") is not None:
+            parts.append(f"GPS anchor robot {s['anchor']}")
+        return f"{what}\n{', '.join(parts)}"
+
+    def robot_labels(self, key: str, fmt: str) -> list[str]:
+        """``robot <id>`` with the summary's per-robot value ``key`` formatted by ``fmt``, when it has one."""
+        values = self.get(key) or {}
+        return [
+            f"robot {int(i)}" + (f" ({fmt.format(values[str(int(i))])})" if str(int(i)) in values else "")
+            for i in self.ids
+        ]
+
+
+def load_mrclam_run(run_dir: str | Path) -> MrclamFiles:
+    """Read ``trajectory.npz`` and ``summary.json`` of a ``cdcl mrclam`` output folder.
+
+    Raises
+    ------
+    FiguresError
+        When either file is missing or is not an MRCLAM output.
+    """
+    from sim.mrclam import MrclamError, read_outputs
+
+    try:
+        record = read_outputs(run_dir)
+    except MrclamError as err:
+        raise FiguresError(str(err)) from None
+    a = record.pop("arrays")
+    fields = ("t", "ids", "r", "r_hat", "theta", "theta_hat", "nees", "landmark_ids", "landmarks")
+    return MrclamFiles(summary=record, **{k: a[k] for k in fields})
+
+
+def _robot_axes(run: MrclamFiles, axes: list[Axes]) -> None:
+    _time_axes(axes, run)
+    axes[-1].set_xlabel("time t [s] since the start of the dataset")
+
+
+def figure_mrclam_paths(run: MrclamFiles) -> Figure:
+    """True (solid) and estimated (dotted) paths of every robot, their start, and the landmarks."""
+    fig, (ax,) = _new_figure()
+    for k in range(run.ids.size):
+        c = _color(k)
+        ax.plot(run.r[:, k, 0], run.r[:, k, 1], color=c, linewidth=1.1)
+        ax.plot(run.r_hat[:, k, 0], run.r_hat[:, k, 1], color=c, linestyle=":", linewidth=1.0)
+        ax.plot(*run.r[0, k], marker="o", color=c, markersize=5)
+    ax.scatter(run.landmarks[:, 0], run.landmarks[:, 1], marker="^", color="k", s=30, zorder=3)
+    for s, (x, y) in zip(run.landmark_ids, run.landmarks, strict=True):
+        ax.annotate(str(int(s)), (x, y), xytext=(4, 4), textcoords="offset points", fontsize=7)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.3)
+    fig.suptitle(run.title("Paths of the robots: Vicon ground truth and the filter's estimate"), fontsize=10)
+    styles = [
+        Line2D([], [], color="k", linewidth=1.1, label="true (Vicon)"),
+        Line2D([], [], color="k", linestyle=":", linewidth=1.0, label="estimated"),
+        Line2D([], [], color="k", marker="o", linestyle="", markersize=5, label="start"),
+        Line2D([], [], color="k", marker="^", linestyle="", label="landmark (subject)"),
+    ]
+    _agent_legend(fig, run, np.arange(run.ids.size), styles, run.robot_labels("rmse_m", "RMSE {:.3f} m"))
+    return fig
+
+
+def figure_mrclam_position_error(run: MrclamFiles) -> Figure:
+    """Each robot's position error ``‖r̂ - r‖`` over time."""
+    fig, (ax,) = _new_figure()
+    error = np.linalg.norm(run.r_hat - run.r, axis=-1)  # (K, N)
+    for k in range(run.ids.size):
+        ax.plot(run.t, error[:, k], color=_color(k), linewidth=0.8)
+    ax.set_ylim(bottom=0.0)
+    ax.set_ylabel("position error ‖r̂ - r‖ [m]")
+    _robot_axes(run, [ax])
+    mean = run.get("mean_rmse_m")
+    fig.suptitle(run.title("Position error" + ("" if mean is None else f" (mean RMSE {mean:.3f} m)")), fontsize=10)
+    _agent_legend(fig, run, np.arange(run.ids.size), labels=run.robot_labels("rmse_m", "RMSE {:.3f} m"))
+    return fig
+
+
+def figure_mrclam_heading_error(run: MrclamFiles) -> Figure:
+    """Each robot's heading error ``θ̂ - θ`` (wrapped to [-π, π)) over time."""
+    fig, (ax,) = _new_figure()
+    error = np.mod(run.theta_hat - run.theta + np.pi, 2.0 * np.pi) - np.pi
+    for k in range(run.ids.size):
+        ax.plot(run.t, error[:, k], color=_color(k), linewidth=0.8)
+    ax.set_ylabel("heading error θ̂ - θ [rad]")
+    _robot_axes(run, [ax])
+    mean = run.get("heading_error_rad")
+    what = "Heading error" + ("" if mean is None else f" (mean absolute {mean:.3f} rad)")
+    fig.suptitle(run.title(what), fontsize=10)
+    _agent_legend(fig, run, np.arange(run.ids.size), labels=[f"robot {int(i)}" for i in run.ids])
+    return fig
+
+
+def _moving_average(x: NDArray[np.float64], t: NDArray[np.float64], width: float) -> NDArray[np.float64]:
+    """Centred moving average along the first axis over ``width`` [s] of samples ``t`` (evenly spaced)."""
+    dt = float(np.median(np.diff(t))) if t.size > 1 else width
+    n = int(max(1, min(x.shape[0], round(width / dt))))
+    return uniform_filter1d(x, n, axis=0, mode="nearest")
+
+
+def figure_mrclam_nees(run: MrclamFiles) -> Figure | None:
+    """Position NEES / 2 over time (1 is ideal, as ``anees``): the robots' mean per sample and its moving
+    average, each robot's moving average, and the summary's 95% interval ``nees_bounds``; None without NEES."""
+    e = run.nees / 2.0  # (K, N)
+    if np.isnan(e).all():
+        return None
+    mean = np.nanmean(e, axis=1)
+    fig, (ax,) = _new_figure()
+    ax.plot(run.t, mean, color="0.75", linewidth=0.5)
+    for k in range(run.ids.size):
+        ax.plot(run.t, _moving_average(e[:, k], run.t, NEES_SMOOTHING_S), color=_color(k), linewidth=0.9)
+    smooth = _moving_average(mean, run.t, NEES_SMOOTHING_S)
+    ax.plot(run.t, smooth, color="k", linewidth=1.6)
+    ax.axhline(1.0, color="0.4", linestyle=":", linewidth=1.0)
+    extra = [
+        Line2D([], [], color="0.75", linewidth=0.5, label=f"mean of {run.ids.size} robots"),
+        Line2D([], [], color="k", linewidth=1.6, label=f"its {NEES_SMOOTHING_S:g} s moving average"),
+        Line2D([], [], color="0.4", linestyle=":", label="expected value 1"),
+    ]
+    bounds = run.get("nees_bounds")
+    top = 2.0
+    if bounds is not None:
+        low, high = float(bounds[0]), float(bounds[1])
+        ax.axhline(low, **THRESHOLD)
+        ax.axhline(high, **THRESHOLD)
+        extra.append(Line2D([], [], **THRESHOLD, label=f"95% interval of one\nsample's mean [{low:.2f}, {high:.2f}]"))
+        top = max(top, 2.0 * high)
+    # single samples (χ² with 2N dof) spike far above; clip them so the averages stay readable
+    ax.set_ylim(0.0, 1.15 * max(top, float(np.nanmax(smooth))))
+    ax.set_ylabel("position NEES / 2  eᵀ P⁻¹ e / 2  [-]")
+    _robot_axes(run, [ax])
+    anees, inside = run.get("anees"), run.get("nees_in_bounds_fraction")
+    what = "Position NEES / 2" + ("" if anees is None else f": ANEES {anees:.2f}")
+    what += "" if inside is None else f", mean inside its 95% interval at {100 * inside:.0f}% of samples"
+    fig.suptitle(run.title(what), fontsize=10)
+    labels = [f"robot {int(i)} ({NEES_SMOOTHING_S:g} s average)" for i in run.ids]
+    _agent_legend(fig, run, np.arange(run.ids.size), extra, labels)
+    return fig
+
+
+MRCLAM_FIGURES: dict[str, Callable[[MrclamFiles], Figure | None]] = {
+    "paths": figure_mrclam_paths,
+    "position_error": figure_mrclam_position_error,
+    "heading_error": figure_mrclam_heading_error,
+    "nees": figure_mrclam_nees,
+}
+
+
+def draw_mrclam_figures(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
+    """Draw the figures of a ``cdcl mrclam`` run from its folder alone; each PNG is written atomically.
+
+    Parameters
+    ----------
+    run_dir : str or Path
+        Output folder of ``cdcl mrclam --out`` (``summary.json`` and ``trajectory.npz``).
+    out_dir : str or Path, optional
+        Where to write the PNGs (default ``run_dir/figures``).
+
+    Returns
+    -------
+    list of Path
+        The files written, in the order of :data:`MRCLAM_FIGURES`.
+
+    Raises
+    ------
+    FiguresError
+        When the folder holds no MRCLAM outputs.
+    """
+    run = load_mrclam_run(run_dir)
+    out = Path(out_dir) if out_dir is not None else Path(run_dir) / "figures"
+    written = []
+    for name, draw in MRCLAM_FIGURES.items():
+        fig = draw(run)
+        if fig is not None:
+            written.append(_write_png(fig, out / f"{name}.png"))
     return written

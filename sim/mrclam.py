@@ -23,6 +23,7 @@ The noise model and what it was fitted on are in :data:`NOISE` and :func:`calibr
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -923,6 +924,49 @@ def write_outputs(summary: dict[str, Any], out_dir: str | Path) -> dict[str, Pat
     if arrays is not None:
         paths["trajectory"] = atomic_write(out / "trajectory.npz", lambda f: np.savez_compressed(f, **arrays))
     return paths
+
+
+TRAJECTORY_KEYS = ("t", "ids", "r", "r_hat", "theta", "theta_hat", "P", "nees", "meas_t", "meas_observer",
+                   "meas_subject", "meas_z", "meas_accepted", "landmark_ids", "landmarks", "gps_t", "gps_z",
+                   "gps_accepted")  # fmt: skip
+
+
+def is_output_folder(run_dir: str | Path) -> bool:
+    """Whether ``run_dir`` holds the outputs of ``cdcl mrclam`` (its ``summary.json`` names a ``dataset``).
+
+    ``cdcl run`` summaries name a ``scenario`` instead; ``dataset`` is a contract key of the mrclam record.
+    """
+    path = Path(run_dir) / "summary.json"
+    try:
+        summary = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(summary, dict) and "dataset" in summary and "scenario" not in summary
+
+
+def read_outputs(run_dir: str | Path) -> dict[str, Any]:
+    """The record :func:`write_outputs` wrote into ``run_dir``, with its arrays back under ``"arrays"``.
+
+    The inverse of :func:`write_outputs` (JSON turns the robot-id keys of ``rmse_m`` into strings), so a
+    recording or the figures can be made again from the folder alone.
+
+    Raises
+    ------
+    MrclamError
+        When ``summary.json`` or ``trajectory.npz`` is missing, unreadable or lacks an array.
+    """
+    run_dir = Path(run_dir)
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text(encoding="utf-8"))
+        with np.load(run_dir / "trajectory.npz") as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as err:
+        raise MrclamError(f"{run_dir}: not the output folder of `cdcl mrclam` ({err})") from None
+    missing = sorted(set(TRAJECTORY_KEYS) - set(arrays))
+    if missing:
+        raise MrclamError(f"{run_dir / 'trajectory.npz'}: not an MRCLAM trajectory (no {', '.join(missing)})")
+    summary["arrays"] = arrays
+    return summary
 
 
 def describe(summary: dict[str, Any]) -> str:

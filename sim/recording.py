@@ -21,6 +21,13 @@ Entity paths (the contract of issue 5):
 - ``run/scenario`` (the TOML text) and ``run/summary`` (``summary.json``) as static text documents.
 
 Adding a stream is one function ``(rec, ctx) -> None`` appended to :data:`STREAMS`.
+
+:func:`record_mrclam` records a replay of the MRCLAM dataset (``cdcl mrclam``, issue 7) from its record or
+its output folder, on ``sim_time`` alone (seconds on the dataset clock): ``world/robots/{true,estimated}/<id>``
+(a point) and ``.../<id>/path`` (one segment per sample, a trail), ``world/landmarks`` (static, labelled by
+subject), ``world/covariance/<id>``, ``world/measurements`` (rays at the times the measurements arrived,
+accepted and gated coloured apart), ``world/gps`` (an anchor's fixes), ``plots/position_error/<id>``,
+``plots/heading_error/<id>``, ``plots/nees`` and ``run/summary``; its streams are :data:`MRCLAM_STREAMS`.
 """
 
 from __future__ import annotations
@@ -305,11 +312,11 @@ def log_lidar(rec: rr.RecordingStream, ctx: Context) -> None:
 
 
 def _series(
-    rec: rr.RecordingStream, ctx: Context, path: str, values: NDArray[np.float64], style: rr.SeriesLines
+    rec: rr.RecordingStream, index: list[rr.TimeColumn], path: str, values: NDArray[np.float64], style: rr.SeriesLines
 ) -> None:
     # one entity, several lines: Scalars with one instance per line, named by a static SeriesLines
     rec.log(path, style, static=True)
-    rec.send_columns(path, ctx.index, rr.Scalars.columns(scalars=values))
+    rec.send_columns(path, index, rr.Scalars.columns(scalars=values))
 
 
 def _xy_norm(e: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -323,9 +330,9 @@ def log_errors(rec: rr.RecordingStream, ctx: Context) -> None:
     estimation = _xy_norm(res.r_hat - res.r)
     style = rr.SeriesLines(names=["x [m]", "y [m]", "norm [m]"], colors=XY_NORM)
     for k, i in enumerate(f.ids):
-        _series(rec, ctx, f"plots/tracking_error/{int(i)}", tracking[:, k], style)
+        _series(rec, ctx.index, f"plots/tracking_error/{int(i)}", tracking[:, k], style)
     for k in f.follower_index:
-        _series(rec, ctx, f"plots/estimation_error/{int(f.ids[k])}", estimation[:, k], style)
+        _series(rec, ctx.index, f"plots/estimation_error/{int(f.ids[k])}", estimation[:, k], style)
 
 
 def log_nees(rec: rr.RecordingStream, ctx: Context) -> None:
@@ -338,7 +345,7 @@ def log_nees(rec: rr.RecordingStream, ctx: Context) -> None:
     low, high = average_bounds(F.size, dof=2)
     values = np.column_stack([mean, np.full_like(mean, low), np.full_like(mean, high)])
     style = rr.SeriesLines(names=["mean NEES of followers", "95% low", "95% high"], colors=VALUE_LOW_HIGH)
-    _series(rec, ctx, "plots/nees", values, style)
+    _series(rec, ctx.index, "plots/nees", values, style)
 
 
 SAFETY_COLORS = {"min_separation": (31, 119, 180), "max_deviation": (255, 127, 14), "min_containment": (44, 160, 44)}
@@ -356,7 +363,7 @@ def log_safety(rec: rr.RecordingStream, ctx: Context) -> None:
         color = SAFETY_COLORS[name]
         style = rr.SeriesLines(names=[name.replace("_", " ") + unit, label], colors=[color, color], widths=[2.0, 1.0])
         v = np.column_stack([values, np.full_like(values, threshold)])
-        _series(rec, ctx, f"plots/safety/{name}", v, style)
+        _series(rec, ctx.index, f"plots/safety/{name}", v, style)
 
 
 def scenario_text(setup: Setup) -> str:
@@ -408,14 +415,19 @@ STREAMS: tuple[Callable[[rr.RecordingStream, Context], None], ...] = (
 
 
 # --- blueprint and sinks -----------------------------------------------------------------------------------
+def _trail(*timelines: str) -> rrb.VisibleTimeRanges:
+    """Visible time range "from the start to the cursor" on each timeline: segments add up to a trail."""
+    start, end = rrb.TimeRangeBoundary.infinite(), rrb.TimeRangeBoundary.cursor_relative()
+    return rrb.VisibleTimeRanges([rrb.VisibleTimeRange(t, start=start, end=end) for t in timelines])
+
+
 def default_blueprint() -> rrb.Blueprint:
     """A 2-D map of the world (paths drawn as trails) beside tabs of time series and the run's documents.
 
     Kept small on purpose: every view and container is a few more chunks to encode, and the blueprint is
     a fixed cost of each recording.
     """
-    start, end = rrb.TimeRangeBoundary.infinite(), rrb.TimeRangeBoundary.cursor_relative()
-    trail = rrb.VisibleTimeRanges([rrb.VisibleTimeRange(t, start=start, end=end) for t in ("sim_time", "step")])
+    trail = _trail("sim_time", "step")
     world = rrb.Spatial2DView(
         name="world",
         origin="world",
@@ -519,6 +531,282 @@ def record_in_background(
     future = pool.submit(record_episode, path, setup, result, summary, measured=measured, lidar=lidar)
     pool.shutdown(wait=False)  # the worker finishes its one job; the interpreter joins it at exit
     return future
+
+
+# ----------------------------------------------------------------------------------------------------------
+# MRCLAM real-data runs (``cdcl mrclam``, issue 7): the replay's arrays, on ``sim_time`` only
+
+# robot k has the k-th colour of matplotlib's tab10, as in the figures
+ROBOT_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+                (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]  # fmt: skip
+MRCLAM_ESTIMATE = (40, 40, 40)  # every robot's estimate (the robots have tab10 colours, orange among them)
+LANDMARK = (90, 90, 90)
+ACCEPTED = (23, 190, 207, 200)  # measurement rays the filter used
+GATED = (255, 0, 255, 255)  # rays its NIS gate rejected
+ROBOT_RADIUS = 0.17  # [m] an iRobot Create's footprint
+LANDMARK_RADIUS = 0.08  # [m]
+GPS_RADIUS = 0.06  # [m]
+
+
+@dataclass(frozen=True)
+class MrclamContext:
+    """What the MRCLAM streams read.
+
+    Attributes
+    ----------
+    summary : mapping
+        The ``cdcl mrclam`` record without its arrays (``summary.json``).
+    a : mapping
+        Its arrays (``sim.mrclam.write_outputs`` lists them): ``t (K,)`` [s], ``r``, ``r_hat (K, N, 2)`` [m],
+        ``theta``, ``theta_hat (K, N)`` [rad], ``P (K, N, 2, 2)`` [m²], ``nees (K, N)``, the measurements
+        ``meas_* (M, ...)``, ``landmarks (L, 2)`` [m] and the GPS fixes ``gps_* (G, ...)``.
+    index : list of rerun.TimeColumn
+        ``sim_time`` [s] of every sample.
+    """
+
+    summary: Mapping[str, Any]
+    a: Mapping[str, NDArray[Any]]
+    index: list[rr.TimeColumn]
+
+    @property
+    def ids(self) -> NDArray[np.int64]:
+        return np.asarray(self.a["ids"], dtype=np.int64)
+
+
+def _robot_color(k: int, alpha: int = 255) -> tuple[int, ...]:
+    return (*ROBOT_COLORS[k % len(ROBOT_COLORS)], alpha)
+
+
+def log_mrclam_robots(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
+    """``world/robots/{true,estimated}/<id>`` (a point, labelled) and ``.../<id>/path`` (one segment per sample)."""
+    t = np.asarray(ctx.a["t"], dtype=np.float64)
+    later = [rr.TimeColumn("sim_time", duration=t[1:])]
+    for kind, r in (("true", ctx.a["r"]), ("estimated", ctx.a["r_hat"])):
+        for k, i in enumerate(ctx.ids):
+            path = f"world/robots/{kind}/{int(i)}"
+            if kind == "true":
+                color, radius = _robot_color(k, DISK_ALPHA), ROBOT_RADIUS
+            else:
+                color, radius = MRCLAM_ESTIMATE, ESTIMATE_RADIUS / 2
+            style = rr.Points2D.from_fields(radii=radius, colors=color, labels=str(int(i)), show_labels=kind == "true")
+            rec.log(path, style, static=True)
+            rec.send_columns(path, ctx.index, rr.Points2D.columns(positions=r[:, k]))
+            if t.size < 2:
+                continue
+            line = _robot_color(k) if kind == "true" else MRCLAM_ESTIMATE
+            rec.log(f"{path}/path", rr.LineStrips2D.from_fields(colors=line), static=True)
+            segments = np.stack([r[:-1, k], r[1:, k]], axis=1)  # (K-1, 2, 2)
+            rec.send_columns(f"{path}/path", later, rr.LineStrips2D.columns(strips=strips_array(segments)))
+
+
+def log_mrclam_landmarks(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
+    """``world/landmarks``: the surveyed landmarks, static, labelled by subject."""
+    labels = [str(int(s)) for s in ctx.a["landmark_ids"]]
+    rec.log(
+        "world/landmarks",
+        rr.Points2D(ctx.a["landmarks"], radii=LANDMARK_RADIUS, colors=LANDMARK, labels=labels, show_labels=True),
+        static=True,
+    )
+
+
+def log_mrclam_covariance(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
+    """``world/covariance/<id>``: each robot's 95% position ellipse around its estimate (closed strip)."""
+    P = np.asarray(ctx.a["P"], dtype=np.float64)
+    if np.isnan(P).all():
+        return
+    ellipses = covariance_ellipses(ctx.a["r_hat"], np.nan_to_num(P))  # (K, N, n, 2)
+    for k, i in enumerate(ctx.ids):
+        path = f"world/covariance/{int(i)}"
+        rec.log(path, rr.LineStrips2D.from_fields(colors=MRCLAM_ESTIMATE), static=True)
+        rec.send_columns(path, ctx.index, rr.LineStrips2D.columns(strips=strips_array(ellipses[:, k])))
+
+
+def measurement_rays(a: Mapping[str, NDArray[Any]]) -> NDArray[np.float64]:
+    """(M, 2, 2) [m]: each measurement drawn from its observer's estimated position to the point it measured.
+
+    The range/bearing ``z`` is in the observer's body frame; it is rotated by the observer's estimated
+    heading. The replay records the estimate only at its samples (``t``), so the observer's estimated pose
+    at a measurement's time is interpolated between the samples around it (the heading along the shorter
+    arc; held before the first sample), which is within one sample period of the filter's own.
+    """
+    t, ids = np.asarray(a["t"], dtype=np.float64), np.asarray(a["ids"])
+    meas_t, observer, z = a["meas_t"], a["meas_observer"], np.asarray(a["meas_z"], dtype=np.float64)
+    rays = np.empty((meas_t.size, 2, 2))
+    for k, i in enumerate(ids):
+        mine = observer == i
+        tm = meas_t[mine]
+        x = np.interp(tm, t, a["r_hat"][:, k, 0])
+        y = np.interp(tm, t, a["r_hat"][:, k, 1])
+        heading = np.interp(tm, t, np.unwrap(a["theta_hat"][:, k])) + z[mine, 1]
+        rays[mine, 0, 0], rays[mine, 0, 1] = x, y
+        rays[mine, 1, 0] = x + z[mine, 0] * np.cos(heading)
+        rays[mine, 1, 1] = y + z[mine, 0] * np.sin(heading)
+    return rays
+
+
+def _events(event_t: NDArray[np.float64], t: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """Times at which a stream of events is logged, and how many events fall at each.
+
+    The union of the event times and the samples ``t``: at a sample without an event an empty row is
+    logged, so that what arrived at an event shows until the next sample or event, not until the next event.
+    """
+    times = np.union1d(event_t, t)
+    counts = np.zeros(times.size, dtype=np.int64)
+    np.add.at(counts, np.searchsorted(times, event_t), 1)
+    return times, counts
+
+
+def log_mrclam_measurements(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
+    """``world/measurements``: rays at the times the measurements arrived, accepted and gated coloured apart."""
+    a = ctx.a
+    order = np.argsort(a["meas_t"], kind="stable")
+    meas_t = np.asarray(a["meas_t"], dtype=np.float64)[order]
+    rays = measurement_rays(a)[order]
+    colors = np.where(np.asarray(a["meas_accepted"], dtype=bool)[order, None], ACCEPTED, GATED).astype(np.uint8)
+    times, counts = _events(meas_t, np.asarray(a["t"], dtype=np.float64))
+    rec.send_columns(
+        "world/measurements",
+        [rr.TimeColumn("sim_time", duration=times)],
+        rr.LineStrips2D.columns(strips=strips_array(rays), colors=colors).partition(counts),
+    )
+
+
+def log_mrclam_gps(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
+    """``world/gps``: the anchor's GPS fixes at their times (accepted and gated coloured apart), when any."""
+    gps_t = np.asarray(ctx.a["gps_t"], dtype=np.float64)
+    if gps_t.size == 0:
+        return
+    colors = np.where(np.asarray(ctx.a["gps_accepted"], dtype=bool)[:, None], ACCEPTED, GATED).astype(np.uint8)
+    rec.log("world/gps", rr.Points2D.from_fields(radii=GPS_RADIUS), static=True)
+    rec.send_columns(
+        "world/gps",
+        [rr.TimeColumn("sim_time", duration=gps_t)],
+        rr.Points2D.columns(positions=ctx.a["gps_z"], colors=colors),
+    )
+
+
+def log_mrclam_errors(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
+    """``plots/position_error/<id>`` (x, y, norm [m]) and ``plots/heading_error/<id>`` ([rad], wrapped)."""
+    position = _xy_norm(ctx.a["r_hat"] - ctx.a["r"])  # (K, N, 3)
+    heading = np.mod(ctx.a["theta_hat"] - ctx.a["theta"] + np.pi, 2.0 * np.pi) - np.pi  # (K, N)
+    style = rr.SeriesLines(names=["x [m]", "y [m]", "norm [m]"], colors=XY_NORM)
+    for k, i in enumerate(ctx.ids):
+        _series(rec, ctx.index, f"plots/position_error/{int(i)}", position[:, k], style)
+        _series(rec, ctx.index, f"plots/heading_error/{int(i)}", heading[:, k, None],
+                rr.SeriesLines(names="heading error [rad]", colors=_robot_color(k)))  # fmt: skip
+
+
+def log_mrclam_nees(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
+    """``plots/nees``: the robots' mean position NEES divided by 2 (1 is ideal, as ``anees``), with the
+    summary's 95% interval ``nees_bounds`` when it has one."""
+    mean = np.asarray(ctx.a["nees"], dtype=np.float64).mean(axis=1) / 2.0
+    if np.isnan(mean).all():
+        return
+    n = ctx.ids.size
+    names, columns = [f"mean NEES / 2 of {n} robots"], [mean]
+    bounds = ctx.summary.get("nees_bounds")
+    if bounds is not None:
+        names += ["95% low", "95% high"]
+        columns += [np.full_like(mean, bounds[0]), np.full_like(mean, bounds[1])]
+    style = rr.SeriesLines(names=names, colors=VALUE_LOW_HIGH[: len(names)])
+    _series(rec, ctx.index, "plots/nees", np.column_stack(columns), style)
+
+
+def log_mrclam_summary(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
+    """``run/summary``: the ``summary.json`` record as a static markdown document."""
+    s = ctx.summary
+    text = json.dumps(_plain(s), indent=2)
+    title = f"# {s.get('dataset')}: {s.get('estimator')} filter, {s.get('measurement_set')} measurements"
+    rec.log("run/summary", rr.TextDocument(f"{title}\n\n```json\n{text}\n```\n", media_type=rr.MediaType.MARKDOWN),
+            static=True)  # fmt: skip
+
+
+MRCLAM_STREAMS: tuple[Callable[[rr.RecordingStream, MrclamContext], None], ...] = (
+    log_mrclam_summary,
+    log_mrclam_landmarks,
+    log_mrclam_robots,
+    log_mrclam_covariance,
+    log_mrclam_measurements,
+    log_mrclam_gps,
+    log_mrclam_errors,
+    log_mrclam_nees,
+)
+
+
+def mrclam_blueprint(ids: NDArray[np.int64]) -> rrb.Blueprint:
+    """The arena map (paths as trails) beside tabs of position error, heading error and NEES, and the summary."""
+    trail = _trail("sim_time")
+    paths = [f"world/robots/{kind}/{int(i)}/path" for kind in ("true", "estimated") for i in ids]
+    world = rrb.Spatial2DView(name="arena", origin="world", overrides=dict.fromkeys(paths, trail))
+    plots = rrb.Vertical(
+        rrb.Tabs(
+            rrb.TimeSeriesView(name="position error", origin="plots/position_error"),
+            rrb.TimeSeriesView(name="heading error", origin="plots/heading_error"),
+            rrb.TimeSeriesView(name="NEES", origin="plots/nees"),
+        ),
+        rrb.TextDocumentView(name="summary", origin="run/summary"),
+        row_shares=[3, 2],
+    )
+    return rrb.Blueprint(rrb.Horizontal(world, plots, column_shares=[3, 2]))
+
+
+def _mrclam_context(run: Mapping[str, Any] | str | Path) -> MrclamContext:
+    if isinstance(run, str | Path):
+        from sim.mrclam import MrclamError, read_outputs
+
+        try:
+            run = read_outputs(run)
+        except MrclamError as err:
+            raise RecordingError(str(err)) from None
+    a = run.get("arrays")
+    if a is None:
+        raise ValueError("the MRCLAM record has no arrays (run_mrclam(..., keep_arrays=True) keeps them)")
+    t = np.asarray(a["t"], dtype=np.float64)
+    K, N = t.size, np.asarray(a["ids"]).size
+    for key, shape in (("r", (K, N, 2)), ("r_hat", (K, N, 2)), ("theta", (K, N)), ("theta_hat", (K, N)),
+                       ("P", (K, N, 2, 2)), ("nees", (K, N))):  # fmt: skip
+        if np.shape(a[key]) != shape:
+            raise ValueError(f"arrays[{key!r}]: expected {shape} (K samples, N robots), got {np.shape(a[key])}")
+    M = np.size(a["meas_t"])
+    if np.shape(a["meas_z"]) != (M, 2) or np.size(a["meas_observer"]) != M or np.size(a["meas_accepted"]) != M:
+        raise ValueError(f"arrays['meas_*']: expected M={M} rows each, meas_z (M, 2)")
+    summary = {k: v for k, v in run.items() if k != "arrays"}
+    return MrclamContext(summary, a, [rr.TimeColumn("sim_time", duration=t)])
+
+
+def record_mrclam(path: str | Path, run: Mapping[str, Any] | str | Path) -> Path:
+    """Write the recording of an MRCLAM replay to ``path`` (``run.rrd``), atomically, with its blueprint.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``.rrd`` file; it appears only once complete.
+    run : mapping, str or Path
+        The record :func:`sim.mrclam.run_mrclam` returned (with its ``"arrays"``), or the folder
+        :func:`sim.mrclam.write_outputs` wrote it into (``summary.json`` and ``trajectory.npz``).
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    RecordingError
+        When ``run`` is a folder that holds no MRCLAM outputs.
+    ValueError
+        When the record has no arrays or they have the wrong shapes.
+    """
+    path = Path(path)
+    ctx = _mrclam_context(run)
+    with atomic_path(path) as tmp:
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
+        rec.save(str(tmp), default_blueprint=mrclam_blueprint(ctx.ids))
+        with rec:
+            for stream in MRCLAM_STREAMS:
+                stream(rec, ctx)
+        rec.disconnect()
+    return path
 
 
 def _display_available() -> bool:
