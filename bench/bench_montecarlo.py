@@ -59,8 +59,10 @@ def main() -> None:
         executor.close()
     parent = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     workers = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    print(f"{args.big}-run Monte Carlo on 2 workers: {wall:.1f} s, violation probability "
-          f"{summary['violation_probability']:.3f}; peak RSS parent {parent:.0f} MB, largest worker {workers:.0f} MB")  # fmt: skip
+    print(
+        f"{args.big}-run Monte Carlo on 2 workers: {wall:.1f} s, violation probability "
+        f"{summary['violation_probability']:.3f}; peak RSS parent {parent:.0f} MB, largest worker {workers:.0f} MB"
+    )
 
 
 if __name__ == "__main__":

@@ -93,7 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--duration", type=_positive(float), metavar="S", help="replay only the first S seconds")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--out", type=Path, help="write summary.json and trajectory.npz into this folder")
+    p.add_argument("--out", type=Path, help="write summary.json, trajectory.npz, run.rrd and figures/ here")
+    p.add_argument("--no-rrd", action="store_true", help="with --out: no Rerun recording")
+    p.add_argument("--no-figures", action="store_true", help="with --out: no PNG figures")
 
     p = sub.add_parser("plot", help="re-draw a run's figures from its trajectory.npz (no re-simulation)")
     p.add_argument("run_dir", type=Path)
@@ -363,15 +365,25 @@ def cmd_mrclam(args: argparse.Namespace) -> int:
         raise BadInput(str(err)) from None
     if args.out:
         mrclam.write_outputs(summary, args.out)
+        if not args.no_rrd:
+            from sim.recording import record_mrclam
+
+            record_mrclam(Path(args.out) / "run.rrd", summary)
+        if not args.no_figures:
+            from sim.figures import draw_mrclam_figures
+
+            draw_mrclam_figures(args.out)
     report = {k: v for k, v in summary.items() if k != "arrays"}
     print(to_json(report) if args.json else mrclam.describe(summary))
     return 0
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from sim.figures import draw_figures
+    from sim import mrclam
+    from sim.figures import draw_figures, draw_mrclam_figures
 
-    paths = draw_figures(args.run_dir)
+    draw = draw_mrclam_figures if mrclam.is_output_folder(args.run_dir) else draw_figures
+    paths = draw(args.run_dir)
     print(f"wrote {len(paths)} figures in {paths[0].parent if paths else args.run_dir}")
     return 0
 

@@ -181,6 +181,13 @@ def test_mrclam_command(tmp_path, capsys):
         assert key in record
     assert record["duration_s"] == 60 and set(record["rmse_m"]) == {"1", "2", "3", "4", "5"}
     assert json.loads((tmp_path / "summary.json").read_text())["mean_rmse_m"] == record["mean_rmse_m"]
-    assert (tmp_path / "trajectory.npz").exists()
+    assert (tmp_path / "trajectory.npz").exists() and (tmp_path / "run.rrd").exists()
+    figures = sorted(p.name for p in (tmp_path / "figures").glob("*.png"))
+    assert figures == ["heading_error.png", "nees.png", "paths.png", "position_error.png"]
+    for f in (tmp_path / "figures").glob("*.png"):
+        f.unlink()
+    assert main(["plot", str(tmp_path)]) == 0  # recognised as a real-data run folder
+    assert len(list((tmp_path / "figures").glob("*.png"))) == 4
+    capsys.readouterr()
     assert main(["mrclam", str(MRCLAM7), "--anchor", "9"]) == 2
     assert "anchor" in capsys.readouterr().err

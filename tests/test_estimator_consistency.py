@@ -48,8 +48,14 @@ def test_vectorised_nees_equals_filterpys_reference():
 
 def test_follower_nees_per_follower_summed_and_joint():
     f = make_filter(
-        "joint", n_agents=5, leader_index=[0, 1, 2], follower_index=[3, 4], dt=0.1, process_accel_std=0.5,
-        range_std=0.03, azimuth_std=0.01,
+        "joint",
+        n_agents=5,
+        leader_index=[0, 1, 2],
+        follower_index=[3, 4],
+        dt=0.1,
+        process_accel_std=0.5,
+        range_std=0.03,
+        azimuth_std=0.01,
     )
     r0 = np.array([[0, 0], [1, 0], [0, 1], [0.2, 0.2], [0.3, 0.4]], dtype=float)
     f.reset(r0, np.zeros((5, 2)), np.random.default_rng(1))
@@ -68,4 +74,3 @@ def test_follower_nees_per_follower_summed_and_joint():
     assert follower_nees(f, truth_r).joint != pytest.approx(follower_nees(f, truth_r).summed)
     with pytest.raises(ValueError, match="true_r_followers"):
         follower_nees(f, np.zeros((5, 2)))
-
