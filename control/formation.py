@@ -83,9 +83,7 @@ class Formation:
         row = {int(a): k for k, a in enumerate(ids)}
         leaders = tuple(int(a) for a in self.leader_ids)
         if len(leaders) != 3 or len(set(leaders)) != 3:
-            raise FormationError(
-                f"expected exactly three distinct leaders, got {list(leaders)}", field="role"
-            )
+            raise FormationError(f"expected exactly three distinct leaders, got {list(leaders)}", field="role")
         for a in leaders:
             if a not in row:
                 raise FormationError(f"leader {a} is not an agent", agent_id=a, field="role")
