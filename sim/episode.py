@@ -205,22 +205,36 @@ def make_estimation(
         )
     noise, est = scenario.noise, scenario.estimator
     pairs = localization_pairs(setup)
+    measures = {int(o): [int(t) for t in pairs[pairs[:, 0] == o, 1]] for o in np.unique(pairs[:, 0])}
+    unicycle = est.motion_model == "unicycle"
+    if unicycle and (getattr(plant, "kind", "point"), getattr(plant, "robot", None)) != ("mujoco", "diffdrive"):
+        raise ScenarioError(f'{scenario.source}: estimator.motion_model: "unicycle" needs the MuJoCo diffdrive plant')
     try:
-        estimator = make_filter(
-            options.estimator,
-            n_agents=formation.n_agents,
-            leader_index=formation.leader_index,
-            follower_index=formation.follower_index,
-            dt=scenario.time.dt,
-            process_accel_std=noise.process_accel_std,
-            range_std=noise.range_std,
-            azimuth_std=noise.azimuth_std,
-            gps_std=noise.gps_std,
-            initial_position_std=est.initial_position_std,
-            initial_velocity_std=est.initial_velocity_std,
-            gate_probability=est.gate_probability if est.gating else None,
-            measures={int(o): [int(t) for t in pairs[pairs[:, 0] == o, 1]] for o in np.unique(pairs[:, 0])},
-        )
+        if unicycle:
+            from sim.unicycle_estimation import UnicycleEstimation  # encoders: the MuJoCo diffdrive plant
+
+            estimator = UnicycleEstimation(
+                options.estimator, plant, formation.leader_index, formation.follower_index,
+                range_std=noise.range_std, azimuth_std=noise.azimuth_std, gps_std=noise.gps_std,
+                initial_position_std=est.initial_position_std,
+                gate_probability=est.gate_probability if est.gating else None, measures=measures,
+            )  # fmt: skip
+        else:
+            estimator = make_filter(
+                options.estimator,
+                n_agents=formation.n_agents,
+                leader_index=formation.leader_index,
+                follower_index=formation.follower_index,
+                dt=scenario.time.dt,
+                process_accel_std=noise.process_accel_std,
+                range_std=noise.range_std,
+                azimuth_std=noise.azimuth_std,
+                gps_std=noise.gps_std,
+                initial_position_std=est.initial_position_std,
+                initial_velocity_std=est.initial_velocity_std,
+                gate_probability=est.gate_probability if est.gating else None,
+                measures=measures,
+            )
     except ValueError as err:
         raise ScenarioError(f"{scenario.source}: noise: the {options.estimator} estimator: {err}") from None
     on = options.noise
@@ -228,8 +242,9 @@ def make_estimation(
         from sim.lidar import LidarSensor  # imports mujoco: only when the MuJoCo plant runs
 
         sensor = LidarSensor.from_config(
-            plant.physics, pairs, formation.leader_index, noise, scenario.plant, scenario.time.dt, rng, noise_on=on
-        )
+            plant.physics, pairs, formation.leader_index, noise, scenario.plant, scenario.time.dt, rng, noise_on=on,
+            frame="body" if unicycle else "world",
+        )  # fmt: skip
         return estimator, sensor
     sensor = RangeAzimuthSensor(
         pairs,

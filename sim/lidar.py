@@ -44,6 +44,7 @@ def visible_groups(*groups: int) -> NDArray[np.uint8]:
 
 
 LIDAR_GROUPS = visible_groups(OBSTACLE_GROUP, BODY_GROUP)
+FRAMES = ("world", "body")  # frames LidarSensor can report azimuths in
 
 
 @dataclass(frozen=True)
@@ -311,6 +312,10 @@ class LidarSensor:
         Report every robot any robot detects, not only the localization graph's pairs.
     compass_std : float
         σ of the heading reading added to the body-frame bearing [rad] (0: the heading sensor is exact).
+    frame : {"world", "body"}
+        Frame of the reported azimuth: ``"world"`` adds the observer's heading-sensor yaw to the bearing (what
+        the double-integrator filters expect); ``"body"`` reports the bearing in the observer's frame (x
+        forward), for filters that estimate the headings themselves (the unicycle model).
 
     Attributes
     ----------
@@ -337,7 +342,10 @@ class LidarSensor:
         min_hits: int = 2,
         all_detections: bool = False,
         compass_std: float = 0.0,
+        frame: str = "world",
     ) -> None:
+        if frame not in FRAMES:
+            raise ValueError(f"frame: expected one of {', '.join(FRAMES)}, got {frame!r}")
         if period_steps < 1:
             raise ValueError(f"period_steps must be >= 1, got {period_steps}")
         if min_hits < 2:
@@ -353,6 +361,7 @@ class LidarSensor:
         self.std = np.array([range_std, azimuth_std], dtype=np.float64)
         self.gps_std = float(gps_std)
         self.compass_std = float(compass_std)
+        self.frame = frame
         self.period_steps = int(period_steps)
         self.min_hits = int(min_hits)
         self.all_detections = bool(all_detections)
@@ -373,6 +382,7 @@ class LidarSensor:
         dt: float,
         rng: np.random.Generator,
         noise_on: bool = True,
+        frame: str = "world",
     ) -> LidarSensor:
         """The sensor of a scenario: ``noise`` is its ``NoiseConfig``, ``plant`` its ``PlantConfig``."""
         on = bool(noise_on)
@@ -390,10 +400,11 @@ class LidarSensor:
             min_hits=plant.lidar_min_hits,
             all_detections=plant.all_detections,
             compass_std=plant.compass_std if on else 0.0,
+            frame=frame,
         )
 
     def relative(self) -> RangeAzimuth:
-        """Scan now and return the range/world-azimuth measurements, with noise."""
+        """Scan now and return the range/azimuth measurements (azimuth in ``frame``), with noise."""
         p = self.physics
         n = p.n_robots
         scan = self.lidar.scan()
@@ -407,7 +418,10 @@ class LidarSensor:
         self.missed += self.n_pairs - int(np.count_nonzero(self._wanted[key]))
         self.last_scan, self.last_detections = scan, found
         obs, tgt, c, key = found.observer[keep], found.target[keep], found.centre[keep], key[keep]
-        z = np.column_stack([np.hypot(c[:, 0], c[:, 1]), np.arctan2(c[:, 1], c[:, 0]) + heading[obs]])
+        bearing = np.arctan2(c[:, 1], c[:, 0])
+        if self.frame == "world":
+            bearing = bearing + heading[obs]
+        z = np.column_stack([np.hypot(c[:, 0], c[:, 1]), bearing])
         z += noise[key]
         z[:, 1] = wrap_angle(z[:, 1])
         return RangeAzimuth(obs, tgt, z)

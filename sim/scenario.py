@@ -52,6 +52,7 @@ __all__ = [
 ROLES = ("leader", "follower")
 TRAJECTORIES = ("min_effort_constant_area", "cubic")
 ESTIMATORS = ("joint", "decentralized", "naive", "truth")
+MOTION_MODELS = ("double_integrator", "unicycle")  # what the filters assume of each robot's motion
 PLANTS = ("point", "mujoco")
 ROBOTS = ("diffdrive", "omni")  # folders of models/ (sim/mujoco_plant.py)
 ARENAS = ("floor", "walled")  # files of models/arenas/
@@ -268,6 +269,11 @@ class EstimatorConfig:
         ``gate_probability``.
     gate_probability : float
         In (0, 1); the probability that a measurement consistent with the model passes the gate.
+    motion_model : str
+        ``"double_integrator"`` (the paper's model, driven by the commanded accelerations) or ``"unicycle"``
+        (each robot's control-point pose driven by its wheel encoders, body-frame lidar bearings;
+        ``sim/unicycle_estimation.py``), the latter only with ``plant.kind = "mujoco"`` and
+        ``plant.robot = "diffdrive"``.
     """
 
     kind: str = "joint"
@@ -278,6 +284,7 @@ class EstimatorConfig:
     initial_velocity_std: float = 0.05
     gating: bool = True
     gate_probability: float = 0.9999
+    motion_model: str = "double_integrator"
 
 
 @dataclass(frozen=True)
@@ -771,6 +778,7 @@ _SECTIONS: dict[str, _Section] = {
             "initial_velocity_std": _Key(_Number(above=0.0, unit="m/s")),
             "gating": _Key(_Bool()),
             "gate_probability": _Key(_Number(above=0.0, below=1.0)),
+            "motion_model": _Key(_Text(MOTION_MODELS)),
         },
         required=False,
     ),
@@ -998,10 +1006,24 @@ def _check_plant_rates(data: Mapping[str, Any], sections: Mapping[str, Any], sou
         )
 
 
+def _check_motion_model(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
+    """The unicycle model runs on wheel encoders and a body-frame lidar: only the MuJoCo diffdrive has them."""
+    plant = sections["plant"]
+    if sections["estimator"].motion_model != "unicycle" or (plant.kind, plant.robot) == ("mujoco", "diffdrive"):
+        return
+    raise ScenarioError.at(
+        source,
+        "estimator.motion_model",
+        '"unicycle" needs wheel encoders: expected plant.kind = "mujoco" and plant.robot = "diffdrive", '
+        f'got plant.kind = "{plant.kind}", plant.robot = "{plant.robot}"',
+    )
+
+
 # Rules that involve more than one section; a later section adds its own here.
 _CROSS_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, Any], str], None], ...] = (
     _check_measurement_period,
     _check_plant_rates,
+    _check_motion_model,
 )
 
 

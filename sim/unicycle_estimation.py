@@ -1,0 +1,244 @@
+"""The followers' unicycle filter on the MuJoCo diffdrive plant: wheel encoders, body-frame lidar, leaders' GPS.
+
+:class:`UnicycleEstimation` wraps :class:`estimator.unicycle.UnicycleCL` in the episode loop's
+:class:`estimator.base.Estimator` interface (``estimator.motion_model = "unicycle"``).
+
+**State: the control point's pose.** Each follower's state is ``[p, θ]`` with ``p`` its control point (the
+site ``b`` ahead of the wheel axle, models/diffdrive/README.md), not the axle centre ``c = p - b e1(θ)``.
+The lidar sits on the control point and fits the target's chassis circle, which is centred on the target's
+control point, so a measurement is exactly ``h = [|p_t - p_o|, atan2(p_t - p_o) - θ_o]`` (the unicycle
+filter's range/bearing model, no offset in it), and the consensus law needs ``p`` itself: the position and
+its 2x2 covariance are read off the state with no transformation. The offset enters once, in the motion:
+the axle centre moves on an arc, and the control point's increment in the robot's frame at the start of the
+step is ``Δp = Δc + b [cos Δθ - 1, sin Δθ]`` (:func:`control_point_increments`).
+
+**Odometry.** Encoders only: ``Δs = R_w (Δφ_L + Δφ_R) / 2`` and ``Δθ = R_w (Δφ_R - Δφ_L) / L`` over each
+control step, read with ``Physics.wheel_angles()``. The heading sensor is not used: the heading is
+estimated from the lidar bearings (which is why the lidar reports body-frame bearings). The commanded
+accelerations ``u`` are not used either.
+
+**Odometry noise** (:data:`ODOMETRY_VAR_RATES`): the encoders are exact, so what the model misses is how the
+soft wheel contacts move relative to the rolling-without-slip kinematics: longitudinal creep, sideways
+scrub of the sphere wheels and caster while turning, and the 0.2 mm contact penetration that shortens the
+rolling radius. Measured on the model itself: in the first 15 s of ``paper10_mujoco`` (T = 30 s), the
+per-step (0.1 s) difference between the encoder increment and the true axle increment has rms 0.18 mm
+forward, 1.1 mm sideways and 0.9 mrad in heading (99th percentiles 0.7 mm, 3.0 mm, 2.7 mrad). The filter
+takes white noise of about twice those rms values per 0.1 s, as variance rates ``σ² / 0.1 s``; the sideways
+term is what a unicycle model cannot have, added as noise in the robot's lateral direction.
+
+**Leaders** are not in the state: their GPS fixes are anchors (the filter's landmarks, refreshed every step,
+with covariance ``gps_std² I``), as in the double-integrator filters; ``estimate()`` reports them as their
+GPS fix.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from estimator.base import Estimate
+from estimator.measurements import Measurements
+from estimator.unicycle import UnicycleCL
+from sim.drive import DiffDriveGeometry, body_rates, lookahead_velocity
+
+ODOMETRY_CALIBRATION_STEP = 0.1  # [s] the step over which the rms values of the module docstring were measured
+# [m²/s, m²/s, rad²/s] forward, lateral, heading: (0.5 mm, 2 mm, 2 mrad)² per 0.1 s (module docstring)
+ODOMETRY_VAR_RATES = np.array([0.5e-3, 2.0e-3, 2.0e-3]) ** 2 / ODOMETRY_CALIBRATION_STEP
+INITIAL_HEADING_STD = 0.05  # [rad] (about 3°): robots start on surveyed poses, the heading set by hand
+
+
+def control_point_increments(
+    wheel_steps: NDArray[np.float64], geometry: DiffDriveGeometry, dt: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Control-point pose increments of diffdrive robots from their encoder increments over one step.
+
+    Parameters
+    ----------
+    wheel_steps : (N, 2) float, [rad]
+        Encoder angle increments (left, right) over the step.
+    geometry : DiffDriveGeometry
+    dt : float
+        Length of the step, in seconds (scales the noise).
+
+    Returns
+    -------
+    delta : (N, 3) float, [m, m, rad]
+        ``[Δx, Δy, Δθ]`` of the control point in the robot's frame at the start of the step (x forward).
+    cov : (N, 3, 3) float
+        Its covariance: :data:`ODOMETRY_VAR_RATES` ``* dt`` on the axle centre's forward, lateral and heading
+        increments, carried to the control point by ``J = ∂Δp/∂Δc``.
+    """
+    w = np.asarray(wheel_steps, dtype=np.float64)
+    if w.ndim != 2 or w.shape[1] != 2:
+        raise ValueError(f"wheel_steps: expected (N, 2), got {w.shape}")
+    ds, dth = body_rates(w, geometry)  # the same formula turns angle increments into (Δs, Δθ)
+    chord = ds * np.sinc(0.5 * dth / np.pi)  # exact arc at constant (v, ω); np.sinc(x) = sin(πx)/(πx)
+    b = geometry.lookahead
+    c, s = np.cos(dth), np.sin(dth)
+    delta = np.column_stack([chord * np.cos(0.5 * dth) + b * (c - 1.0), chord * np.sin(0.5 * dth) + b * s, dth])
+    J = np.broadcast_to(np.eye(3), (w.shape[0], 3, 3)).copy()
+    J[:, 0, 2], J[:, 1, 2] = -b * s, b * c
+    cov = (J * (ODOMETRY_VAR_RATES * dt)[None, None, :]) @ np.swapaxes(J, 1, 2)
+    return delta, cov
+
+
+class UnicycleEstimation:
+    """The followers' control-point poses from wheel encoders and body-frame lidar (module docstring).
+
+    Parameters
+    ----------
+    kind : {"joint", "decentralized", "naive"}
+        The :class:`~estimator.unicycle.UnicycleCL` kind.
+    plant : MujocoPlant
+        A diffdrive plant: the encoders are read from ``plant.physics`` at ``reset`` and every ``predict``.
+    leader_index, follower_index : sequence of int
+        Rows of the leaders (in ``Measurements.gps_r`` order) and of the followers.
+    range_std, azimuth_std : float
+        Lidar noise σ_ρ [m] and body-frame bearing noise σ_β [rad].
+    gps_std : float
+        σ of the leaders' GPS on each axis [m] (0: exact anchors).
+    initial_position_std : float
+        σ of each follower's initial control-point position on each axis [m].
+    initial_heading_std : float
+        σ of each follower's initial heading [rad].
+    gate_probability : float or None
+        Chi-square(2) NIS gate of each measurement; None disables it.
+    measures : mapping of int to sequence of int, optional
+        Localization graph by rows (observer -> targets); for ``decentralized``, the follower pairs in it keep
+        their cross-covariances.
+
+    Attributes
+    ----------
+    filter : UnicycleCL
+        Over the followers, in ``follower_index`` order; landmarks are the leaders.
+    used, gated : int
+        Measurements folded in and rejected by the gate.
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        plant: Any,
+        leader_index: Sequence[int],
+        follower_index: Sequence[int],
+        *,
+        range_std: float,
+        azimuth_std: float,
+        gps_std: float = 0.0,
+        initial_position_std: float = 0.1,
+        initial_heading_std: float = INITIAL_HEADING_STD,
+        gate_probability: float | None = 0.9999,
+        measures: Mapping[int, Sequence[int]] | None = None,
+    ) -> None:
+        if getattr(plant, "kind", None) != "mujoco" or getattr(plant, "robot", None) != "diffdrive":
+            raise ValueError("the unicycle estimator needs the wheel encoders of a MuJoCo diffdrive plant")
+        if kind not in ("joint", "decentralized", "naive"):
+            raise ValueError(f"kind: expected joint, decentralized or naive, got {kind!r}")
+        if min(range_std, azimuth_std, gps_std) < 0 or min(initial_position_std, initial_heading_std) <= 0:
+            raise ValueError("noise standard deviations must be >= 0 and initial ones > 0")
+        self.name = kind
+        self.physics, self.geometry = plant.physics, plant.physics.geometry
+        self.leader_index = np.asarray(leader_index, dtype=np.int64)
+        self.follower_index = np.asarray(follower_index, dtype=np.int64)
+        self.n_agents = self.leader_index.size + self.follower_index.size
+        nf = self.follower_index.size
+        # subject of each agent row in the filter: followers 0..nf-1, leaders nf.. (landmarks)
+        self._subject = np.empty(self.n_agents, dtype=np.int64)
+        self._subject[self.follower_index] = np.arange(nf)
+        self._subject[self.leader_index] = nf + np.arange(self.leader_index.size)
+        neighbors = {}
+        for o, targets in (measures or {}).items():
+            kept = [int(self._subject[t]) for t in targets if t in set(self.follower_index.tolist())]
+            if o in set(self.follower_index.tolist()) and kept:
+                neighbors[int(self._subject[o])] = kept
+        self.gps_std = float(gps_std)
+        self._gps_cov = np.broadcast_to(self.gps_std**2 * np.eye(2), (self.leader_index.size, 2, 2)).copy()
+        self.filter = UnicycleCL(
+            kind,
+            n_robots=nf,
+            landmarks=np.zeros((self.leader_index.size, 2)),
+            landmark_cov=self._gps_cov,
+            gate_probability=gate_probability,
+            neighbors=neighbors if kind == "decentralized" else None,
+        )
+        self.R = np.diag([range_std**2, azimuth_std**2])
+        self.P0 = np.diag([initial_position_std**2, initial_position_std**2, initial_heading_std**2])
+        self._angles: NDArray[np.float64] | None = None
+
+    @property
+    def used(self) -> int:
+        return self.filter.used
+
+    @property
+    def gated(self) -> int:
+        return self.filter.gated
+
+    def reset(self, r0: NDArray[np.float64], v0: NDArray[np.float64], rng: np.random.Generator) -> None:
+        """Draw each follower's initial pose from N(truth, P0); truth is ``r0`` (N, 2) [m] and the headings.
+
+        ``v0`` (N, 2) [m/s] gives the leaders' velocity until the first GPS fix; the followers' velocity is
+        not a state (it is read from the encoders).
+        """
+        F = self.follower_index
+        truth = np.column_stack([np.asarray(r0, dtype=np.float64)[F], self.physics.headings()[F]])
+        x0 = truth + rng.multivariate_normal(np.zeros(3), self.P0, size=F.size)
+        self.filter.reset(x0, self.P0)
+        self._angles = self.physics.wheel_angles().copy()
+        self._gps_r = np.asarray(r0, dtype=np.float64)[self.leader_index].copy()
+        self._gps_v = np.asarray(v0, dtype=np.float64)[self.leader_index].copy()
+
+    def update(self, measurements: Measurements) -> None:
+        """Anchor on the leaders' GPS and fold in the lidar's range/body-frame bearings of this step."""
+        if self._angles is None:
+            raise RuntimeError("reset() the estimator before using it")
+        self._gps_r = np.asarray(measurements.gps_r, dtype=np.float64).copy()
+        self._gps_v = np.asarray(measurements.gps_v, dtype=np.float64).copy()
+        self.filter.landmarks = self._gps_r  # the anchors move: UnicycleCL reads its landmarks at each update
+        rel = measurements.relative
+        if rel is None or len(rel) == 0:
+            return
+        obs = np.asarray(rel.observer, dtype=np.int64)
+        if np.any(np.isin(obs, self.leader_index)):
+            raise ValueError("leaders take no lidar measurements (they use GPS)")
+        self.filter.update(self._subject[obs], self._subject[np.asarray(rel.target)], rel.z, self.R)
+
+    def estimate(self) -> Estimate:
+        """Control points, their velocities from the encoder speeds and the estimated headings, 2x2 covariances.
+
+        Followers: ``ṗ = v e1(θ̂) + b ω e2(θ̂)`` with ``(v, ω)`` from ``Physics.wheel_speeds()``. Leaders: their
+        GPS fix (covariance ``gps_std² I``, NaN when exact).
+        """
+        N, F = self.n_agents, self.follower_index
+        poses = self.filter.poses
+        v, omega = body_rates(self.physics.wheel_speeds()[F], self.geometry)
+        r, vel, P = np.empty((N, 2)), np.empty((N, 2)), np.empty((N, 2, 2))
+        r[F] = poses[:, :2]
+        vel[F] = lookahead_velocity(poses[:, 2], v, omega, self.geometry.lookahead)
+        P[F] = self.filter.position_covariances()
+        r[self.leader_index], vel[self.leader_index] = self._gps_r, self._gps_v
+        P[self.leader_index] = self._gps_cov if self.gps_std > 0 else np.nan
+        return Estimate(r, vel, P)
+
+    def pose_covariances(self) -> NDArray[np.float64]:
+        """Marginal pose covariance (n_followers, 3, 3) of each follower, in ``follower_index`` order."""
+        return self.filter.pose_covariances()
+
+    def predict(self, u: NDArray[np.float64], dt: float) -> None:
+        """Compound every follower's pose with its encoder increment since the last call (``u`` is unused).
+
+        Parameters
+        ----------
+        u : (N, 2) float, [m/s^2]
+            The commanded accelerations (not used: the encoders say what the wheels did).
+        dt : float
+            Sample time, in seconds (scales the odometry noise).
+        """
+        if self._angles is None:
+            raise RuntimeError("reset() the estimator before using it")
+        angles = self.physics.wheel_angles()
+        steps, self._angles = angles - self._angles, angles.copy()
+        delta, cov = control_point_increments(steps[self.follower_index], self.geometry, dt)
+        self.filter.predict_increment(delta, cov)

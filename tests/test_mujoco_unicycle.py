@@ -1,0 +1,162 @@
+"""paper10 on the MuJoCo diffdrive plant with the unicycle filter: encoders + body-frame lidar + leaders' GPS."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from estimator.measurements import Measurements
+from sim.drive import DiffDriveGeometry
+from sim.episode import RunOptions, Setup, localization_pairs, make_estimation, make_plant, run_episode
+from sim.lidar import LidarSensor
+from sim.outputs import summarize
+from sim.scenario import ScenarioError, load_scenario, parse_scenario
+from sim.unicycle_estimation import UnicycleEstimation, control_point_increments
+from tests.conftest import SCENARIOS
+
+TRAVEL_TIME = 30.0  # [s] within the diffdrive's 2 m/s (scenarios/paper10_mujoco.toml)
+
+
+def _with_motion_model(scenario, motion_model: str):
+    return dataclasses.replace(scenario, estimator=dataclasses.replace(scenario.estimator, motion_model=motion_model))
+
+
+@pytest.fixture(scope="module")
+def unicycle10():
+    return Setup.from_scenario(_with_motion_model(load_scenario(SCENARIOS / "paper10_mujoco.toml"), "unicycle"))
+
+
+def _plant_and_estimation(setup, seed=3):
+    options = RunOptions(seed=seed, travel_time=TRAVEL_TIME).resolved(setup.scenario)
+    r0 = setup.formation.reference
+    plant = make_plant(setup, options, r0, np.zeros_like(r0), np.random.default_rng(seed))
+    estimator, sensor = make_estimation(setup, options, np.random.default_rng(seed + 1), plant)
+    return plant, estimator, sensor
+
+
+def test_first_five_seconds_closed_loop_is_safe_and_deterministic(unicycle10):
+    options = RunOptions(seed=21, estimator="joint", travel_time=TRAVEL_TIME, duration=5.0)
+    a, b = run_episode(unicycle10, options), run_episode(unicycle10, options)
+    assert a.t[-1] == pytest.approx(5.0) and a.r.shape == (51, 10, 2)
+    np.testing.assert_array_equal(a.r, b.r)
+    np.testing.assert_array_equal(a.r_hat, b.r_hat)
+    np.testing.assert_array_equal(a.P, b.P)
+    assert a.safety.safe, a.safety.first_violation(a.t)
+    s = summarize(unicycle10, a)
+    assert s["plant_stats"]["lidar_missed_pairs"] == 0 and s["plant_stats"]["mujoco_warnings"] == {}
+    assert s["measurements"]["used"] > 0 and s["measurements"]["gated"] == 0
+    F = unicycle10.formation.follower_index
+    error = np.linalg.norm(a.r_hat[:, F] - a.r[:, F], axis=-1)
+    # as the double-integrator filter's (tests/test_mujoco_episode.py); a follower that sees one anchor
+    # (agent 5 sees leader 2) learns its heading (σ0 = 0.05 rad) only as it moves, so the error takes a few
+    # seconds to settle
+    assert error.max() < 0.2 and error[30:].max() < 0.08
+    assert np.linalg.norm(a.v_hat[:, F] - a.v[:, F], axis=-1).max() < 0.1  # encoder speeds, estimated heading
+    assert 0.2 < s["anees"] < 3.0
+    assert np.linalg.norm(a.r[-1] - a.r[0], axis=-1).min() > 0.3  # the robots moved along the plan
+
+
+def test_covariance_stays_symmetric_positive_definite(unicycle10):
+    plant, estimator, sensor = _plant_and_estimation(unicycle10)
+    assert isinstance(estimator, UnicycleEstimation) and sensor.frame == "body"
+    estimator.reset(plant.r, plant.v, np.random.default_rng(0))
+    F = unicycle10.formation.follower_index
+    u = np.zeros((10, 2))
+    u[F] = [0.4, 0.2]  # [m/s^2] every follower accelerates and turns
+    for k in range(15):
+        estimator.update(sensor.measure(k, plant.r, plant.v))
+        P = estimator.filter.P
+        np.testing.assert_allclose(P, P.T, atol=0.0)
+        assert np.linalg.eigvalsh(P).min() > 0
+        est = estimator.estimate()
+        assert np.all(np.linalg.eigvalsh(est.P[F]) > 0)
+        assert np.all(np.isnan(est.P[unicycle10.formation.leader_index]))  # exact GPS anchors
+        plant.step(u)
+        estimator.predict(u, 0.1)
+    assert estimator.used > 0
+
+
+def test_control_point_increment_of_a_turn_in_place():
+    # wheels turned by ∓φ: the axle centre stays, the heading turns by Δθ, the control point swings on radius b
+    g = DiffDriveGeometry(wheel_radius=0.1, track=0.42, lookahead=0.15, max_wheel_speed=20.0)
+    dtheta = 0.3  # [rad]
+    phi = dtheta * g.track / (2 * g.wheel_radius)
+    delta, cov = control_point_increments(np.array([[-phi, phi], [1.0, 1.0]]), g, 0.1)
+    np.testing.assert_allclose(delta[0], [g.lookahead * (np.cos(dtheta) - 1), g.lookahead * np.sin(dtheta), dtheta])
+    np.testing.assert_allclose(delta[1], [0.1, 0.0, 0.0], atol=1e-15)  # straight: 1 rad of wheel = 0.1 m
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_body_frame_bearing_is_world_azimuth_minus_heading(unicycle10):
+    plant, _, _ = _plant_and_estimation(unicycle10)
+    plant.step(np.tile([0.5, 1.0], (10, 1)))  # headings move off zero
+    pairs = localization_pairs(unicycle10)
+    leaders = unicycle10.formation.leader_index
+    world, body = (
+        LidarSensor(plant.physics, pairs, leaders, 0.03, 0.01, 1, np.random.default_rng(5), frame=frame).relative()
+        for frame in ("world", "body")
+    )
+    np.testing.assert_array_equal(world.observer, body.observer)
+    np.testing.assert_array_equal(world.z[:, 0], body.z[:, 0])
+    heading = plant.physics.headings()[world.observer]
+    assert np.abs(heading).max() > 0.01
+    diff = (world.z[:, 1] - heading - body.z[:, 1] + np.pi) % (2 * np.pi) - np.pi
+    np.testing.assert_allclose(diff, 0.0, atol=1e-12)
+    with pytest.raises(ValueError, match="frame: expected one of world, body"):
+        LidarSensor(plant.physics, pairs, leaders, 0.0, 0.0, 1, np.random.default_rng(0), frame="sensor")
+
+
+def _scenario_data(plant: dict) -> dict:
+    import tomllib
+
+    data = tomllib.loads((SCENARIOS / "paper10_mujoco.toml").read_text())
+    data["estimator"]["motion_model"] = "unicycle"
+    data["plant"] = plant
+    return data
+
+
+@pytest.mark.parametrize(
+    "plant, found",
+    [({"kind": "point"}, 'plant.kind = "point"'), ({"kind": "mujoco", "robot": "omni"}, 'plant.robot = "omni"')],
+)
+def test_unicycle_needs_the_mujoco_diffdrive_plant(plant, found):
+    with pytest.raises(ScenarioError, match=f'estimator.motion_model: "unicycle" needs wheel encoders.*{found}'):
+        parse_scenario(_scenario_data(plant), "x.toml")
+
+
+def test_unknown_motion_model_and_point_plant_override_are_rejected(unicycle10):
+    data = _scenario_data({"kind": "mujoco"})
+    data["estimator"]["motion_model"] = "bicycle"
+    with pytest.raises(ScenarioError, match="estimator.motion_model: .*bicycle"):
+        parse_scenario(data, "x.toml")
+    with pytest.raises(ScenarioError, match='motion_model: "unicycle" needs the MuJoCo diffdrive plant'):
+        run_episode(unicycle10, RunOptions(plant="point", duration=0.2))
+
+
+def test_the_adapter_rejects_a_plant_without_encoders():
+    with pytest.raises(ValueError, match="wheel encoders of a MuJoCo diffdrive plant"):
+        UnicycleEstimation("joint", object(), [0, 1, 2], [3], range_std=0.03, azimuth_std=0.01)
+
+
+def test_leaders_are_gps_anchors(unicycle10):
+    plant, estimator, sensor = _plant_and_estimation(unicycle10)
+    estimator.reset(plant.r, plant.v, np.random.default_rng(0))
+    m = sensor.measure(0, plant.r, plant.v)
+    L = unicycle10.formation.leader_index
+    estimator.update(Measurements(m.gps_r + 0.01, m.gps_v, m.relative))
+    np.testing.assert_array_equal(estimator.estimate().r[L], m.gps_r + 0.01)
+
+
+@pytest.mark.slow
+def test_full_episode_is_safe_and_estimates_as_well_as_the_double_integrator_filter(unicycle10):
+    options = RunOptions(seed=0, estimator="joint", travel_time=TRAVEL_TIME)
+    unicycle = summarize(unicycle10, run_episode(unicycle10, options))
+    di_setup = Setup.from_scenario(_with_motion_model(unicycle10.scenario, "double_integrator"))
+    di = summarize(di_setup, run_episode(di_setup, options))
+    assert unicycle["safe"]["all"], unicycle["first_violation"]
+    assert unicycle["max_estimation_error_m"] < 1.5 * di["max_estimation_error_m"]
+    assert unicycle["max_tracking_error_m"] < 1.5 * di["max_tracking_error_m"]
+    # the odometry noise is about twice what the physics shows (sim/unicycle_estimation.py): conservative
+    assert 0.2 < unicycle["anees"] < 1.5
