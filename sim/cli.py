@@ -226,7 +226,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         if args.run < 0:
             raise BadInput(f"cdcl run: --run: expected a run index >= 0, got {args.run}")
-        options = dataclasses.replace(options, seed=run_seed(args.seed, args.run + 1, args.run))
+        options = dataclasses.replace(options, seed=run_seed(args.seed, args.run))
     options = dataclasses.replace(options, record_lidar=not args.no_rrd)
     result = run_episode(setup, options)
     summary = summarize(setup, result)

@@ -86,8 +86,8 @@ def _setup(job: Job) -> Setup:
     return _SETUPS[digest]
 
 
-def run_seed(seed: int, runs: int, m: int) -> np.random.SeedSequence:
-    """The seed of run ``m`` of ``runs``: ``SeedSequence(seed).spawn(runs)[m]``, without building them all."""
+def run_seed(seed: int, m: int) -> np.random.SeedSequence:
+    """The seed of Monte Carlo run ``m``: ``SeedSequence(seed).spawn(M)[m]`` for any ``M > m``, built directly."""
     return np.random.SeedSequence(seed, spawn_key=(m,))
 
 
@@ -106,7 +106,7 @@ def run_one(job: Job, travel_time: float, m: int) -> dict[str, Any]:
 
 def _run_one(job: Job, travel_time: float, m: int) -> dict[str, Any]:
     setup = _setup(job)
-    options = dataclasses.replace(job.options, travel_time=travel_time, seed=run_seed(job.options.seed, job.runs, m))
+    options = dataclasses.replace(job.options, travel_time=travel_time, seed=run_seed(job.options.seed, m))
     result = run_episode(setup, options)
     F = setup.formation.follower_index
     tracking = np.linalg.norm(result.r - result.r_ht, axis=-1)  # (K, N)

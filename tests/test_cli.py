@@ -165,7 +165,7 @@ def test_run_reproduces_a_monte_carlo_run(tmp_path, capsys):
     assert main(["run", str(PAPER10), "--seed", "4", "--run", "2", "--out", str(tmp_path), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     setup = Setup.from_scenario(load_scenario(PAPER10))
-    direct = run_episode(setup, RunOptions(seed=run_seed(4, 10, 2)))
+    direct = run_episode(setup, RunOptions(seed=run_seed(4, 2)))
     assert summary["min_separation_m"] == direct.safety.min_separation.min()
 
 

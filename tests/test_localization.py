@@ -134,7 +134,7 @@ def test_gate_lockout_with_a_wide_initial_covariance():
     assert d["max_estimation_error_m"] < 0.3
 
 
-def test_max_range_and_occlusion_drop_measurements(paper10_setup):
+def test_max_range_drops_measurements(paper10_setup):
     scenario = paper10_setup.scenario
     limited = Setup.from_scenario(scenario.replace(sensor=dataclasses.replace(scenario.sensor, max_range=5.0)))
     full = summarize(paper10_setup, run_episode(paper10_setup, RunOptions(seed=2)))

@@ -36,7 +36,7 @@ def comparable(record):
 def test_run_seed_is_the_spawned_child():
     children = np.random.SeedSequence(42).spawn(7)
     for m in (0, 3, 6):
-        a = np.random.default_rng(run_seed(42, 7, m)).random(4)
+        a = np.random.default_rng(run_seed(42, m)).random(4)
         np.testing.assert_array_equal(a, np.random.default_rng(children[m]).random(4))
 
 
