@@ -7,7 +7,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 STAMP := $(VENV)/.installed
 
-.PHONY: paper10 test test-fast lint bench env
+.PHONY: paper10 test test-fast lint bench env golden
 
 env: $(STAMP)
 
@@ -34,3 +34,9 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	@for b in bench/bench_*.py; do echo "== $$b"; $(VENV)/bin/python $$b || exit 1; done
+
+# Refresh the pinned outputs of tests/test_golden.py (only for a change meant to move results: say why in the commit).
+golden: $(STAMP)
+	@for s in paper10 paper10_mujoco; do \
+	  $(VENV)/bin/cdcl run scenarios/$$s.toml --seed 0 --out tests/golden/$${s}_seed0 --no-rrd --no-figures || exit 1; \
+	done

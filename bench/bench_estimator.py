@@ -34,7 +34,7 @@ import numpy as np
 
 from estimator import models
 from estimator.consistency import average_bounds, follower_nees
-from estimator.filters import CooperativeEKF, make_filter
+from estimator.double_integrator import CooperativeEKF, make_filter
 from estimator.measurements import Measurements, RangeAzimuth
 
 DT = 0.1  # [s]

@@ -20,7 +20,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sim import mrclam  # noqa: E402
+
+from sim.datasets.mrclam import calibration, loader, replay  # noqa: E402
 
 DATASET7 = ROOT.parent / "shared" / "data" / "mrclam" / "MRCLAM_Dataset7"
 FULL_TARGET_S = 30.0
@@ -28,24 +29,24 @@ FULL_TARGET_S = 30.0
 
 def full_runs(path: Path) -> None:
     print("1. full dataset, all measurements (wall time includes loading the folder)")
-    for estimator in mrclam.ESTIMATORS:
+    for estimator in replay.ESTIMATORS:
         t = time.perf_counter()
-        s = mrclam.run_mrclam(path, estimator, "all", keep_arrays=False)
+        s = replay.run_mrclam(path, estimator, "all", keep_arrays=False)
         wall = time.perf_counter() - t
         print(f"   {estimator:13s} {wall:5.1f} s (replay {s['wall_time_s']:4.1f} s), wall/target = "
               f"{wall / FULL_TARGET_S:.2f}; mean RMSE {s['mean_rmse_m']:.3f} m, ANEES {s['anees']:.2f}")  # fmt: skip
 
 
-def table(data: mrclam.Dataset) -> None:
+def table(data: loader.Dataset) -> None:
     print("2. first 600 s (scored window)")
     print(f"   {'estimator':13s} {'measurements':13s} {'mean RMSE':>9s}   per robot 1..5 [m]"
           f"{'':14s} {'heading':>7s} {'ANEES':>6s} {'used':>6s} {'gated':>5s}")  # fmt: skip
-    for estimator in mrclam.ESTIMATORS:
+    for estimator in replay.ESTIMATORS:
         configs = [("all", None), ("landmarks", None), ("robots", 1), ("robots", None)]
         if estimator == "odometry":
             configs = [("all", None)]
         for measurements, anchor in configs:
-            s = mrclam.run_mrclam(data, estimator, measurements, anchor, 600.0, keep_arrays=False)
+            s = replay.run_mrclam(data, estimator, measurements, anchor, 600.0, keep_arrays=False)
             label = measurements + (f" +gps{anchor}" if anchor else "")
             per = " ".join(f"{v:.3f}" for v in s["rmse_m"].values())
             m = s["measurements"]
@@ -53,10 +54,10 @@ def table(data: mrclam.Dataset) -> None:
                   f"{s['anees']:6.2f} {m['used']:6d} {m['gated']:5d}")  # fmt: skip
 
 
-def ladder(data: mrclam.Dataset) -> None:
+def ladder(data: loader.Dataset) -> None:
     print("3. consistency ladder, joint filter, all measurements (RMSE [m] / ANEES)")
-    white = mrclam.STRAIGHTFORWARD
-    final = mrclam.NOISE
+    white = calibration.STRAIGHTFORWARD
+    final = calibration.NOISE
     steps = [("straightforward EKF (fitted spreads as white noise)", white)]
     steps.append(("+ odometry delay 0.22 s and scales 0.92/0.93",
                   replace(white, odometry_delay=final.odometry_delay, v_scale=final.v_scale,
@@ -69,22 +70,22 @@ def ladder(data: mrclam.Dataset) -> None:
     steps.append(("+ inflation 2 (= NOISE, the default)", final))
     print(f"   {'':52s} {'fit 600-900 s':>15s} {'scored 0-600 s':>15s}")
     for label, noise in steps:
-        fit = mrclam.run_mrclam(data, "joint", "all", start=600.0, noise=noise, keep_arrays=False)
-        scored = mrclam.run_mrclam(data, "joint", "all", duration=600.0, noise=noise, keep_arrays=False)
+        fit = replay.run_mrclam(data, "joint", "all", start=600.0, noise=noise, keep_arrays=False)
+        scored = replay.run_mrclam(data, "joint", "all", duration=600.0, noise=noise, keep_arrays=False)
         print(f"   {label:52s} {fit['mean_rmse_m']:.3f} / {fit['anees']:5.2f}   "
               f"{scored['mean_rmse_m']:.3f} / {scored['anees']:5.2f}")  # fmt: skip
     for inflation in (4.0,):
         noise = replace(final, inflation=inflation)
-        fit = mrclam.run_mrclam(data, "joint", "all", start=600.0, noise=noise, keep_arrays=False)
-        scored = mrclam.run_mrclam(data, "joint", "all", duration=600.0, noise=noise, keep_arrays=False)
+        fit = replay.run_mrclam(data, "joint", "all", start=600.0, noise=noise, keep_arrays=False)
+        scored = replay.run_mrclam(data, "joint", "all", duration=600.0, noise=noise, keep_arrays=False)
         label = f"  (NOISE with inflation {inflation:g})"
         print(f"   {label:52s} {fit['mean_rmse_m']:.3f} / {fit['anees']:5.2f}   "
               f"{scored['mean_rmse_m']:.3f} / {scored['anees']:5.2f}")  # fmt: skip
 
 
-def other_window(data: mrclam.Dataset) -> None:
+def other_window(data: loader.Dataset) -> None:
     print("4. the noise model fitted on 0-600 s instead of 600-900 s")
-    a, b = mrclam.calibrate(data), mrclam.calibrate(data, window=(0.0, 600.0))
+    a, b = calibration.calibrate(data), calibration.calibrate(data, window=(0.0, 600.0))
     for key, value in a.as_dict().items():
         if key not in ("fitted_on", "inflation"):
             other = b.as_dict()[key]
@@ -100,7 +101,7 @@ if __name__ == "__main__":
     if not path.is_dir():
         sys.exit(f"bench_mrclam: no dataset at {path}")
     full_runs(path)
-    data = mrclam.load_dataset(path)
+    data = loader.load_dataset(path)
     table(data)
     if "--quick" not in sys.argv:
         ladder(data)

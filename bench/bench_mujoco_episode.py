@@ -22,9 +22,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import sim  # noqa: E402,F401  (single-threaded BLAS before numpy)
-from sim.episode import RunOptions, Setup, run_episode  # noqa: E402
-from sim.outputs import summarize  # noqa: E402
+from sim.episode import run_episode  # noqa: E402
+from sim.runs.episode import summarize  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
+from sim.scenario.build import RunOptions, Setup  # noqa: E402
 
 OPTIONS = RunOptions(seed=0, estimator="joint", travel_time=30.0)
 
@@ -33,7 +34,7 @@ def bare_mj_step(seconds: float) -> float:
     """Wall time of bare mj_step on the same composed 10-robot model for ``seconds`` of simulated time."""
     import mujoco
 
-    from sim.mujoco_plant import MujocoPlant
+    from sim.plants.mujoco.plant import MujocoPlant
 
     setup = Setup.from_scenario(load_scenario(ROOT / "scenarios" / "paper10_mujoco.toml"))
     r0 = setup.formation.reference
@@ -74,7 +75,9 @@ def main() -> None:
     parts = {
         "physics (mj_step)": spent(lambda f, n: "mj_step" in n and f == "~"),
         "lidar (scan + circle fits)": spent(lambda f, n: n == "relative" and f.endswith("lidar.py")),
-        "estimator (predict + update)": spent(lambda f, n: n in ("predict", "update") and f.endswith("filters.py")),
+        "estimator (predict + update)": spent(
+            lambda f, n: n in ("predict", "update") and f.endswith("double_integrator.py")
+        ),
         "control laws": spent(lambda f, n: n in ("leader_control", "follower_control")),
     }
     parts["drive loop, bookkeeping"] = total - sum(parts.values())
@@ -86,7 +89,7 @@ def main() -> None:
     print(f"  safe: {summary['safe']['all']}; max tracking error {summary['max_tracking_error_m']:.3f} m, "
           f"max estimation error {summary['max_estimation_error_m']:.3f} m, ANEES {summary['anees']:.2f}")  # fmt: skip
 
-    from sim.recording import record_episode
+    from sim.viz.recording import record_episode
 
     with tempfile.TemporaryDirectory() as tmp:
         lidar_options = RunOptions(seed=0, estimator="joint", travel_time=30.0, record_lidar=True)

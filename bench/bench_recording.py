@@ -4,7 +4,7 @@ Prints, as medians over interleaved repeats (so that a loaded machine slows both
 
 - the wall time of ``run_episode`` alone and of ``run_episode`` + ``record_episode`` (the ratio must stay
   at or below 1.25), the first recording of the process separately (it pays one-off set-up), and the one-off
-  cost of importing ``sim.recording`` (rerun, pyarrow);
+  cost of importing ``sim.viz.recording`` (rerun, pyarrow);
 - the size of ``run.rrd``;
 - the time to draw the figures from the run folder (and the one-off matplotlib import).
 
@@ -23,9 +23,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sim.episode import RunOptions, Setup, run_episode  # noqa: E402
-from sim.outputs import summarize, write_json, write_trajectory  # noqa: E402
+from sim.episode import run_episode  # noqa: E402
+from sim.runs.atomic import write_json  # noqa: E402
+from sim.runs.episode import summarize, write_trajectory  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
+from sim.scenario.build import RunOptions, Setup  # noqa: E402
 
 TARGET_RATIO = 1.25  # recording may add at most 25% to an episode's wall time (issue 5)
 
@@ -41,7 +43,7 @@ def main() -> int:
     run_episode(setup, options)  # warm caches (plan scaling, BLAS) outside the measurement
 
     start = time.perf_counter()
-    import sim.recording as recording
+    import sim.viz.recording as recording
 
     import_s = time.perf_counter() - start
 
@@ -86,7 +88,7 @@ def main() -> int:
         write_trajectory(out / "trajectory.npz", setup, result)
         write_json(out / "summary.json", summary)
         start = time.perf_counter()
-        import sim.figures as figures
+        import sim.viz.figures as figures
 
         mpl_import_s = time.perf_counter() - start
         start = time.perf_counter()
@@ -110,10 +112,10 @@ def main() -> int:
     o, ov = statistics.median(outputs), statistics.median(overlapped)
     print(f"  writing trajectory.npz + summary.json {1e3 * o:.1f} ms; with the recording in a worker thread meanwhile "
           f"{1e3 * ov:.1f} ms: the recording adds {1e3 * (ov - o):.1f} ms, ratio {(e + ov - o) / e:.3f}")  # fmt: skip
-    print(f"  one-off import of sim.recording (rerun, pyarrow): {1e3 * import_s:.0f} ms")
+    print(f"  one-off import of sim.viz.recording (rerun, pyarrow): {1e3 * import_s:.0f} ms")
     print(f"  run.rrd: {size / 1e6:.2f} MB")
     print(f"  figures: {len(paths)} PNGs in {1e3 * figures_s:.0f} ms (first call {1e3 * figures_first_s:.0f} ms)")
-    print(f"  one-off import of sim.figures (matplotlib): {1e3 * mpl_import_s:.0f} ms")
+    print(f"  one-off import of sim.viz.figures (matplotlib): {1e3 * mpl_import_s:.0f} ms")
     return 0
 
 

@@ -44,7 +44,7 @@ __all__ = [
     "min_effort_constant_area_plan",
 ]
 
-KINDS = ("cubic", "min_effort_constant_area")
+KINDS = ("min_effort_constant_area", "cubic")
 
 # Start and final areas must agree to this relative tolerance for the constant-area plan. Not tighter: the
 # paper's final positions are rounded to 1 mm, so its areas differ by 2.4e-5 relative (DESIGN.md section 4).
@@ -659,9 +659,9 @@ def min_effort_constant_area_plan(
 
     Notes
     -----
-    For n = 100 the solve takes 4-12 SLSQP iterations, 0.04-0.1 s on this project's 2-core machine
-    (``bench/bench_planning.py``). SLSQP's factorizations run in SciPy's OpenBLAS, whose spin-waiting
-    threads can stretch that to seconds when the other core is busy; ``OPENBLAS_NUM_THREADS=1`` avoids it.
+    Iterations and solve times for n = 100 are in ``bench/README.md`` (``bench/bench_planning.py``).
+    SLSQP's factorizations run in SciPy's OpenBLAS, whose spin-waiting threads can stretch a solve to
+    seconds when the other core is busy; ``OPENBLAS_NUM_THREADS=1`` avoids it.
     """
     r0, rf, T, a0, af = _check_inputs(start, final, travel_time)
     if abs(af - a0) > AREA_RTOL * abs(a0):

@@ -1,8 +1,11 @@
 """The estimator interface the episode loop drives (DESIGN.md section 2).
 
 Each control step the loop calls ``update`` with what the sensors delivered at that step, reads
-``estimate()`` for the control laws, then ``predict`` with the inputs it applied. Estimators differ in what
-they keep (none, per-follower blocks, the joint covariance); the loop does not care.
+``estimate()`` for the control laws, then ``predict`` with the motion of the step: the inputs it applied
+and, on robots that have them, the wheel encoders read at the end of the step. Estimators differ in what
+they keep (none, per-follower blocks, the joint covariance) and in their motion model (double integrator
+driven by ``u``, unicycle driven by the encoders); the loop does not care. Every estimator of the loop
+implements :class:`Estimator`, with these signatures.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+
+from estimator.measurements import EncoderReading, Measurements
 
 
 @dataclass(frozen=True)
@@ -47,22 +52,61 @@ class FullState:
     v: NDArray[np.float64]
 
 
+@dataclass(frozen=True)
+class InitialState:
+    """Where an episode starts: the surveyed initial state around which an initial estimate is drawn.
+
+    Attributes
+    ----------
+    r, v : (N, 2) float, [m], [m/s]
+        Initial positions and velocities.
+    heading : (N,) float or None, [rad]
+        Initial headings of robots that have one (None for point masses).
+    encoders : EncoderReading or None
+        The wheel encoders at the start (None on plants without them).
+    """
+
+    r: NDArray[np.float64]
+    v: NDArray[np.float64]
+    heading: NDArray[np.float64] | None = None
+    encoders: EncoderReading | None = None
+
+
+@dataclass(frozen=True)
+class Motion:
+    """What an estimator may propagate with over one sample time.
+
+    Attributes
+    ----------
+    u : (N, 2) float, [m/s^2]
+        The accelerations the control laws commanded (the double-integrator model's input).
+    dt : float
+        The sample time, in seconds.
+    encoders : EncoderReading or None
+        The wheel encoders at the end of the step (the unicycle model's input); None without encoders.
+    """
+
+    u: NDArray[np.float64]
+    dt: float
+    encoders: EncoderReading | None = None
+
+
 class Estimator(Protocol):
     """What the episode loop needs of an estimator."""
 
     name: str
 
-    def reset(self, r0: NDArray[np.float64], v0: NDArray[np.float64], rng: np.random.Generator) -> None:
-        """Start an episode whose true initial state is ``r0`` (N, 2) [m], ``v0`` (N, 2) [m/s].
+    def reset(self, initial: InitialState, rng: np.random.Generator) -> None:
+        """Start an episode from ``initial``; a stochastic estimator draws its initial estimate with ``rng``."""
 
-        A stochastic estimator draws its initial estimate from its initial covariance with ``rng``.
-        """
-
-    def update(self, measurements: Any) -> None:
+    def update(self, measurements: Measurements | FullState) -> None:
         """Fold in the measurements of the current step (whatever its sensor suite delivers)."""
 
     def estimate(self) -> Estimate:
         """The current (posterior) estimate."""
 
-    def predict(self, u: NDArray[np.float64], dt: float) -> None:
-        """Propagate over one sample time ``dt`` [s] with the applied inputs ``u`` (N, 2) [m/s^2]."""
+    def predict(self, motion: Motion) -> None:
+        """Propagate over one sample time with the motion of the step."""
+
+    def stats(self) -> dict[str, Any]:
+        """Counters for the run's summary (measurements used and gated, ...); ``{}`` for none."""

@@ -1,4 +1,4 @@
-"""Containers for what the sensors deliver at one step (the sensors themselves live in ``sim``)."""
+"""Containers for what the sensors deliver (the sensors themselves live in ``sim/sensors/``)."""
 
 from __future__ import annotations
 
@@ -59,3 +59,19 @@ class Measurements:
     gps_r: NDArray[np.float64]
     gps_v: NDArray[np.float64]
     relative: RangeAzimuth | None = None
+
+
+@dataclass(frozen=True)
+class EncoderReading:
+    """Wheel encoders of every robot at one time (differential-drive robots).
+
+    Attributes
+    ----------
+    angles : (N, 2) float, [rad]
+        Accumulated wheel angles, columns (left, right).
+    rates : (N, 2) float, [rad/s]
+        Wheel angular speeds, columns (left, right).
+    """
+
+    angles: NDArray[np.float64]
+    rates: NDArray[np.float64]

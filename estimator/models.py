@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 # helpers
 
 
-def _batch(a: ArrayLike, name: str, width: int) -> NDArray[np.float64]:
+def as_rows(a: ArrayLike, name: str, width: int) -> NDArray[np.float64]:
     """``a`` as a float array of shape (M, width); a single row (width,) becomes (1, width)."""
     x = np.asarray(a, dtype=np.float64)
     if x.ndim == 1:
@@ -38,7 +38,7 @@ def _batch(a: ArrayLike, name: str, width: int) -> NDArray[np.float64]:
     return x
 
 
-def _positive(value: float, name: str, allow_zero: bool = False) -> float:
+def positive(value: float, name: str, allow_zero: bool = False) -> float:
     v = float(value)
     if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, got {value!r}")
@@ -78,7 +78,7 @@ def double_integrator(dt: float) -> tuple[NDArray[np.float64], NDArray[np.float6
     F : (4, 4) float
     G : (4, 2) float, [s]
     """
-    dt = _positive(dt, "dt")
+    dt = positive(dt, "dt")
     F = np.eye(4)
     F[0, 2] = F[1, 3] = dt
     G = np.zeros((4, 2))
@@ -104,7 +104,7 @@ def double_integrator_Q(dt: float, process_accel_std: float) -> NDArray[np.float
     -------
     (4, 4) float, [m², m²/s, m²/s²]
     """
-    sigma = _positive(process_accel_std, "process_accel_std", allow_zero=True)
+    sigma = positive(process_accel_std, "process_accel_std", allow_zero=True)
     _, G = double_integrator(dt)
     return sigma**2 * (G @ G.T)
 
@@ -161,8 +161,8 @@ def unicycle_step(x: ArrayLike, u: ArrayLike, dt: float) -> NDArray[np.float64]:
     -------
     (M, 3) float, [m, m, rad]
     """
-    dt = _positive(dt, "dt")
-    X, U = _batch(x, "x", 3), _batch(u, "u", 2)
+    dt = positive(dt, "dt")
+    X, U = as_rows(x, "x", 3), as_rows(u, "u", 2)
     out = X.copy()
     out[:, 0] += dt * U[:, 0] * np.cos(X[:, 2])
     out[:, 1] += dt * U[:, 0] * np.sin(X[:, 2])
@@ -187,8 +187,8 @@ def unicycle_jacobians(x: ArrayLike, u: ArrayLike, dt: float) -> tuple[NDArray[n
     G : (M, 3, 2) float
         ``∂x(k+1)/∂u = [[dt cos θ, 0], [dt sin θ, 0], [0, dt]]``.
     """
-    dt = _positive(dt, "dt")
-    X, U = _batch(x, "x", 3), _batch(u, "u", 2)
+    dt = positive(dt, "dt")
+    X, U = as_rows(x, "x", 3), as_rows(u, "u", 2)
     c, s = np.cos(X[:, 2]), np.sin(X[:, 2])
     m = X.shape[0]
     F = np.broadcast_to(np.eye(3), (m, 3, 3)).copy()
@@ -219,8 +219,8 @@ def unicycle_Q(x: ArrayLike, u: ArrayLike, dt: float, v_std: float, omega_std: f
     -------
     (M, 3, 3) float, [m², m·rad, rad²]
     """
-    sv = _positive(v_std, "v_std", allow_zero=True)
-    sw = _positive(omega_std, "omega_std", allow_zero=True)
+    sv = positive(v_std, "v_std", allow_zero=True)
+    sw = positive(omega_std, "omega_std", allow_zero=True)
     _, G = unicycle_jacobians(x, u, dt)
     return (G * np.array([sv**2, sw**2])) @ np.swapaxes(G, -1, -2)
 
@@ -255,7 +255,7 @@ def range_azimuth_linearized(
     H_b : (M, 2, 2) float, [1, 1/m]
         Columns (x_b, y_b).
     """
-    d = _batch(p_b, "p_b", 2) - _batch(p_a, "p_a", 2)
+    d = as_rows(p_b, "p_b", 2) - as_rows(p_a, "p_a", 2)
     rho2 = d[:, 0] ** 2 + d[:, 1] ** 2
     rho = np.sqrt(rho2)
     h = np.empty((d.shape[0], 2))
@@ -323,7 +323,7 @@ def range_bearing(x_a: ArrayLike, p_b: ArrayLike) -> NDArray[np.float64]:
     h : (M, 2) float, [m, rad]
         ``[ρ, atan2(Δy, Δx) - θ_a]``, the bearing wrapped to [-π, π).
     """
-    X = _batch(x_a, "x_a", 3)
+    X = as_rows(x_a, "x_a", 3)
     h = range_azimuth(X[:, :2], p_b)
     h[:, 1] = wrap_angle(h[:, 1] - X[:, 2])
     return h
@@ -347,7 +347,7 @@ def range_bearing_jacobians(x_a: ArrayLike, p_b: ArrayLike) -> tuple[NDArray[np.
     H_b : (M, 2, 2) float
         Columns (x_b, y_b).
     """
-    X = _batch(x_a, "x_a", 3)
+    X = as_rows(x_a, "x_a", 3)
     Hp, H_b = range_azimuth_jacobians(X[:, :2], p_b)
     H_a = np.zeros((X.shape[0], 2, 3))
     H_a[:, :, :2] = Hp
@@ -394,7 +394,7 @@ def relative_position_linearized(
     h : (M, 2) float, [m]
     H_a, H_b : (M, 2, 2) float
     """
-    h = _batch(p_b, "p_b", 2) - _batch(p_a, "p_a", 2)
+    h = as_rows(p_b, "p_b", 2) - as_rows(p_a, "p_a", 2)
     eye = np.broadcast_to(np.eye(2), (h.shape[0], 2, 2))
     return h, -eye, eye.copy()
 
@@ -432,7 +432,7 @@ def anchor_covariance(std: float, m: int = 1) -> NDArray[np.float64]:
     -------
     (M, 2, 2) float, [m²]
     """
-    s = _positive(std, "std", allow_zero=True)
+    s = positive(std, "std", allow_zero=True)
     return np.broadcast_to(s**2 * np.eye(2), (int(m), 2, 2)).copy()
 
 

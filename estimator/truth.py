@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
-from estimator.base import Estimate, FullState
+from estimator.base import Estimate, FullState, InitialState, Motion
 
 
 class TruthEstimator:
-    """Passes the true state through; keeps no covariance (``P`` is NaN)."""
+    """Passes the full-state sensor's reading through; keeps no covariance (``P`` is NaN)."""
 
     name = "truth"
 
@@ -17,9 +19,9 @@ class TruthEstimator:
         self._estimate: Estimate | None = None
         self._nan: NDArray[np.float64] | None = None
 
-    def reset(self, r0: NDArray[np.float64], v0: NDArray[np.float64], rng: np.random.Generator) -> None:
-        self._nan = np.full((r0.shape[0], 2, 2), np.nan)
-        self._estimate = Estimate(r0.copy(), v0.copy(), self._nan)
+    def reset(self, initial: InitialState, rng: np.random.Generator) -> None:
+        self._nan = np.full((initial.r.shape[0], 2, 2), np.nan)
+        self._estimate = Estimate(initial.r.copy(), initial.v.copy(), self._nan)
 
     def update(self, measurements: FullState) -> None:
         if not isinstance(measurements, FullState):
@@ -31,6 +33,9 @@ class TruthEstimator:
             raise RuntimeError("reset() the estimator before using it")
         return self._estimate
 
-    def predict(self, u: NDArray[np.float64], dt: float) -> None:
+    def predict(self, motion: Motion) -> None:
         # Nothing to propagate: the next update brings the true state.
         pass
+
+    def stats(self) -> dict[str, Any]:
+        return {}

@@ -47,10 +47,9 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2
 
 from estimator import models
-from estimator.filters import drop_blocks_conservatively, nis_2d
+from estimator.covariance import drop_blocks_conservatively, gate_threshold, nis_2d
 
 KINDS = ("joint", "decentralized", "naive", "odometry")
 
@@ -73,7 +72,7 @@ def compound(x: ArrayLike, delta: ArrayLike) -> NDArray[np.float64]:
     (M, 3) float, [m, m, rad]
         ``[p + R(θ) Δp, θ + Δθ]``, the heading wrapped to [-π, π).
     """
-    X, D = models._batch(x, "x", 3), models._batch(delta, "delta", 3)
+    X, D = models.as_rows(x, "x", 3), models.as_rows(delta, "delta", 3)
     c, s = np.cos(X[:, 2]), np.sin(X[:, 2])
     out = np.empty_like(X)
     out[:, 0] = X[:, 0] + c * D[:, 0] - s * D[:, 1]
@@ -97,7 +96,7 @@ def compound_jacobians(x: ArrayLike, delta: ArrayLike) -> tuple[NDArray[np.float
     G : (M, 3, 3) float
         ``diag(R(θ), 1)``.
     """
-    X, D = models._batch(x, "x", 3), models._batch(delta, "delta", 3)
+    X, D = models.as_rows(x, "x", 3), models.as_rows(delta, "delta", 3)
     c, s = np.cos(X[:, 2]), np.sin(X[:, 2])
     m = X.shape[0]
     F = np.broadcast_to(np.eye(3), (m, 3, 3)).copy()
@@ -270,7 +269,7 @@ class UnicycleCL:
         n_robots: int,
         landmarks: ArrayLike | None = None,
         landmark_cov: ArrayLike | None = None,
-        gate_probability: float | None = 0.999,
+        gate_probability: float | None,
         neighbors: Mapping[int, Sequence[int]] | None = None,
     ) -> None:
         if kind not in KINDS:
@@ -289,12 +288,7 @@ class UnicycleCL:
         if cov.shape != (L, 2, 2):
             raise ValueError(f"landmark_cov: expected shape ({L}, 2, 2), got {cov.shape}")
         self.landmark_cov = cov
-        if gate_probability is None:
-            self.gate_threshold = np.inf
-        else:
-            if not 0.0 < float(gate_probability) < 1.0:
-                raise ValueError(f"gate_probability must be in (0, 1) or None, got {gate_probability!r}")
-            self.gate_threshold = float(chi2.ppf(float(gate_probability), 2))
+        self.gate_threshold = gate_threshold(gate_probability)
         keep = np.eye(N, dtype=bool)
         if kind == "joint":
             keep[:] = True
@@ -374,15 +368,7 @@ class UnicycleCL:
         X = self.x.reshape(N, 3)
         F, G = compound_jacobians(X, D)
         self.x = compound(X, D).ravel()
-        Q = G @ Sig @ np.swapaxes(G, 1, 2)
-        # F is block-diagonal: P_ij -> F_i P_ij F_jᵀ, done as two batched products over the block grid.
-        blocks = self.P.reshape(N, 3, N, 3)
-        P = np.einsum("iab,ibjc->iajc", F, blocks)
-        P = np.einsum("iajc,jdc->iajd", P, F)
-        k = np.arange(N)
-        P[k, :, k, :] += Q
-        P = P.reshape(3 * N, 3 * N)
-        self.P = 0.5 * (P + P.T)
+        self._propagate(F, G @ Sig @ np.swapaxes(G, 1, 2))
 
     def predict(self, u: ArrayLike, dt: float, v_std: float, omega_std: float) -> None:
         """One forward-Euler unicycle step of every robot (:func:`estimator.models.unicycle_step`).
@@ -405,14 +391,19 @@ class UnicycleCL:
         X = self.x.reshape(N, 3)
         F, _ = models.unicycle_jacobians(X, U, dt)
         Q = models.unicycle_Q(X, U, dt, v_std, omega_std)
-        x_next = models.unicycle_step(X, U, dt)
+        self.x = models.unicycle_step(X, U, dt).ravel()
+        self._propagate(F, Q)
+
+    def _propagate(self, F: NDArray[np.float64], Q: NDArray[np.float64]) -> None:
+        """``P ← F P Fᵀ + Q`` for block-diagonal F (N, 3, 3) and Q (N, 3, 3), symmetrized."""
+        N = self.n_robots
+        # F is block-diagonal: P_ij -> F_i P_ij F_jᵀ, done as two batched products over the block grid.
         blocks = self.P.reshape(N, 3, N, 3)
         P = np.einsum("iab,ibjc->iajc", F, blocks)
         P = np.einsum("iajc,jdc->iajd", P, F)
         k = np.arange(N)
         P[k, :, k, :] += Q
         P = P.reshape(3 * N, 3 * N)
-        self.x = x_next.ravel()
         self.P = 0.5 * (P + P.T)
 
     # ------------------------------------------------------------------------------------------------------

@@ -1,7 +1,8 @@
-"""The ``cdcl`` command line (DESIGN.md section 6).
+"""The ``cdcl`` command line (DESIGN.md section 6): argument parsing and exit codes only.
 
 Exit codes: 0 done (an unsafe run is still done; ``--strict`` makes it 3), 2 bad input (one line on
-stderr, no traceback), 1 internal error.
+stderr, no traceback: any :class:`sim.CdclError`, mapped in :func:`main` alone), 1 internal error,
+130 interrupted.
 """
 
 from __future__ import annotations
@@ -16,16 +17,22 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from sim.episode import ESTIMATORS, PLANTS, RunOptions, Setup, run_episode
-from sim.outputs import atomic_write, summarize, to_json, write_json, write_trajectory
-from sim.scenario import ScenarioError, load_scenario
+from sim import CdclError
+from sim.episode import run_episode
+from sim.runs.atomic import to_json, write_json
+from sim.runs.episode import summarize, write_trajectory
+from sim.runs.mrclam import MEASUREMENT_SETS
+from sim.scenario import load_scenario
+from sim.scenario.build import RunOptions, Setup
+from sim.scenario.config import ESTIMATORS, MRCLAM_ESTIMATORS, PLANTS
 
 EXIT_BAD_INPUT = 2
 EXIT_UNSAFE = 3
+EXIT_INTERRUPTED = 130
 
 
-class BadInput(Exception):
-    """A user error: printed as one line, exit code 2."""
+class BadInput(CdclError):
+    """A bad command line: printed as one line, exit code 2."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -86,8 +93,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("mrclam", help="replay a UTIAS MRCLAM dataset through a cooperative-localization filter")
     p.add_argument("dataset_dir", type=Path)
-    p.add_argument("--estimator", choices=("joint", "decentralized", "naive", "odometry"), default="joint")
-    p.add_argument("--measurements", choices=("landmarks", "robots", "all"), default="all")
+    p.add_argument("--estimator", choices=MRCLAM_ESTIMATORS, default="joint")
+    p.add_argument("--measurements", choices=tuple(MEASUREMENT_SETS), default="all")
     p.add_argument(
         "--anchor", type=_positive(int), metavar="ROBOT", help="GPS-equipped leader fed from its ground truth"
     )
@@ -146,7 +153,7 @@ def _add_execution_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _executor(args: argparse.Namespace) -> Any:
-    from sim.montecarlo import make_executor
+    from sim.studies.montecarlo import make_executor
 
     try:
         return make_executor(args.workers, args.scheduler)
@@ -222,7 +229,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     setup = Setup.from_scenario(scenario)
     options = _options(args)
     if args.run is not None:
-        from sim.montecarlo import run_seed
+        from sim.studies.montecarlo import run_seed
 
         if args.run < 0:
             raise BadInput(f"cdcl run: --run: expected a run index >= 0, got {args.run}")
@@ -237,18 +244,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         lidar = {int(i): result.lidar_hits[:, k] for k, i in enumerate(setup.formation.ids)}
     pending = None
     if rrd is not None:  # recorded in a thread while the arrays and figures are written
-        from sim.recording import record_in_background
+        from sim.viz.recording import record_in_background
 
         pending = record_in_background(rrd, setup, result, summary, lidar=lidar)
     write_trajectory(out / "trajectory.npz", setup, result)
     write_json(out / "summary.json", summary)
     if args.spawn:
-        from sim.recording import spawn_episode
+        from sim.viz.recording import spawn_episode
 
         spawn_episode(setup, result, summary, lidar=lidar)
     figures = []
     if not args.no_figures:
-        from sim.figures import draw_figures
+        from sim.viz.figures import draw_figures
 
         figures = draw_figures(out)
     if pending is not None:
@@ -271,8 +278,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_tstar(args: argparse.Namespace) -> int:
-    from sim.montecarlo import Feasibility
-    from sim.tstar import find_tstar
+    from sim.studies.montecarlo import Feasibility
+    from sim.studies.tstar import find_tstar
 
     setup = Setup.from_scenario(load_scenario(args.scenario))
     # without --noise the search is the paper's noise-free, full-state case unless runs or an estimator are asked
@@ -311,7 +318,8 @@ def cmd_tstar(args: argparse.Namespace) -> int:
 
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
-    from sim.montecarlo import monte_carlo
+    from sim.runs.montecarlo import write_montecarlo_run
+    from sim.studies.montecarlo import monte_carlo
 
     scenario = load_scenario(args.scenario)
     setup = Setup.from_scenario(scenario)
@@ -325,10 +333,9 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
         executor.close()
     summary["wall_time_s"] = time.perf_counter() - start
     out = args.out or Path("runs") / f"{scenario.name}-montecarlo"
-    atomic_write(out / "envelope.npz", lambda f: np.savez_compressed(f, **envelope))
-    write_json(out / "montecarlo.json", summary)
+    write_montecarlo_run(out, summary, envelope)
     if not args.no_figures:
-        from sim.figures import draw_montecarlo_figures
+        from sim.viz.figures import draw_montecarlo_figures
 
         draw_montecarlo_figures(out)
     if args.json:
@@ -350,46 +357,43 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
 
 
 def cmd_mrclam(args: argparse.Namespace) -> int:
-    from sim import mrclam
+    from sim.datasets.mrclam.replay import run_mrclam
+    from sim.runs.mrclam import write_mrclam_run
 
-    try:
-        summary = mrclam.run_mrclam(
-            args.dataset_dir,
-            args.estimator,
-            args.measurements,
-            args.anchor,
-            args.duration,
-            keep_arrays=args.out is not None,
-        )
-    except mrclam.MrclamError as err:
-        raise BadInput(str(err)) from None
+    run = run_mrclam(
+        args.dataset_dir,
+        args.estimator,
+        args.measurements,
+        args.anchor,
+        args.duration,
+        keep_arrays=args.out is not None,
+    )
     if args.out:
-        mrclam.write_outputs(summary, args.out)
+        write_mrclam_run(run, args.out)
         if not args.no_rrd:
-            from sim.recording import record_mrclam
+            from sim.viz.recording import record_mrclam
 
-            record_mrclam(Path(args.out) / "run.rrd", summary)
+            record_mrclam(Path(args.out) / "run.rrd", run)
         if not args.no_figures:
-            from sim.figures import draw_mrclam_figures
+            from sim.viz.figures import draw_mrclam_figures
 
             draw_mrclam_figures(args.out)
-    report = {k: v for k, v in summary.items() if k != "arrays"}
-    print(to_json(report) if args.json else mrclam.describe(summary))
+    print(to_json(run.summary) if args.json else run.describe())
     return 0
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from sim import mrclam
-    from sim.figures import draw_figures, draw_mrclam_figures
+    from sim.runs.mrclam import is_mrclam_folder
+    from sim.viz.figures import draw_figures, draw_mrclam_figures
 
-    draw = draw_mrclam_figures if mrclam.is_output_folder(args.run_dir) else draw_figures
+    draw = draw_mrclam_figures if is_mrclam_folder(args.run_dir) else draw_figures
     paths = draw(args.run_dir)
     print(f"wrote {len(paths)} figures in {paths[0].parent if paths else args.run_dir}")
     return 0
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from sim.recording import view
+    from sim.viz.recording import view
 
     return view(args.run_dir)
 
@@ -410,18 +414,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         return COMMANDS[args.command](args)
-    except (BadInput, ScenarioError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except Exception as err:
-        # the recording and figure modules' user errors (no run folder, no viewer), caught without importing them
-        if type(err).__name__ not in ("RecordingError", "FiguresError"):
-            raise
+    except CdclError as err:  # every user error of sim derives from it: one line, exit 2
         print(f"error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

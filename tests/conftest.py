@@ -36,7 +36,31 @@ def paper10_formation() -> Formation:
 
 @pytest.fixture(scope="session")
 def paper10_setup():
-    from sim.episode import Setup
     from sim.scenario import load_scenario
+    from sim.scenario.build import Setup
 
     return Setup.from_scenario(load_scenario(PAPER10))
+
+
+def lidar_sensor(physics, pairs, range_std=0.0, azimuth_std=0.0, rng=None, **overrides):
+    """A LidarSensor with the scenario's ``[plant]`` defaults (sim/scenario/config.py) unless overridden."""
+    from sim.scenario import PlantConfig
+    from sim.sensors.lidar import LidarSensor
+
+    p = PlantConfig()
+    kw = dict(rays=p.lidar_rays, max_range=p.lidar_max_range, min_hits=p.lidar_min_hits,
+              all_detections=p.all_detections, compass_std=p.compass_std, frame="world")  # fmt: skip
+    kw.update(overrides)
+    rng = np.random.default_rng(0) if rng is None else rng
+    return LidarSensor(physics, pairs, range_std=range_std, azimuth_std=azimuth_std, rng=rng, **kw)
+
+
+def mujoco_plant(r0, v0=None, dt=0.1, sigma=0.0, rng=None, ids=None, **plant):
+    """A MujocoPlant with the scenario's ``[plant]`` defaults, ``plant`` keys overriding them."""
+    from sim.plants.mujoco.plant import MujocoPlant
+    from sim.scenario import PlantConfig
+
+    r0 = np.asarray(r0, dtype=float)
+    v0 = np.zeros_like(r0) if v0 is None else v0
+    rng = np.random.default_rng(0) if rng is None else rng
+    return MujocoPlant(r0, v0, dt, sigma, rng, PlantConfig(kind="mujoco", **plant), ids)

@@ -7,9 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sim.episode import RunOptions, Setup, run_episode
-from sim.outputs import summarize
-from sim.tstar import find_tstar
+from sim.episode import run_episode
+from sim.runs.episode import summarize
+from sim.scenario.build import RunOptions, Setup
+from sim.studies.tstar import find_tstar
 from tests.conftest import SCENARIOS
 
 NOISE_FREE = RunOptions(estimator="truth", noise=False)

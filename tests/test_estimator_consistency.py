@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from estimator.base import InitialState
 from estimator.consistency import average_bounds, follower_nees, nees, nees_sequence
-from estimator.filters import make_filter
+from estimator.double_integrator import CooperativeEKF
 
 
 @pytest.mark.parametrize(
@@ -47,7 +48,7 @@ def test_vectorised_nees_equals_filterpys_reference():
 
 
 def test_follower_nees_per_follower_summed_and_joint():
-    f = make_filter(
+    f = CooperativeEKF(
         "joint",
         n_agents=5,
         leader_index=[0, 1, 2],
@@ -56,9 +57,13 @@ def test_follower_nees_per_follower_summed_and_joint():
         process_accel_std=0.5,
         range_std=0.03,
         azimuth_std=0.01,
+        gps_std=0.0,
+        initial_position_std=0.5,
+        initial_velocity_std=0.1,
+        gate_probability=0.9999,
     )
     r0 = np.array([[0, 0], [1, 0], [0, 1], [0.2, 0.2], [0.3, 0.4]], dtype=float)
-    f.reset(r0, np.zeros((5, 2)), np.random.default_rng(1))
+    f.reset(InitialState(r0, np.zeros((5, 2))), np.random.default_rng(1))
     f.x = np.array([1.0, 0.0, 0.5, 0.0, 0.0, 2.0, 0.0, -0.5])
     f.P = np.diag([1.0, 1.0, 0.25, 1.0, 4.0, 4.0, 1.0, 0.25])
     truth_r = np.zeros((2, 2))

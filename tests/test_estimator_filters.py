@@ -14,9 +14,10 @@ import pytest
 from numpy.testing import assert_allclose
 
 from estimator import models
-from estimator.base import Estimate
+from estimator.base import Estimate, InitialState, Motion
 from estimator.consistency import average_bounds, follower_nees, nis_samples
-from estimator.filters import KINDS, CooperativeEKF, conservative_truncation, make_filter
+from estimator.covariance import conservative_truncation
+from estimator.double_integrator import KINDS, CooperativeEKF
 from estimator.measurements import Measurements, RangeAzimuth
 
 DT = 0.1  # [s]
@@ -114,19 +115,24 @@ def new_filter(kind: str, scene: Scene = PAPER, **kwargs) -> CooperativeEKF:
         range_std=RANGE_STD,
         azimuth_std=AZIMUTH_STD,
         measures=scene.measures,
+        # what the tests were written with (the scenario's defaults are 0.1 m, 0.05 m/s: sim/scenario/config.py)
+        gps_std=0.0,
+        initial_position_std=0.5,
+        initial_velocity_std=0.1,
+        gate_probability=0.9999,
     )
     options.update(kwargs)
-    return make_filter(kind, **options)
+    return CooperativeEKF(kind, **options)
 
 
 def run(f: CooperativeEKF, steps: list[Step], seed: int = 99, each=None) -> CooperativeEKF:
     """Drive a filter like the episode loop: update, read, predict. ``each(k, f, step)`` after each update."""
-    f.reset(steps[0].r, steps[0].v, np.random.default_rng(seed))
+    f.reset(InitialState(steps[0].r, steps[0].v), np.random.default_rng(seed))
     for k, step in enumerate(steps):
         f.update(step.measurements)
         if each is not None:
             each(k, f, step)
-        f.predict(step.u, DT)
+        f.predict(Motion(step.u, DT))
     return f
 
 
@@ -164,12 +170,12 @@ def test_misuse_is_reported():
     f = new_filter("joint")
     with pytest.raises(RuntimeError, match="reset"):
         f.estimate()
-    f.reset(PAPER_POSITIONS, np.zeros((10, 2)), np.random.default_rng(0))
+    f.reset(InitialState(PAPER_POSITIONS, np.zeros((10, 2))), np.random.default_rng(0))
     good = simulate(PAPER, 1, 0)[0].measurements
     with pytest.raises(TypeError, match="needs Measurements"):
         f.update(object())
     with pytest.raises(ValueError, match=r"u: expected shape \(10, 2\)"):
-        f.predict(np.zeros((7, 2)), DT)
+        f.predict(Motion(np.zeros((7, 2)), DT))
     with pytest.raises(ValueError, match=r"gps_r, gps_v: expected \(3, 2\)"):
         f.update(Measurements(good.gps_r[:2], good.gps_v[:2], good.relative))
     with pytest.raises(ValueError, match="cannot measure itself"):
@@ -177,7 +183,7 @@ def test_misuse_is_reported():
     with pytest.raises(ValueError, match=r"rows must be in \[0, 10\)"):
         f.update(Measurements(good.gps_r, good.gps_v, RangeAzimuth(np.array([3]), np.array([10]), np.ones((1, 2)))))
     with pytest.raises(TypeError, match="Generator"):
-        f.reset(PAPER_POSITIONS, np.zeros((10, 2)), 0)
+        f.reset(InitialState(PAPER_POSITIONS, np.zeros((10, 2))), 0)
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -213,7 +219,7 @@ def test_reset_draws_the_initial_estimate_from_P0_around_the_truth():
     rng = np.random.default_rng(3)
     errors = []
     for _ in range(2000):
-        f.reset(r0, v0, rng)
+        f.reset(InitialState(r0, v0), rng)
         errors.append(f.x - truth)
     errors = np.array(errors).reshape(-1, 7, 4)  # (draws, follower, [x, y, vx, vy])
     # 14000 draws per column: the sample std is within 2.5% of the truth with overwhelming probability
@@ -225,7 +231,7 @@ def test_reset_draws_the_initial_estimate_from_P0_around_the_truth():
 
 def test_update_without_relative_measurements_only_refreshes_the_gps():
     f = new_filter("joint")
-    f.reset(PAPER_POSITIONS, np.zeros((10, 2)), np.random.default_rng(0))
+    f.reset(InitialState(PAPER_POSITIONS, np.zeros((10, 2))), np.random.default_rng(0))
     x, P = f.x.copy(), f.P.copy()
     gps = PAPER_POSITIONS[LEADERS] + 1.0
     f.update(Measurements(gps, np.zeros((3, 2)), None))
@@ -236,13 +242,13 @@ def test_update_without_relative_measurements_only_refreshes_the_gps():
 
 def test_predict_propagates_every_block_with_F_including_cross_covariances():
     f = new_filter("joint")
-    f.reset(PAPER_POSITIONS, np.zeros((10, 2)), np.random.default_rng(0))
+    f.reset(InitialState(PAPER_POSITIONS, np.zeros((10, 2))), np.random.default_rng(0))
     rng = np.random.default_rng(1)
     A = rng.standard_normal((28, 28))
     f.P = A @ A.T  # a dense covariance
     P, x = f.P.copy(), f.x.copy()
     u = rng.standard_normal((10, 2))
-    f.predict(u, 0.2)
+    f.predict(Motion(u, 0.2))
     F, G = models.double_integrator(0.2)
     Q = models.double_integrator_Q(0.2, SIGMA_ACCEL)
     for i in range(7):
@@ -302,14 +308,14 @@ def test_joint_filter_with_linear_measurements_equals_a_plain_kalman_filter(meth
     f = new_filter(
         "joint", measurement_model="relative_position", gps_std=0.05, gate_probability=None, update_method=method
     )
-    f.reset(steps[0].r, steps[0].v, np.random.default_rng(7))
+    f.reset(InitialState(steps[0].r, steps[0].v), np.random.default_rng(7))
     reference = hand_written_kalman_filter(steps, f.x, f.P, gps_std=0.05)
     for step, (x, P, sigma) in zip(steps, reference, strict=True):
         f.update(step.measurements)
         assert_allclose(f.x, x, rtol=0, atol=1e-10)
         assert_allclose(f.P, P, rtol=0, atol=1e-10)
         assert f.sigma_max_obs == pytest.approx(sigma, abs=1e-9)
-        f.predict(step.u, DT)
+        f.predict(Motion(step.u, DT))
     assert f.used == sum(len(s.measurements.relative) for s in steps) and f.gated == 0
     assert len(f.sigma_max_obs_history) == 300
 
@@ -326,7 +332,7 @@ def test_batch_and_sequential_updates_agree_to_first_order_for_range_azimuth():
 def test_observer_check_is_recorded_before_the_first_predict():
     f = new_filter("joint")
     step = simulate(PAPER, 1, 0)[0]
-    f.reset(step.r, step.v, np.random.default_rng(0))
+    f.reset(InitialState(step.r, step.v), np.random.default_rng(0))
     f.update(step.measurements)  # uses the constructor's dt for F
     assert len(f.sigma_max_obs_history) == 1 and np.isfinite(f.sigma_max_obs) and f.sigma_max_obs > 0
 
@@ -548,14 +554,14 @@ def test_decentralized_covariance_dominates_the_joint_covariance_for_a_linear_mo
     options = dict(measurement_model="relative_position", gate_probability=None)
     joint, dec = new_filter("joint", **options), new_filter("decentralized", **options)
     for f in (joint, dec):
-        f.reset(steps[0].r, steps[0].v, np.random.default_rng(0))
+        f.reset(InitialState(steps[0].r, steps[0].v), np.random.default_rng(0))
     gaps = []
     for step in steps:
         for f in (joint, dec):
             f.update(step.measurements)
         gaps.append(np.linalg.eigvalsh(dec.P - joint.P)[0] / np.abs(joint.P).max())
         for f in (joint, dec):
-            f.predict(step.u, DT)
+            f.predict(Motion(step.u, DT))
     assert min(gaps) > -1e-10
     assert np.trace(dec.P) > np.trace(joint.P)  # and the bound is not the joint filter itself
 
@@ -673,7 +679,7 @@ def test_a_leader_as_observer_is_an_anchor_like_a_leader_as_target(kind):
     filters = []
     for observer, target, zz in ((3, 0, z), (0, 3, -z)):
         f = new_filter(kind, measurement_model="relative_position", gps_std=0.1)
-        f.reset(step.r, step.v, np.random.default_rng(0))
+        f.reset(InitialState(step.r, step.v), np.random.default_rng(0))
         f.update(Measurements(gps, step.v[LEADERS], RangeAzimuth(np.array([observer]), np.array([target]), zz)))
         filters.append(f)
     assert_allclose(filters[0].x, filters[1].x, atol=1e-12)

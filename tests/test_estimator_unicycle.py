@@ -13,7 +13,7 @@ from scipy.stats import chi2
 
 from estimator import models
 from estimator.consistency import average_bounds, nees
-from estimator.filters import drop_blocks_conservatively
+from estimator.covariance import drop_blocks_conservatively
 from estimator.unicycle import (
     KINDS,
     UnicycleCL,
@@ -150,6 +150,7 @@ R_RB = np.diag([0.05**2, 0.01**2])
 
 
 def make(kind: str, n: int = 3, **kwargs) -> UnicycleCL:
+    kwargs.setdefault("gate_probability", 0.999)
     f = UnicycleCL(kind, n_robots=n, landmarks=LANDMARKS, **kwargs)
     rng = np.random.default_rng(7)
     x0 = random_poses(rng, n) * [0.3, 0.3, 1.0]
@@ -162,7 +163,7 @@ def make(kind: str, n: int = 3, **kwargs) -> UnicycleCL:
 
 def test_unknown_kind_and_bad_shapes_are_errors():
     with pytest.raises(ValueError, match="valid kinds: joint, decentralized, naive, odometry"):
-        UnicycleCL("ukf", n_robots=2)
+        UnicycleCL("ukf", n_robots=2, gate_probability=None)
     f = make("joint")
     with pytest.raises(ValueError, match="x0: expected shape"):
         f.reset(np.zeros((2, 3)), np.eye(3))
@@ -173,7 +174,7 @@ def test_unknown_kind_and_bad_shapes_are_errors():
     with pytest.raises(ValueError, match="delta"):
         f.predict_increment(np.zeros((2, 3)), np.zeros((2, 3, 3)))
     with pytest.raises(RuntimeError, match="reset"):
-        UnicycleCL("joint", n_robots=2).update([0], [1], [[1.0, 0.0]], R_RB)
+        UnicycleCL("joint", n_robots=2, gate_probability=None).update([0], [1], [[1.0, 0.0]], R_RB)
 
 
 def test_joint_range_bearing_update_equals_filterpy():

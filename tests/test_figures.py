@@ -12,10 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim import figures
-from sim.episode import RunOptions, run_episode
-from sim.figures import DPI, FIGSIZE, FiguresError, draw_figures, load_run, safety_margins
-from sim.outputs import summarize, write_json, write_trajectory
+from sim.episode import run_episode
+from sim.runs.atomic import write_json
+from sim.runs.episode import read_run, summarize, write_trajectory
+from sim.scenario.build import RunOptions
+from sim.viz import figures
+from sim.viz.figures import DPI, FIGSIZE, draw_figures, safety_margins
 from tests.conftest import ROOT
 
 SEED = 3
@@ -74,7 +76,7 @@ def test_figures_are_redrawn_from_the_trajectory_file_alone(run_dir, tmp_path):
     shutil.copy(folder / "trajectory.npz", copy)
     shutil.copy(folder / "summary.json", copy)
     code = (
-        "import sys; from sim.figures import draw_figures; print(len(draw_figures(sys.argv[1])));"
+        "import sys; from sim.viz.figures import draw_figures; print(len(draw_figures(sys.argv[1])));"
         "assert 'rerun' not in sys.modules"
     )
     done = subprocess.run(
@@ -90,13 +92,13 @@ def test_without_summary_the_figures_still_draw(run_dir, tmp_path):
     shutil.copy(folder / "trajectory.npz", tmp_path)
     paths = draw_figures(tmp_path)
     assert [p.stem for p in paths] == ALL
-    run = load_run(tmp_path)
+    run = read_run(tmp_path)
     assert run.summary is None and run.get("thresholds", "delta_m") is None
 
 
 def test_safety_margins_from_the_file_equal_the_episode_monitor(run_dir):
     folder, result = run_dir
-    m = safety_margins(load_run(folder))
+    m = safety_margins(read_run(folder))
     np.testing.assert_allclose(m["min_separation"], result.safety.min_separation, rtol=1e-12)
     np.testing.assert_allclose(m["max_deviation"], result.safety.max_deviation, rtol=1e-12)
     np.testing.assert_allclose(m["min_containment"], result.safety.min_containment, rtol=1e-9, atol=1e-12)
@@ -104,7 +106,7 @@ def test_safety_margins_from_the_file_equal_the_episode_monitor(run_dir):
 
 def test_thresholds_and_bounds_come_from_the_summary(run_dir):
     folder, _ = run_dir
-    run = load_run(folder)
+    run = read_run(folder)
     summary = json.loads((folder / "summary.json").read_text())
     assert run.get("thresholds", "collision_m") == summary["thresholds"]["collision_m"]
     assert figures.nees_bounds(run) == tuple(summary["nees_bounds"])
@@ -125,9 +127,9 @@ def test_no_nees_figure_without_covariances(tmp_path, paper10_setup):
 
 
 def test_a_folder_without_trajectory_is_a_one_line_error(tmp_path):
-    with pytest.raises(FiguresError, match=r"trajectory\.npz: no such file") as err:
+    with pytest.raises(match=r"trajectory\.npz: no such file") as err:
         draw_figures(tmp_path)
     assert "\n" not in str(err.value)
     (tmp_path / "trajectory.npz").write_bytes(b"not a zip")
-    with pytest.raises(FiguresError, match="not a trajectory file of cdcl"):
+    with pytest.raises(match="not a trajectory file of cdcl"):
         draw_figures(tmp_path)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from control.laws import follower_control, follower_loop_matrix, leader_control, loop_matrix, spectral_radius
-from sim.plants import PointPlant
+from sim.plants.point import PointPlant
 
 G1, G2, DT = 6.0, 9.0, 0.1
 

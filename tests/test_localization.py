@@ -12,9 +12,10 @@ import numpy as np
 import pytest
 
 from estimator.consistency import average_bounds
-from sim.episode import RunOptions, Setup, run_episode
-from sim.outputs import position_nees, summarize
+from sim.episode import run_episode
+from sim.runs.episode import position_nees, summarize
 from sim.scenario import load_scenario
+from sim.scenario.build import RunOptions, Setup
 from tests.conftest import PAPER10
 
 RUNS = 50

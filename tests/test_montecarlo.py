@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from sim.episode import RunOptions, Setup, run_episode
-from sim.montecarlo import (
+from sim.episode import run_episode
+from sim.scenario import load_scenario
+from sim.scenario.build import RunOptions, Setup
+from sim.studies.montecarlo import (
     DaskExecutor,
     Feasibility,
     Job,
@@ -20,8 +22,7 @@ from sim.montecarlo import (
     run_seed,
     wilson_interval,
 )
-from sim.scenario import load_scenario
-from sim.tstar import find_tstar
+from sim.studies.tstar import find_tstar
 from tests.conftest import PAPER10
 
 JOINT = RunOptions(seed=3, estimator="joint", noise=True)

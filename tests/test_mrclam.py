@@ -1,4 +1,4 @@
-"""The MRCLAM loader and replay (sim/mrclam.py).
+"""The MRCLAM loader and replay (sim/datasets/mrclam/).
 
 The real-data tests read Dataset 7 from ``../shared/data/mrclam/MRCLAM_Dataset7`` relative to the repository
 (the project never copies it) and are skipped, saying so, where it is absent. The loader's format handling
@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from sim import mrclam
+from estimator.models import wrap_angle
+from sim.datasets.mrclam import calibration, loader, replay
+from sim.runs import mrclam as mrclam_run
 
 ROOT = Path(__file__).resolve().parents[1]
 DATASET7 = ROOT.parent / "shared" / "data" / "mrclam" / "MRCLAM_Dataset7"
@@ -60,7 +62,7 @@ def write_folder(path: Path) -> Path:
 
 
 def test_loader_maps_barcodes_aligns_clocks_and_interpolates(tmp_path):
-    data = mrclam.load_dataset(write_folder(tmp_path / "MRCLAM_Dataset0"))
+    data = loader.load_dataset(write_folder(tmp_path / "MRCLAM_Dataset0"))
     assert data.name == "MRCLAM_Dataset0"
     assert data.t0 == 1000.0 and data.start == 0.5 and data.end == 3.0
     assert_allclose(data.duration, 2.5)
@@ -76,7 +78,7 @@ def test_loader_maps_barcodes_aligns_clocks_and_interpolates(tmp_path):
     # Between 3.1 and -3.1 rad the heading passes through ±π (the short arc), not through 0.
     pose = r1.pose_at([1.5, 0.5, -1.0, 10.0])
     assert_allclose(pose[0, :2], [1.5, 0.0])
-    assert abs(mrclam._wrap(pose[0, 2] - np.pi)) < 1e-9
+    assert abs(wrap_angle(pose[0, 2] - np.pi)) < 1e-9
     assert_allclose(pose[1], [0.5, 0.0, 3.05])
     assert_allclose(pose[2:, :2], [[0.0, 0.0], [3.0, 1.0]])  # the end samples are held outside the span
     with pytest.raises(KeyError, match="no robot 6"):
@@ -85,25 +87,25 @@ def test_loader_maps_barcodes_aligns_clocks_and_interpolates(tmp_path):
 
 def test_loader_errors_name_the_file(tmp_path):
     folder = write_folder(tmp_path / "d")
-    with pytest.raises(mrclam.DatasetError, match="not a folder"):
-        mrclam.load_dataset(tmp_path / "missing")
+    with pytest.raises(loader.DatasetError, match="not a folder"):
+        loader.load_dataset(tmp_path / "missing")
     (folder / "Robot3_Odometry.dat").write_text("1.0 2.0\n")
-    with pytest.raises(mrclam.DatasetError, match=r"Robot3_Odometry.dat: expected 3 columns, got 2"):
-        mrclam.load_dataset(folder)
+    with pytest.raises(loader.DatasetError, match=r"Robot3_Odometry.dat: expected 3 columns, got 2"):
+        loader.load_dataset(folder)
     (folder / "Robot3_Odometry.dat").unlink()
-    with pytest.raises(mrclam.DatasetError, match=r"Robot3_Odometry.dat: missing"):
-        mrclam.load_dataset(folder)
+    with pytest.raises(loader.DatasetError, match=r"Robot3_Odometry.dat: missing"):
+        loader.load_dataset(folder)
     (folder / "Barcodes.dat").write_text("1 x\n")
-    with pytest.raises(mrclam.DatasetError, match=r"Barcodes.dat: not a table of numbers"):
-        mrclam.load_dataset(folder)
-    assert issubclass(mrclam.DatasetError, mrclam.MrclamError)
+    with pytest.raises(loader.DatasetError, match=r"Barcodes.dat: not a table of numbers"):
+        loader.load_dataset(folder)
+    assert issubclass(loader.DatasetError, loader.MrclamError)
 
 
 def test_repeats_count_the_pair_in_the_window():
     t = np.array([0.0, 0.5, 1.0, 1.2, 1.2, 5.0, 0.7])
     pair = np.array([1, 1, 1, 2, 1, 1, 2])
-    assert mrclam._repeats(t, pair, 1.0).tolist() == [1, 2, 2, 2, 3, 1, 1]
-    assert mrclam._repeats(t, pair, 0.0).tolist() == [1] * 7
+    assert replay._repeats(t, pair, 1.0).tolist() == [1, 2, 2, 2, 3, 1, 1]
+    assert replay._repeats(t, pair, 0.0).tolist() == [1] * 7
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -111,22 +113,23 @@ def test_repeats_count_the_pair_in_the_window():
 
 
 @pytest.fixture(scope="module")
-def d7() -> mrclam.Dataset:
+def d7() -> loader.Dataset:
     if not DATASET7.is_dir():
         pytest.skip(f"MRCLAM Dataset 7 not found at {DATASET7} (the project does not copy it)")
-    return mrclam.load_dataset(DATASET7)
+    return loader.load_dataset(DATASET7)
 
 
 @pytest.fixture(scope="module")
 def runs(d7):
     """The first 600 s of Dataset 7 (never seen by the noise fit), replayed once per configuration."""
-    cache: dict[tuple, dict] = {}
+    cache: dict[tuple, mrclam_run.MrclamRun] = {}
 
-    def get(estimator="joint", measurements="all", anchor=None, noise=None):
+    def get(estimator="joint", measurements="all", anchor=None, noise=None, whole=False):
+        """The run's summary record (the whole MrclamRun with ``whole``)."""
         key = (estimator, measurements, anchor, None if noise is None else noise.fitted_on)
         if key not in cache:
-            cache[key] = mrclam.run_mrclam(d7, estimator, measurements, anchor, 600.0, noise=noise)
-        return cache[key]
+            cache[key] = replay.run_mrclam(d7, estimator, measurements, anchor, 600.0, noise=noise)
+        return cache[key] if whole else cache[key].summary
 
     return get
 
@@ -160,21 +163,21 @@ def test_a_landmark_measurement_agrees_with_ground_truth_geometry(d7):
     pose = r.pose_at(m[0])[0]
     d = d7.landmark(15) - pose[:2]
     assert m[2] - np.hypot(*d) == pytest.approx(0.06, abs=0.01)
-    assert abs(mrclam._wrap(m[3] - np.arctan2(d[1], d[0]) + pose[2])) < 0.01
+    assert abs(wrap_angle(m[3] - np.arctan2(d[1], d[0]) + pose[2])) < 0.01
     # All landmark measurements: centred, and 95% inside the noise model's 3-sigma box.
-    res = mrclam.measurement_residuals(d7, (0.0, 900.0))
+    res = calibration.measurement_residuals(d7, (0.0, 900.0))
     res = res[res[:, 2] >= 6]
     assert abs(np.median(res[:, 3])) < 0.03 and abs(np.median(res[:, 4])) < 0.005
-    sigma_r = mrclam.NOISE.range_std + mrclam.NOISE.range_std_per_m * res[:, 5]
-    sigma_b = np.asarray(mrclam.NOISE.bearing_std)[res[:, 1].astype(int) - 1]
+    sigma_r = calibration.NOISE.range_std + calibration.NOISE.range_std_per_m * res[:, 5]
+    sigma_b = np.asarray(calibration.NOISE.bearing_std)[res[:, 1].astype(int) - 1]
     inside = (np.abs(res[:, 3]) < 3 * sigma_r) & (np.abs(res[:, 4]) < 3 * sigma_b)
     assert inside.mean() > 0.95
 
 
 @needs_dataset
 def test_calibration_reproduces_the_default_noise_model(d7):
-    fitted = mrclam.calibrate(d7)
-    for key, value in mrclam.NOISE.as_dict().items():
+    fitted = calibration.calibrate(d7)
+    for key, value in calibration.NOISE.as_dict().items():
         if key == "fitted_on":
             assert fitted.fitted_on == "MRCLAM_Dataset7 600-900 s, odometry horizon 16 s, inflation 2"
         else:
@@ -202,7 +205,7 @@ def test_joint_filter_on_the_first_600_s(runs):
 @needs_dataset
 def test_straightforward_ekf_is_overconfident_and_the_fitted_model_is_not(runs):
     """The before/after of the consistency work on the scored window (the noise fit never saw it)."""
-    before, after = runs("joint", "all", noise=mrclam.STRAIGHTFORWARD), runs("joint", "all")
+    before, after = runs("joint", "all", noise=calibration.STRAIGHTFORWARD), runs("joint", "all")
     assert before["anees"] > 8.0
     assert after["anees"] <= 3.0
     assert after["mean_rmse_m"] < before["mean_rmse_m"]
@@ -232,8 +235,8 @@ def test_decentralized_is_conservative_and_naive_overconfident(runs):
 
 @needs_dataset
 def test_outputs_follow_the_contract(runs, tmp_path):
-    summary = runs("joint", "robots", anchor=1)
-    paths = mrclam.write_outputs(summary, tmp_path / "out")
+    summary = runs("joint", "robots", anchor=1, whole=True)
+    paths = mrclam_run.write_mrclam_run(summary, tmp_path / "out")
     record = json.loads(paths["summary"].read_text())
     assert CONTRACT_KEYS <= set(record) and "arrays" not in record
     assert record["estimator"] == "joint" and record["dataset"] == "MRCLAM_Dataset7"
@@ -247,7 +250,7 @@ def test_outputs_follow_the_contract(runs, tmp_path):
         assert npz["meas_z"].shape == (npz["meas_t"].size, 2) and npz["meas_accepted"].dtype == bool
         assert npz["gps_z"].shape == (600, 2) and npz["landmarks"].shape == (15, 2)
         assert npz["meas_accepted"].sum() + npz["gps_accepted"].sum() == record["measurements"]["used"]
-    assert "MRCLAM_Dataset7: 600 s, joint filter, robots measurements, anchor 1" in mrclam.describe(summary)
+    assert "MRCLAM_Dataset7: 600 s, joint filter, robots measurements, anchor 1" in summary.describe()
 
 
 @needs_dataset
@@ -260,15 +263,15 @@ def test_bad_input_is_rejected(d7):
         (dict(start=900.0), "start must be in"),
         (dict(duration=0.05), "shorter than one sample period"),
     ]:
-        with pytest.raises(mrclam.MrclamError, match=match):
-            mrclam.run_mrclam(d7, **kwargs)
+        with pytest.raises(loader.MrclamError, match=match):
+            replay.run_mrclam(d7, **kwargs)
 
 
 @needs_dataset
 def test_gps_noise_depends_only_on_the_seed(d7):
-    a = mrclam.run_mrclam(d7, "joint", "robots", anchor=2, duration=30.0, seed=5, keep_arrays=False)
-    b = mrclam.run_mrclam(d7, "joint", "robots", anchor=2, duration=30.0, seed=5, keep_arrays=False)
-    c = mrclam.run_mrclam(d7, "joint", "robots", anchor=2, duration=30.0, seed=6, keep_arrays=False)
+    a = replay.run_mrclam(d7, "joint", "robots", anchor=2, duration=30.0, seed=5, keep_arrays=False).summary
+    b = replay.run_mrclam(d7, "joint", "robots", anchor=2, duration=30.0, seed=5, keep_arrays=False).summary
+    c = replay.run_mrclam(d7, "joint", "robots", anchor=2, duration=30.0, seed=6, keep_arrays=False).summary
     assert a["rmse_m"] == b["rmse_m"] and a["anees"] == b["anees"]
     assert a["rmse_m"] != c["rmse_m"]
 
@@ -279,7 +282,7 @@ def test_the_full_dataset_runs_in_under_30_s():
     import time
 
     t = time.perf_counter()
-    summary = mrclam.run_mrclam(DATASET7, "joint", "all", keep_arrays=False)
+    summary = replay.run_mrclam(DATASET7, "joint", "all", keep_arrays=False).summary
     elapsed = time.perf_counter() - t
     assert summary["duration_s"] == pytest.approx(899.99, abs=0.01)
     assert elapsed < 30.0, f"{elapsed:.1f} s (loading included)"

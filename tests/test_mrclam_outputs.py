@@ -22,9 +22,13 @@ import pytest
 from numpy.testing import assert_allclose
 from rerun.chunk import RrdReader
 
-from sim import mrclam
-from sim.figures import DPI, FIGSIZE, FiguresError, draw_mrclam_figures, load_mrclam_run
-from sim.recording import ACCEPTED, CHI2_2DOF_95, GATED, RecordingError, measurement_rays, record_mrclam
+from estimator.models import wrap_angle
+from sim.datasets.mrclam import replay
+from sim.runs import RunFolderError
+from sim.runs import mrclam as mrclam_run
+from sim.runs.mrclam import read_mrclam_run
+from sim.viz.figures import DPI, FIGSIZE, draw_mrclam_figures
+from sim.viz.recording import ACCEPTED, CHI2_2DOF_95, GATED, measurement_rays, record_mrclam
 from tests.test_figures import png_size
 from tests.test_mrclam import DATASET7, needs_dataset
 
@@ -81,8 +85,8 @@ def run(tmp_path_factory):
     if not DATASET7.is_dir():
         pytest.skip(f"MRCLAM Dataset 7 not found at {DATASET7} (the project does not copy it)")
     folder = tmp_path_factory.mktemp("mrclam")
-    summary = mrclam.run_mrclam(DATASET7, "joint", "all", duration=DURATION)
-    mrclam.write_outputs(summary, folder)
+    summary = replay.run_mrclam(DATASET7, "joint", "all", duration=DURATION)
+    mrclam_run.write_mrclam_run(summary, folder)
     record_mrclam(folder / "run.rrd", summary)
     with np.load(folder / "trajectory.npz") as z:
         traj = {k: z[k] for k in z.files}
@@ -183,11 +187,11 @@ def test_measurement_rays_closed_form():
 def test_accepted_and_gated_rays_have_their_colours(run, tmp_path):
     _, summary, _, _ = run
     record = copy.deepcopy(summary)
-    accepted = record["arrays"]["meas_accepted"]
+    accepted = record.arrays["meas_accepted"]
     accepted[::7] = False  # as if the gate had rejected these
     rrd = read_rrd(record_mrclam(tmp_path / "run.rrd", record))
     colors = [c for row in rrd["world/measurements"]["temporal"]["LineStrips2D:colors"] for c in row]
-    order = np.argsort(record["arrays"]["meas_t"], kind="stable")
+    order = np.argsort(record.arrays["meas_t"], kind="stable")
     packed = {  # rerun packs RGBA as 0xRRGGBBAA
         True: int.from_bytes(bytes(ACCEPTED), "big"),
         False: int.from_bytes(bytes(GATED), "big"),
@@ -214,7 +218,7 @@ def test_error_and_nees_series_equal_the_trajectory(run):
     t = traj["t"][SAMPLE]
     e = traj["r_hat"][SAMPLE, row] - traj["r"][SAMPLE, row]
     assert_allclose(at_time(rrd["plots/position_error/4"], "Scalars:scalars", t), [*e, np.linalg.norm(e)], atol=1e-12)
-    heading = mrclam._wrap(traj["theta_hat"][SAMPLE, row] - traj["theta"][SAMPLE, row])
+    heading = wrap_angle(traj["theta_hat"][SAMPLE, row] - traj["theta"][SAMPLE, row])
     assert_allclose(at_time(rrd["plots/heading_error/4"], "Scalars:scalars", t), [heading], atol=1e-12)
     logged = np.array(rrd["plots/nees"]["temporal"]["Scalars:scalars"])
     summary = json.loads((folder / "summary.json").read_text())
@@ -251,8 +255,8 @@ def test_summary_document_and_blueprint(run):
 
 @needs_dataset
 def test_gps_fixes_of_an_anchored_run(tmp_path):
-    summary = mrclam.run_mrclam(DATASET7, "joint", "robots", anchor=1, duration=10.0)
-    a = summary["arrays"]
+    summary = replay.run_mrclam(DATASET7, "joint", "robots", anchor=1, duration=10.0)
+    a = summary.arrays
     rrd = read_rrd(record_mrclam(tmp_path / "run.rrd", summary))
     gps = rrd["world/gps"]["temporal"]
     np.testing.assert_array_equal(gps["sim_time"], ns(a["gps_t"]))
@@ -275,14 +279,15 @@ def test_recorded_again_from_the_folder_alone(run, tmp_path):
 
 
 def test_recording_errors_leave_no_file(tmp_path):
-    with pytest.raises(RecordingError, match="not the output folder of `cdcl mrclam`") as err:
+    with pytest.raises(RunFolderError, match="not the output folder of `cdcl mrclam`") as err:
         record_mrclam(tmp_path / "run.rrd", tmp_path)
     assert "\n" not in str(err.value)
     with pytest.raises(ValueError, match="has no arrays"):
-        record_mrclam(tmp_path / "run.rrd", {"dataset": "MRCLAM_Dataset7"})
-    a = {"t": np.arange(3.0), "ids": np.array([1, 2]), "r": np.zeros((3, 2, 2)), "r_hat": np.zeros((3, 2))}
+        record_mrclam(tmp_path / "run.rrd", mrclam_run.MrclamRun({"dataset": "MRCLAM_Dataset7"}))
+    a = {k: np.zeros(0) for k in mrclam_run.TRAJECTORY_KEYS}
+    a.update({"t": np.arange(3.0), "ids": np.array([1, 2]), "r": np.zeros((3, 2, 2)), "r_hat": np.zeros((3, 2))})
     with pytest.raises(ValueError, match=r"arrays\['r_hat'\]: expected \(3, 2, 2\)"):
-        record_mrclam(tmp_path / "run.rrd", {"arrays": a})
+        mrclam_run.MrclamRun({}, a)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -318,9 +323,9 @@ def test_figures_are_not_blank(drawn):
 
 @needs_dataset
 def test_figures_have_labelled_axes_with_units_and_a_legend_by_robot(run):
-    from sim.figures import MRCLAM_FIGURES
+    from sim.viz.figures import MRCLAM_FIGURES
 
-    files = load_mrclam_run(run[0])
+    files = read_mrclam_run(run[0])
     for name, draw in MRCLAM_FIGURES.items():
         fig = draw(files)
         for ax in fig.axes:
@@ -340,7 +345,7 @@ def test_figures_are_redrawn_from_the_folder_alone(run, tmp_path):
     for name in ("summary.json", "trajectory.npz"):
         shutil.copy(folder / name, copied)
     code = (
-        "import sys; from sim.figures import draw_mrclam_figures; print(len(draw_mrclam_figures(sys.argv[1])));"
+        "import sys; from sim.viz.figures import draw_mrclam_figures; print(len(draw_mrclam_figures(sys.argv[1])));"
         "assert 'rerun' not in sys.modules"
     )
     done = subprocess.run(
@@ -353,17 +358,17 @@ def test_figures_are_redrawn_from_the_folder_alone(run, tmp_path):
 
 @needs_dataset
 def test_the_folder_is_told_apart_from_a_simulated_run(run, tmp_path):
-    assert mrclam.is_output_folder(run[0])
-    assert not mrclam.is_output_folder(tmp_path)
+    assert mrclam_run.is_mrclam_folder(run[0])
+    assert not mrclam_run.is_mrclam_folder(tmp_path)
     (tmp_path / "summary.json").write_text(json.dumps({"scenario": "paper10", "seed": 0}))
-    assert not mrclam.is_output_folder(tmp_path)
+    assert not mrclam_run.is_mrclam_folder(tmp_path)
 
 
 def test_a_folder_without_outputs_is_a_one_line_error(tmp_path):
-    with pytest.raises(FiguresError, match="not the output folder of `cdcl mrclam`") as err:
+    with pytest.raises(match="not the output folder of `cdcl mrclam`") as err:
         draw_mrclam_figures(tmp_path)
     assert "\n" not in str(err.value)
     (tmp_path / "summary.json").write_text("{}")
     np.savez(tmp_path / "trajectory.npz", t=np.arange(3.0))
-    with pytest.raises(FiguresError, match=r"trajectory\.npz: not an MRCLAM trajectory \(no P, gps_accepted,"):
+    with pytest.raises(match=r"trajectory\.npz: not an MRCLAM trajectory \(no P, gps_accepted,"):
         draw_mrclam_figures(tmp_path)

@@ -1,5 +1,5 @@
-"""The drive laws of sim/drive.py against closed forms: feedback linearization of the look-ahead point, the
-wheel map and the dead reckoning (no MuJoCo here)."""
+"""The drive laws of sim/plants/mujoco/drive.py and the kinematics of estimator/diffdrive.py against closed
+forms: feedback linearization of the look-ahead point, the wheel map and the dead reckoning (no MuJoCo here)."""
 
 from __future__ import annotations
 
@@ -7,15 +7,8 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from sim.drive import (
-    DiffDriveGeometry,
-    Odometry,
-    body_rates,
-    lookahead_rates,
-    lookahead_velocity,
-    wheel_accelerations,
-    wheel_speeds,
-)
+from estimator.diffdrive import DiffDriveGeometry, body_rates, lookahead_velocity, wheel_speeds
+from sim.plants.mujoco.drive import Odometry, lookahead_rates, wheel_accelerations
 
 GEOMETRY = DiffDriveGeometry(wheel_radius=0.1, track=0.42, lookahead=0.15, max_wheel_speed=20.0)
 

@@ -7,9 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sim.episode import RunOptions, Setup, run_episode
-from sim.outputs import summarize
+from sim.episode import run_episode
+from sim.runs.episode import summarize
 from sim.scenario import load_scenario
+from sim.scenario.build import RunOptions, Setup
 from tests.conftest import SCENARIOS
 
 TRAVEL_TIME = 30.0  # [s] within the diffdrive's 2 m/s (paper10's 12 s needs 3.96 m/s)

@@ -4,6 +4,8 @@ are not, wheels are never seen, and the vectorised scan and detector agree with 
 
 from __future__ import annotations
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
@@ -11,12 +13,18 @@ from numpy.testing import assert_allclose, assert_array_equal
 from scipy.optimize import least_squares
 
 from estimator.measurements import Measurements
-from sim import mujoco_plant as mp
-from sim.lidar import LIDAR_GROUPS, Lidar, LidarSensor, detect_robots, visible_groups
-from sim.mujoco_plant import MujocoPlant
-from sim.scenario import NoiseConfig, PlantConfig
-from sim.sensors import wrap_angle
-from tests.conftest import PAPER10_REFERENCE
+from estimator.models import wrap_angle
+from sim.plants.mujoco import scene as mp
+from sim.plants.mujoco.physics import Physics
+from sim.plants.mujoco.plant import MujocoPlant
+from sim.scenario import PlantConfig, config, load_scenario
+from sim.scenario.build import Setup, localization_pairs, make_sensors
+from sim.sensors.gps import LeaderGps
+from sim.sensors.lidar import LIDAR_GROUPS, Lidar, LidarSensor, detect_robots, visible_groups
+from sim.sensors.suite import SensorSuite
+from tests.conftest import PAPER10_REFERENCE, SCENARIOS, lidar_sensor, mujoco_plant
+
+RAYS, MAX_RANGE = PlantConfig().lidar_rays, PlantConfig().lidar_max_range  # the scenario's defaults
 
 DT = 0.1  # [s]
 LEADERS = np.array([0, 1, 2])
@@ -24,16 +32,18 @@ PAPER10_PAIRS = np.array([[3, 0], [4, 1], [5, 2], [6, 3], [7, 8], [8, 4], [9, 5]
 
 
 def plant(r0, robot="diffdrive", heading=0.0, arena="floor") -> MujocoPlant:
-    r0 = np.asarray(r0, dtype=float)
-    return MujocoPlant(r0, np.zeros_like(r0), DT, 0.0, np.random.default_rng(0), robot=robot,
-                       initial_heading=heading, arena=arena)  # fmt: skip
+    return mujoco_plant(r0, dt=DT, robot=robot, initial_heading=heading, arena=arena)
 
 
 def sensor(p: MujocoPlant, pairs=None, std=(0.0, 0.0), seed=1, **kw) -> LidarSensor:
     n = p.n_robots
     if pairs is None:
         pairs = np.array([(i, j) for i in range(n) for j in range(n) if i != j])
-    return LidarSensor(p.physics, pairs, LEADERS[: min(3, n)], std[0], std[1], 1, np.random.default_rng(seed), **kw)
+    return lidar_sensor(p.physics, pairs, std[0], std[1], np.random.default_rng(seed), **kw)
+
+
+def suite(p: MujocoPlant, lidar: LidarSensor, period_steps: int, gps_std: float = 0.0) -> SensorSuite:
+    return SensorSuite(LeaderGps(LEADERS, gps_std=gps_std, rng=lidar._rng), lidar, period_steps, None)
 
 
 def truth(p: MujocoPlant, observer: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -41,7 +51,7 @@ def truth(p: MujocoPlant, observer: np.ndarray, target: np.ndarray) -> np.ndarra
     return np.column_stack([np.hypot(d[:, 0], d[:, 1]), np.arctan2(d[:, 1], d[:, 0])])
 
 
-@pytest.mark.parametrize("robot", mp.ROBOTS)
+@pytest.mark.parametrize("robot", config.ROBOTS)
 @pytest.mark.parametrize(
     ("distance", "azimuth", "heading"),
     [(1.0, 0.0, 0.0), (4.0, 0.7, 0.3), (7.5, -2.0, 1.2), (12.0, 3.1, -0.4), (3.0, -np.pi + 0.002, 2.5)],
@@ -51,7 +61,7 @@ def test_robot_at_known_distance_and_bearing_is_measured_within_2cm_and_0_01rad(
     observer = np.array([1.0, 2.0])
     target = observer + distance * np.array([np.cos(azimuth), np.sin(azimuth)])
     p = plant([observer, target], robot=robot, heading=np.array([heading, -1.0]))
-    rel = sensor(p).measure(0, p.r, p.v).relative
+    rel = sensor(p).relative()
     assert_array_equal(rel.observer, [0, 1]) and assert_array_equal(rel.target, [1, 0])
     z = truth(p, rel.observer, rel.target)
     assert np.all(np.abs(rel.z[:, 0] - z[:, 0]) < 0.02)
@@ -64,13 +74,13 @@ def test_robot_at_known_distance_and_bearing_is_measured_within_2cm_and_0_01rad(
 def test_a_robot_hidden_behind_another_yields_no_measurement() -> None:
     p = plant([[0.0, 0.0], [3.0, 0.0], [6.0, 0.0], [6.0, 2.5]])
     s = sensor(p)
-    rel = s.measure(0, p.r, p.v).relative
+    rel = s.relative()
     seen = set(zip(rel.observer.tolist(), rel.target.tolist(), strict=True))
     assert (0, 1) in seen and (0, 2) not in seen and (2, 0) not in seen  # 1 stands between 0 and 2
     assert (0, 3) in seen  # off the line of sight: visible
     # a partly hidden robot is still measured accurately from the arc it shows
     q = plant([[0.0, 0.0], [3.0, 0.0], [6.0, 0.7]])
-    rel = sensor(q).measure(0, q.r, q.v).relative
+    rel = sensor(q).relative()
     (m,) = np.flatnonzero((rel.observer == 0) & (rel.target == 2))
     found = sensor(q).lidar.scan()
     assert 2 <= np.count_nonzero(q.physics.geom_robot[np.maximum(found.geom[0], 0)] == 2) < 10
@@ -79,7 +89,7 @@ def test_a_robot_hidden_behind_another_yields_no_measurement() -> None:
 
 def test_targets_beyond_range_or_with_too_few_hits_are_not_reported() -> None:
     p = plant([[0.0, 0.0], [8.0, 0.0], [0.0, 25.0]])
-    rel = sensor(p, max_range=20.0).measure(0, p.r, p.v).relative
+    rel = sensor(p, max_range=20.0).relative()
     assert {(0, 1), (1, 0)} <= set(zip(rel.observer.tolist(), rel.target.tolist(), strict=True))
     assert 2 not in rel.target and 2 not in rel.observer  # 25 m and 26.2 m: out of range
     # at 8 m a 0.3 m cylinder spans 4.3 degrees: 4 or 5 of 360 rays; demanding 6 hides it
@@ -104,13 +114,13 @@ def test_no_robot_ever_detects_a_wheel_or_caster() -> None:
         assert not np.any(wheel[masked.geom[masked.geom >= 0]])
     # and in an ordinary 10-robot scan every hit is another robot's chassis
     q = plant(PAPER10_REFERENCE, heading=np.linspace(0, 6, 10))
-    scan = Lidar(q.physics).scan()
+    scan = Lidar(q.physics, RAYS, MAX_RANGE).scan()
     observer, ray = np.nonzero(scan.geom >= 0)
     target = q.physics.geom_robot[scan.geom[observer, ray]]
     assert observer.size > 0 and np.all(target >= 0) and np.all(target != observer)
 
 
-def reference_scan(physics: mp.Physics, rays: int, max_range: float) -> tuple[np.ndarray, np.ndarray]:
+def reference_scan(physics: Physics, rays: int, max_range: float) -> tuple[np.ndarray, np.ndarray]:
     """Test-only: one mj_ray per ray, in Python."""
     m, d = physics.model, physics.data
     n = physics.n_robots
@@ -146,7 +156,7 @@ def reference_centres(dist, geom, geom_robot, radius, rays, min_hits):
     return out
 
 
-@pytest.mark.parametrize("arena", mp.ARENAS)
+@pytest.mark.parametrize("arena", config.ARENAS)
 def test_vectorised_scan_and_detector_agree_with_a_slow_reference(arena: str) -> None:
     rng = np.random.default_rng(8)
     p = plant(PAPER10_REFERENCE, heading=rng.uniform(-np.pi, np.pi, 10), arena=arena)
@@ -167,7 +177,8 @@ def test_vectorised_scan_and_detector_agree_with_a_slow_reference(arena: str) ->
 
 def test_sensor_contract_graph_pairs_period_gps_and_noise() -> None:
     p = plant(PAPER10_REFERENCE, heading=0.4)
-    s = LidarSensor(p.physics, PAPER10_PAIRS, LEADERS, 0.0, 0.0, 2, np.random.default_rng(0))
+    lidar = lidar_sensor(p.physics, PAPER10_PAIRS)
+    s = suite(p, lidar, 2)
     first = s.measure(0, p.r, p.v)
     assert isinstance(first, Measurements)
     assert_array_equal(first.gps_r, p.r[LEADERS]) and assert_array_equal(first.gps_v, p.v[LEADERS])
@@ -177,12 +188,12 @@ def test_sensor_contract_graph_pairs_period_gps_and_noise() -> None:
     assert pairs == sorted(map(tuple, PAPER10_PAIRS.tolist()))
     assert_allclose(rel.z, truth(p, rel.observer, rel.target), atol=1e-4)
     assert s.stats() == {"lidar_scans": 1, "lidar_missed_pairs": 0, "lidar_missed_fraction": 0.0}
-    every = LidarSensor(p.physics, PAPER10_PAIRS, LEADERS, 0.0, 0.0, 1, np.random.default_rng(0), all_detections=True)
+    every = lidar_sensor(p.physics, PAPER10_PAIRS, all_detections=True)
     assert len(every.relative()) > 3 * len(rel)
 
     # noise: N(0, σ²) on range and azimuth, from the injected generator only
     sigma = np.array([0.03, 0.01])
-    noisy = [LidarSensor(p.physics, PAPER10_PAIRS, LEADERS, *sigma, 1, np.random.default_rng(7)) for _ in range(2)]
+    noisy = [lidar_sensor(p.physics, PAPER10_PAIRS, *sigma, np.random.default_rng(7)) for _ in range(2)]
     first = noisy[0].relative().z
     assert_array_equal(noisy[1].relative().z, first)  # same seed, same noise
     draws = np.array([first - rel.z] + [noisy[0].relative().z - rel.z for _ in range(199)])  # (200, 9, 2)
@@ -201,14 +212,19 @@ def test_azimuth_is_world_frame_bearing_plus_heading_and_compass_noise_enters() 
     assert_allclose(noisy[:, 0], clean[:, 0]) and np.all(np.abs(noisy[:, 1] - clean[:, 1]) > 1e-4)
 
 
-def test_from_config_reads_noise_and_plant_sections() -> None:
+def test_the_build_seam_reads_the_noise_and_plant_sections() -> None:
+    base = load_scenario(SCENARIOS / "paper10_mujoco.toml")
+    plant_config = PlantConfig(kind="mujoco", lidar_rate_hz=5.0, lidar_rays=720, lidar_max_range=12.0,
+                               lidar_min_hits=3, all_detections=True, compass_std=0.002)  # fmt: skip
+    scenario = base.replace(plant=plant_config, noise=dataclasses.replace(base.noise, gps_std=0.2))
+    setup = Setup.from_scenario(scenario)
     p = plant(PAPER10_REFERENCE)
-    config = PlantConfig(kind="mujoco", lidar_rate_hz=5.0, lidar_rays=720, lidar_max_range=12.0, lidar_min_hits=3,
-                         all_detections=True, compass_std=0.002)  # fmt: skip
-    s = LidarSensor.from_config(p.physics, PAPER10_PAIRS, LEADERS, NoiseConfig(gps_std=0.2), config, DT,
-                                np.random.default_rng(0))  # fmt: skip
-    assert (s.period_steps, s.lidar.rays, s.lidar.max_range, s.min_hits, s.all_detections) == (2, 720, 12.0, 3, True)
-    assert_allclose(s.std, [0.03, 0.01]) and s.gps_std == 0.2 and s.compass_std == 0.002
-    quiet = LidarSensor.from_config(p.physics, PAPER10_PAIRS, LEADERS, NoiseConfig(), config, DT,
-                                    np.random.default_rng(0), noise_on=False)  # fmt: skip
-    assert_array_equal(quiet.std, 0.0) and quiet.gps_std == 0.0 and quiet.compass_std == 0.0
+    s = make_sensors(setup, scenario, True, p, np.random.default_rng(0))
+    lidar = s.relative
+    assert (s.period_steps, lidar.lidar.rays, lidar.lidar.max_range, lidar.min_hits, lidar.all_detections) == (
+        2, 720, 12.0, 3, True)  # fmt: skip
+    assert_allclose(lidar.std, [0.03, 0.01]) and s.gps.gps_std == 0.2 and lidar.compass_std == 0.002
+    assert s.encoders is None and lidar.frame == "world"  # the double-integrator model
+    assert_array_equal(np.argwhere(lidar._wanted.reshape(10, 10)), sorted(map(tuple, localization_pairs(setup))))
+    quiet = make_sensors(setup, scenario, False, p, np.random.default_rng(0))
+    assert_array_equal(quiet.relative.std, 0.0) and quiet.gps.gps_std == 0.0 and quiet.relative.compass_std == 0.0

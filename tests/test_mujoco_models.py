@@ -10,14 +10,16 @@ import mujoco
 import numpy as np
 import pytest
 
-from sim import mujoco_plant as mp
-from sim import scenario as sc
+from sim.plants.mujoco import scene as mp
+from sim.plants.mujoco.physics import Physics
+from sim.scenario import config
+from sim.scenario import config as sc
 from tests.conftest import PAPER10_REFERENCE
 
 MODELS = mp.MODELS
 SCENES = sorted(MODELS.glob("*/scene.xml"))
-ROBOT_FILES = [MODELS / r / f"{r}.xml" for r in mp.ROBOTS]
-ARENA_FILES = [MODELS / "arenas" / f"{a}.xml" for a in mp.ARENAS]
+ROBOT_FILES = [MODELS / r / f"{r}.xml" for r in config.ROBOTS]
+ARENA_FILES = [MODELS / "arenas" / f"{a}.xml" for a in config.ARENAS]
 SECTION_ORDER = ("compiler", "option", "asset", "default", "worldbody", "actuator", "sensor")
 EPSILON = 0.5  # [m] paper10's agent radius
 
@@ -36,10 +38,10 @@ def _warnings(d: mujoco.MjData) -> dict[str, int]:
 
 
 def test_the_models_folder_has_what_the_plant_expects() -> None:
-    assert {p.parent.name for p in SCENES} == set(mp.ROBOTS)
+    assert {p.parent.name for p in SCENES} == set(config.ROBOTS)
     assert all(p.is_file() for p in ROBOT_FILES + ARENA_FILES)
-    assert all((MODELS / r / "README.md").is_file() for r in mp.ROBOTS)
-    assert mp.ROBOTS == sc.ROBOTS and mp.ARENAS == sc.ARENAS  # the scenario's choices are the model files
+    assert all((MODELS / r / "README.md").is_file() for r in config.ROBOTS)
+    assert config.ROBOTS == sc.ROBOTS and config.ARENAS == sc.ARENAS  # the scenario's choices are the model files
 
 
 @pytest.mark.parametrize("path", SCENES + ARENA_FILES, ids=lambda p: f"{p.parent.name}/{p.name}")
@@ -51,11 +53,11 @@ def test_scene_compiles_and_steps_one_second_without_warnings(path: Path) -> Non
     assert np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))
 
 
-@pytest.mark.parametrize("arena", mp.ARENAS)
-@pytest.mark.parametrize("robot", mp.ROBOTS)
+@pytest.mark.parametrize("arena", config.ARENAS)
+@pytest.mark.parametrize("robot", config.ROBOTS)
 def test_composed_ten_robot_scene_steps_one_second_without_warnings(robot: str, arena: str) -> None:
     headings = np.linspace(-np.pi, np.pi, 10, endpoint=False)
-    spec = mp.compose_scene(robot, PAPER10_REFERENCE, headings, np.arange(1, 11), arena)
+    spec = mp.compose_scene(robot, PAPER10_REFERENCE, headings, np.arange(1, 11), arena=arena, physics_rate_hz=500.0)
     m = spec.compile()
     assert m.opt.timestep == pytest.approx(0.002)
     names = [m.body(i).name for i in range(1, m.nbody)]
@@ -64,7 +66,7 @@ def test_composed_ten_robot_scene_steps_one_second_without_warnings(robot: str, 
     assert _warnings(d) == {}
     # nobody fell over or drifted: every control point is still near its start (a third of the control
     # range, alternating, is a gentle command for a second)
-    physics = mp.Physics(m, np.arange(1, 11), robot)
+    physics = Physics(m, np.arange(1, 11), robot)
     physics.data.qpos[:], physics.data.qvel[:] = d.qpos, d.qvel
     physics.forward()
     assert np.all(np.linalg.norm(physics.control_points() - PAPER10_REFERENCE, axis=1) < 3.0)
@@ -82,7 +84,7 @@ def test_menagerie_layout_sections_in_order_every_element_named(path: Path) -> N
                     assert element.get("name"), f"{path.name}: unnamed <{element.tag}> in <{section}>"
 
 
-@pytest.mark.parametrize("robot", mp.ROBOTS)
+@pytest.mark.parametrize("robot", config.ROBOTS)
 def test_robot_geometry_groups_mass_and_size(robot: str) -> None:
     m = mujoco.MjModel.from_xml_path(str(MODELS / robot / f"{robot}.xml"))
     base = m.body("base").id

@@ -9,18 +9,18 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
-from sim import mujoco_plant as mp
-from sim.mujoco_plant import MujocoPlant, Rates
-from sim.scenario import PlantConfig
-from tests.conftest import PAPER10_REFERENCE
+from sim.plants.mujoco import scene as mp
+from sim.plants.mujoco.plant import MujocoPlant, Rates
+from sim.scenario import PlantConfig, config
+from tests.conftest import PAPER10_REFERENCE, mujoco_plant
 
 DT = 0.1  # [s] paper10's control sample time
-ROBOTS = mp.ROBOTS
+ROBOTS = config.ROBOTS
+SCENE = {"arena": PlantConfig().arena, "physics_rate_hz": PlantConfig().physics_rate_hz}
 
 
 def plant(r0=PAPER10_REFERENCE, robot="diffdrive", sigma=0.0, seed=0, **kw) -> MujocoPlant:
-    r0 = np.asarray(r0, dtype=float)
-    return MujocoPlant(r0, np.zeros_like(r0), DT, sigma, np.random.default_rng(seed), robot=robot, **kw)
+    return mujoco_plant(r0, dt=DT, sigma=sigma, rng=np.random.default_rng(seed), robot=robot, **kw)
 
 
 def acceleration_profile(k: int) -> np.ndarray:
@@ -42,7 +42,7 @@ def test_contract_shapes_start_and_input_checks(robot: str) -> None:
     with pytest.raises(ValueError, match=r"u: expected \(10, 2\), got \(10, 3\)"):
         p.step(np.zeros((10, 3)))
     with pytest.raises(ValueError, match=r"r0 and v0: expected \(N, 2\)"):
-        MujocoPlant(np.zeros(2), np.zeros(2), DT, 0.0, np.random.default_rng(0))
+        MujocoPlant(np.zeros(2), np.zeros(2), DT, 0.0, np.random.default_rng(0), PlantConfig(kind="mujoco"))
     with pytest.raises(ValueError, match="robots 1 and 2 start 0.500 m apart"):
         plant([[0.0, 0.0], [0.5, 0.0]], robot=robot)
 
@@ -146,17 +146,17 @@ def test_initial_heading_and_moving_start() -> None:
     assert_allclose(p.physics.headings(), [0.3, -2.0], atol=1e-3)
     r0 = np.array([[0.0, 0.0], [3.0, 0.0]])
     v0 = np.array([[0.0, 1.0], [0.5, 0.5]])
-    moving = MujocoPlant(r0, v0, DT, 0.0, np.random.default_rng(0))
+    moving = mujoco_plant(r0, v0, dt=DT)
     assert_allclose(moving.physics.headings(), [np.pi / 2, np.pi / 4], atol=1e-9)  # along v0
     assert_allclose(moving.v, v0, atol=1e-9)
     moving.step(np.zeros((2, 2)))
     assert_allclose(moving.v, v0, atol=0.01)  # and it keeps moving
 
 
-def test_from_config_and_rates() -> None:
+def test_plant_config_and_rates() -> None:
     config = PlantConfig(kind="mujoco", robot="omni", physics_rate_hz=1000.0, control_rate_hz=100.0, arena="walled",
                          initial_heading=0.5)  # fmt: skip
-    p = MujocoPlant.from_config(PAPER10_REFERENCE, np.zeros((10, 2)), DT, 0.0, np.random.default_rng(0), config)
+    p = MujocoPlant(PAPER10_REFERENCE, np.zeros((10, 2)), DT, 0.0, np.random.default_rng(0), config)
     assert p.robot == "omni" and p.physics.model.opt.timestep == pytest.approx(1e-3)
     assert (p.rates.ticks_per_step, p.rates.physics_per_tick) == (10, 10)
     assert p.physics.model.ngeom > 10 * 6 + 1  # the walls are there
@@ -168,7 +168,7 @@ def test_from_config_and_rates() -> None:
 
 
 def test_compose_scene_names_and_errors() -> None:
-    spec = mp.compose_scene("diffdrive", [[0.0, 0.0], [2.0, 0.0]], ids=np.array([4, 9]))
+    spec = mp.compose_scene("diffdrive", [[0.0, 0.0], [2.0, 0.0]], 0.0, np.array([4, 9]), **SCENE)
     m = spec.compile()
     for agent in (4, 9):
         obj = mujoco.mjtObj
@@ -177,11 +177,11 @@ def test_compose_scene_names_and_errors() -> None:
         for kind, name in named:
             assert mujoco.mj_name2id(m, kind, f"agent{agent}/{name}") >= 0
     with pytest.raises(ValueError, match="robot: expected one of diffdrive, omni, got 'tank'"):
-        mp.compose_scene("tank", [[0.0, 0.0]])
+        mp.compose_scene("tank", [[0.0, 0.0]], 0.0, **SCENE)
     with pytest.raises(ValueError, match="arena: expected one of floor, walled, got 'maze'"):
-        mp.compose_scene("omni", [[0.0, 0.0]], arena="maze")
+        mp.compose_scene("omni", [[0.0, 0.0]], 0.0, arena="maze", physics_rate_hz=500.0)
     with pytest.raises(ValueError, match="ids: expected 2 distinct ids"):
-        mp.compose_scene("omni", [[0.0, 0.0], [2.0, 0.0]], ids=np.array([3, 3]))
+        mp.compose_scene("omni", [[0.0, 0.0], [2.0, 0.0]], 0.0, np.array([3, 3]), **SCENE)
 
 
 def test_physics_accessors_are_named_and_consistent() -> None:
@@ -192,7 +192,7 @@ def test_physics_accessors_are_named_and_consistent() -> None:
     assert_allclose(ph.robot_pose(1), [*p.r[1], ph.headings()[1]])
     assert_allclose(ph.poses()[:, :2], p.r)
     # the control point is b ahead of the axle, and its velocity is the look-ahead kinematics of the wheels
-    from sim.drive import wheels_to_point_velocity
+    from estimator.diffdrive import wheels_to_point_velocity
 
     assert_allclose(wheels_to_point_velocity(ph.wheel_speeds(), ph.headings(), ph.geometry), p.v, atol=0.01)
     assert ph.wheel_speeds(0).shape == (2,) and ph.wheel_angles().shape == (2, 2)

@@ -7,14 +7,15 @@ import dataclasses
 import numpy as np
 import pytest
 
+from estimator.base import InitialState, Motion
+from estimator.diffdrive import DiffDriveGeometry
 from estimator.measurements import Measurements
-from sim.drive import DiffDriveGeometry
-from sim.episode import RunOptions, Setup, localization_pairs, make_estimation, make_plant, run_episode
-from sim.lidar import LidarSensor
-from sim.outputs import summarize
+from estimator.unicycle_followers import UnicycleEstimation, control_point_increments
+from sim.episode import run_episode
+from sim.runs.episode import summarize
 from sim.scenario import ScenarioError, load_scenario, parse_scenario
-from sim.unicycle_estimation import UnicycleEstimation, control_point_increments
-from tests.conftest import SCENARIOS
+from sim.scenario.build import RunOptions, Setup, localization_pairs, make_components
+from tests.conftest import SCENARIOS, lidar_sensor
 
 TRAVEL_TIME = 30.0  # [s] within the diffdrive's 2 m/s (scenarios/paper10_mujoco.toml)
 
@@ -31,9 +32,13 @@ def unicycle10():
 def _plant_and_estimation(setup, seed=3):
     options = RunOptions(seed=seed, travel_time=TRAVEL_TIME).resolved(setup.scenario)
     r0 = setup.formation.reference
-    plant = make_plant(setup, options, r0, np.zeros_like(r0), np.random.default_rng(seed))
-    estimator, sensor = make_estimation(setup, options, np.random.default_rng(seed + 1), plant)
-    return plant, estimator, sensor
+    rngs = np.random.default_rng(seed), np.random.default_rng(seed + 1)
+    parts = make_components(setup, options, r0, np.zeros_like(r0), *rngs)
+    return parts.plant, parts.estimator, parts.sensors
+
+
+def _initial(plant, sensors):
+    return InitialState(plant.r, plant.v, plant.heading, sensors.odometry())
 
 
 def test_first_five_seconds_closed_loop_is_safe_and_deterministic(unicycle10):
@@ -60,8 +65,8 @@ def test_first_five_seconds_closed_loop_is_safe_and_deterministic(unicycle10):
 
 def test_covariance_stays_symmetric_positive_definite(unicycle10):
     plant, estimator, sensor = _plant_and_estimation(unicycle10)
-    assert isinstance(estimator, UnicycleEstimation) and sensor.frame == "body"
-    estimator.reset(plant.r, plant.v, np.random.default_rng(0))
+    assert isinstance(estimator, UnicycleEstimation) and sensor.relative.frame == "body"
+    estimator.reset(_initial(plant, sensor), np.random.default_rng(0))
     F = unicycle10.formation.follower_index
     u = np.zeros((10, 2))
     u[F] = [0.4, 0.2]  # [m/s^2] every follower accelerates and turns
@@ -74,7 +79,7 @@ def test_covariance_stays_symmetric_positive_definite(unicycle10):
         assert np.all(np.linalg.eigvalsh(est.P[F]) > 0)
         assert np.all(np.isnan(est.P[unicycle10.formation.leader_index]))  # exact GPS anchors
         plant.step(u)
-        estimator.predict(u, 0.1)
+        estimator.predict(Motion(u, 0.1, sensor.odometry()))
     assert estimator.used > 0
 
 
@@ -93,9 +98,8 @@ def test_body_frame_bearing_is_world_azimuth_minus_heading(unicycle10):
     plant, _, _ = _plant_and_estimation(unicycle10)
     plant.step(np.tile([0.5, 1.0], (10, 1)))  # headings move off zero
     pairs = localization_pairs(unicycle10)
-    leaders = unicycle10.formation.leader_index
     world, body = (
-        LidarSensor(plant.physics, pairs, leaders, 0.03, 0.01, 1, np.random.default_rng(5), frame=frame).relative()
+        lidar_sensor(plant.physics, pairs, 0.03, 0.01, np.random.default_rng(5), frame=frame).relative()
         for frame in ("world", "body")
     )
     np.testing.assert_array_equal(world.observer, body.observer)
@@ -105,7 +109,7 @@ def test_body_frame_bearing_is_world_azimuth_minus_heading(unicycle10):
     diff = (world.z[:, 1] - heading - body.z[:, 1] + np.pi) % (2 * np.pi) - np.pi
     np.testing.assert_allclose(diff, 0.0, atol=1e-12)
     with pytest.raises(ValueError, match="frame: expected one of world, body"):
-        LidarSensor(plant.physics, pairs, leaders, 0.0, 0.0, 1, np.random.default_rng(0), frame="sensor")
+        lidar_sensor(plant.physics, pairs, frame="sensor")
 
 
 def _scenario_data(plant: dict) -> dict:
@@ -131,18 +135,23 @@ def test_unknown_motion_model_and_point_plant_override_are_rejected(unicycle10):
     data["estimator"]["motion_model"] = "bicycle"
     with pytest.raises(ScenarioError, match="estimator.motion_model: .*bicycle"):
         parse_scenario(data, "x.toml")
-    with pytest.raises(ScenarioError, match='motion_model: "unicycle" needs the MuJoCo diffdrive plant'):
+    # an override meets the same rule as a file: the schema checks it
+    with pytest.raises(ScenarioError, match='motion_model: "unicycle" needs wheel encoders.*plant.kind = "point"'):
         run_episode(unicycle10, RunOptions(plant="point", duration=0.2))
 
 
-def test_the_adapter_rejects_a_plant_without_encoders():
-    with pytest.raises(ValueError, match="wheel encoders of a MuJoCo diffdrive plant"):
-        UnicycleEstimation("joint", object(), [0, 1, 2], [3], range_std=0.03, azimuth_std=0.01)
+def test_the_adapter_needs_encoder_readings(unicycle10):
+    plant, estimator, sensor = _plant_and_estimation(unicycle10)
+    with pytest.raises(ValueError, match="needs initial headings and wheel encoder readings"):
+        estimator.reset(InitialState(plant.r, plant.v), np.random.default_rng(0))
+    estimator.reset(_initial(plant, sensor), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="predicts from wheel encoders"):
+        estimator.predict(Motion(np.zeros((10, 2)), 0.1))
 
 
 def test_leaders_are_gps_anchors(unicycle10):
     plant, estimator, sensor = _plant_and_estimation(unicycle10)
-    estimator.reset(plant.r, plant.v, np.random.default_rng(0))
+    estimator.reset(_initial(plant, sensor), np.random.default_rng(0))
     m = sensor.measure(0, plant.r, plant.v)
     L = unicycle10.formation.leader_index
     estimator.update(Measurements(m.gps_r + 0.01, m.gps_v, m.relative))
@@ -158,5 +167,5 @@ def test_full_episode_is_safe_and_estimates_as_well_as_the_double_integrator_fil
     assert unicycle["safe"]["all"], unicycle["first_violation"]
     assert unicycle["max_estimation_error_m"] < 1.5 * di["max_estimation_error_m"]
     assert unicycle["max_tracking_error_m"] < 1.5 * di["max_tracking_error_m"]
-    # the odometry noise is about twice what the physics shows (sim/unicycle_estimation.py): conservative
+    # the odometry noise is about twice what the physics shows (estimator/unicycle_followers.py): conservative
     assert 0.2 < unicycle["anees"] < 1.5

@@ -17,10 +17,12 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
-from sim import recording
-from sim.episode import RunOptions, Setup, localization_pairs, run_episode
-from sim.outputs import summarize, write_json, write_trajectory
-from sim.recording import CHI2_2DOF_95, RecordingError, covariance_ellipses, record_episode
+from sim.episode import run_episode
+from sim.runs.atomic import write_json
+from sim.runs.episode import summarize, write_trajectory
+from sim.scenario.build import RunOptions, Setup, localization_pairs
+from sim.viz import recording
+from sim.viz.recording import CHI2_2DOF_95, RecordingError, covariance_ellipses, record_episode
 from tests.conftest import PAPER10, ROOT
 
 SEED = 3
@@ -335,7 +337,7 @@ def test_viewer_command_opens_the_file():
 
 NO_IMPORT = """
 import sys
-import sim.episode, sim.outputs, sim.cli
+import sim.episode, sim.runs.episode, sim.cli
 from sim.cli import main
 code = main(["run", sys.argv[1], "--travel-time", "5", "--out", sys.argv[2], "--no-rrd", "--no-figures"])
 assert code == 0, code

@@ -17,7 +17,6 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 from scipy.linalg import polar
 
-from sim import scenario as sc
 from sim.scenario import (
     EstimatorConfig,
     NoiseConfig,
@@ -25,7 +24,9 @@ from sim.scenario import (
     ScenarioError,
     load_scenario,
     parse_scenario,
+    schema,
 )
+from sim.scenario import config as sc
 
 PAPER10 = Path(__file__).resolve().parents[1] / "scenarios" / "paper10.toml"
 PAPER10_TEXT = PAPER10.read_text(encoding="utf-8")
@@ -352,6 +353,9 @@ CASES = [
     ),
     (put("noise", "range_std", value=-0.03), rf"noise\.range_std: {NUM} >= 0 \[m\], got -0\.03$"),
     (put("noise", "azimuth_std", value=-0.01), rf"noise\.azimuth_std: {NUM} >= 0 \[rad\], got -0\.01$"),
+    # a filter models the lidar noise: exact sensors are --noise off, not a zero in its model
+    (put("noise", "range_std", value=0.0), r"noise\.range_std: the joint filter models this noise: expected > 0"),
+    (put("noise", "azimuth_std", value=0), r"noise\.azimuth_std: the joint filter models this noise: expected > 0"),
     (
         put("noise", "measurement_period", value=0.0),
         rf"noise\.measurement_period: {NUM} > 0 \[s\], got 0\.0$",
@@ -590,9 +594,9 @@ def test_non_utf8_file(tmp_path: Path) -> None:
 # The schema table and the dataclasses must not drift apart.
 
 
-@pytest.mark.parametrize("name", list(sc._SECTIONS))
+@pytest.mark.parametrize("name", list(schema._SECTIONS))
 def test_schema_rows_match_dataclass_fields(name: str) -> None:
-    section = sc._SECTIONS[name]
+    section = schema._SECTIONS[name]
     fields = dataclasses.fields(section.build)
     assert list(section.keys) == [f.name for f in fields]
     required = {f.name for f in fields if f.default is dataclasses.MISSING}
@@ -607,3 +611,14 @@ def test_programmatic_data_may_use_tuples_and_numpy_arrays() -> None:
     d["agents"][3]["in_neighbors"] = np.array([1, 5, 6])
     d["agents"][3]["position"] = (4.5, 2.6)
     assert parse_scenario(d) == load_scenario(PAPER10).replace(path=None)
+
+
+def test_a_zero_noise_model_is_allowed_for_the_truth_estimator_only() -> None:
+    d = paper10()
+    d["noise"]["range_std"] = 0.0
+    d["estimator"] = {"kind": "truth"}
+    s = parse_scenario(d, "paper10.toml")
+    assert s.noise.range_std == 0.0
+    # an --estimator override meets the same rule as the file (sim/scenario/build.py re-validates it)
+    with pytest.raises(ScenarioError, match=r"^paper10\.toml: noise\.range_std: the naive filter models this noise"):
+        s.replace(estimator=dataclasses.replace(s.estimator, kind="naive"))

@@ -5,16 +5,31 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.sensors import RangeAzimuthSensor, segment_blocked, wrap_angle
+from estimator.models import wrap_angle
+from sim.scenario import SensorConfig
+from sim.sensors.gps import LeaderGps
+from sim.sensors.range_azimuth import RangeAzimuthSensor, segment_blocked
+from sim.sensors.suite import SensorSuite
 
 LEADERS = np.array([0, 1, 2])
 
 
 def sensor(pairs, rng=None, **kw):
+    """The ideal plant's relative sensor; the fault-injection keys at the scenario's defaults."""
+    defaults = SensorConfig()
     kw.setdefault("range_std", 0.0)
     kw.setdefault("azimuth_std", 0.0)
-    kw.setdefault("period_steps", 1)
-    return RangeAzimuthSensor(np.array(pairs), LEADERS, rng=rng or np.random.default_rng(0), **kw)
+    kw.setdefault("max_range", defaults.max_range)
+    kw.setdefault("occlusion_radius", None)
+    kw.setdefault("outlier_fraction", defaults.outlier_fraction)
+    kw.setdefault("outlier_range", defaults.outlier_range_m)
+    kw.setdefault("outlier_start_step", 0)
+    return RangeAzimuthSensor(np.array(pairs), rng=rng or np.random.default_rng(0), **kw)
+
+
+def suite(pairs, period_steps=1, gps_std=0.0, rng=None):
+    rng = rng or np.random.default_rng(0)
+    return SensorSuite(LeaderGps(LEADERS, gps_std=gps_std, rng=rng), sensor(pairs, rng), period_steps, None)
 
 
 def test_noise_free_range_and_azimuth_closed_form():
@@ -66,11 +81,11 @@ def test_noise_statistics():
 def test_measurement_period_and_gps():
     r = np.array([[0.0, 0.0], [4.0, 3.0], [9.0, 9.0], [1.0, 1.0]])
     v = np.arange(8.0).reshape(4, 2)
-    s = sensor([(3, 0)], period_steps=3)
+    s = suite([(3, 0)], period_steps=3)
     got = [s.measure(k, r, v).relative is not None for k in range(7)]
     assert got == [True, False, False, True, False, False, True]
     m = s.measure(0, r, v)
     np.testing.assert_array_equal(m.gps_r, r[:3])
     np.testing.assert_array_equal(m.gps_v, v[:3])
-    noisy = sensor([(3, 0)], gps_std=0.1).measure(0, r, v)
+    noisy = suite([(3, 0)], gps_std=0.1).measure(0, r, v)
     assert 0 < np.abs(noisy.gps_r - r[:3]).max() < 1.0

@@ -1,4 +1,4 @@
-<!-- An unbounded flat floor with a light: the arena robots are attached to (sim/mujoco_plant.py). Its floor
+<!-- An unbounded flat floor with a light: the arena robots are attached to (sim/plants/mujoco/). Its floor
      is in geom group 0, which the lidar masks out. -->
 <mujoco model="floor arena">
   <compiler angle="radian" autolimits="true"/>

@@ -1,76 +1,23 @@
-"""Run outputs (DESIGN.md section 6): ``summary.json`` and ``trajectory.npz``, written atomically.
+"""The run folder of ``cdcl run`` (DESIGN.md section 6): ``summary.json`` and ``trajectory.npz``.
 
-A file appears under its final name only once it is complete (written to a temporary file in the same
-folder, then renamed), so a crash or Ctrl-C never leaves half an output behind.
+:func:`summarize` and :func:`write_trajectory` write them (atomically, ``sim/runs/atomic.py``);
+:func:`read_run` reads them back as an :class:`EpisodeRun`, which the figures and ``cdcl plot`` use.
 """
 
 from __future__ import annotations
 
 import json
-import math
-import os
-import tempfile
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from estimator.consistency import average_bounds, nees
 from sim.episode import EpisodeResult, Setup
-
-
-@contextmanager
-def atomic_path(path: str | Path) -> Iterator[Path]:
-    """A temporary sibling of ``path`` to write to; renamed onto ``path`` when the block succeeds.
-
-    On an exception (or Ctrl-C) the temporary file is removed and ``path`` is left as it was.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; an output is an ordinary file
-    try:
-        yield Path(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write(path: str | Path, write: Callable[[IO[bytes]], None]) -> Path:
-    """Write a file through ``write(fileobj)`` into a temporary sibling, then rename it into place."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
-    return Path(path)
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None  # JSON has no NaN/inf; null means "not defined for this run"
-    return x
-
-
-def to_json(obj: Any) -> str:
-    """Strict JSON (no NaN) of plain data and numpy scalars."""
-    return json.dumps(_jsonable(obj), indent=2, allow_nan=False)
-
-
-def write_json(path: str | Path, obj: Any) -> Path:
-    text = to_json(obj) + "\n"
-    return atomic_write(path, lambda f: f.write(text.encode()))
+from sim.runs import RunFolderError, SummaryLookup
+from sim.runs.atomic import atomic_write
 
 
 def path_lengths(r: np.ndarray) -> np.ndarray:
@@ -175,3 +122,75 @@ def write_trajectory(path: str | Path, setup: Setup, result: EpisodeResult) -> P
         "roles": roles,
     }
     return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
+
+
+@dataclass(frozen=True)
+class EpisodeRun(SummaryLookup):
+    """What a run folder holds, as arrays (DESIGN.md section 6).
+
+    Attributes
+    ----------
+    t : (K,) float, [s]
+    ids : (N,) int
+    roles : (N,) str
+        ``"leader"`` or ``"follower"``.
+    r, r_hat, r_ht : (K, N, 2) float, [m]
+        True, estimated and desired positions.
+    P : (K, N, 2, 2) float, [m^2]
+        Position covariances, NaN where not estimated.
+    summary : dict or None
+        ``summary.json``, when present.
+    """
+
+    t: NDArray[np.float64]
+    ids: NDArray[np.int64]
+    roles: NDArray[np.str_]
+    r: NDArray[np.float64]
+    r_hat: NDArray[np.float64]
+    r_ht: NDArray[np.float64]
+    P: NDArray[np.float64]
+    summary: dict[str, Any] | None
+
+    @property
+    def leaders(self) -> NDArray[np.int64]:
+        return np.flatnonzero(self.roles == "leader")
+
+    @property
+    def followers(self) -> NDArray[np.int64]:
+        return np.flatnonzero(self.roles != "leader")
+
+    def title(self, what: str) -> str:
+        s = self.summary or {}
+        parts = [str(s[k]) for k in ("scenario",) if k in s]
+        if "travel_time" in s:
+            parts.append(f"T = {s['travel_time']:g} s")
+        if "estimator" in s:
+            parts.append(f"{s['estimator']} estimator")
+        if "noise" in s:
+            parts.append(f"noise {s['noise']}")
+        return what + (f"\n{', '.join(parts)}" if parts else "")
+
+
+def read_run(run_dir: str | Path) -> EpisodeRun:
+    """Read ``trajectory.npz`` and, if present, ``summary.json`` of a ``cdcl run`` folder.
+
+    Raises
+    ------
+    RunFolderError
+        When ``trajectory.npz`` is missing or is not a trajectory file of cdcl.
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / "trajectory.npz"
+    if not path.is_file():
+        raise RunFolderError(f"{path}: no such file (is {run_dir} the output folder of `cdcl run`?)")
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in ("t", "ids", "r", "r_hat", "r_ht", "P")}
+            roles = z["roles"] if "roles" in z.files else None
+    except (OSError, ValueError, KeyError) as err:
+        raise RunFolderError(f"{path}: not a trajectory file of cdcl ({err})") from None
+    if roles is None:  # older files: the paper's convention, three leaders first
+        roles = np.array(["leader"] * 3 + ["follower"] * (arrays["ids"].size - 3))
+    summary_path = run_dir / "summary.json"
+    summary = json.loads(summary_path.read_text(encoding="utf-8")) if summary_path.is_file() else None
+    return EpisodeRun(roles=np.asarray(roles).astype(str), summary=summary, **arrays)

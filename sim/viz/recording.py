@@ -52,9 +52,13 @@ import rerun.blueprint as rrb
 from numpy.typing import NDArray
 
 from estimator.consistency import average_bounds, nees
-from sim.episode import EpisodeResult, Setup, localization_pairs
-from sim.outputs import atomic_path
-from sim.sensors import segment_blocked
+from estimator.models import wrap_angle
+from sim import CdclError
+from sim.episode import EpisodeResult
+from sim.runs.atomic import atomic_path
+from sim.runs.mrclam import MrclamRun, read_mrclam_run
+from sim.scenario.build import Setup, localization_pairs
+from sim.sensors.range_azimuth import segment_blocked
 
 CHI2_2DOF_95 = 5.991  # 95% quantile of the chi-square distribution with 2 degrees of freedom
 ELLIPSE_POINTS = 21  # vertices of a covariance ellipse, the first repeated at the end (closed strip)
@@ -76,7 +80,7 @@ ESTIMATE_RADIUS = 0.12  # [m] marker of an estimated position
 LIDAR_RADIUS = 0.04  # [m]
 
 
-class RecordingError(RuntimeError):
+class RecordingError(CdclError, RuntimeError):
     """A recording could not be written or streamed, or the viewer could not be started (one line)."""
 
 
@@ -489,7 +493,7 @@ def record_episode(
     setup : Setup
     result : EpisodeResult
     summary : mapping
-        The run's ``summary.json`` record (``sim.outputs.summarize``).
+        The run's ``summary.json`` record (``sim.runs.episode.summarize``).
     measured : (K, M) bool, optional
         Which localization pair (``sim.episode.localization_pairs`` rows) delivered a measurement at each
         step; reconstructed from the scenario when None (:func:`measurement_mask`).
@@ -557,7 +561,7 @@ class MrclamContext:
     summary : mapping
         The ``cdcl mrclam`` record without its arrays (``summary.json``).
     a : mapping
-        Its arrays (``sim.mrclam.write_outputs`` lists them): ``t (K,)`` [s], ``r``, ``r_hat (K, N, 2)`` [m],
+        Its arrays (``sim.runs.mrclam.MrclamRun`` lists them): ``t (K,)`` [s], ``r``, ``r_hat (K, N, 2)`` [m],
         ``theta``, ``theta_hat (K, N)`` [rad], ``P (K, N, 2, 2)`` [m²], ``nees (K, N)``, the measurements
         ``meas_* (M, ...)``, ``landmarks (L, 2)`` [m] and the GPS fixes ``gps_* (G, ...)``.
     index : list of rerun.TimeColumn
@@ -688,7 +692,7 @@ def log_mrclam_gps(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
 def log_mrclam_errors(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
     """``plots/position_error/<id>`` (x, y, norm [m]) and ``plots/heading_error/<id>`` ([rad], wrapped)."""
     position = _xy_norm(ctx.a["r_hat"] - ctx.a["r"])  # (K, N, 3)
-    heading = np.mod(ctx.a["theta_hat"] - ctx.a["theta"] + np.pi, 2.0 * np.pi) - np.pi  # (K, N)
+    heading = wrap_angle(ctx.a["theta_hat"] - ctx.a["theta"])  # (K, N)
     style = rr.SeriesLines(names=["x [m]", "y [m]", "norm [m]"], colors=XY_NORM)
     for k, i in enumerate(ctx.ids):
         _series(rec, ctx.index, f"plots/position_error/{int(i)}", position[:, k], style)
@@ -750,40 +754,25 @@ def mrclam_blueprint(ids: NDArray[np.int64]) -> rrb.Blueprint:
     return rrb.Blueprint(rrb.Horizontal(world, plots, column_shares=[3, 2]))
 
 
-def _mrclam_context(run: Mapping[str, Any] | str | Path) -> MrclamContext:
+def _mrclam_context(run: MrclamRun | str | Path) -> MrclamContext:
     if isinstance(run, str | Path):
-        from sim.mrclam import MrclamError, read_outputs
-
-        try:
-            run = read_outputs(run)
-        except MrclamError as err:
-            raise RecordingError(str(err)) from None
-    a = run.get("arrays")
-    if a is None:
-        raise ValueError("the MRCLAM record has no arrays (run_mrclam(..., keep_arrays=True) keeps them)")
-    t = np.asarray(a["t"], dtype=np.float64)
-    K, N = t.size, np.asarray(a["ids"]).size
-    for key, shape in (("r", (K, N, 2)), ("r_hat", (K, N, 2)), ("theta", (K, N)), ("theta_hat", (K, N)),
-                       ("P", (K, N, 2, 2)), ("nees", (K, N))):  # fmt: skip
-        if np.shape(a[key]) != shape:
-            raise ValueError(f"arrays[{key!r}]: expected {shape} (K samples, N robots), got {np.shape(a[key])}")
-    M = np.size(a["meas_t"])
-    if np.shape(a["meas_z"]) != (M, 2) or np.size(a["meas_observer"]) != M or np.size(a["meas_accepted"]) != M:
-        raise ValueError(f"arrays['meas_*']: expected M={M} rows each, meas_z (M, 2)")
-    summary = {k: v for k, v in run.items() if k != "arrays"}
-    return MrclamContext(summary, a, [rr.TimeColumn("sim_time", duration=t)])
+        run = read_mrclam_run(run)
+    if run.arrays is None:
+        raise ValueError("the MRCLAM run has no arrays (run_mrclam(..., keep_arrays=True) keeps them)")
+    t = np.asarray(run.arrays["t"], dtype=np.float64)
+    return MrclamContext(run.summary, run.arrays, [rr.TimeColumn("sim_time", duration=t)])
 
 
-def record_mrclam(path: str | Path, run: Mapping[str, Any] | str | Path) -> Path:
+def record_mrclam(path: str | Path, run: MrclamRun | str | Path) -> Path:
     """Write the recording of an MRCLAM replay to ``path`` (``run.rrd``), atomically, with its blueprint.
 
     Parameters
     ----------
     path : str or Path
         The ``.rrd`` file; it appears only once complete.
-    run : mapping, str or Path
-        The record :func:`sim.mrclam.run_mrclam` returned (with its ``"arrays"``), or the folder
-        :func:`sim.mrclam.write_outputs` wrote it into (``summary.json`` and ``trajectory.npz``).
+    run : MrclamRun, str or Path
+        The run ``sim.datasets.mrclam.replay.run_mrclam`` returned (with its arrays), or the folder
+        ``sim.runs.mrclam.write_mrclam_run`` wrote it into (``summary.json`` and ``trajectory.npz``).
 
     Returns
     -------
@@ -792,10 +781,10 @@ def record_mrclam(path: str | Path, run: Mapping[str, Any] | str | Path) -> Path
 
     Raises
     ------
-    RecordingError
+    RunFolderError
         When ``run`` is a folder that holds no MRCLAM outputs.
     ValueError
-        When the record has no arrays or they have the wrong shapes.
+        When the run kept no arrays.
     """
     path = Path(path)
     ctx = _mrclam_context(run)

@@ -36,23 +36,17 @@ One class, three kinds, one interface (the :class:`estimator.base.Estimator` pro
     (Cross-covariances with leaders do not exist in any kind: leaders are GPS anchors, see below.)
 
     On the paper's 10-agent graph (followers 4..10 form a tree of 6 edges; each batch update correlates all of
-    them, so 15 nonzero blocks are dropped per update) with the paper's noise (``bench/bench_estimator.py``, 50
-    runs x 300 steps of 0.1 s, 2 s burn-in, σ_a = 0.5 m/s², range 0.03 m, azimuth 0.01 rad, P0 from 0.5 m and
-    0.1 m/s): the average position NEES per follower is 1.14 (joint: 2.01; the 95% interval of the 50-run
-    average is [1.48, 2.59]), never above the interval and below it 97% of the time: pessimistic, as a bound
-    must be when it has to cover the dropped correlation. The RMS position error is 3.28 cm (joint 3.13 cm,
-    naive 4.99 cm); P stays positive definite, no measurement is indefinite, fewer than 0.05% are gated, and it
-    does not diverge without the gate. The largest canonical correlation dropped is typically 0.3-0.4 per
-    update. The truncation roughly doubles the cost of a step (see the benchmark; most of it is the batched 4x4
-    SVD).
+    them, so 15 nonzero blocks are dropped per update) the bound makes the filter pessimistic, as a bound must
+    be when it has to cover the dropped correlation: its average NEES lies below the joint filter's and never
+    above the chi-square interval, P stays positive definite and no measurement is indefinite. The measured
+    figures (NEES, RMS error against joint and naive, cost per step) are in ``bench/README.md``
+    (``bench/bench_estimator.py``).
 
     ``truncation="plain"`` only zeroes the blocks (the paper's literal scheme). It is kept to reproduce
     the paper and as a negative control, not for use: zeroing entries of a positive definite matrix can
     make it indefinite, and on the paper's graph it does right after the first update (follower 10
-    measures 6, 7 and 8, which correlates them, and those blocks are dropped). In the same Monte Carlo its
-    average NEES is above the interval at 85% of the samples and below it (mostly negative, which no
-    covariance gives) at the rest, 13% of the measurements are rejected as indefinite and 42% by the
-    gate, the RMS error is 240 m, and without the gate it diverges.
+    measures 6, 7 and 8, which correlates them, and those blocks are dropped); measurements are then
+    rejected as indefinite or by the gate, and without the gate it diverges (``bench/README.md``).
 ``naive``
     The classical naive cooperative localization, the negative control: P is block-diagonal (no
     cross-covariance is ever formed) and a measurement updates only its observer. The target's estimate is
@@ -86,8 +80,8 @@ Two update methods give the same filter:
     methods differ slightly for those kinds.
 
 ``batch`` bypasses filterpy's update because of its per-call cost: each call deep-copies z, copies x and
-P twice and forms the Joseph product over the full state, so nine 2-D calls cost several times one
-stacked update of the same nine measurements (see ``bench/bench_estimator.py``).
+P twice and forms the Joseph product over the full state, so nine 2-D calls cost more than one stacked
+update of the same nine measurements (the ratio is in ``bench/README.md``).
 """
 
 from __future__ import annotations
@@ -98,10 +92,10 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2
 
 from estimator import models
-from estimator.base import Estimate
+from estimator.base import Estimate, InitialState, Motion
+from estimator.covariance import drop_blocks_conservatively, gate_threshold, nis_2d
 from estimator.measurements import Measurements
 
 KINDS = ("joint", "decentralized", "naive")
@@ -111,24 +105,6 @@ MEASUREMENT_MODELS = ("range_azimuth", "relative_position")
 
 _STATE = 4  # per-follower state [x, y, vx, vy]
 _XY = np.arange(2)
-
-
-def make_filter(kind: str, **kwargs: Any) -> CooperativeEKF:
-    """Build a cooperative-localization filter of the given kind.
-
-    Parameters
-    ----------
-    kind : {"joint", "decentralized", "naive"}
-        See the module docstring for what each keeps and drops.
-    **kwargs
-        The keyword arguments of :class:`CooperativeEKF`.
-
-    Raises
-    ------
-    ValueError
-        For an unknown kind (the message names the valid ones) or an invalid argument.
-    """
-    return CooperativeEKF(kind, **kwargs)
 
 
 def _rows(index: Sequence[int], n_agents: int, name: str) -> NDArray[np.int64]:
@@ -230,10 +206,10 @@ class CooperativeEKF:
         process_accel_std: float,
         range_std: float,
         azimuth_std: float,
-        gps_std: float = 0.0,
-        initial_position_std: float = 0.5,
-        initial_velocity_std: float = 0.1,
-        gate_probability: float | None = 0.9999,
+        gps_std: float,
+        initial_position_std: float,
+        initial_velocity_std: float,
+        gate_probability: float | None,
         measures: Mapping[int, Sequence[int]] | None = None,
         truncation: str = "conservative",
         measurement_model: str = "range_azimuth",
@@ -260,28 +236,23 @@ class CooperativeEKF:
         self.update_method = update_method
         self.truncation = truncation
         self.measurement_model = measurement_model
-        self._dt = models._positive(dt, "dt")
-        self._sigma_accel = models._positive(process_accel_std, "process_accel_std", allow_zero=True)
-        range_std = models._positive(range_std, "range_std")
+        self._dt = models.positive(dt, "dt")
+        self._sigma_accel = models.positive(process_accel_std, "process_accel_std", allow_zero=True)
+        range_std = models.positive(range_std, "range_std")
         if measurement_model == "range_azimuth":
-            self.R = np.diag([range_std**2, models._positive(azimuth_std, "azimuth_std") ** 2])
+            self.R = np.diag([range_std**2, models.positive(azimuth_std, "azimuth_std") ** 2])
             self._linearized, self._residual = models.range_azimuth_linearized, models.range_azimuth_residual
         else:
             self.R = range_std**2 * np.eye(2)
             self._linearized, self._residual = models.relative_position_linearized, np.subtract
-        self.gps_std = models._positive(gps_std, "gps_std", allow_zero=True)
+        self.gps_std = models.positive(gps_std, "gps_std", allow_zero=True)
         self._gps_cov = self.gps_std**2 * np.eye(2)
-        sp = models._positive(initial_position_std, "initial_position_std")
-        sv = models._positive(initial_velocity_std, "initial_velocity_std")
+        sp = models.positive(initial_position_std, "initial_position_std")
+        sv = models.positive(initial_velocity_std, "initial_velocity_std")
         n_f = self.follower_index.size
         self.n = _STATE * n_f
         self._P0_diag = np.tile([sp**2, sp**2, sv**2, sv**2], n_f)  # P0, cross-covariances zero
-        if gate_probability is None:
-            self.gate_threshold = np.inf
-        else:
-            if not 0.0 < float(gate_probability) < 1.0:
-                raise ValueError(f"gate_probability must be in (0, 1) or None, got {gate_probability!r}")
-            self.gate_threshold = float(chi2.ppf(float(gate_probability), 2))
+        self.gate_threshold = gate_threshold(gate_probability)
 
         # Column offset of each agent's position in the stacked state; -1 for a leader (not estimated).
         self._col = np.full(self.n_agents, -1, dtype=np.int64)
@@ -338,23 +309,21 @@ class CooperativeEKF:
     # ------------------------------------------------------------------------------------------------------
     # Estimator protocol
 
-    def reset(self, r0: ArrayLike, v0: ArrayLike, rng: np.random.Generator) -> None:
-        """Start an episode: draw ``x̂0 = x0 + N(0, P0)`` around the true followers' state.
+    def reset(self, initial: InitialState, rng: np.random.Generator) -> None:
+        """Start an episode: draw ``x̂0 = x0 + N(0, P0)`` around the surveyed followers' state.
 
         Parameters
         ----------
-        r0 : (N, 2) float, [m]
-            True initial positions of all agents (the leaders' rows are their estimate until the first GPS
-            fix arrives).
-        v0 : (N, 2) float, [m/s]
-            True initial velocities.
+        initial : InitialState
+            ``r`` (N, 2) [m] and ``v`` (N, 2) [m/s] of all agents at the start (the leaders' rows are their
+            estimate until the first GPS fix arrives); its heading and encoders are not used.
         rng : numpy.random.Generator
             Draws the initial estimation error (4 n_f standard normals).
         """
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng)}")
-        r0 = self._agents_array(r0, "r0")
-        v0 = self._agents_array(v0, "v0")
+        r0 = self._agents_array(initial.r, "r0")
+        v0 = self._agents_array(initial.v, "v0")
         f = self.follower_index
         x_true = np.concatenate([r0[f], v0[f]], axis=1).ravel()
         self.x = x_true + rng.standard_normal(self.n) * np.sqrt(self._P0_diag)
@@ -370,7 +339,7 @@ class CooperativeEKF:
         self.sigma_max_obs = np.nan
         self.sigma_max_obs_history: list[float] = []
 
-    def predict(self, u: ArrayLike, dt: float) -> None:
+    def predict(self, motion: Motion) -> None:
         """Propagate over ``dt``: ``x̂⁻ = F x̂⁺ + G u``, ``P⁻ = F P⁺ Fᵀ + Q`` with block-diagonal F, Q.
 
         Blockwise this is ``P_ii⁻ = F P_ii Fᵀ + Q_i`` and ``P_ij⁻ = F P_ij Fᵀ`` (the paper writes
@@ -378,14 +347,13 @@ class CooperativeEKF:
 
         Parameters
         ----------
-        u : (N, 2) float, [m/s²]
-            Applied inputs of all agents, id order (the followers' rows are used).
-        dt : float
-            Sample time, in seconds.
+        motion : Motion
+            ``u`` (N, 2) [m/s²], the applied inputs of all agents in id order (the followers' rows are
+            used), and ``dt``, the sample time in seconds; encoders are not used.
         """
         self._check_ready()
-        u = self._agents_array(u, "u")
-        F_i, G_i, F, Q = self._team_models(models._positive(dt, "dt"))
+        u = self._agents_array(motion.u, "u")
+        F_i, G_i, F, Q = self._team_models(models.positive(motion.dt, "dt"))
         X = self.x.reshape(-1, _STATE)
         self.x = (X @ F_i.T + u[self.follower_index] @ G_i.T).ravel()
         P = F @ self.P @ F.T + Q
@@ -450,6 +418,17 @@ class CooperativeEKF:
         P[self.follower_index] = self.position_covariances()
         P[self.leader_index] = self._gps_cov if self.gps_std > 0 else np.nan
         return Estimate(r, v, P)
+
+    def stats(self) -> dict[str, Any]:
+        """Measurements used, gated and rejected as indefinite, and the paper's observer check over updates."""
+        history = np.asarray(self.sigma_max_obs_history, dtype=np.float64)
+        return {
+            "measurements": {"used": int(self.used), "gated": int(self.gated), "indefinite": int(self.indefinite)},
+            "sigma_max_obs": {
+                "mean": float(history.mean()) if history.size else None,
+                "max": float(history.max()) if history.size else None,
+            },
+        }
 
     # ------------------------------------------------------------------------------------------------------
     # helpers shared by both update methods
@@ -597,101 +576,6 @@ class CooperativeEKF:
         self.x, self.P = ekf.x.copy(), ekf.P.copy()
         self.nis, self.accepted = nis, accepted
         return self._I - product
-
-
-def conservative_truncation(P: ArrayLike, keep: ArrayLike, block: int = _STATE) -> NDArray[np.float64]:
-    """Drop the off-diagonal blocks of a covariance not in ``keep`` and inflate the diagonal blocks so that
-    the result is an upper bound: ``P' ⪰ P`` in the positive semidefinite (Loewner) order.
-
-    For each dropped pair (i, j) with block ``C = P_ij`` (see the module docstring, ``decentralized``):
-    ``L_i⁻¹ C L_j⁻ᵀ = U Σ Vᵀ`` with ``L_i L_iᵀ = P_ii`` (Σ: the canonical correlations of the two blocks),
-    ``P'_ii += L_i U Σ Uᵀ L_iᵀ``, ``P'_jj += L_j V Σ Vᵀ L_jᵀ``, ``P'_ij = 0``, every pair computed from
-    ``P`` itself. A block that is exactly zero is left alone.
-
-    Parameters
-    ----------
-    P : (n, n) float
-        Symmetric covariance, ``n = n_b · block``; the diagonal blocks of the dropped pairs must be positive
-        definite.
-    keep : (n_b, n_b) bool
-        Symmetric block pattern, True on the diagonal: which blocks of ``P`` are kept.
-    block : int
-        Size of one block (4 for a follower's ``[x, y, vx, vy]``).
-
-    Returns
-    -------
-    (n, n) float
-        ``P'``: symmetric, zero outside ``keep``, ``P' - P`` positive semidefinite.
-
-    Raises
-    ------
-    ValueError
-        For inconsistent shapes, a ``keep`` that is not symmetric with a True diagonal, or a diagonal block
-        that is not positive definite.
-    """
-    P = np.asarray(P, dtype=np.float64)
-    keep = np.asarray(keep, dtype=bool)
-    block = int(block)
-    if block < 1 or P.ndim != 2 or P.shape[0] != P.shape[1] or P.shape[0] % block:
-        raise ValueError(f"P: expected a square matrix of n_b blocks of {block}, got shape {P.shape}")
-    n_b = P.shape[0] // block
-    if keep.shape != (n_b, n_b) or not np.array_equal(keep, keep.T) or not keep.diagonal().all():
-        raise ValueError(f"keep: expected a symmetric ({n_b}, {n_b}) bool pattern with a True diagonal")
-    first, second = np.nonzero(np.triu(~keep, 1))
-    try:
-        return drop_blocks_conservatively(P, first, second, block)
-    except np.linalg.LinAlgError:
-        raise ValueError("P: a diagonal block of a dropped pair is not positive definite") from None
-
-
-def drop_blocks_conservatively(
-    P: NDArray[np.float64], first: NDArray[np.int64], second: NDArray[np.int64], block: int
-) -> NDArray[np.float64]:
-    """:func:`conservative_truncation` for the block pairs ``(first[p], second[p])``, ``first < second``.
-
-    Shared with the unicycle filter (``block`` = 3 there); the diagonal blocks involved must be positive
-    definite (``numpy.linalg.LinAlgError`` otherwise).
-    """
-    n_b = P.shape[0] // block
-    C = P.reshape(n_b, block, n_b, block)[first, :, second, :]  # (p, block, block)
-    nonzero = C.any(axis=(1, 2))
-    out = P.copy()
-    if not nonzero.any():
-        return out
-    first, second, C = first[nonzero], second[nonzero], C[nonzero]
-    blocks = out.reshape(n_b, block, n_b, block)  # a view of out
-    involved = np.unique(np.concatenate([first, second]))
-    L = np.zeros((n_b, block, block))
-    L[involved] = np.linalg.cholesky(blocks[involved, :, involved, :])  # L_i L_iᵀ = P_ii
-    L_inv = np.zeros_like(L)
-    L_inv[involved] = np.linalg.inv(L[involved])
-    K = L_inv[first] @ C @ L_inv[second].transpose(0, 2, 1)  # L_i⁻¹ C L_j⁻ᵀ, the whitened cross-covariance
-    U, sigma, Vt = np.linalg.svd(K)
-    # P' - P = Σ w wᵀ, w = [W_i; -W_j] in the rows of i and j: W_i W_jᵀ = L_i U Σ Vᵀ L_jᵀ = C.
-    root = np.sqrt(sigma)[:, None, :]
-    W_i = (L[first] @ U) * root
-    W_j = (L[second] @ Vt.transpose(0, 2, 1)) * root
-    inflation = np.zeros((n_b, block, block))
-    np.add.at(inflation, first, W_i @ W_i.transpose(0, 2, 1))
-    np.add.at(inflation, second, W_j @ W_j.transpose(0, 2, 1))
-    blocks[first, :, second, :] = 0.0
-    blocks[second, :, first, :] = 0.0
-    k = np.arange(n_b)
-    blocks[k, :, k, :] += inflation
-    return 0.5 * (out + out.T)
-
-
-def nis_2d(S: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``yᵀ S⁻¹ y`` of M 2-D innovations in closed form (a batched solve costs more at this size).
-
-    Parameters
-    ----------
-    S : (M, 2, 2) float
-    y : (M, 2) float
-    """
-    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
-    quad = S[:, 1, 1] * y[:, 0] ** 2 - (S[:, 0, 1] + S[:, 1, 0]) * y[:, 0] * y[:, 1] + S[:, 0, 0] * y[:, 1] ** 2
-    return quad / det
 
 
 def _positive_definite_2d(S: NDArray[np.float64]) -> NDArray[np.bool_]:

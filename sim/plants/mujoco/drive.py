@@ -28,45 +28,11 @@ velocity for good; with it the point follows ``∫∫ a`` delayed by about τ.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numpy.typing import NDArray
 
-
-@dataclass(frozen=True)
-class DiffDriveGeometry:
-    """What the drive law and the odometry need to know of a differential-drive robot.
-
-    Attributes
-    ----------
-    wheel_radius : float
-        Rolling radius of the driven wheels, in metres.
-    track : float
-        Distance between the two wheels' contact points, in metres.
-    lookahead : float
-        Distance b from the axle centre forward to the control point, in metres (> 0).
-    max_wheel_speed : float
-        Wheel speed limit, in rad/s.
-    """
-
-    wheel_radius: float
-    track: float
-    lookahead: float
-    max_wheel_speed: float
-
-    def __post_init__(self) -> None:
-        if min(self.wheel_radius, self.track, self.lookahead, self.max_wheel_speed) <= 0:
-            raise ValueError(f"every DiffDriveGeometry field must be > 0, got {self}")
-
-
-SIDES = np.array([-1.0, 1.0])  # wheel columns (left, right): v ∓ ω L/2
-
-
-def _to_body(x: NDArray[np.float64], c: NDArray[np.float64], s: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
-    """World-frame planar vectors (N, 2) as (along e1, along e2) components for headings (cos, sin)."""
-    x0, x1 = x[:, 0], x[:, 1]
-    return x0 * c + x1 * s, x1 * c - x0 * s
+from estimator.diffdrive import DiffDriveGeometry, body_rates, lookahead_velocity, to_body, wheel_speeds
+from estimator.models import wrap_angle
 
 
 def lookahead_rates(
@@ -91,33 +57,8 @@ def lookahead_rates(
     v_dot : (N,) float, [m/s^2]
     omega_dot : (N,) float, [rad/s^2]
     """
-    along, across = _to_body(a, np.cos(heading), np.sin(heading))
+    along, across = to_body(a, np.cos(heading), np.sin(heading))
     return along + b * omega * omega, (across - v * omega) / b
-
-
-def lookahead_velocity(
-    heading: NDArray[np.float64], v: NDArray[np.float64], omega: NDArray[np.float64], b: float
-) -> NDArray[np.float64]:
-    """``ṗ = v e1 + b ω e2`` (N, 2) [m/s] of the look-ahead point."""
-    c, s = np.cos(heading), np.sin(heading)
-    side = b * omega
-    return np.stack((v * c - side * s, v * s + side * c), axis=1)
-
-
-def wheel_speeds(
-    v: NDArray[np.float64], omega: NDArray[np.float64], geometry: DiffDriveGeometry
-) -> NDArray[np.float64]:
-    """Wheel speeds (N, 2) [rad/s], columns (left, right), for body rates ``v`` [m/s] and ``ω`` [rad/s]."""
-    half = (0.5 * geometry.track / geometry.wheel_radius) * omega
-    return (v / geometry.wheel_radius)[:, None] + half[:, None] * SIDES
-
-
-def body_rates(
-    wheels: NDArray[np.float64], geometry: DiffDriveGeometry
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Inverse of :func:`wheel_speeds`: ``(v, ω)`` from wheel speeds (N, 2) [rad/s] (left, right)."""
-    rw = geometry.wheel_radius
-    return 0.5 * rw * (wheels[:, 0] + wheels[:, 1]), rw * (wheels[:, 1] - wheels[:, 0]) / geometry.track
 
 
 def wheel_accelerations(
@@ -175,32 +116,16 @@ class Odometry:
         step = wheel_angles - self._angles
         self._angles = np.array(wheel_angles, dtype=np.float64)
         ds = 0.5 * self.geometry.wheel_radius * (step[:, 0] + step[:, 1])
-        turn = (heading - self.pose[:, 2] + np.pi) % (2.0 * np.pi) - np.pi
+        turn = wrap_angle(heading - self.pose[:, 2])
         mid = self.pose[:, 2] + 0.5 * turn
         self.pose[:, 0] += ds * np.cos(mid)
         self.pose[:, 1] += ds * np.sin(mid)
-        self.pose[:, 2] = (heading + np.pi) % (2.0 * np.pi) - np.pi
+        self.pose[:, 2] = wrap_angle(heading)
 
     def control_points(self) -> NDArray[np.float64]:
         """Dead-reckoned look-ahead points ``c + b e1(θ)`` (N, 2) [m]."""
         b, th = self.geometry.lookahead, self.pose[:, 2]
         return self.pose[:, :2] + b * np.stack((np.cos(th), np.sin(th)), axis=1)
-
-
-def point_velocity_to_wheels(
-    pdot: NDArray[np.float64], heading: NDArray[np.float64], geometry: DiffDriveGeometry
-) -> NDArray[np.float64]:
-    """Wheel speeds (N, 2) [rad/s] that move the look-ahead points at ``pdot`` (N, 2) [m/s], world frame."""
-    v, side = _to_body(pdot, np.cos(heading), np.sin(heading))
-    return wheel_speeds(v, side / geometry.lookahead, geometry)
-
-
-def wheels_to_point_velocity(
-    wheels: NDArray[np.float64], heading: NDArray[np.float64], geometry: DiffDriveGeometry
-) -> NDArray[np.float64]:
-    """Inverse of :func:`point_velocity_to_wheels`: look-ahead point velocities (N, 2) [m/s]."""
-    v, omega = body_rates(wheels, geometry)
-    return lookahead_velocity(heading, v, omega, geometry.lookahead)
 
 
 class DiffDriveDrive:
@@ -267,7 +192,7 @@ class DiffDriveDrive:
         """
         g, h, b = self.geometry, self.control_dt, self.geometry.lookahead
         c, s = np.cos(heading), np.sin(heading)
-        v, side = _to_body(self.pdot_des, c, s)  # side = b ω
+        v, side = to_body(self.pdot_des, c, s)  # side = b ω
         target = wheel_speeds(v, side / b, g)
         peak = np.abs(target).max(axis=1)
         over = peak > g.max_wheel_speed
@@ -284,7 +209,7 @@ class DiffDriveDrive:
         if cut.any():  # anti-windup: the desired motion restarts from what the wheels can do
             self.pdot_des = np.where(cut[:, None], lookahead_velocity(heading, v, omega, b), self.pdot_des)
         # the feedback-linearizing rates, as wheel accelerations, plus reaching `reachable` within the tick
-        along, across = _to_body(a, c, s)
+        along, across = to_body(a, c, s)
         accel = wheel_speeds(along + b * omega * omega, (across - v * omega) / b, g) + (reachable - setpoints) / h
         self.pdot_des = self.pdot_des + h * a
         self.last_torque_limited = torque

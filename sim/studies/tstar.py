@@ -3,7 +3,7 @@
 A candidate T is feasible when its episode is safe at every step from 0 to T + settle (DESIGN.md
 section 3; feasibility is monotone in T in every case we tried, which bisection relies on). With M Monte
 Carlo runs a candidate is feasible when all M runs are safe, or, with a confidence level, when the upper
-Wilson bound of the violation probability is below a stated level (``sim.montecarlo.Feasibility``).
+Wilson bound of the violation probability is below a stated level (``sim.studies.montecarlo.Feasibility``).
 """
 
 from __future__ import annotations
@@ -13,8 +13,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from sim.episode import RunOptions, Setup
-from sim.montecarlo import Feasibility, Job, Journal, LocalExecutor, evaluate_candidate, prime
+from sim.runs.journal import Journal
+from sim.scenario.build import RunOptions, Setup
+from sim.studies.montecarlo import Feasibility, Job, LocalExecutor, evaluate_candidate, prime
 
 MAX_TRAVEL_TIME = 2000.0  # [s] give up bracketing beyond this: the plan is unsafe at any speed
 
@@ -122,7 +123,7 @@ def find_tstar(
     options = options.resolved(setup.scenario)
     job = Job.from_scenario(setup.scenario, dataclasses.replace(options, travel_time=None), runs)
     prime(setup, job)
-    journal = Journal(out, job)
+    journal = Journal(out, job.key())
     executor = executor or LocalExecutor(1)
 
     def feasible(T: float) -> dict[str, Any]:

@@ -14,9 +14,10 @@ target is not reported.
 Measurement (:class:`LidarSensor`): for a detected pair, ``range = |c|`` and ``bearing = atan2(c_y, c_x)``
 of the fitted centre ``c`` in the observer's sensor frame; the **world-frame azimuth** the double-integrator
 filters expect is ``bearing + ψ``, with ψ the observer's heading from its heading sensor (plus optional
-compass noise). Both ends of the measurement are control points (``sim/mujoco_plant.py``): the rays start at
-the observer's control point and the fitted centre is the target's. Gaussian noise ``N(0, σ_ρ²)`` and
-``N(0, σ_θ²)`` is then added, as in ``sim/sensors.RangeAzimuthSensor``.
+compass noise). Both ends of the measurement are control points (``sim/plants/mujoco/plant.py``): the rays
+start at the observer's control point and the fitted centre is the target's. Gaussian noise ``N(0, σ_ρ²)``
+and ``N(0, σ_θ²)`` is then added, as in ``sim/sensors/range_azimuth.RangeAzimuthSensor``. The leaders' GPS
+and the scan period are the sensor suite's (``sim/sensors/suite.py``).
 """
 
 from __future__ import annotations
@@ -28,9 +29,10 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from estimator.measurements import Measurements, RangeAzimuth
-from sim.mujoco_plant import BODY_GROUP, OBSTACLE_GROUP, Physics
-from sim.sensors import wrap_angle
+from estimator.measurements import RangeAzimuth
+from estimator.models import wrap_angle
+from sim.plants.mujoco.physics import Physics
+from sim.plants.mujoco.scene import BODY_GROUP, OBSTACLE_GROUP
 
 FIT_ITERATIONS = 4  # Gauss-Newton steps: from the start below, exact hits are then fitted to < 1e-9 m
 FIT_DAMPING = 1e-12  # [m^2] Levenberg term for pairs whose hits barely span the circle
@@ -94,15 +96,15 @@ class Lidar:
         Visible geom groups; :data:`LIDAR_GROUPS` by default.
     cull : bool
         Cast only the rays that can reach the bounding sphere of a visible geom within ``max_range`` (the
-        others are misses by construction, so the scan is the same; about 3x cheaper in paper10, where
-        ``mj_multiRay`` costs about 0.25 µs per ray against the ten chassis). False casts the full ring.
+        others are misses by construction, so the scan is the same and cheaper: ``bench/README.md`` gives
+        the ratio on paper10). False casts the full ring.
     """
 
     def __init__(
         self,
         physics: Physics,
-        rays: int = 360,
-        max_range: float = 20.0,
+        rays: int,
+        max_range: float,
         elevation: float = 0.0,
         geomgroup: NDArray[np.uint8] = LIDAR_GROUPS,
         cull: bool = True,
@@ -282,11 +284,11 @@ def detect_robots(scan: Scan, geom_robot: NDArray[np.int64], radius: float, min_
 
 
 class LidarSensor:
-    """Leaders' GPS every step; every robot's lidar every ``period_steps``, as range/azimuth measurements.
+    """Every robot's lidar, as range/azimuth measurements of the robots it detects.
 
-    Mirrors ``sim.sensors.RangeAzimuthSensor``: the same ``measure(k, r, v)`` and the same output, so the
-    double-integrator filters run unchanged. The lidar reads the physics directly; ``r`` and ``v`` (the
-    plant's true control points) only feed the leaders' GPS.
+    The relative sensor of the MuJoCo plant (``sim/sensors/suite.py`` adds the leaders' GPS and the scan
+    period): the same output as :class:`~sim.sensors.range_azimuth.RangeAzimuthSensor`, so the
+    double-integrator filters run unchanged. The lidar reads the physics by ray casting, nothing else.
 
     Parameters
     ----------
@@ -295,19 +297,16 @@ class LidarSensor:
     pairs : (M, 2) int
         ``(observer row, target row)`` of the localization graph; only these are reported unless
         ``all_detections``.
-    leader_index : (3,) int
-        Rows of the leaders, in ``leader_ids`` order.
     range_std, azimuth_std : float
         Measurement noise σ_ρ [m] and σ_θ [rad] added to each reported measurement.
-    period_steps : int
-        Scans happen at control steps k with ``k % period_steps == 0``.
     rng : numpy.random.Generator
         Used for all noise of this sensor.
-    gps_std : float
-        σ of the leaders' GPS position on each axis [m].
     rays : int
-    max_range : float, [m]
+        Rays per scan.
+    max_range : float
+        Longest return, in metres.
     min_hits : int
+        Rays that must hit a robot for it to be reported (>= 2).
     all_detections : bool
         Report every robot any robot detects, not only the localization graph's pairs.
     compass_std : float
@@ -331,23 +330,19 @@ class LidarSensor:
         self,
         physics: Physics,
         pairs: NDArray[np.int64],
-        leader_index: NDArray[np.int64],
+        *,
         range_std: float,
         azimuth_std: float,
-        period_steps: int,
         rng: np.random.Generator,
-        gps_std: float = 0.0,
-        rays: int = 360,
-        max_range: float = 20.0,
-        min_hits: int = 2,
-        all_detections: bool = False,
-        compass_std: float = 0.0,
-        frame: str = "world",
+        rays: int,
+        max_range: float,
+        min_hits: int,
+        all_detections: bool,
+        compass_std: float,
+        frame: str,
     ) -> None:
         if frame not in FRAMES:
             raise ValueError(f"frame: expected one of {', '.join(FRAMES)}, got {frame!r}")
-        if period_steps < 1:
-            raise ValueError(f"period_steps must be >= 1, got {period_steps}")
         if min_hits < 2:
             raise ValueError(f"min_hits must be >= 2, got {min_hits}")
         self.physics = physics
@@ -357,12 +352,9 @@ class LidarSensor:
         self._wanted = np.zeros(n * n, dtype=bool)
         self._wanted[pairs[:, 0] * n + pairs[:, 1]] = True
         self.n_pairs = int(self._wanted.sum())
-        self.leader_index = np.asarray(leader_index, dtype=np.int64)
         self.std = np.array([range_std, azimuth_std], dtype=np.float64)
-        self.gps_std = float(gps_std)
         self.compass_std = float(compass_std)
         self.frame = frame
-        self.period_steps = int(period_steps)
         self.min_hits = int(min_hits)
         self.all_detections = bool(all_detections)
         self._rng = rng
@@ -371,40 +363,17 @@ class LidarSensor:
         self.scans = 0
         self.missed = 0
 
-    @classmethod
-    def from_config(
-        cls,
-        physics: Physics,
-        pairs: NDArray[np.int64],
-        leader_index: NDArray[np.int64],
-        noise: Any,
-        plant: Any,
-        dt: float,
-        rng: np.random.Generator,
-        noise_on: bool = True,
-        frame: str = "world",
-    ) -> LidarSensor:
-        """The sensor of a scenario: ``noise`` is its ``NoiseConfig``, ``plant`` its ``PlantConfig``."""
-        on = bool(noise_on)
-        return cls(
-            physics,
-            pairs,
-            leader_index,
-            range_std=noise.range_std if on else 0.0,
-            azimuth_std=noise.azimuth_std if on else 0.0,
-            period_steps=int(round(1.0 / (plant.lidar_rate_hz * dt))),
-            rng=rng,
-            gps_std=noise.gps_std if on else 0.0,
-            rays=plant.lidar_rays,
-            max_range=plant.lidar_max_range,
-            min_hits=plant.lidar_min_hits,
-            all_detections=plant.all_detections,
-            compass_std=plant.compass_std if on else 0.0,
-            frame=frame,
-        )
+    @property
+    def rays(self) -> int:
+        """Rays per scan (the width of :meth:`world_hits`)."""
+        return self.lidar.rays
 
-    def relative(self) -> RangeAzimuth:
-        """Scan now and return the range/azimuth measurements (azimuth in ``frame``), with noise."""
+    def relative(self, r: NDArray[np.float64] | None = None, k: int = 0) -> RangeAzimuth:
+        """Scan now and return the range/azimuth measurements (azimuth in ``frame``), with noise.
+
+        ``r`` and ``k`` (the true positions and the step, which :class:`RangeAzimuthSensor` uses) are not
+        read: the rays see the physics.
+        """
         p = self.physics
         n = p.n_robots
         scan = self.lidar.scan()
@@ -425,14 +394,6 @@ class LidarSensor:
         z += noise[key]
         z[:, 1] = wrap_angle(z[:, 1])
         return RangeAzimuth(obs, tgt, z)
-
-    def measure(self, k: int, r: NDArray[np.float64], v: NDArray[np.float64]) -> Measurements:
-        """What the estimator receives at step ``k``; ``r``, ``v`` (N, 2) are the true control points."""
-        gps_r = r[self.leader_index]
-        if self.gps_std > 0:
-            gps_r = gps_r + self._rng.normal(0.0, self.gps_std, gps_r.shape)
-        relative = self.relative() if k % self.period_steps == 0 else None
-        return Measurements(gps_r=gps_r, gps_v=v[self.leader_index], relative=relative)
 
     def world_hits(self) -> NDArray[np.float32]:
         """(N, R, 2) world-frame points of the last scan's hits [m], NaN where a ray hit nothing.

@@ -1,13 +1,17 @@
 """The ideal plant: the paper's discrete double integrator (eq. states_prop) with process noise η.
 
 ``r(k+1) = r(k) + ΔT v(k)``, ``v(k+1) = v(k) + ΔT (u(k) + η(k))`` for every agent, η ~ N(0, σ² I) per
-axis. The MuJoCo plant (issue 4) offers the same ``r``, ``v`` and ``step`` so the loop can swap them.
+axis. It and the MuJoCo plant implement :class:`sim.plants.protocol.Plant`, so the loop can swap them.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
+
+from sim.plants.protocol import check_initial_state
 
 
 class PointPlant:
@@ -26,6 +30,7 @@ class PointPlant:
     """
 
     kind = "point"
+    heading = None  # point masses have none
 
     def __init__(
         self,
@@ -35,13 +40,7 @@ class PointPlant:
         process_accel_std: float,
         rng: np.random.Generator,
     ) -> None:
-        r0 = np.array(r0, dtype=np.float64)
-        v0 = np.array(v0, dtype=np.float64)
-        if r0.ndim != 2 or r0.shape[1] != 2 or v0.shape != r0.shape:
-            raise ValueError(f"r0 and v0: expected (N, 2), got {r0.shape} and {v0.shape}")
-        if dt <= 0 or process_accel_std < 0:
-            raise ValueError(f"dt must be > 0 and process_accel_std >= 0, got {dt} and {process_accel_std}")
-        self.r, self.v = r0, v0
+        self.r, self.v = check_initial_state(r0, v0, dt, process_accel_std)
         self.dt = float(dt)
         self.process_accel_std = float(process_accel_std)
         self._rng = rng
@@ -52,3 +51,7 @@ class PointPlant:
         # forward Euler in the paper's order: the position uses the velocity before the update
         self.r = self.r + self.dt * self.v
         self.v = self.v + self.dt * a
+
+    def stats(self) -> dict[str, Any]:
+        """The ideal plant has nothing to report (no actuator limits, no warnings)."""
+        return {}

@@ -27,9 +27,11 @@ import numpy as np
 from scipy.stats import norm
 from threadpoolctl import threadpool_limits
 
-from sim.episode import RunOptions, Setup, run_episode
-from sim.outputs import consistency, position_nees
+from sim.episode import run_episode
+from sim.runs.episode import consistency, position_nees
+from sim.runs.journal import Journal
 from sim.scenario import Scenario, parse_scenario
+from sim.scenario.build import RunOptions, Setup
 
 # ----------------------------------------------------------------------------------------------------------
 # One run, as a worker sees it
@@ -241,46 +243,6 @@ def make_executor(workers: int | None = None, scheduler: str | None = None) -> L
     if scheduler:
         return DaskExecutor(scheduler)
     return LocalExecutor(workers or os.cpu_count() or 1)
-
-
-# ----------------------------------------------------------------------------------------------------------
-# The journal: finished runs survive an interruption
-
-
-class Journal:
-    """Append-only record of finished runs of one job, ``OUT/runs-<job key>.jsonl`` (one JSON line a run).
-
-    A line is written whole and flushed as soon as its run finishes; a torn last line (an interrupted write)
-    is ignored on reading. Per-step arrays are not journaled.
-    """
-
-    def __init__(self, folder: Path | None, job: Job) -> None:
-        self.path = None if folder is None else Path(folder) / f"runs-{job.key()}.jsonl"
-        self.done: dict[tuple[str, int], dict[str, Any]] = {}
-        if self.path is not None and self.path.exists():
-            for line in self.path.read_text().splitlines():
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                self.done[(_tkey(rec["travel_time"]), int(rec["m"]))] = rec
-        self.resumed = len(self.done)
-
-    def get(self, travel_time: float, m: int) -> dict[str, Any] | None:
-        return self.done.get((_tkey(travel_time), m))
-
-    def add(self, record: dict[str, Any]) -> None:
-        rec = {k: v for k, v in record.items() if k != "arrays"}
-        self.done[(_tkey(rec["travel_time"]), int(rec["m"]))] = rec
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            with open(self.path, "a") as f:
-                f.write(json.dumps(rec) + "\n")
-                f.flush()
-
-
-def _tkey(travel_time: float) -> str:
-    return f"{float(travel_time):.9g}"
 
 
 # ----------------------------------------------------------------------------------------------------------

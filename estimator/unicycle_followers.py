@@ -1,7 +1,9 @@
-"""The followers' unicycle filter on the MuJoCo diffdrive plant: wheel encoders, body-frame lidar, leaders' GPS.
+"""The followers' unicycle filter for differential-drive robots: wheel encoders, body-frame lidar, leaders' GPS.
 
 :class:`UnicycleEstimation` wraps :class:`estimator.unicycle.UnicycleCL` in the episode loop's
-:class:`estimator.base.Estimator` interface (``estimator.motion_model = "unicycle"``).
+:class:`estimator.base.Estimator` interface (``estimator.motion_model = "unicycle"``, on the MuJoCo
+diffdrive plant). It sees only what its sensors deliver: the encoder readings (``EncoderReading``, in
+``InitialState`` and in every ``Motion``), the lidar's range/bearing batches and the leaders' GPS fixes.
 
 **State: the control point's pose.** Each follower's state is ``[p, θ]`` with ``p`` its control point (the
 site ``b`` ahead of the wheel axle, models/diffdrive/README.md), not the axle centre ``c = p - b e1(θ)``.
@@ -13,7 +15,7 @@ the axle centre moves on an arc, and the control point's increment in the robot'
 step is ``Δp = Δc + b [cos Δθ - 1, sin Δθ]`` (:func:`control_point_increments`).
 
 **Odometry.** Encoders only: ``Δs = R_w (Δφ_L + Δφ_R) / 2`` and ``Δθ = R_w (Δφ_R - Δφ_L) / L`` over each
-control step, read with ``Physics.wheel_angles()``. The heading sensor is not used: the heading is
+control step, from the encoder readings the loop passes to ``predict``. The heading sensor is not used: the heading is
 estimated from the lidar bearings (which is why the lidar reports body-frame bearings). The commanded
 accelerations ``u`` are not used either.
 
@@ -39,15 +41,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from estimator.base import Estimate
-from estimator.measurements import Measurements
+from estimator.base import Estimate, InitialState, Motion
+from estimator.diffdrive import DiffDriveGeometry, body_rates, lookahead_velocity
+from estimator.measurements import EncoderReading, Measurements
 from estimator.unicycle import UnicycleCL
-from sim.drive import DiffDriveGeometry, body_rates, lookahead_velocity
 
 ODOMETRY_CALIBRATION_STEP = 0.1  # [s] the step over which the rms values of the module docstring were measured
 # [m²/s, m²/s, rad²/s] forward, lateral, heading: (0.5 mm, 2 mm, 2 mrad)² per 0.1 s (module docstring)
 ODOMETRY_VAR_RATES = np.array([0.5e-3, 2.0e-3, 2.0e-3]) ** 2 / ODOMETRY_CALIBRATION_STEP
-INITIAL_HEADING_STD = 0.05  # [rad] (about 3°): robots start on surveyed poses, the heading set by hand
 
 
 def control_point_increments(
@@ -92,8 +93,8 @@ class UnicycleEstimation:
     ----------
     kind : {"joint", "decentralized", "naive"}
         The :class:`~estimator.unicycle.UnicycleCL` kind.
-    plant : MujocoPlant
-        A diffdrive plant: the encoders are read from ``plant.physics`` at ``reset`` and every ``predict``.
+    geometry : DiffDriveGeometry
+        Wheel radius, track and look-ahead b of the robots (read from their model by the plant).
     leader_index, follower_index : sequence of int
         Rows of the leaders (in ``Measurements.gps_r`` order) and of the followers.
     range_std, azimuth_std : float
@@ -121,26 +122,24 @@ class UnicycleEstimation:
     def __init__(
         self,
         kind: str,
-        plant: Any,
+        geometry: DiffDriveGeometry,
         leader_index: Sequence[int],
         follower_index: Sequence[int],
         *,
         range_std: float,
         azimuth_std: float,
-        gps_std: float = 0.0,
-        initial_position_std: float = 0.1,
-        initial_heading_std: float = INITIAL_HEADING_STD,
-        gate_probability: float | None = 0.9999,
+        gps_std: float,
+        initial_position_std: float,
+        initial_heading_std: float,
+        gate_probability: float | None,
         measures: Mapping[int, Sequence[int]] | None = None,
     ) -> None:
-        if getattr(plant, "kind", None) != "mujoco" or getattr(plant, "robot", None) != "diffdrive":
-            raise ValueError("the unicycle estimator needs the wheel encoders of a MuJoCo diffdrive plant")
         if kind not in ("joint", "decentralized", "naive"):
             raise ValueError(f"kind: expected joint, decentralized or naive, got {kind!r}")
         if min(range_std, azimuth_std, gps_std) < 0 or min(initial_position_std, initial_heading_std) <= 0:
             raise ValueError("noise standard deviations must be >= 0 and initial ones > 0")
         self.name = kind
-        self.physics, self.geometry = plant.physics, plant.physics.geometry
+        self.geometry = geometry
         self.leader_index = np.asarray(leader_index, dtype=np.int64)
         self.follower_index = np.asarray(follower_index, dtype=np.int64)
         self.n_agents = self.leader_index.size + self.follower_index.size
@@ -166,7 +165,7 @@ class UnicycleEstimation:
         )
         self.R = np.diag([range_std**2, azimuth_std**2])
         self.P0 = np.diag([initial_position_std**2, initial_position_std**2, initial_heading_std**2])
-        self._angles: NDArray[np.float64] | None = None
+        self._encoders: EncoderReading | None = None
 
     @property
     def used(self) -> int:
@@ -176,23 +175,26 @@ class UnicycleEstimation:
     def gated(self) -> int:
         return self.filter.gated
 
-    def reset(self, r0: NDArray[np.float64], v0: NDArray[np.float64], rng: np.random.Generator) -> None:
-        """Draw each follower's initial pose from N(truth, P0); truth is ``r0`` (N, 2) [m] and the headings.
+    def reset(self, initial: InitialState, rng: np.random.Generator) -> None:
+        """Draw each follower's initial pose from N(surveyed pose, P0).
 
-        ``v0`` (N, 2) [m/s] gives the leaders' velocity until the first GPS fix; the followers' velocity is
-        not a state (it is read from the encoders).
+        ``initial.r`` (N, 2) [m] and ``initial.heading`` (N,) [rad] are the surveyed start; ``initial.v``
+        (N, 2) [m/s] gives the leaders' velocity until the first GPS fix (the followers' velocity is not a
+        state: it comes from the encoders); ``initial.encoders`` is the encoders' first reading.
         """
+        if initial.heading is None or initial.encoders is None:
+            raise ValueError("the unicycle estimator needs initial headings and wheel encoder readings")
         F = self.follower_index
-        truth = np.column_stack([np.asarray(r0, dtype=np.float64)[F], self.physics.headings()[F]])
+        truth = np.column_stack([np.asarray(initial.r, dtype=np.float64)[F], initial.heading[F]])
         x0 = truth + rng.multivariate_normal(np.zeros(3), self.P0, size=F.size)
         self.filter.reset(x0, self.P0)
-        self._angles = self.physics.wheel_angles().copy()
-        self._gps_r = np.asarray(r0, dtype=np.float64)[self.leader_index].copy()
-        self._gps_v = np.asarray(v0, dtype=np.float64)[self.leader_index].copy()
+        self._encoders = initial.encoders
+        self._gps_r = np.asarray(initial.r, dtype=np.float64)[self.leader_index].copy()
+        self._gps_v = np.asarray(initial.v, dtype=np.float64)[self.leader_index].copy()
 
     def update(self, measurements: Measurements) -> None:
         """Anchor on the leaders' GPS and fold in the lidar's range/body-frame bearings of this step."""
-        if self._angles is None:
+        if self._encoders is None:
             raise RuntimeError("reset() the estimator before using it")
         self._gps_r = np.asarray(measurements.gps_r, dtype=np.float64).copy()
         self._gps_v = np.asarray(measurements.gps_v, dtype=np.float64).copy()
@@ -208,12 +210,14 @@ class UnicycleEstimation:
     def estimate(self) -> Estimate:
         """Control points, their velocities from the encoder speeds and the estimated headings, 2x2 covariances.
 
-        Followers: ``ṗ = v e1(θ̂) + b ω e2(θ̂)`` with ``(v, ω)`` from ``Physics.wheel_speeds()``. Leaders: their
+        Followers: ``ṗ = v e1(θ̂) + b ω e2(θ̂)`` with ``(v, ω)`` from the last encoder rates. Leaders: their
         GPS fix (covariance ``gps_std² I``, NaN when exact).
         """
+        if self._encoders is None:
+            raise RuntimeError("reset() the estimator before using it")
         N, F = self.n_agents, self.follower_index
         poses = self.filter.poses
-        v, omega = body_rates(self.physics.wheel_speeds()[F], self.geometry)
+        v, omega = body_rates(self._encoders.rates[F], self.geometry)
         r, vel, P = np.empty((N, 2)), np.empty((N, 2)), np.empty((N, 2, 2))
         r[F] = poses[:, :2]
         vel[F] = lookahead_velocity(poses[:, 2], v, omega, self.geometry.lookahead)
@@ -226,19 +230,27 @@ class UnicycleEstimation:
         """Marginal pose covariance (n_followers, 3, 3) of each follower, in ``follower_index`` order."""
         return self.filter.pose_covariances()
 
-    def predict(self, u: NDArray[np.float64], dt: float) -> None:
-        """Compound every follower's pose with its encoder increment since the last call (``u`` is unused).
+    def predict(self, motion: Motion) -> None:
+        """Compound every follower's pose with its encoder increment since the last reading.
 
         Parameters
         ----------
-        u : (N, 2) float, [m/s^2]
-            The commanded accelerations (not used: the encoders say what the wheels did).
-        dt : float
-            Sample time, in seconds (scales the odometry noise).
+        motion : Motion
+            ``encoders``: the reading at the end of the step (required); ``dt``: the sample time in seconds
+            (scales the odometry noise); ``u`` is not used (the encoders say what the wheels did).
         """
-        if self._angles is None:
+        if self._encoders is None:
             raise RuntimeError("reset() the estimator before using it")
-        angles = self.physics.wheel_angles()
-        steps, self._angles = angles - self._angles, angles.copy()
-        delta, cov = control_point_increments(steps[self.follower_index], self.geometry, dt)
+        if motion.encoders is None:
+            raise ValueError("the unicycle estimator predicts from wheel encoders: Motion.encoders is None")
+        steps = motion.encoders.angles - self._encoders.angles
+        self._encoders = motion.encoders
+        delta, cov = control_point_increments(steps[self.follower_index], self.geometry, motion.dt)
         self.filter.predict_increment(delta, cov)
+
+    def stats(self) -> dict[str, Any]:
+        """Measurements used and gated (the observer check of the double-integrator filters is not kept)."""
+        return {
+            "measurements": {"used": int(self.used), "gated": int(self.gated), "indefinite": 0},
+            "sigma_max_obs": {"mean": None, "max": None},
+        }

@@ -1,22 +1,21 @@
-"""Synthetic sensors of the ideal plant: leaders' GPS and the followers' range/azimuth of their neighbours.
+"""The synthetic relative sensor of the ideal plant: the followers' range/azimuth of their neighbours.
 
-The localization graph (each follower's ``measures``) fixes which pairs are measured; every
-``measurement_period`` the sensor returns, for each pair whose line of sight is clear and within range,
+The localization graph (each follower's ``measures``) fixes which pairs are measured; at each measurement
+time (the sensor suite's period, ``sim/sensors/suite.py``) the sensor returns, for each pair whose line of
+sight is clear and within range,
 ``z = [|Δ|, atan2(Δy, Δx)] + ν`` with ``Δ = p_target - p_observer`` in the world frame and
 ``ν ~ N(0, diag(σ_ρ², σ_θ²))``, the azimuth wrapped to [-π, π). Everything is vectorised over pairs.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
-from estimator.measurements import Measurements, RangeAzimuth
-
-
-def wrap_angle(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Angles wrapped to [-π, π) [rad]."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
+from estimator.measurements import RangeAzimuth
+from estimator.models import wrap_angle
 
 
 def segment_blocked(
@@ -44,24 +43,18 @@ def segment_blocked(
 
 
 class RangeAzimuthSensor:
-    """Leaders' GPS every step; followers' lidar range/azimuth of their localization-graph neighbours.
+    """Followers' range/azimuth of their localization-graph neighbours, from the true positions.
 
     Parameters
     ----------
     pairs : (M, 2) int
         ``(observer row, target row)`` of every edge of the localization graph, rows in id order.
-    leader_index : (3,) int
-        Rows of the leaders, in ``leader_ids`` order (the order of the GPS fixes).
     range_std, azimuth_std : float
         Measurement noise σ_ρ [m] and σ_θ [rad].
-    period_steps : int
-        Measurements arrive every ``period_steps`` control steps (from step 0).
     rng : numpy.random.Generator
         Used for all noise of this sensor.
-    gps_std : float
-        σ of the leaders' GPS position on each axis [m]; 0 gives exact fixes.
     max_range : float or None
-        Pairs farther apart than this [m] give no measurement.
+        Pairs farther apart than this [m] give no measurement; None: unlimited.
     occlusion_radius : float or None
         When set, a pair whose line of sight passes within this distance [m] of a third agent's centre (the
         agents' ε-disks) gives no measurement.
@@ -76,26 +69,19 @@ class RangeAzimuthSensor:
     def __init__(
         self,
         pairs: NDArray[np.int64],
-        leader_index: NDArray[np.int64],
+        *,
         range_std: float,
         azimuth_std: float,
-        period_steps: int,
         rng: np.random.Generator,
-        gps_std: float = 0.0,
-        max_range: float | None = None,
-        occlusion_radius: float | None = None,
-        outlier_fraction: float = 0.0,
-        outlier_range: float = 2.0,
-        outlier_start_step: int = 0,
+        max_range: float | None,
+        occlusion_radius: float | None,
+        outlier_fraction: float,
+        outlier_range: float,
+        outlier_start_step: int,
     ) -> None:
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-        if period_steps < 1:
-            raise ValueError(f"period_steps must be >= 1, got {period_steps}")
         self.observer, self.target = pairs[:, 0].copy(), pairs[:, 1].copy()
-        self.leader_index = np.asarray(leader_index, dtype=np.int64)
         self.std = np.array([range_std, azimuth_std], dtype=np.float64)
-        self.gps_std = float(gps_std)
-        self.period_steps = int(period_steps)
         self.max_range = max_range
         self.occlusion_radius = occlusion_radius
         self.outlier_fraction = float(outlier_fraction)
@@ -103,6 +89,13 @@ class RangeAzimuthSensor:
         self.outlier_start_step = int(outlier_start_step)
         self._rng = rng
         self._others: NDArray[np.int64] | None = None
+
+    rays = 0  # it computes from the true positions: no rays, no hit points
+
+    @property
+    def n_pairs(self) -> int:
+        """Pairs of the localization graph (0: the sensor never measures)."""
+        return int(self.observer.size)
 
     def _blockers(self, n_agents: int) -> NDArray[np.int64]:
         # for each pair, the rows of every agent but its observer and target: (M, N-2)
@@ -112,8 +105,13 @@ class RangeAzimuthSensor:
             self._others = rows[keep].reshape(self.observer.size, n_agents - 2)
         return self._others
 
-    def relative(self, r: NDArray[np.float64], k: int = 0) -> RangeAzimuth:
-        """Range/azimuth of every visible pair at positions ``r`` (N, 2) [m] at step ``k``, with noise."""
+    def relative(self, r: NDArray[np.float64], k: int = 0) -> RangeAzimuth | None:
+        """Range/azimuth of every visible pair at positions ``r`` (N, 2) [m] at step ``k``, with noise.
+
+        None when the localization graph has no pair (nothing is ever measured).
+        """
+        if not self.observer.size:
+            return None
         p_a, p_b = r[self.observer], r[self.target]
         delta = p_b - p_a
         z = np.column_stack([np.hypot(delta[:, 0], delta[:, 1]), np.arctan2(delta[:, 1], delta[:, 0])])
@@ -128,10 +126,9 @@ class RangeAzimuthSensor:
         z[:, 1] = wrap_angle(z[:, 1])
         return RangeAzimuth(self.observer[visible], self.target[visible], z[visible])
 
-    def measure(self, k: int, r: NDArray[np.float64], v: NDArray[np.float64]) -> Measurements:
-        """What the estimator receives at step ``k`` given the true positions and velocities (N, 2)."""
-        gps_r = r[self.leader_index]
-        if self.gps_std > 0:
-            gps_r = gps_r + self._rng.normal(0.0, self.gps_std, gps_r.shape)
-        relative = self.relative(r, k) if k % self.period_steps == 0 and self.observer.size else None
-        return Measurements(gps_r=gps_r, gps_v=v[self.leader_index], relative=relative)
+    def world_hits(self) -> NDArray[np.float32]:
+        raise RuntimeError("the range/azimuth sensor casts no rays")
+
+    def stats(self) -> dict[str, Any]:
+        """Nothing to report: every visible pair is measured."""
+        return {}

@@ -19,9 +19,7 @@ object API with the Agg canvas (no pyplot, no global backend switch).
 from __future__ import annotations
 
 import io
-import json
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,97 +35,16 @@ from scipy.ndimage import uniform_filter1d
 from control.geometry import barycentric
 from control.safety import pairwise_distances
 from estimator.consistency import average_bounds, nees
-from sim.outputs import atomic_write
+from estimator.models import wrap_angle
+from sim.runs.atomic import atomic_write
+from sim.runs.episode import EpisodeRun, read_run
+from sim.runs.montecarlo import read_montecarlo_run
+from sim.runs.mrclam import MrclamRun, read_mrclam_run
 
 FIGSIZE = (8.0, 6.0)  # [in]
 DPI = 120  # so every figure is 960 x 720 pixels
 AGENT_COLORS = "tab10"  # colour of agent k: the k-th of this colormap (cycled)
 THRESHOLD = {"color": "tab:red", "linestyle": "--", "linewidth": 1.2}
-
-
-class FiguresError(ValueError):
-    """The run folder has no usable ``trajectory.npz`` (one line, for the CLI)."""
-
-
-class _Summary:
-    """Looks values up in the ``summary`` attribute of a run's files."""
-
-    summary: dict[str, Any] | None
-
-    def get(self, *keys: str) -> Any:
-        """A value of the summary by its key path, or None (no summary, or no such key)."""
-        value: Any = self.summary
-        for key in keys:
-            if not isinstance(value, dict) or key not in value:
-                return None
-            value = value[key]
-        return value
-
-
-@dataclass(frozen=True)
-class RunFiles(_Summary):
-    """What a run folder holds, as arrays (DESIGN.md section 6).
-
-    Attributes
-    ----------
-    t : (K,) float, [s]
-    ids : (N,) int
-    roles : (N,) str
-        ``"leader"`` or ``"follower"``.
-    r, r_hat, r_ht : (K, N, 2) float, [m]
-        True, estimated and desired positions.
-    P : (K, N, 2, 2) float, [m^2]
-        Position covariances, NaN where not estimated.
-    summary : dict or None
-        ``summary.json``, when present.
-    """
-
-    t: NDArray[np.float64]
-    ids: NDArray[np.int64]
-    roles: NDArray[np.str_]
-    r: NDArray[np.float64]
-    r_hat: NDArray[np.float64]
-    r_ht: NDArray[np.float64]
-    P: NDArray[np.float64]
-    summary: dict[str, Any] | None
-
-    @property
-    def leaders(self) -> NDArray[np.int64]:
-        return np.flatnonzero(self.roles == "leader")
-
-    @property
-    def followers(self) -> NDArray[np.int64]:
-        return np.flatnonzero(self.roles != "leader")
-
-    def title(self, what: str) -> str:
-        s = self.summary or {}
-        parts = [str(s[k]) for k in ("scenario",) if k in s]
-        if "travel_time" in s:
-            parts.append(f"T = {s['travel_time']:g} s")
-        if "estimator" in s:
-            parts.append(f"{s['estimator']} estimator")
-        if "noise" in s:
-            parts.append(f"noise {s['noise']}")
-        return what + (f"\n{', '.join(parts)}" if parts else "")
-
-
-def load_run(run_dir: str | Path) -> RunFiles:
-    """Read ``trajectory.npz`` and, if present, ``summary.json`` of a run folder."""
-    run_dir = Path(run_dir)
-    path = run_dir / "trajectory.npz"
-    if not path.is_file():
-        raise FiguresError(f"{path}: no such file (is {run_dir} the output folder of `cdcl run`?)")
-    try:
-        with np.load(path) as z:
-            arrays = {k: z[k] for k in ("t", "ids", "r", "r_hat", "r_ht", "P")}
-            roles = z["roles"] if "roles" in z.files else None
-    except (OSError, ValueError, KeyError) as err:
-        raise FiguresError(f"{path}: not a trajectory file of cdcl ({err})") from None
-    if roles is None:  # older files: the paper's convention, three leaders first
-        roles = np.array(["leader"] * 3 + ["follower"] * (arrays["ids"].size - 3))
-    summary_path = run_dir / "summary.json"
-    summary = json.loads(summary_path.read_text(encoding="utf-8")) if summary_path.is_file() else None
-    return RunFiles(roles=np.asarray(roles).astype(str), summary=summary, **arrays)
 
 
 # --- helpers -----------------------------------------------------------------------------------------------
@@ -149,13 +66,13 @@ def _color(k: int) -> Any:
     return cmap(k % cmap.N)
 
 
-def _end_of_travel(ax: Axes, run: RunFiles | MrclamFiles) -> None:
+def _end_of_travel(ax: Axes, run: EpisodeRun | MrclamRun) -> None:
     T = run.get("travel_time")
     if T is not None and run.t[0] <= T <= run.t[-1]:
         ax.axvline(T, color="0.5", linestyle=":", linewidth=1.0)
 
 
-def _time_axes(axes: list[Axes], run: RunFiles | MrclamFiles) -> None:
+def _time_axes(axes: list[Axes], run: EpisodeRun | MrclamRun) -> None:
     for ax in axes:
         ax.grid(True, alpha=0.3)
         ax.set_xlim(run.t[0], run.t[-1])
@@ -165,7 +82,7 @@ def _time_axes(axes: list[Axes], run: RunFiles | MrclamFiles) -> None:
 
 def _agent_legend(
     fig: Figure,
-    run: RunFiles | MrclamFiles,
+    run: EpisodeRun | MrclamRun,
     rows: NDArray[np.int64],
     extra: list[Line2D] | None = None,
     labels: list[str] | None = None,
@@ -177,7 +94,7 @@ def _agent_legend(
 
 
 # --- the figures -------------------------------------------------------------------------------------------
-def figure_paths(run: RunFiles) -> Figure:
+def figure_paths(run: EpisodeRun) -> Figure:
     """True (solid), desired (dashed) and estimated (dotted) paths; leading triangle at start and end."""
     fig, (ax,) = _new_figure()
     eps = run.get("thresholds", "collision_m")
@@ -212,7 +129,7 @@ def figure_paths(run: RunFiles) -> Figure:
     return fig
 
 
-def _xy_figure(run: RunFiles, error: NDArray[np.float64], rows: NDArray[np.int64], what: str) -> Figure:
+def _xy_figure(run: EpisodeRun, error: NDArray[np.float64], rows: NDArray[np.int64], what: str) -> Figure:
     fig, axes = _new_figure(2)
     for axis, (ax, name) in enumerate(zip(axes, ("x", "y"), strict=True)):
         for k in rows:
@@ -222,7 +139,7 @@ def _xy_figure(run: RunFiles, error: NDArray[np.float64], rows: NDArray[np.int64
     return fig
 
 
-def figure_estimation_error(run: RunFiles) -> Figure:
+def figure_estimation_error(run: EpisodeRun) -> Figure:
     """Followers' position estimation errors ``r̂ - r`` in x and y."""
     F = run.followers
     fig = _xy_figure(run, run.r_hat - run.r, F, "estimation error")
@@ -231,7 +148,7 @@ def figure_estimation_error(run: RunFiles) -> Figure:
     return fig
 
 
-def figure_tracking_error(run: RunFiles) -> Figure:
+def figure_tracking_error(run: EpisodeRun) -> Figure:
     """Every agent's tracking error ``r - r_HT`` in x and y, with the boundedness margin ±δ."""
     rows = np.arange(run.ids.size)
     fig = _xy_figure(run, run.r - run.r_ht, rows, "tracking error")
@@ -247,7 +164,7 @@ def figure_tracking_error(run: RunFiles) -> Figure:
     return fig
 
 
-def nees_bounds(run: RunFiles) -> tuple[float, float]:
+def nees_bounds(run: EpisodeRun) -> tuple[float, float]:
     """The 95% interval of the followers' mean NEES (from the summary, else computed)."""
     bounds = run.get("nees_bounds")
     if bounds is not None:
@@ -255,7 +172,7 @@ def nees_bounds(run: RunFiles) -> tuple[float, float]:
     return average_bounds(run.followers.size, dof=2)
 
 
-def figure_nees(run: RunFiles) -> Figure | None:
+def figure_nees(run: EpisodeRun) -> Figure | None:
     """The followers' NEES (each, faint; and their mean) with the 95% interval; None without covariances."""
     F = run.followers
     P = run.P[:, F]
@@ -287,7 +204,7 @@ def figure_nees(run: RunFiles) -> Figure | None:
     return fig
 
 
-def safety_margins(run: RunFiles) -> dict[str, NDArray[np.float64]]:
+def safety_margins(run: EpisodeRun) -> dict[str, NDArray[np.float64]]:
     """Per-step margins of DESIGN.md section 3 recomputed from the trajectory: (K,) each."""
     L, F = run.leaders, run.followers
     alpha = barycentric(run.r[:, L], run.r[:, F])  # (K, F, 3)
@@ -298,7 +215,7 @@ def safety_margins(run: RunFiles) -> dict[str, NDArray[np.float64]]:
     }
 
 
-def figure_safety(run: RunFiles) -> Figure:
+def figure_safety(run: EpisodeRun) -> Figure:
     """Minimum separation (with 2ε), maximum deviation (with δ) and minimum containment (with 0)."""
     m = safety_margins(run)
     fig, axes = _new_figure(3)
@@ -320,7 +237,7 @@ def figure_safety(run: RunFiles) -> Figure:
     return fig
 
 
-FIGURES: dict[str, Callable[[RunFiles], Figure | None]] = {
+FIGURES: dict[str, Callable[[EpisodeRun], Figure | None]] = {
     "paths": figure_paths,
     "estimation_error": figure_estimation_error,
     "tracking_error": figure_tracking_error,
@@ -346,10 +263,10 @@ def draw_figures(run_dir: str | Path, out_dir: str | Path | None = None) -> list
 
     Raises
     ------
-    FiguresError
+    RunFolderError
         When ``trajectory.npz`` is missing or unreadable.
     """
-    run = load_run(run_dir)
+    run = read_run(run_dir)
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / "figures"
     written = []
     for name, draw in FIGURES.items():
@@ -437,16 +354,11 @@ def draw_montecarlo_figures(out_dir: str | Path) -> list[Path]:
 
     Raises
     ------
-    FiguresError
+    RunFolderError
         When ``montecarlo.json`` or ``envelope.npz`` is missing or unreadable.
     """
     out = Path(out_dir)
-    try:
-        summary = json.loads((out / "montecarlo.json").read_text())
-        with np.load(out / "envelope.npz") as z:
-            env = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as err:
-        raise FiguresError(f"{out}: not a cdcl montecarlo folder ({err})") from None
+    summary, env = read_montecarlo_run(out)
     thresholds = summary.get("thresholds", {})
     written = []
     for name, fig in [
@@ -461,95 +373,14 @@ def draw_montecarlo_figures(out_dir: str | Path) -> list[Path]:
 # MRCLAM real-data runs (``cdcl mrclam``): paths, errors and NEES over time
 
 NEES_SMOOTHING_S = 10.0  # [s] width of the moving average drawn over the per-sample NEES
-MEASUREMENT_SETS = {
-    "landmarks": "landmark measurements",
-    "robots": "robot-to-robot measurements",
-    "all": "landmark and robot-to-robot measurements",
-}
 
 
-@dataclass(frozen=True)
-class MrclamFiles(_Summary):
-    """What a ``cdcl mrclam`` output folder holds (``sim.mrclam.write_outputs``), as arrays.
-
-    Attributes
-    ----------
-    t : (K,) float, [s]
-        Sample times on the dataset clock (seconds since its first ground-truth sample).
-    ids : (N,) int
-        Robot subjects.
-    r, r_hat : (K, N, 2) float, [m]
-        True (interpolated Vicon) and estimated positions.
-    theta, theta_hat : (K, N) float, [rad]
-        True and estimated headings.
-    nees : (K, N) float
-        Position NEES of each robot at each sample (2 dof).
-    landmark_ids : (L,) int
-    landmarks : (L, 2) float, [m]
-    summary : dict
-        ``summary.json``.
-    """
-
-    t: NDArray[np.float64]
-    ids: NDArray[np.int64]
-    r: NDArray[np.float64]
-    r_hat: NDArray[np.float64]
-    theta: NDArray[np.float64]
-    theta_hat: NDArray[np.float64]
-    nees: NDArray[np.float64]
-    landmark_ids: NDArray[np.int64]
-    landmarks: NDArray[np.float64]
-    summary: dict[str, Any] | None
-
-    def title(self, what: str) -> str:
-        s = self.summary or {}
-        parts = [str(s.get("dataset", "MRCLAM"))]
-        if s.get("duration_s") is not None:
-            parts.append(f"{s.get('start_s') or 0.0:g}-{(s.get('start_s') or 0.0) + s['duration_s']:g} s")
-        if s.get("estimator") == "odometry":
-            parts.append("dead reckoning (odometry only)")
-        elif "estimator" in s:
-            parts.append(f"{s['estimator']} filter")
-            if "measurement_set" in s:
-                parts.append(MEASUREMENT_SETS.get(s["measurement_set"], f"{s['measurement_set']} measurements"))
-        if s.get("anchor") is not None:
-            parts.append(f"GPS anchor robot {s['anchor']}")
-        return f"{what}\n{', '.join(parts)}"
-
-    def robot_labels(self, key: str, fmt: str) -> list[str]:
-        """``robot <id>`` with the summary's per-robot value ``key`` formatted by ``fmt``, when it has one."""
-        values = self.get(key) or {}
-        return [
-            f"robot {int(i)}" + (f" ({fmt.format(values[str(int(i))])})" if str(int(i)) in values else "")
-            for i in self.ids
-        ]
-
-
-def load_mrclam_run(run_dir: str | Path) -> MrclamFiles:
-    """Read ``trajectory.npz`` and ``summary.json`` of a ``cdcl mrclam`` output folder.
-
-    Raises
-    ------
-    FiguresError
-        When either file is missing or is not an MRCLAM output.
-    """
-    from sim.mrclam import MrclamError, read_outputs
-
-    try:
-        record = read_outputs(run_dir)
-    except MrclamError as err:
-        raise FiguresError(str(err)) from None
-    a = record.pop("arrays")
-    fields = ("t", "ids", "r", "r_hat", "theta", "theta_hat", "nees", "landmark_ids", "landmarks")
-    return MrclamFiles(summary=record, **{k: a[k] for k in fields})
-
-
-def _robot_axes(run: MrclamFiles, axes: list[Axes]) -> None:
+def _robot_axes(run: MrclamRun, axes: list[Axes]) -> None:
     _time_axes(axes, run)
     axes[-1].set_xlabel("time t [s] since the start of the dataset")
 
 
-def figure_mrclam_paths(run: MrclamFiles) -> Figure:
+def figure_mrclam_paths(run: MrclamRun) -> Figure:
     """True (solid) and estimated (dotted) paths of every robot, their start, and the landmarks."""
     fig, (ax,) = _new_figure()
     for k in range(run.ids.size):
@@ -575,7 +406,7 @@ def figure_mrclam_paths(run: MrclamFiles) -> Figure:
     return fig
 
 
-def figure_mrclam_position_error(run: MrclamFiles) -> Figure:
+def figure_mrclam_position_error(run: MrclamRun) -> Figure:
     """Each robot's position error ``‖r̂ - r‖`` over time."""
     fig, (ax,) = _new_figure()
     error = np.linalg.norm(run.r_hat - run.r, axis=-1)  # (K, N)
@@ -590,10 +421,10 @@ def figure_mrclam_position_error(run: MrclamFiles) -> Figure:
     return fig
 
 
-def figure_mrclam_heading_error(run: MrclamFiles) -> Figure:
+def figure_mrclam_heading_error(run: MrclamRun) -> Figure:
     """Each robot's heading error ``θ̂ - θ`` (wrapped to [-π, π)) over time."""
     fig, (ax,) = _new_figure()
-    error = np.mod(run.theta_hat - run.theta + np.pi, 2.0 * np.pi) - np.pi
+    error = wrap_angle(run.theta_hat - run.theta)
     for k in range(run.ids.size):
         ax.plot(run.t, error[:, k], color=_color(k), linewidth=0.8)
     ax.set_ylabel("heading error θ̂ - θ [rad]")
@@ -612,7 +443,7 @@ def _moving_average(x: NDArray[np.float64], t: NDArray[np.float64], width: float
     return uniform_filter1d(x, n, axis=0, mode="nearest")
 
 
-def figure_mrclam_nees(run: MrclamFiles) -> Figure | None:
+def figure_mrclam_nees(run: MrclamRun) -> Figure | None:
     """Position NEES / 2 over time (1 is ideal, as ``anees``): the robots' mean per sample and its moving
     average, each robot's moving average, and the summary's 95% interval ``nees_bounds``; None without NEES."""
     e = run.nees / 2.0  # (K, N)
@@ -652,7 +483,7 @@ def figure_mrclam_nees(run: MrclamFiles) -> Figure | None:
     return fig
 
 
-MRCLAM_FIGURES: dict[str, Callable[[MrclamFiles], Figure | None]] = {
+MRCLAM_FIGURES: dict[str, Callable[[MrclamRun], Figure | None]] = {
     "paths": figure_mrclam_paths,
     "position_error": figure_mrclam_position_error,
     "heading_error": figure_mrclam_heading_error,
@@ -677,10 +508,10 @@ def draw_mrclam_figures(run_dir: str | Path, out_dir: str | Path | None = None) 
 
     Raises
     ------
-    FiguresError
+    RunFolderError
         When the folder holds no MRCLAM outputs.
     """
-    run = load_mrclam_run(run_dir)
+    run = read_mrclam_run(run_dir)
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / "figures"
     written = []
     for name, draw in MRCLAM_FIGURES.items():

@@ -1,0 +1,1 @@
+"""Real data replayed through the estimators: ``mrclam`` (the UTIAS MRCLAM datasets)."""

@@ -1,0 +1,290 @@
+"""The one seam from a scenario to the components of a run: formation, plan, plant, sensors, estimator.
+
+Nothing else reads a :class:`~sim.scenario.config.Scenario` to build a component: the plant, the sensors
+and the estimators take explicit arguments (or, for the MuJoCo plant, its typed ``PlantConfig``), and this
+module is where the scenario's values, with the run's overrides applied, become those arguments. The pure
+packages' errors (``FormationError``, ``PlanningError``) become :class:`ScenarioError` here, naming the
+file and key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.formation import Formation, FormationError
+from control.planning import LeaderPlan, PlanningError, make_plan
+from estimator.base import Estimator
+from estimator.double_integrator import CooperativeEKF
+from estimator.truth import TruthEstimator
+from sim.plants.point import PointPlant
+from sim.plants.protocol import Plant
+from sim.scenario.config import Scenario, ScenarioError
+from sim.sensors.gps import LeaderGps
+from sim.sensors.range_azimuth import RangeAzimuthSensor
+from sim.sensors.suite import FullStateSensor, Sensors, SensorSuite
+
+
+def build_formation(scenario: Scenario) -> Formation:
+    """The scenario's formation; a violated assumption becomes a ScenarioError naming file and key."""
+    try:
+        return Formation(
+            ids=scenario.ids,
+            reference=scenario.positions,
+            leader_ids=tuple(int(i) for i in scenario.leader_ids),
+            in_neighbors={a.id: a.in_neighbors for a in scenario.agents if a.role == "follower"},
+        )
+    except FormationError as err:
+        agent = next((a for a in scenario.agents if a.id == err.agent_id), None)
+        key = "agents" if agent is None else f"agents[{agent.index}]"
+        if err.field and agent is not None:
+            key += f".{err.field}"
+        raise ScenarioError(f"{scenario.source}: {key}: {err}") from None
+
+
+@dataclass(frozen=True)
+class Setup:
+    """A scenario made ready to run: its formation and leader plan.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    formation : Formation
+    plan : LeaderPlan
+        The leaders' plan at the scenario's travel time; ``plan_for(T)`` rescales it.
+    """
+
+    scenario: Scenario
+    formation: Formation
+    plan: LeaderPlan
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> Setup:
+        formation = build_formation(scenario)
+        start = formation.reference[formation.leader_index]
+        try:
+            plan = make_plan(
+                scenario.leaders.trajectory,
+                start,
+                scenario.leaders.final_positions,
+                scenario.time.travel_time,
+            )
+        except PlanningError as err:
+            raise ScenarioError(f"{scenario.source}: leaders: {err}") from None
+        return cls(scenario, formation, plan)
+
+    def plan_for(self, travel_time: float | None) -> LeaderPlan:
+        """The plan time-scaled to ``travel_time`` [s] (the scenario's when None); no re-solve."""
+        if travel_time is None or travel_time == self.plan.travel_time:
+            return self.plan
+        if not travel_time > 0:
+            raise ValueError(f"travel time must be > 0, got {travel_time}")
+        return self.plan.with_travel_time(float(travel_time))
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Choices of one run, overriding the scenario's where given.
+
+    Attributes
+    ----------
+    seed : int or numpy.random.SeedSequence
+        Root of all randomness of the run (plant, sensors and estimator each get a child stream).
+    plant, estimator : str or None
+        Plant kind and estimator kind; None takes the scenario's.
+    noise : bool
+        False switches off process and measurement noise (the paper's noise-free case).
+    travel_time : float or None
+        Travel time T in seconds; None takes the scenario's.
+    feedforward : bool
+        Add the plan's acceleration to the leaders' law (the paper has none).
+    record_lidar : bool
+        Keep every lidar scan's world-frame hit points (MuJoCo plant), for the recording.
+    duration : float or None
+        Stop after this simulated time [s] instead of at ``travel_time + settle_time`` (short episodes).
+    """
+
+    seed: int | np.random.SeedSequence = 0
+    plant: str | None = None
+    estimator: str | None = None
+    noise: bool = True
+    travel_time: float | None = None
+    feedforward: bool = False
+    record_lidar: bool = False
+    duration: float | None = None
+
+    def resolved(self, scenario: Scenario) -> RunOptions:
+        return dataclasses.replace(
+            self,
+            plant=self.plant or scenario.plant.kind,
+            estimator=self.estimator or scenario.estimator.kind,
+            travel_time=self.travel_time or scenario.time.travel_time,
+        )
+
+
+def run_scenario(scenario: Scenario, options: RunOptions) -> Scenario:
+    """The scenario with the run's plant and estimator kinds, validated again by the schema.
+
+    A ``--plant``/``--estimator`` override must meet every rule a file would (rates that divide ``dt`` on
+    MuJoCo, the unicycle model's robot, a filter's noise model), so the overrides go through the schema's
+    cross-key rules rather than being checked again here.
+    """
+    plant = options.plant or scenario.plant.kind
+    estimator = options.estimator or scenario.estimator.kind
+    if (plant, estimator) == (scenario.plant.kind, scenario.estimator.kind):
+        return scenario
+    return scenario.replace(
+        plant=dataclasses.replace(scenario.plant, kind=plant),
+        estimator=dataclasses.replace(scenario.estimator, kind=estimator),
+    )
+
+
+def localization_pairs(setup: Setup) -> NDArray[np.int64]:
+    """(M, 2) int: ``(observer row, target row)`` of every edge of the scenario's localization graph."""
+    row = {int(i): k for k, i in enumerate(setup.formation.ids)}
+    pairs = [(row[a.id], row[j]) for a in setup.scenario.agents for j in a.measures]
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+def make_plant(
+    scenario: Scenario,
+    formation: Formation,
+    noise_on: bool,
+    r0: NDArray[np.float64],
+    v0: NDArray[np.float64],
+    rng: np.random.Generator,
+) -> Plant:
+    """The scenario's plant with agents at ``r0`` (N, 2) [m] moving at ``v0`` (N, 2) [m/s]."""
+    sigma = scenario.noise.process_accel_std if noise_on else 0.0
+    if scenario.plant.kind == "mujoco":
+        from sim.plants.mujoco.plant import MujocoPlant  # imports mujoco: only when asked for
+
+        try:
+            return MujocoPlant(r0, v0, scenario.time.dt, sigma, rng, scenario.plant, formation.ids)
+        except ValueError as err:  # overlapping robots
+            raise ScenarioError(f"{scenario.source}: plant: {err}") from None
+    return PointPlant(r0, v0, scenario.time.dt, sigma, rng)
+
+
+def make_sensors(setup: Setup, scenario: Scenario, noise_on: bool, plant: Plant, rng: np.random.Generator) -> Sensors:
+    """The sensor suite of the scenario's plant and estimator: full state, range/azimuth or lidar.
+
+    ``noise_on`` False makes every simulated sensor exact (the filters keep the scenario's noise model).
+    """
+    if scenario.estimator.kind == "truth":
+        return FullStateSensor()
+    noise, formation = scenario.noise, setup.formation
+    on = noise_on
+    pairs = localization_pairs(setup)
+    gps = LeaderGps(formation.leader_index, gps_std=noise.gps_std if on else 0.0, rng=rng)
+    if scenario.plant.kind == "mujoco":
+        from sim.sensors.encoders import WheelEncoders
+        from sim.sensors.lidar import LidarSensor  # imports mujoco: only when the MuJoCo plant runs
+
+        p = scenario.plant
+        unicycle = scenario.estimator.motion_model == "unicycle"
+        lidar = LidarSensor(
+            plant.physics, pairs,
+            range_std=noise.range_std if on else 0.0, azimuth_std=noise.azimuth_std if on else 0.0, rng=rng,
+            rays=p.lidar_rays, max_range=p.lidar_max_range, min_hits=p.lidar_min_hits,
+            all_detections=p.all_detections, compass_std=p.compass_std if on else 0.0,
+            frame="body" if unicycle else "world",
+        )  # fmt: skip
+        period = int(round(1.0 / (p.lidar_rate_hz * scenario.time.dt)))
+        encoders = WheelEncoders(plant.physics) if unicycle else None
+        return SensorSuite(gps, lidar, period, encoders)
+    sensor = scenario.sensor
+    relative = RangeAzimuthSensor(
+        pairs,
+        range_std=noise.range_std if on else 0.0,
+        azimuth_std=noise.azimuth_std if on else 0.0,
+        rng=rng,
+        max_range=sensor.max_range,
+        occlusion_radius=scenario.safety.epsilon if sensor.occlusion else None,
+        outlier_fraction=sensor.outlier_fraction,
+        outlier_range=sensor.outlier_range_m,
+        outlier_start_step=int(np.ceil(sensor.outlier_start_s / scenario.time.dt - 1e-9)),
+    )
+    return SensorSuite(gps, relative, int(round(noise.measurement_period / scenario.time.dt)), None)
+
+
+def make_estimator(setup: Setup, scenario: Scenario, plant: Plant) -> Estimator:
+    """The scenario's estimator. The filters always model the scenario's noise (``[noise]``).
+
+    ``--noise off`` with a filter is therefore a noise-free world seen by a filter that does not know it; the
+    initial estimation error is drawn either way.
+    """
+    est, noise, formation = scenario.estimator, scenario.noise, setup.formation
+    if est.kind == "truth":
+        return TruthEstimator()
+    pairs = localization_pairs(setup)
+    measures = {int(o): [int(t) for t in pairs[pairs[:, 0] == o, 1]] for o in np.unique(pairs[:, 0])}
+    gate = est.gate_probability if est.gating else None
+    if est.motion_model == "unicycle":  # the schema allows it only on the MuJoCo diffdrive plant
+        from estimator.unicycle_followers import UnicycleEstimation
+
+        return UnicycleEstimation(
+            est.kind, plant.physics.geometry, formation.leader_index, formation.follower_index,
+            range_std=noise.range_std, azimuth_std=noise.azimuth_std, gps_std=noise.gps_std,
+            initial_position_std=est.initial_position_std, initial_heading_std=est.initial_heading_std,
+            gate_probability=gate, measures=measures,
+        )  # fmt: skip
+    return CooperativeEKF(
+        est.kind,
+        n_agents=formation.n_agents,
+        leader_index=formation.leader_index,
+        follower_index=formation.follower_index,
+        dt=scenario.time.dt,
+        process_accel_std=noise.process_accel_std,
+        range_std=noise.range_std,
+        azimuth_std=noise.azimuth_std,
+        gps_std=noise.gps_std,
+        initial_position_std=est.initial_position_std,
+        initial_velocity_std=est.initial_velocity_std,
+        gate_probability=gate,
+        measures=measures,
+    )
+
+
+@dataclass(frozen=True)
+class Components:
+    """What one run is made of.
+
+    Attributes
+    ----------
+    scenario : Scenario
+        The scenario with the run's overrides applied (:func:`run_scenario`).
+    plant : Plant
+    estimator : Estimator
+    sensors : Sensors
+    """
+
+    scenario: Scenario
+    plant: Plant
+    estimator: Estimator
+    sensors: Sensors
+
+
+def make_components(
+    setup: Setup,
+    options: RunOptions,
+    r0: NDArray[np.float64],
+    v0: NDArray[np.float64],
+    rng_plant: np.random.Generator,
+    rng_sensors: np.random.Generator,
+) -> Components:
+    """Plant (agents at ``r0``, ``v0`` (N, 2)), estimator and sensors of one run of ``setup`` with ``options``.
+
+    Raises
+    ------
+    ScenarioError
+        When an override of ``options`` breaks a rule of the schema, or the robots would overlap.
+    """
+    scenario = run_scenario(setup.scenario, options)
+    plant = make_plant(scenario, setup.formation, options.noise, r0, v0, rng_plant)
+    estimator = make_estimator(setup, scenario, plant)
+    sensors = make_sensors(setup, scenario, options.noise, plant, rng_sensors)
+    return Components(scenario, plant, estimator, sensors)

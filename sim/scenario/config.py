@@ -1,0 +1,450 @@
+"""The scenario as the rest of the code sees it: one frozen dataclass per section (DESIGN.md section 5).
+
+These dataclasses are the one place a scenario default is written: a key absent from a file takes the
+field's default, and components are built from these values by ``sim/scenario/build.py`` alone. The lists
+of allowed values (plants, estimators, robots, arenas, ...) live here too, so the schema, the command line
+and the components agree on them.
+
+Reading and validating files is ``sim/scenario/schema.py``; turning a scenario into plant, sensors,
+estimator and controller is ``sim/scenario/build.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from control.planning import KINDS as PLAN_KINDS
+from estimator.double_integrator import KINDS as FILTER_KINDS
+from estimator.unicycle import KINDS as UNICYCLE_KINDS
+from sim import CdclError
+
+ROLES = ("leader", "follower")
+TRAJECTORIES = PLAN_KINDS  # the planner's own list (control/planning.py)
+ESTIMATORS = (*FILTER_KINDS, "truth")  # what the episode loop can run
+MRCLAM_ESTIMATORS = UNICYCLE_KINDS  # what `cdcl mrclam` replays
+MOTION_MODELS = ("double_integrator", "unicycle")  # what the filters assume of each robot's motion
+PLANTS = ("point", "mujoco")
+ROBOTS = ("diffdrive", "omni")  # folders of models/ (sim/plants/mujoco/scene.py)
+ARENAS = ("floor", "walled")  # files of models/arenas/
+SECTIONS = ("time", "gains", "safety", "leaders", "noise", "estimator", "plant", "sensor")  # fields of Scenario
+
+NUM_LEADERS = 3  # the leading triangle
+NUM_IN_NEIGHBORS = 3  # a follower's weights are barycentric coordinates in its in-neighbours' triangle
+MIN_AGENTS = NUM_LEADERS + 1
+# measurement_period / dt may differ from an integer by this much, relative: 0.3 / 0.1 is 2.9999999999999996.
+PERIOD_RTOL = 1e-9
+
+
+class ScenarioError(CdclError, ValueError):
+    """A scenario file or dict that violates the contract of DESIGN.md section 5.
+
+    ``str(err)`` is a single line, ``"<file name>: <key path>: <what was expected, what was found>"``,
+    so the command line can print it as is (exit code 2, no traceback).
+
+    Parameters
+    ----------
+    message : str
+        The whole message; line breaks are replaced by spaces to keep it one line.
+    source, key, detail : str, optional
+        Its parts, kept as attributes for callers that want them (see :meth:`at`).
+    """
+
+    def __init__(self, message: str, *, source: str = "", key: str = "", detail: str = "") -> None:
+        message = " ".join(message.splitlines())
+        super().__init__(message)
+        self.source = source
+        self.key = key
+        self.detail = detail
+
+    @classmethod
+    def at(cls, source: str, key: str, detail: str) -> ScenarioError:
+        """Error about ``key`` (a path such as ``agents[5].in_neighbors``; empty for the whole file)."""
+        prefix = f"{source}: {key}: " if key else f"{source}: "
+        return cls(prefix + detail, source=source, key=key, detail=detail)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The scenario, as the rest of the code sees it.
+
+
+def _readonly(a: ArrayLike, shape: tuple[int, ...], name: str) -> NDArray[np.float64]:
+    out = np.array(a, dtype=np.float64)  # a copy, so freezing it cannot freeze the caller's array
+    if out.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape}, got {out.shape}")
+    out.setflags(write=False)
+    return out
+
+
+def _fields_equal(a: Any, b: Any) -> bool:
+    # Dataclass equality compares field tuples with ==, which is ambiguous for arrays.
+    if type(a) is not type(b):
+        return NotImplemented
+    return all(
+        np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y
+        for x, y in ((getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a) if f.compare)
+    )
+
+
+@dataclass(frozen=True)
+class TimeConfig:
+    """Timing of an episode.
+
+    Attributes
+    ----------
+    dt : float
+        Control and estimation sample time (the paper's ΔT), in seconds.
+    travel_time : float
+        Duration T = t_f - t_0 of the leaders' manoeuvre, in seconds.
+    settle_time : float
+        Time simulated after t_f, in seconds.
+    """
+
+    dt: float
+    travel_time: float
+    settle_time: float = 15.0
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Control gains of ``u = g1 (v_ref - v) + g2 (r_ref - r)`` (DESIGN.md section 3).
+
+    Attributes
+    ----------
+    g1 : float
+        Velocity gain, in 1/s.
+    g2 : float
+        Position gain, in 1/s^2.
+    """
+
+    g1: float
+    g2: float
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Safety margins (DESIGN.md section 3).
+
+    Attributes
+    ----------
+    epsilon : float
+        Radius of the smallest ball enclosing one agent, in metres; collision is ``|r_i - r_j| <= 2 epsilon``.
+    delta : float
+        Largest admissible deviation ``|r_i - r_i,HT|`` from the desired position, in metres.
+    """
+
+    epsilon: float
+    delta: float
+
+
+@dataclass(frozen=True, eq=False)
+class LeadersConfig:
+    """The leaders' plan.
+
+    Attributes
+    ----------
+    trajectory : str
+        ``"min_effort_constant_area"`` (the paper's plan) or ``"cubic"`` (straight-line rest-to-rest).
+    final_positions : (3, 2) float, [m]
+        Leaders' positions at t_f, read-only; row k belongs to the k-th smallest leader id.
+    """
+
+    trajectory: str
+    final_positions: NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        shape = (NUM_LEADERS, 2)
+        object.__setattr__(self, "final_positions", _readonly(self.final_positions, shape, "final_positions"))
+
+    __eq__ = _fields_equal
+
+
+@dataclass(frozen=True, eq=False)
+class AgentSpec:
+    """One ``[[agents]]`` entry.
+
+    Attributes
+    ----------
+    id : int
+        The paper's 1-based agent number.
+    role : str
+        ``"leader"`` or ``"follower"``.
+    position : (2,) float, [m]
+        Reference position r_i,0, also where the robot starts at rest; read-only.
+    in_neighbors : tuple of int
+        Communication graph: the three agents whose estimates a follower's control law uses; empty for
+        leaders.
+    measures : tuple of int
+        Localization graph: the agents this follower takes range/azimuth measurements of; empty for leaders.
+    index : int
+        Position of the entry in the file's ``[[agents]]`` array (0-based), for messages about it.
+    """
+
+    id: int
+    role: str
+    position: NDArray[np.float64]
+    in_neighbors: tuple[int, ...]
+    measures: tuple[int, ...]
+    index: int
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position", _readonly(self.position, (2,), "position"))
+        object.__setattr__(self, "in_neighbors", tuple(int(j) for j in self.in_neighbors))
+        object.__setattr__(self, "measures", tuple(int(j) for j in self.measures))
+
+    __eq__ = _fields_equal
+
+    @property
+    def key(self) -> str:
+        """Key path of this entry in its file, e.g. ``"agents[5]"``."""
+        return f"agents[{self.index}]"
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Process and measurement noise (the paper's section "Simulation Results").
+
+    Attributes
+    ----------
+    process_accel_std : float
+        Standard deviation of the acceleration disturbance η on each axis, in m/s^2.
+    range_std : float
+        Standard deviation of a lidar range, in metres.
+    azimuth_std : float
+        Standard deviation of a lidar azimuth, in radians.
+    measurement_period : float
+        Time between measurements, in seconds; an integer multiple of ``TimeConfig.dt``.
+    gps_std : float
+        Standard deviation of a leader's GPS position on each axis, in metres (0: exact fixes).
+    """
+
+    process_accel_std: float = 0.5
+    range_std: float = 0.03
+    azimuth_std: float = 0.01
+    measurement_period: float = 0.1
+    gps_std: float = 0.0
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Which localization filter runs, and how it starts and gates.
+
+    Attributes
+    ----------
+    kind : str
+        ``"joint"``, ``"decentralized"``, ``"naive"`` or ``"truth"``.
+    initial_position_std, initial_velocity_std : float
+        Standard deviations of the initial estimate, in m and m/s: P0 is diagonal with their squares, and the
+        initial estimate is drawn from N(truth, P0).
+    gating : bool
+        Reject measurements whose normalized innovation squared exceeds the chi-square(2) quantile of
+        ``gate_probability``.
+    gate_probability : float
+        In (0, 1); the probability that a measurement consistent with the model passes the gate.
+    motion_model : str
+        ``"double_integrator"`` (the paper's model, driven by the commanded accelerations) or ``"unicycle"``
+        (each robot's control-point pose driven by its wheel encoders, body-frame lidar bearings;
+        ``estimator/unicycle_followers.py``), the latter only with ``plant.kind = "mujoco"`` and
+        ``plant.robot = "diffdrive"``.
+    initial_heading_std : float
+        Standard deviation of the initial heading estimate, in radians (the unicycle model's heading state).
+    """
+
+    kind: str = "joint"
+    # The robots start at rest on surveyed reference positions, so the initial estimate is good; an initial
+    # error comparable to delta (0.5 m) would make the followers' first second violate boundedness whatever
+    # the travel time, and T* would not exist.
+    initial_position_std: float = 0.1
+    initial_velocity_std: float = 0.05
+    gating: bool = True
+    gate_probability: float = 0.9999
+    motion_model: str = "double_integrator"
+    # About 3°: the robots start on surveyed poses, the heading set by hand (unicycle model only).
+    initial_heading_std: float = 0.05
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """The followers' relative range/azimuth sensor on the ideal plant.
+
+    Attributes
+    ----------
+    max_range : float or None
+        Pairs farther apart than this, in metres, give no measurement; None (key absent): unlimited.
+    occlusion : bool
+        A pair whose line of sight crosses a third agent's ε-disk gives no measurement.
+    outlier_fraction : float
+        Fault injection: this fraction of range measurements, chosen at random, is off by ``outlier_range_m``.
+    outlier_range_m : float
+        Size of an injected range outlier, in metres (added to the range).
+    outlier_start_s : float
+        Time from which outliers are injected, in seconds.
+    """
+
+    max_range: float | None = None
+    occlusion: bool = False
+    outlier_fraction: float = 0.0
+    outlier_range_m: float = 2.0
+    outlier_start_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Which plant is simulated, and for ``kind = "mujoco"`` the robot, its rates and its lidar.
+
+    The keys after ``kind`` only matter for the MuJoCo plant (``sim/plants/mujoco/``, ``sim/sensors/lidar.py``);
+    with it the lidar period ``1 / lidar_rate_hz`` takes the place of ``noise.measurement_period``.
+
+    Attributes
+    ----------
+    kind : str
+        ``"point"`` (the paper's ideal double integrator) or ``"mujoco"``.
+    robot : str
+        ``"diffdrive"`` (differential drive, look-ahead point controlled) or ``"omni"`` (holonomic base).
+    arena : str
+        ``"floor"`` (unbounded floor) or ``"walled"`` (the floor fenced around the paper10 workspace).
+    physics_rate_hz : float
+        Physics rate, in Hz (timestep ``1 / physics_rate_hz``).
+    control_rate_hz : float
+        Drive-loop rate, in Hz; ``time.dt * control_rate_hz`` and ``physics_rate_hz / control_rate_hz`` must be
+        integers.
+    lidar_rate_hz : float
+        Lidar scans per second, in Hz; ``1 / lidar_rate_hz`` must be an integer multiple of ``time.dt``.
+    lidar_rays : int
+        Rays per scan (a ring; angular resolution ``2π / lidar_rays``).
+    lidar_max_range : float
+        Longest lidar return, in metres.
+    lidar_min_hits : int
+        Rays that must hit a robot for it to be measured (>= 2: the circle fit needs two points).
+    all_detections : bool
+        Report every robot the lidars detect, not only the localization graph's pairs.
+    initial_heading : float
+        Heading of every robot at t = 0, in radians (x axis of the robot from the world x axis).
+    compass_std : float
+        Standard deviation of the heading reading that turns a body-frame bearing into a world-frame
+        azimuth, in radians (0: exact).
+    """
+
+    kind: str = "point"
+    robot: str = "diffdrive"
+    arena: str = "floor"
+    physics_rate_hz: float = 500.0
+    control_rate_hz: float = 50.0
+    lidar_rate_hz: float = 10.0
+    lidar_rays: int = 360
+    lidar_max_range: float = 20.0
+    lidar_min_hits: int = 2
+    all_detections: bool = False
+    initial_heading: float = 0.0
+    compass_std: float = 0.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario.
+
+    Attributes
+    ----------
+    path : Path or None
+        File it was loaded from, as given to :func:`load_scenario`; None when built from a dict.
+    name, description : str
+        Identification.
+    time, gains, safety, leaders, noise, estimator, plant
+        The sections of the file, with defaults filled in.
+    agents : tuple of AgentSpec
+        Sorted by id.
+    label : str
+        Name used in messages when ``path`` is None (keyword only).
+    """
+
+    path: Path | None
+    name: str
+    description: str
+    time: TimeConfig
+    gains: Gains
+    safety: SafetyConfig
+    leaders: LeadersConfig
+    agents: tuple[AgentSpec, ...]
+    noise: NoiseConfig = NoiseConfig()
+    estimator: EstimatorConfig = EstimatorConfig()
+    plant: PlantConfig = PlantConfig()
+    sensor: SensorConfig = SensorConfig()
+    label: str = field(default="<scenario>", kw_only=True, repr=False, compare=False)
+
+    @property
+    def source(self) -> str:
+        """File name to start messages with (``"paper10.toml"``), or ``label`` without a file."""
+        return self.path.name if self.path is not None else self.label
+
+    @property
+    def ids(self) -> NDArray[np.int64]:
+        """(N,) int, agent ids in increasing order (the row order of every per-agent array)."""
+        return np.array([a.id for a in self.agents], dtype=np.int64)
+
+    @property
+    def positions(self) -> NDArray[np.float64]:
+        """(N, 2) float, [m], reference positions r_i,0 in id order."""
+        return np.array([a.position for a in self.agents], dtype=np.float64).reshape(-1, 2)
+
+    @property
+    def leader_ids(self) -> NDArray[np.int64]:
+        """(3,) int, leader ids in increasing order (the row order of ``leaders.final_positions``)."""
+        return np.array([a.id for a in self.agents if a.role == "leader"], dtype=np.int64)
+
+    @property
+    def follower_ids(self) -> NDArray[np.int64]:
+        """(N - 3,) int, follower ids in increasing order."""
+        return np.array([a.id for a in self.agents if a.role == "follower"], dtype=np.int64)
+
+    def agent(self, agent_id: int) -> AgentSpec:
+        """The agent with this id; KeyError if there is none."""
+        for a in self.agents:
+            if a.id == agent_id:
+                return a
+        raise KeyError(f"{self.source}: no agent with id {agent_id}")
+
+    def replace(self, **changes: Any) -> Scenario:
+        """A copy with some fields replaced, validated again.
+
+        For example ``s.replace(time=dataclasses.replace(s.time, travel_time=T))`` for a ``--travel-time``
+        override. The result goes through :func:`parse_scenario`, so an invalid override (a negative travel
+        time, an in-neighbour that does not exist) raises :class:`ScenarioError` instead of running.
+        """
+        from sim.scenario.schema import parse_scenario  # the schema reads these dataclasses: import late
+
+        changed = dataclasses.replace(self, **changes)
+        return parse_scenario(changed.to_dict(), changed.source, path=changed.path)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The scenario as plain TOML-compatible data (lists, floats, str), the inverse of ``parse_scenario``.
+
+        Agents come in file order, so ``AgentSpec.index`` survives a round trip.
+        """
+        out: dict[str, Any] = {"name": self.name, "description": self.description}
+        for key in SECTIONS:
+            section = getattr(self, key)
+            values = {f.name: _plain(getattr(section, f.name)) for f in dataclasses.fields(section)}
+            out[key] = {k: v for k, v in values.items() if v is not None}  # None: the key was absent
+        agents = []
+        for a in sorted(self.agents, key=lambda a: a.index):
+            entry: dict[str, Any] = {"id": a.id, "role": a.role, "position": a.position.tolist()}
+            if a.in_neighbors:
+                entry["in_neighbors"] = list(a.in_neighbors)
+            if a.measures:
+                entry["measures"] = list(a.measures)
+            agents.append(entry)
+        out["agents"] = agents
+        return out
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, tuple):
+        return list(v)
+    return v

@@ -1,0 +1,32 @@
+"""The leaders' GPS: a position fix of each leader every control step."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+
+class LeaderGps:
+    """GPS receivers on the leaders: the true position plus white noise ``N(0, gps_std² I)`` per fix.
+
+    Parameters
+    ----------
+    leader_index : (3,) int
+        Rows of the leaders, in ``leader_ids`` order (the order of the fixes).
+    gps_std : float
+        σ of each fix on each axis, in metres; 0 gives exact fixes.
+    rng : numpy.random.Generator
+        Used for all noise of the fixes (shared with the suite's relative sensor, drawn first at each step).
+    """
+
+    def __init__(self, leader_index: NDArray[np.int64], *, gps_std: float, rng: np.random.Generator) -> None:
+        self.leader_index = np.asarray(leader_index, dtype=np.int64)
+        self.gps_std = float(gps_std)
+        self._rng = rng
+
+    def fix(self, r: NDArray[np.float64], v: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Position fixes (3, 2) [m] and velocities (3, 2) [m/s] of the leaders at true ``r``, ``v`` (N, 2)."""
+        gps_r = r[self.leader_index]
+        if self.gps_std > 0:
+            gps_r = gps_r + self._rng.normal(0.0, self.gps_std, gps_r.shape)
+        return gps_r, v[self.leader_index]
