@@ -33,8 +33,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimator import models
+from estimator.base import InitialState, Motion  # noqa: E402
 from estimator.consistency import average_bounds, follower_nees
-from estimator.double_integrator import CooperativeEKF, make_filter
+from estimator.double_integrator import CooperativeEKF
 from estimator.measurements import Measurements, RangeAzimuth
 
 DT = 0.1  # [s]
@@ -94,11 +95,13 @@ def simulate(rng: np.random.Generator, steps: int) -> Scene:
 
 
 def new_filter(kind: str, truncation: str = "conservative", **kwargs) -> CooperativeEKF:
-    return make_filter(
+    options = dict(gps_std=0.0, gate_probability=0.9999)  # exact GPS anchors; the scenario's default gate
+    options.update(kwargs)
+    return CooperativeEKF(
         kind, n_agents=10, leader_index=LEADERS, follower_index=FOLLOWERS, dt=DT,
         process_accel_std=SIGMA_ACCEL, range_std=RANGE_STD, azimuth_std=AZIMUTH_STD,
         initial_position_std=INITIAL_POSITION_STD, initial_velocity_std=INITIAL_VELOCITY_STD,
-        measures=MEASURES, truncation=truncation, **kwargs,
+        measures=MEASURES, truncation=truncation, **options,
     )  # fmt: skip
 
 
@@ -111,10 +114,10 @@ def time_filter(kind: str, truncation: str, method: str, scene: Scene) -> float:
     best = np.inf
     for _ in range(REPEATS):
         f = new_filter(kind, truncation, update_method=method)
-        f.reset(scene.r[0], scene.v[0], np.random.default_rng(1))
+        f.reset(InitialState(scene.r[0], scene.v[0]), np.random.default_rng(1))
         t0 = time.perf_counter()
         for u, m in zip(scene.u, scene.measurements, strict=True):
-            f.predict(u, DT)
+            f.predict(Motion(u, DT))
             f.update(m)
         best = min(best, (time.perf_counter() - t0) / len(scene.u))
     return best * 1e6
@@ -147,7 +150,7 @@ def monte_carlo(
         warnings.simplefilter("ignore")
         for i, (scene, seed) in enumerate(zip(scenes, filter_seeds, strict=True)):
             f = new_filter(kind, truncation, gate_probability=gate)
-            f.reset(scene.r[0], scene.v[0], np.random.default_rng(seed))
+            f.reset(InitialState(scene.r[0], scene.v[0]), np.random.default_rng(seed))
             try:
                 for k in range(steps):
                     f.update(scene.measurements[k])
@@ -156,7 +159,7 @@ def monte_carlo(
                     error[i, k] = np.linalg.norm(f.x.reshape(n_f, 4)[:, :2] - truth, axis=1)
                     if k % 10 == 0:
                         smallest = min(smallest, np.linalg.eigvalsh(f.P)[0])
-                    f.predict(scene.u[k], DT)
+                    f.predict(Motion(scene.u[k], DT))
             except np.linalg.LinAlgError:  # diverged: the rest of the run stays NaN
                 smallest = -np.inf
             counts += (f.used, f.gated, f.indefinite)

@@ -31,7 +31,7 @@ def full_runs(path: Path) -> None:
     print("1. full dataset, all measurements (wall time includes loading the folder)")
     for estimator in replay.ESTIMATORS:
         t = time.perf_counter()
-        s = replay.run_mrclam(path, estimator, "all", keep_arrays=False)
+        s = replay.run_mrclam(path, estimator, "all", keep_arrays=False).summary
         wall = time.perf_counter() - t
         print(f"   {estimator:13s} {wall:5.1f} s (replay {s['wall_time_s']:4.1f} s), wall/target = "
               f"{wall / FULL_TARGET_S:.2f}; mean RMSE {s['mean_rmse_m']:.3f} m, ANEES {s['anees']:.2f}")  # fmt: skip
@@ -46,7 +46,7 @@ def table(data: loader.Dataset) -> None:
         if estimator == "odometry":
             configs = [("all", None)]
         for measurements, anchor in configs:
-            s = replay.run_mrclam(data, estimator, measurements, anchor, 600.0, keep_arrays=False)
+            s = replay.run_mrclam(data, estimator, measurements, anchor, 600.0, keep_arrays=False).summary
             label = measurements + (f" +gps{anchor}" if anchor else "")
             per = " ".join(f"{v:.3f}" for v in s["rmse_m"].values())
             m = s["measurements"]
@@ -70,14 +70,14 @@ def ladder(data: loader.Dataset) -> None:
     steps.append(("+ inflation 2 (= NOISE, the default)", final))
     print(f"   {'':52s} {'fit 600-900 s':>15s} {'scored 0-600 s':>15s}")
     for label, noise in steps:
-        fit = replay.run_mrclam(data, "joint", "all", start=600.0, noise=noise, keep_arrays=False)
-        scored = replay.run_mrclam(data, "joint", "all", duration=600.0, noise=noise, keep_arrays=False)
+        fit = replay.run_mrclam(data, "joint", "all", start=600.0, noise=noise, keep_arrays=False).summary
+        scored = replay.run_mrclam(data, "joint", "all", duration=600.0, noise=noise, keep_arrays=False).summary
         print(f"   {label:52s} {fit['mean_rmse_m']:.3f} / {fit['anees']:5.2f}   "
               f"{scored['mean_rmse_m']:.3f} / {scored['anees']:5.2f}")  # fmt: skip
     for inflation in (4.0,):
         noise = replace(final, inflation=inflation)
-        fit = replay.run_mrclam(data, "joint", "all", start=600.0, noise=noise, keep_arrays=False)
-        scored = replay.run_mrclam(data, "joint", "all", duration=600.0, noise=noise, keep_arrays=False)
+        fit = replay.run_mrclam(data, "joint", "all", start=600.0, noise=noise, keep_arrays=False).summary
+        scored = replay.run_mrclam(data, "joint", "all", duration=600.0, noise=noise, keep_arrays=False).summary
         label = f"  (NOISE with inflation {inflation:g})"
         print(f"   {label:52s} {fit['mean_rmse_m']:.3f} / {fit['anees']:5.2f}   "
               f"{scored['mean_rmse_m']:.3f} / {scored['anees']:5.2f}")  # fmt: skip

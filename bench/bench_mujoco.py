@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sim.plants.mujoco.plant import MujocoPlant  # noqa: E402
-from sim.scenario import load_scenario  # noqa: E402
+from sim.scenario import PlantConfig, load_scenario  # noqa: E402
 from sim.scenario.build import Setup  # noqa: E402
 from sim.sensors.lidar import Lidar, LidarSensor, detect_robots  # noqa: E402
 
@@ -42,6 +42,17 @@ TRAVEL_TIME = 20.0  # [s] within the diffdrive's 2 m/s (3.96 m/s at 12 s)
 REPEATS = 5
 OVERHEAD_TARGET = 1.5
 PAIRS = np.array([[3, 0], [4, 1], [5, 2], [6, 3], [7, 8], [8, 4], [9, 5], [9, 6], [9, 7]])  # paper10, rows
+LIDAR = PlantConfig(kind="mujoco")  # the scenario's [plant] defaults: 360 rays, 20 m, 2 hits
+RAYS, MAX_RANGE = LIDAR.lidar_rays, LIDAR.lidar_max_range
+
+
+def lidar_sensor(plant: MujocoPlant) -> LidarSensor:
+    """paper10's localization pairs with the paper's noise (0.03 m, 0.01 rad), every other key the default's."""
+    return LidarSensor(
+        plant.physics, PAIRS, range_std=0.03, azimuth_std=0.01, rng=np.random.default_rng(1), rays=RAYS,
+        max_range=MAX_RANGE, min_hits=LIDAR.lidar_min_hits, all_detections=LIDAR.all_detections,
+        compass_std=LIDAR.compass_std, frame="world",
+    )  # fmt: skip
 
 
 def commanded_accelerations() -> tuple[np.ndarray, np.ndarray]:
@@ -54,8 +65,9 @@ def commanded_accelerations() -> tuple[np.ndarray, np.ndarray]:
 
 def drive(u: np.ndarray, r0: np.ndarray, control_rate_hz: float, lidar: bool, record: bool = False):
     """One open-loop drive; returns wall times (total, physics, lidar) and what a replay needs."""
-    plant = MujocoPlant(r0, np.zeros_like(r0), DT, 0.0, np.random.default_rng(0), control_rate_hz=control_rate_hz)
-    sensor = LidarSensor(plant.physics, PAIRS, np.arange(3), 0.03, 0.01, 1, np.random.default_rng(1))
+    config = PlantConfig(kind="mujoco", control_rate_hz=control_rate_hz)
+    plant = MujocoPlant(r0, np.zeros_like(r0), DT, 0.0, np.random.default_rng(0), config)
+    sensor = lidar_sensor(plant)
     physics = plant.physics
     start_state = (physics.data.qpos.copy(), physics.data.qvel.copy(), physics.data.act.copy())
     controls: list[np.ndarray] = []
@@ -75,7 +87,7 @@ def drive(u: np.ndarray, r0: np.ndarray, control_rate_hz: float, lidar: bool, re
     for k in range(u.shape[0]):
         if lidar:
             t0 = time.perf_counter()
-            sensor.measure(k, plant.r, plant.v)
+            sensor.relative()
             lidar_time += time.perf_counter() - t0
         plant.step(u[k])
     total = time.perf_counter() - start
@@ -97,8 +109,8 @@ def replay(plant: MujocoPlant, start_state, controls: list[np.ndarray]) -> float
 
 
 def lidar_per_scan(plant: MujocoPlant, repeats: int = 200) -> dict[str, float]:
-    culled, full = Lidar(plant.physics), Lidar(plant.physics, cull=False)
-    sensor = LidarSensor(plant.physics, PAIRS, np.arange(3), 0.03, 0.01, 1, np.random.default_rng(1))
+    culled, full = Lidar(plant.physics, RAYS, MAX_RANGE), Lidar(plant.physics, RAYS, MAX_RANGE, cull=False)
+    sensor = lidar_sensor(plant)
     scan = culled.scan()
     out = {}
     for name, f in (
@@ -144,7 +156,7 @@ def main() -> None:
               f"({lidar / full:.0%}), drive loop and bookkeeping {drive_py:.3f} s ({drive_py / full:.0%})")  # fmt: skip
         print(f"    real-time factor with lidar: {DURATION / full:.0f}x")
     print("\n  lidar per scan of 10 robots (360 rays each):")
-    plant = MujocoPlant(r0, np.zeros_like(r0), DT, 0.0, np.random.default_rng(0))
+    plant = MujocoPlant(r0, np.zeros_like(r0), DT, 0.0, np.random.default_rng(0), PlantConfig(kind="mujoco"))
     for name, seconds in lidar_per_scan(plant).items():
         print(f"    {name:24s} {1e3 * seconds:.3f} ms")
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kilobytes

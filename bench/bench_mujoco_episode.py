@@ -38,7 +38,7 @@ def bare_mj_step(seconds: float) -> float:
 
     setup = Setup.from_scenario(load_scenario(ROOT / "scenarios" / "paper10_mujoco.toml"))
     r0 = setup.formation.reference
-    plant = MujocoPlant.from_config(r0, 0 * r0, 0.1, 0.0, None, setup.scenario.plant, setup.formation.ids)
+    plant = MujocoPlant(r0, 0 * r0, 0.1, 0.0, None, setup.scenario.plant, setup.formation.ids)
     m, d = plant.physics.model, plant.physics.data
     steps = int(round(seconds / m.opt.timestep))
     start = time.perf_counter()

@@ -374,7 +374,7 @@ def test_node_states_are_exact_for_piecewise_constant_acceleration():
 
 
 def test_unknown_kind_names_the_valid_ones():
-    with pytest.raises(ValueError, match="unknown leader trajectory kind 'spline'.*cubic, min_effort_constant_area"):
+    with pytest.raises(ValueError, match="unknown leader trajectory kind 'spline'.*min_effort_constant_area, cubic"):
         make_plan("spline", START, PAPER_FINAL, T)
 
 

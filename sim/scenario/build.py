@@ -181,9 +181,12 @@ def make_sensors(setup: Setup, scenario: Scenario, noise_on: bool, plant: Plant,
     pairs = localization_pairs(setup)
     gps = LeaderGps(formation.leader_index, gps_std=noise.gps_std if on else 0.0, rng=rng)
     if scenario.plant.kind == "mujoco":
+        from sim.plants.mujoco.plant import MujocoPlant
         from sim.sensors.encoders import WheelEncoders
         from sim.sensors.lidar import LidarSensor  # imports mujoco: only when the MuJoCo plant runs
 
+        if not isinstance(plant, MujocoPlant):
+            raise TypeError(f"the lidar casts rays in a MuJoCo plant, got {type(plant).__name__}")
         p = scenario.plant
         unicycle = scenario.estimator.motion_model == "unicycle"
         lidar = LidarSensor(
@@ -225,6 +228,10 @@ def make_estimator(setup: Setup, scenario: Scenario, plant: Plant) -> Estimator:
     gate = est.gate_probability if est.gating else None
     if est.motion_model == "unicycle":  # the schema allows it only on the MuJoCo diffdrive plant
         from estimator.unicycle_followers import UnicycleEstimation
+        from sim.plants.mujoco.plant import MujocoPlant
+
+        if not isinstance(plant, MujocoPlant) or plant.robot != "diffdrive":
+            raise TypeError("the unicycle model needs the geometry of MuJoCo diffdrive robots")
 
         return UnicycleEstimation(
             est.kind, plant.physics.geometry, formation.leader_index, formation.follower_index,

@@ -65,10 +65,12 @@ class Job:
     fault_marker: str | None = None
 
     @classmethod
-    def from_scenario(cls, scenario: Scenario, options: RunOptions, runs: int, **kw: Any) -> Job:
+    def from_scenario(
+        cls, scenario: Scenario, options: RunOptions, runs: int, arrays: bool = False, fault_marker: str | None = None
+    ) -> Job:
         if not isinstance(options.seed, int):
             raise ValueError("a Monte Carlo job needs an int root seed")
-        return cls(scenario.to_dict(), scenario.source, options, int(runs), **kw)
+        return cls(scenario.to_dict(), scenario.source, options, int(runs), arrays, fault_marker)
 
     def key(self) -> str:
         """Digest of everything that determines the runs' results (for the journal)."""
