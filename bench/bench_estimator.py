@@ -81,7 +81,7 @@ def simulate(rng: np.random.Generator, steps: int) -> Scene:
         noise = rng.normal(size=(observer.size, 2)) * [RANGE_STD, AZIMUTH_STD]
         z = models.range_azimuth(r[observer], r[target]) + noise
         z[:, 1] = models.wrap_angle(z[:, 1])
-        measurements.append(Measurements(r[LEADERS], v[LEADERS], RangeAzimuth(observer, target, z)))
+        measurements.append(Measurements(r[LEADERS], RangeAzimuth(observer, target, z)))
         u = (
             1.0 * (POSITIONS - r)
             - 1.5 * v
@@ -95,7 +95,9 @@ def simulate(rng: np.random.Generator, steps: int) -> Scene:
 
 
 def new_filter(kind: str, truncation: str = "conservative", **kwargs) -> CooperativeEKF:
-    options = dict(gps_std=0.0, gate_probability=0.9999)  # exact GPS anchors; the scenario's default gate
+    options = dict(
+        gps_std=0.0, compass_std=0.0, gate_probability=0.9999
+    )  # exact GPS anchors; the scenario's default gate
     options.update(kwargs)
     return CooperativeEKF(
         kind, n_agents=10, leader_index=LEADERS, follower_index=FOLLOWERS, dt=DT,

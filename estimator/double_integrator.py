@@ -57,10 +57,17 @@ One class, three kinds, one interface (the :class:`estimator.base.Estimator` pro
     a follower that measures nobody is never updated. (If the observer is a leader, the target is updated
     instead.)
 
-Leaders are anchors: their rows of :meth:`CooperativeEKF.estimate` are the latest GPS fix
-(``Measurements.gps_r``, ``gps_v`` in ``leader_index`` order) and their position covariance is NaN when
-``gps_std == 0``, else ``gps_std² I``. A relative measurement involving a leader uses the GPS position; the
-GPS noise enters R through the leader's Jacobian, ``R_eff = R + H_l (gps_std² I) H_lᵀ``.
+Leaders localise themselves: their rows of :meth:`CooperativeEKF.estimate` are each leader's own Kalman
+filter of its GPS position fixes and commanded acceleration (:class:`estimator.leaders.LeaderTracker`,
+position and velocity with their covariance), which the leaders' tracking law and the followers'
+consensus law both use. A relative measurement involving a leader is anchored on the leader's latest fix
+(``Measurements.gps_r``, in ``leader_index`` order: independent white noise, unlike the filtered
+estimate); the GPS noise enters R through the leader's Jacobian, ``R_eff = R + H_l (gps_std² I) H_lᵀ``.
+
+On the MuJoCo plant the world-frame azimuth is the lidar bearing plus the observer's compass heading, so
+every azimuth an observer takes in one scan shares that heading's error: with ``compass_std > 0`` the
+stacked R of a batch holds ``compass_std²`` on every azimuth and between the azimuths of measurements with
+the same observer (the ``batch`` method only; ``sequential`` updates cannot represent the correlation).
 
 Each measurement is gated on its own normalized innovation squared ``NIS = yᵀ S⁻¹ y`` (2-D, computed with
 the prior P of the update): it is rejected when NIS exceeds the chi-square(2) quantile of
@@ -96,6 +103,7 @@ from numpy.typing import ArrayLike, NDArray
 from estimator import models
 from estimator.base import Estimate, InitialState, Motion
 from estimator.covariance import drop_blocks_conservatively, gate_threshold, nis_2d
+from estimator.leaders import LeaderTracker
 from estimator.measurements import Measurements
 
 KINDS = ("joint", "decentralized", "naive")
@@ -145,6 +153,9 @@ class CooperativeEKF:
         Azimuth noise standard deviation, in rad (unused by the relative-position model).
     gps_std : float
         Leaders' GPS position noise on each axis, in m (0: exact).
+    compass_std : float
+        Standard deviation of the observer's heading reading added to every world-frame azimuth it reports
+        in a scan, in rad (0: no compass error; see the module docstring).
     initial_position_std, initial_velocity_std : float
         Square roots of the diagonal of P0, in m and m/s (> 0).
     gate_probability : float or None
@@ -207,6 +218,7 @@ class CooperativeEKF:
         range_std: float,
         azimuth_std: float,
         gps_std: float,
+        compass_std: float,
         initial_position_std: float,
         initial_velocity_std: float,
         gate_probability: float | None,
@@ -247,8 +259,18 @@ class CooperativeEKF:
             self._linearized, self._residual = models.relative_position_linearized, np.subtract
         self.gps_std = models.positive(gps_std, "gps_std", allow_zero=True)
         self._gps_cov = self.gps_std**2 * np.eye(2)
+        self.compass_std = models.positive(compass_std, "compass_std", allow_zero=True)
+        if self.compass_std > 0 and (update_method != "batch" or measurement_model != "range_azimuth"):
+            raise ValueError("compass_std > 0 needs update_method='batch' and measurement_model='range_azimuth'")
         sp = models.positive(initial_position_std, "initial_position_std")
         sv = models.positive(initial_velocity_std, "initial_velocity_std")
+        self.leaders = LeaderTracker(
+            self.leader_index.size,
+            process_accel_std=self._sigma_accel,
+            gps_std=self.gps_std,
+            initial_position_std=sp,
+            initial_velocity_std=sv,
+        )
         n_f = self.follower_index.size
         self.n = _STATE * n_f
         self._P0_diag = np.tile([sp**2, sp**2, sv**2, sv**2], n_f)  # P0, cross-covariances zero
@@ -318,7 +340,8 @@ class CooperativeEKF:
             ``r`` (N, 2) [m] and ``v`` (N, 2) [m/s] of all agents at the start (the leaders' rows are their
             estimate until the first GPS fix arrives); its heading and encoders are not used.
         rng : numpy.random.Generator
-            Draws the initial estimation error (4 n_f standard normals).
+            Draws the initial estimation error: 4 n_f standard normals for the followers, then the leaders'
+            (:meth:`LeaderTracker.reset`).
         """
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng)}")
@@ -328,8 +351,8 @@ class CooperativeEKF:
         x_true = np.concatenate([r0[f], v0[f]], axis=1).ravel()
         self.x = x_true + rng.standard_normal(self.n) * np.sqrt(self._P0_diag)
         self.P = np.diag(self._P0_diag)
-        self._gps_r = r0[self.leader_index].copy()
-        self._gps_v = v0[self.leader_index].copy()
+        self.leaders.reset(r0[self.leader_index], v0[self.leader_index], rng)
+        self._gps_r = self.leaders.r.copy()  # the anchor of relative measurements until the first fix
         self.used = 0
         self.gated = 0
         self.indefinite = 0
@@ -361,25 +384,25 @@ class CooperativeEKF:
         # the dropped blocks stay exactly zero (and exactly zero blocks cost no inflation).
         self.P = self._truncate(0.5 * (P + P.T))
         self._F_last = F
+        self.leaders.predict(u[self.leader_index], motion.dt)
 
     def update(self, measurements: Measurements) -> None:
-        """Fold in the leaders' GPS fix and the relative measurements of one time.
+        """Fold in the leaders' GPS fixes (into their own filters) and the relative measurements of one time.
 
         Parameters
         ----------
         measurements : Measurements
-            ``gps_r``, ``gps_v`` : (L, 2) in ``leader_index`` order; ``relative``: a RangeAzimuth batch or
-            None.
+            ``gps_r`` : (L, 2) in ``leader_index`` order; ``relative``: a RangeAzimuth batch or None.
         """
         self._check_ready()
         if not isinstance(measurements, Measurements):
             raise TypeError(f"{self.name} filter needs Measurements, got {type(measurements)}")
         L = self.leader_index.size
         gps_r = np.asarray(measurements.gps_r, dtype=np.float64)
-        gps_v = np.asarray(measurements.gps_v, dtype=np.float64)
-        if gps_r.shape != (L, 2) or gps_v.shape != (L, 2):
-            raise ValueError(f"gps_r, gps_v: expected ({L}, 2), got {gps_r.shape}, {gps_v.shape}")
-        self._gps_r, self._gps_v = gps_r.copy(), gps_v.copy()
+        if gps_r.shape != (L, 2):
+            raise ValueError(f"gps_r: expected ({L}, 2), got {gps_r.shape}")
+        self._gps_r = gps_r.copy()
+        self.leaders.update(gps_r)
         rel = measurements.relative
         if rel is None or len(rel) == 0:
             return
@@ -400,23 +423,23 @@ class CooperativeEKF:
         self.sigma_max_obs_history.append(self.sigma_max_obs)
 
     def estimate(self) -> Estimate:
-        """Current posterior estimate of all agents (leaders: the GPS fix).
+        """Current posterior estimate of all agents (leaders: their own GPS filters).
 
         Returns
         -------
         Estimate
             ``r``, ``v`` (N, 2); ``P`` (N, 2, 2) position covariance: the followers' blocks of P, the
-            leaders' NaN (``gps_std == 0``) or ``gps_std² I``.
+            leaders' from their filters (0 with exact fixes).
         """
         self._check_ready()
         N = self.n_agents
         X = self.x.reshape(-1, _STATE)
         r, v = np.empty((N, 2)), np.empty((N, 2))
         r[self.follower_index], v[self.follower_index] = X[:, :2], X[:, 2:]
-        r[self.leader_index], v[self.leader_index] = self._gps_r, self._gps_v
+        r[self.leader_index], v[self.leader_index] = self.leaders.r, self.leaders.v
         P = np.empty((N, 2, 2))
         P[self.follower_index] = self.position_covariances()
-        P[self.leader_index] = self._gps_cov if self.gps_std > 0 else np.nan
+        P[self.leader_index] = self.leaders.position_covariances()
         return Estimate(r, v, P)
 
     def stats(self) -> dict[str, Any]:
@@ -528,6 +551,9 @@ class CooperativeEKF:
         R_big = np.zeros(4 * M * M)
         R_big[pattern.diag_blocks] = R_eff
         R_big = R_big.reshape(2 * M, 2 * M)
+        if self.compass_std > 0:  # one heading error per observer and scan, in all of its azimuths
+            same = (obs[:, None] == obs[None, :]).astype(np.float64)
+            R_big.reshape(M, 2, M, 2)[:, 1, :, 1] += self.compass_std**2 * same
         S = H @ PHt + R_big
         # Per-measurement NIS from the 2x2 diagonal blocks of the stacked S (the prior P of this update).
         S_m = S.ravel()[pattern.diag_blocks]

@@ -49,15 +49,13 @@ class Measurements:
     Attributes
     ----------
     gps_r : (3, 2) float, [m]
-        The leaders' GPS positions, in ``leader_ids`` order.
-    gps_v : (3, 2) float, [m/s]
-        The leaders' GPS velocities.
+        The leaders' GPS position fixes, in ``leader_ids`` order (GPS gives no velocity: each leader
+        estimates its own, ``estimator/leaders.py``).
     relative : RangeAzimuth or None
         The followers' lidar measurements of this step; None between measurement times.
     """
 
     gps_r: NDArray[np.float64]
-    gps_v: NDArray[np.float64]
     relative: RangeAzimuth | None = None
 
 

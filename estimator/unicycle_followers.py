@@ -29,7 +29,8 @@ takes white noise of about twice those rms values per 0.1 s, as variance rates `
 term is what a unicycle model cannot have, added as noise in the robot's lateral direction.
 
 **Leaders** are not in the state: their GPS fixes are anchors (the filter's landmarks, refreshed every step,
-with covariance ``gps_std² I``), as in the double-integrator filters; ``estimate()`` reports them as their
+with covariance ``gps_std² I``), as in the double-integrator filters; ``estimate()`` reports them as each
+leader's own filter of its fixes and commanded accelerations (:class:`estimator.leaders.LeaderTracker`), the
 GPS fix.
 """
 
@@ -43,6 +44,7 @@ from numpy.typing import NDArray
 
 from estimator.base import Estimate, InitialState, Motion
 from estimator.diffdrive import DiffDriveGeometry, body_rates, lookahead_velocity
+from estimator.leaders import LeaderTracker
 from estimator.measurements import EncoderReading, Measurements
 from estimator.unicycle import UnicycleCL
 
@@ -101,6 +103,10 @@ class UnicycleEstimation:
         Lidar noise σ_ρ [m] and body-frame bearing noise σ_β [rad].
     gps_std : float
         σ of the leaders' GPS on each axis [m] (0: exact anchors).
+    process_accel_std : float
+        σ of the acceleration disturbance on each axis [m/s²], in the leaders' own filters.
+    initial_velocity_std : float
+        σ of the leaders' initial velocity estimate [m/s].
     initial_position_std : float
         σ of each follower's initial control-point position on each axis [m].
     initial_heading_std : float
@@ -129,7 +135,9 @@ class UnicycleEstimation:
         range_std: float,
         azimuth_std: float,
         gps_std: float,
+        process_accel_std: float,
         initial_position_std: float,
+        initial_velocity_std: float,
         initial_heading_std: float,
         gate_probability: float | None,
         measures: Mapping[int, Sequence[int]] | None = None,
@@ -163,6 +171,13 @@ class UnicycleEstimation:
             gate_probability=gate_probability,
             neighbors=neighbors if kind == "decentralized" else None,
         )
+        self.leaders = LeaderTracker(
+            self.leader_index.size,
+            process_accel_std=process_accel_std,
+            gps_std=self.gps_std,
+            initial_position_std=initial_position_std,
+            initial_velocity_std=initial_velocity_std,
+        )
         self.R = np.diag([range_std**2, azimuth_std**2])
         self.P0 = np.diag([initial_position_std**2, initial_position_std**2, initial_heading_std**2])
         self._encoders: EncoderReading | None = None
@@ -179,8 +194,8 @@ class UnicycleEstimation:
         """Draw each follower's initial pose from N(surveyed pose, P0).
 
         ``initial.r`` (N, 2) [m] and ``initial.heading`` (N,) [rad] are the surveyed start; ``initial.v``
-        (N, 2) [m/s] gives the leaders' velocity until the first GPS fix (the followers' velocity is not a
-        state: it comes from the encoders); ``initial.encoders`` is the encoders' first reading.
+        (N, 2) [m/s] starts the leaders' own filters (the followers' velocity is not a state: it comes from
+        the encoders); ``initial.encoders`` is the encoders' first reading.
         """
         if initial.heading is None or initial.encoders is None:
             raise ValueError("the unicycle estimator needs initial headings and wheel encoder readings")
@@ -189,16 +204,16 @@ class UnicycleEstimation:
         x0 = truth + rng.multivariate_normal(np.zeros(3), self.P0, size=F.size)
         self.filter.reset(x0, self.P0)
         self._encoders = initial.encoders
-        self._gps_r = np.asarray(initial.r, dtype=np.float64)[self.leader_index].copy()
-        self._gps_v = np.asarray(initial.v, dtype=np.float64)[self.leader_index].copy()
+        L = self.leader_index
+        self.leaders.reset(np.asarray(initial.r)[L], np.asarray(initial.v)[L], rng)
 
     def update(self, measurements: Measurements) -> None:
         """Anchor on the leaders' GPS and fold in the lidar's range/body-frame bearings of this step."""
         if self._encoders is None:
             raise RuntimeError("reset() the estimator before using it")
-        self._gps_r = np.asarray(measurements.gps_r, dtype=np.float64).copy()
-        self._gps_v = np.asarray(measurements.gps_v, dtype=np.float64).copy()
-        self.filter.landmarks = self._gps_r  # the anchors move: UnicycleCL reads its landmarks at each update
+        gps_r = np.asarray(measurements.gps_r, dtype=np.float64).copy()
+        self.leaders.update(gps_r)
+        self.filter.landmarks = gps_r  # the anchors move: UnicycleCL reads its landmarks at each update
         rel = measurements.relative
         if rel is None or len(rel) == 0:
             return
@@ -211,7 +226,7 @@ class UnicycleEstimation:
         """Control points, their velocities from the encoder speeds and the estimated headings, 2x2 covariances.
 
         Followers: ``ṗ = v e1(θ̂) + b ω e2(θ̂)`` with ``(v, ω)`` from the last encoder rates. Leaders: their
-        GPS fix (covariance ``gps_std² I``, NaN when exact).
+        own filters of their GPS fixes (``estimator/leaders.py``).
         """
         if self._encoders is None:
             raise RuntimeError("reset() the estimator before using it")
@@ -222,8 +237,8 @@ class UnicycleEstimation:
         r[F] = poses[:, :2]
         vel[F] = lookahead_velocity(poses[:, 2], v, omega, self.geometry.lookahead)
         P[F] = self.filter.position_covariances()
-        r[self.leader_index], vel[self.leader_index] = self._gps_r, self._gps_v
-        P[self.leader_index] = self._gps_cov if self.gps_std > 0 else np.nan
+        r[self.leader_index], vel[self.leader_index] = self.leaders.r, self.leaders.v
+        P[self.leader_index] = self.leaders.position_covariances()
         return Estimate(r, vel, P)
 
     def pose_covariances(self) -> NDArray[np.float64]:
@@ -247,6 +262,7 @@ class UnicycleEstimation:
         self._encoders = motion.encoders
         delta, cov = control_point_increments(steps[self.follower_index], self.geometry, motion.dt)
         self.filter.predict_increment(delta, cov)
+        self.leaders.predict(np.asarray(motion.u, dtype=np.float64)[self.leader_index], motion.dt)
 
     def stats(self) -> dict[str, Any]:
         """Measurements used and gated (the observer check of the double-integrator filters is not kept)."""

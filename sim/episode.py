@@ -1,10 +1,11 @@
 """One episode: plan, plant, sensors, estimator and control laws composed in the loop of DESIGN.md section 2.
 
 The loop is written against the protocols only (``sim.plants.protocol.Plant``, ``sim.sensors.suite.Sensors``,
-``estimator.base.Estimator``); ``sim/scenario/build.py`` makes the components from the scenario. The
-estimators see only what the sensors deliver (the initial estimate is drawn around the surveyed start);
-the plant's true state goes to the sensors, the safety monitors and the logged arrays, and, for now, to
-the leaders' tracking law, which on the ideal plant acts on the true leader state as the paper's does.
+``estimator.base.Estimator``); ``sim/scenario/build.py`` makes the components from the scenario. Control
+and estimation see only what the sensors deliver: the plant's true state is read in :func:`_observe` alone,
+for the sensors and the logged arrays (and once at the start, the survey the initial estimate is drawn
+around); every control law, the leaders' included, acts on estimates. ``tests/test_truth_guard.py`` fails
+if anything else reads it.
 """
 
 from __future__ import annotations
@@ -20,7 +21,9 @@ from numpy.typing import NDArray
 from control.laws import follower_control, leader_control
 from control.safety import SafetyReport, monitor
 from estimator.base import Estimate, InitialState, Motion
+from sim.plants.protocol import Plant
 from sim.scenario.build import RunOptions, Setup, make_components, run_scenario
+from sim.sensors.suite import Sensors
 
 __all__ = ["EpisodeResult", "RunOptions", "Setup", "run_episode", "step_times"]
 
@@ -85,6 +88,17 @@ def step_times(travel_time: float, settle_time: float, dt: float) -> NDArray[np.
     return dt * np.arange(int(round((travel_time + settle_time) / dt)) + 1)
 
 
+def _survey(plant: Plant, sensors: Sensors) -> InitialState:
+    """Where the episode starts: the surveyed initial state the initial estimate is drawn around."""
+    return InitialState(plant.r, plant.v, plant.heading, sensors.odometry())
+
+
+def _observe(plant: Plant, sensors: Sensors, k: int) -> tuple[NDArray[np.float64], NDArray[np.float64], Any]:
+    """The true state at step ``k`` (for the logs) and what the sensors make of it (for the estimator)."""
+    r, v = plant.r, plant.v
+    return r, v, sensors.measure(k, r, v)
+
+
 def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResult:
     """Simulate one run.
 
@@ -129,19 +143,17 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
     if options.record_lidar and sensors.scan_rays:
         hits = np.full((K, N, sensors.scan_rays, 2), np.nan, dtype=np.float32)
 
-    # the initial estimate is drawn around the surveyed start
-    estimator.reset(InitialState(plant.r, plant.v, plant.heading, sensors.odometry()), rng_estimator)
+    estimator.reset(_survey(plant, sensors), rng_estimator)
     start = time.perf_counter()
     for k in range(K):
-        r[k], v[k] = plant.r, plant.v
-        measurements = sensors.measure(k, plant.r, plant.v)
+        r[k], v[k], measurements = _observe(plant, sensors, k)
         if hits is not None and measurements.relative is not None:
             hits[k] = sensors.world_hits()
         estimator.update(measurements)
         est: Estimate = estimator.estimate()
         r_hat[k], v_hat[k], P[k] = est.r, est.v, est.P
-        # leaders track the plan from GPS (their true state on the ideal plant)
-        uk[L] = leader_control(plant.r[L], plant.v[L], rL_ht[k], vL_ht[k], g1, g2, None if aL_ht is None else aL_ht[k])
+        # leaders track the plan on their own estimates (from their GPS fixes), as followers act on theirs
+        uk[L] = leader_control(est.r[L], est.v[L], rL_ht[k], vL_ht[k], g1, g2, None if aL_ht is None else aL_ht[k])
         uk[F] = follower_control(formation, est.r, est.v, g1, g2)
         u[k] = uk
         if k + 1 < K:

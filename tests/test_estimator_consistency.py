@@ -58,6 +58,7 @@ def test_follower_nees_per_follower_summed_and_joint():
         range_std=0.03,
         azimuth_std=0.01,
         gps_std=0.0,
+        compass_std=0.0,
         initial_position_std=0.5,
         initial_velocity_std=0.1,
         gate_probability=0.9999,

@@ -93,7 +93,7 @@ def simulate(
         gps_r = r[LEADERS] + gps_std * rng.standard_normal((3, 2))
         seen = rng.random(observer.size) >= dropout
         z, outlier = z[seen], outlier[seen]
-        m = Measurements(gps_r, v[LEADERS].copy(), RangeAzimuth(observer[seen], target[seen], z))
+        m = Measurements(gps_r, RangeAzimuth(observer[seen], target[seen], z))
         # A PD law on the truth keeps the scene bounded, plus a slow excitation so the geometry changes.
         u = (
             1.0 * (scene.positions - r)
@@ -117,6 +117,7 @@ def new_filter(kind: str, scene: Scene = PAPER, **kwargs) -> CooperativeEKF:
         measures=scene.measures,
         # what the tests were written with (the scenario's defaults are 0.1 m, 0.05 m/s: sim/scenario/config.py)
         gps_std=0.0,
+        compass_std=0.0,
         initial_position_std=0.5,
         initial_velocity_std=0.1,
         gate_probability=0.9999,
@@ -176,12 +177,12 @@ def test_misuse_is_reported():
         f.update(object())
     with pytest.raises(ValueError, match=r"u: expected shape \(10, 2\)"):
         f.predict(Motion(np.zeros((7, 2)), DT))
-    with pytest.raises(ValueError, match=r"gps_r, gps_v: expected \(3, 2\)"):
-        f.update(Measurements(good.gps_r[:2], good.gps_v[:2], good.relative))
+    with pytest.raises(ValueError, match=r"gps_r: expected \(3, 2\)"):
+        f.update(Measurements(good.gps_r[:2], good.relative))
     with pytest.raises(ValueError, match="cannot measure itself"):
-        f.update(Measurements(good.gps_r, good.gps_v, RangeAzimuth(np.array([3]), np.array([3]), np.ones((1, 2)))))
+        f.update(Measurements(good.gps_r, RangeAzimuth(np.array([3]), np.array([3]), np.ones((1, 2)))))
     with pytest.raises(ValueError, match=r"rows must be in \[0, 10\)"):
-        f.update(Measurements(good.gps_r, good.gps_v, RangeAzimuth(np.array([3]), np.array([10]), np.ones((1, 2)))))
+        f.update(Measurements(good.gps_r, RangeAzimuth(np.array([3]), np.array([10]), np.ones((1, 2)))))
     with pytest.raises(TypeError, match="Generator"):
         f.reset(InitialState(PAPER_POSITIONS, np.zeros((10, 2))), 0)
 
@@ -198,18 +199,6 @@ def test_every_filter_runs_finite_with_shapes_and_is_deterministic(kind, method)
     assert np.all(np.isfinite(a.r)) and np.all(np.isfinite(a.P[PAPER_FOLLOWERS]))
     assert np.array_equal(a.r, b.r) and np.array_equal(a.P[3:], b.P[3:])
     assert not np.array_equal(a.r[3:], c.r[3:])  # the initial draw matters
-
-
-def test_leaders_are_the_gps_fix_with_nan_or_gps_covariance():
-    steps = simulate(PAPER, 5, seed=2, gps_std=0.1)
-    for gps_std in (0.0, 0.1):
-        est = run(new_filter("joint", gps_std=gps_std), steps).estimate()
-        assert_allclose(est.r[LEADERS], steps[-1].measurements.gps_r)
-        assert_allclose(est.v[LEADERS], steps[-1].measurements.gps_v)
-        if gps_std == 0:
-            assert np.all(np.isnan(est.P[LEADERS]))
-        else:
-            assert_allclose(est.P[LEADERS], np.broadcast_to(0.01 * np.eye(2), (3, 2, 2)))
 
 
 def test_reset_draws_the_initial_estimate_from_P0_around_the_truth():
@@ -234,7 +223,7 @@ def test_update_without_relative_measurements_only_refreshes_the_gps():
     f.reset(InitialState(PAPER_POSITIONS, np.zeros((10, 2))), np.random.default_rng(0))
     x, P = f.x.copy(), f.P.copy()
     gps = PAPER_POSITIONS[LEADERS] + 1.0
-    f.update(Measurements(gps, np.zeros((3, 2)), None))
+    f.update(Measurements(gps, None))
     assert np.array_equal(f.x, x) and np.array_equal(f.P, P)
     assert_allclose(f.estimate().r[LEADERS], gps)
     assert f.sigma_max_obs_history == [] and f.nis_history == []
@@ -435,7 +424,7 @@ def test_a_measurement_corrects_a_correlated_follower_that_is_not_in_it():
         last = steps[-1].measurements
         z = models.range_azimuth(f.estimate().r[[3]], last.gps_r[[0]]) + [0.02, 0.0]  # A -> leader only
         x, var_b = f.x.copy(), position_variance(f, 4)
-        f.update(Measurements(last.gps_r, last.gps_v, RangeAzimuth(np.array([3]), np.array([0]), z)))
+        f.update(Measurements(last.gps_r, RangeAzimuth(np.array([3]), np.array([0]), z)))
         assert f.used > 0 and f.accepted.all()
         moved = np.abs(f.x[4:6] - x[4:6]).max()
         if moves:
@@ -680,11 +669,11 @@ def test_a_leader_as_observer_is_an_anchor_like_a_leader_as_target(kind):
     for observer, target, zz in ((3, 0, z), (0, 3, -z)):
         f = new_filter(kind, measurement_model="relative_position", gps_std=0.1)
         f.reset(InitialState(step.r, step.v), np.random.default_rng(0))
-        f.update(Measurements(gps, step.v[LEADERS], RangeAzimuth(np.array([observer]), np.array([target]), zz)))
+        f.update(Measurements(gps, RangeAzimuth(np.array([observer]), np.array([target]), zz)))
         filters.append(f)
     assert_allclose(filters[0].x, filters[1].x, atol=1e-12)
     assert_allclose(filters[0].P, filters[1].P, atol=1e-14)
     # a measurement between two leaders informs no follower: neither used nor gated, its NIS is NaN
     f = filters[0]
-    f.update(Measurements(gps, step.v[LEADERS], RangeAzimuth(np.array([1]), np.array([2]), np.ones((1, 2)))))
+    f.update(Measurements(gps, RangeAzimuth(np.array([1]), np.array([2]), np.ones((1, 2)))))
     assert f.used == 1 and f.gated == 0 and np.isnan(f.nis[0])

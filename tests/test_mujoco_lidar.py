@@ -181,7 +181,7 @@ def test_sensor_contract_graph_pairs_period_gps_and_noise() -> None:
     s = suite(p, lidar, 2)
     first = s.measure(0, p.r, p.v)
     assert isinstance(first, Measurements)
-    assert_array_equal(first.gps_r, p.r[LEADERS]) and assert_array_equal(first.gps_v, p.v[LEADERS])
+    assert_array_equal(first.gps_r, p.r[LEADERS]) and not hasattr(first, "gps_v")
     assert s.measure(1, p.r, p.v).relative is None  # every 2nd step
     rel = first.relative
     pairs = sorted(zip(rel.observer.tolist(), rel.target.tolist(), strict=True))

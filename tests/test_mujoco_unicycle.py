@@ -77,7 +77,7 @@ def test_covariance_stays_symmetric_positive_definite(unicycle10):
         assert np.linalg.eigvalsh(P).min() > 0
         est = estimator.estimate()
         assert np.all(np.linalg.eigvalsh(est.P[F]) > 0)
-        assert np.all(np.isnan(est.P[unicycle10.formation.leader_index]))  # exact GPS anchors
+        assert np.all(est.P[unicycle10.formation.leader_index] == 0.0)  # exact GPS: positions known exactly
         plant.step(u)
         estimator.predict(Motion(u, 0.1, sensor.odometry()))
     assert estimator.used > 0
@@ -154,7 +154,7 @@ def test_leaders_are_gps_anchors(unicycle10):
     estimator.reset(_initial(plant, sensor), np.random.default_rng(0))
     m = sensor.measure(0, plant.r, plant.v)
     L = unicycle10.formation.leader_index
-    estimator.update(Measurements(m.gps_r + 0.01, m.gps_v, m.relative))
+    estimator.update(Measurements(m.gps_r + 0.01, m.relative))
     np.testing.assert_array_equal(estimator.estimate().r[L], m.gps_r + 0.01)
 
 

@@ -86,6 +86,6 @@ def test_measurement_period_and_gps():
     assert got == [True, False, False, True, False, False, True]
     m = s.measure(0, r, v)
     np.testing.assert_array_equal(m.gps_r, r[:3])
-    np.testing.assert_array_equal(m.gps_v, v[:3])
+    assert not hasattr(m, "gps_v")  # GPS gives positions only: each leader estimates its own velocity
     noisy = suite([(3, 0)], gps_std=0.1).measure(0, r, v)
     assert 0 < np.abs(noisy.gps_r - r[:3]).max() < 1.0

@@ -236,7 +236,8 @@ def make_estimator(setup: Setup, scenario: Scenario, plant: Plant) -> Estimator:
         return UnicycleEstimation(
             est.kind, plant.physics.geometry, formation.leader_index, formation.follower_index,
             range_std=noise.range_std, azimuth_std=noise.azimuth_std, gps_std=noise.gps_std,
-            initial_position_std=est.initial_position_std, initial_heading_std=est.initial_heading_std,
+            process_accel_std=noise.process_accel_std, initial_position_std=est.initial_position_std,
+            initial_velocity_std=est.initial_velocity_std, initial_heading_std=est.initial_heading_std,
             gate_probability=gate, measures=measures,
         )  # fmt: skip
     return CooperativeEKF(
@@ -249,6 +250,8 @@ def make_estimator(setup: Setup, scenario: Scenario, plant: Plant) -> Estimator:
         range_std=noise.range_std,
         azimuth_std=noise.azimuth_std,
         gps_std=noise.gps_std,
+        # the world-frame azimuth of the MuJoCo lidar carries its observer's compass error (sim/sensors/lidar.py)
+        compass_std=scenario.plant.compass_std if scenario.plant.kind == "mujoco" else 0.0,
         initial_position_std=est.initial_position_std,
         initial_velocity_std=est.initial_velocity_std,
         gate_probability=gate,

@@ -1,4 +1,4 @@
-"""The leaders' GPS: a position fix of each leader every control step."""
+"""The leaders' GPS: a position fix of each leader every control step (position only, as GPS gives)."""
 
 from __future__ import annotations
 
@@ -24,9 +24,9 @@ class LeaderGps:
         self.gps_std = float(gps_std)
         self._rng = rng
 
-    def fix(self, r: NDArray[np.float64], v: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Position fixes (3, 2) [m] and velocities (3, 2) [m/s] of the leaders at true ``r``, ``v`` (N, 2)."""
+    def fix(self, r: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Position fixes (3, 2) [m] of the leaders at the true positions ``r`` (N, 2) [m]; no velocity."""
         gps_r = r[self.leader_index]
         if self.gps_std > 0:
             gps_r = gps_r + self._rng.normal(0.0, self.gps_std, gps_r.shape)
-        return gps_r, v[self.leader_index]
+        return gps_r

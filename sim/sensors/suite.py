@@ -91,9 +91,9 @@ class SensorSuite:
         self.scan_rays = int(relative.rays)
 
     def measure(self, k: int, r: NDArray[np.float64], v: NDArray[np.float64]) -> Measurements:
-        gps_r, gps_v = self.gps.fix(r, v)
+        gps_r = self.gps.fix(r)
         relative = self.relative.relative(r, k) if k % self.period_steps == 0 else None
-        return Measurements(gps_r=gps_r, gps_v=gps_v, relative=relative)
+        return Measurements(gps_r=gps_r, relative=relative)
 
     def odometry(self) -> EncoderReading | None:
         return None if self.encoders is None else self.encoders.read()

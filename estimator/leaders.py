@@ -1,0 +1,130 @@
+"""The leaders' own localization: one Kalman filter per leader, fed by its GPS position fixes.
+
+A leader knows its commanded acceleration ``u`` and receives a position fix every step; it does not measure
+its velocity. Each leader runs the paper's double integrator (DESIGN.md section 3) as a linear Kalman filter
+per axis, state ``[p, v]``:
+
+    predict:  x⁻ = F x + G u,  P⁻ = F P Fᵀ + Q,   F = [[1, ΔT], [0, 1]],  G = [0, ΔT]ᵀ,  Q = σ_a² G Gᵀ
+    update:   z = p + ν,  ν ~ N(0, σ_gps²):  S = P⁻_pp + σ_gps²,  K = P⁻[:, p] / S,  Joseph form.
+
+Every leader and axis has the same model and the same fix schedule, so one 2x2 covariance serves them all
+and the update is vectorised over leaders and axes. The leaders' control law and the followers' consensus
+law use this estimate (``Estimate`` rows of the leaders); a follower's relative measurement of a leader is
+anchored on the raw fix (independent white noise, so its covariance ``σ_gps² I`` enters R consistently).
+
+With exact fixes (``σ_gps = 0``) the position estimate is the fix and the velocity is known one step late:
+``v(k) = (p(k+1) - p(k)) / ΔT`` exactly, but the disturbance of the last step is not yet seen, so the
+velocity error of the estimate at step k is ``ΔT η(k-1)`` (standard deviation ``ΔT σ_a``, 0.05 m/s with the
+paper's noise), after a transient of two steps from the initial velocity error.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from estimator import models
+
+
+class LeaderTracker:
+    """Position/velocity Kalman filters of the leaders (module docstring).
+
+    Parameters
+    ----------
+    n_leaders : int
+        L, the number of leaders (rows of the fixes, in ``leader_ids`` order).
+    process_accel_std : float
+        σ_a of the acceleration disturbance on each axis [m/s²] (>= 0).
+    gps_std : float
+        σ of a fix on each axis [m] (>= 0; 0: exact fixes).
+    initial_position_std, initial_velocity_std : float
+        Standard deviations of the initial estimate [m], [m/s] (> 0): P0 and the draw around the start.
+
+    Attributes
+    ----------
+    r, v : (L, 2) float, [m], [m/s]
+        The estimates.
+    P : (2, 2) float
+        Covariance of ``[p, v]`` on each axis of every leader, [m², m²/s, m²/s²].
+    fixes : int
+        Fixes folded in since ``reset``.
+    """
+
+    def __init__(
+        self,
+        n_leaders: int,
+        *,
+        process_accel_std: float,
+        gps_std: float,
+        initial_position_std: float,
+        initial_velocity_std: float,
+    ) -> None:
+        self.n_leaders = int(n_leaders)
+        if self.n_leaders < 1:
+            raise ValueError(f"n_leaders must be >= 1, got {n_leaders!r}")
+        self.process_accel_std = models.positive(process_accel_std, "process_accel_std", allow_zero=True)
+        self.gps_std = models.positive(gps_std, "gps_std", allow_zero=True)
+        self._P0 = np.diag(
+            [
+                models.positive(initial_position_std, "initial_position_std") ** 2,
+                models.positive(initial_velocity_std, "initial_velocity_std") ** 2,
+            ]
+        )
+        self.r: NDArray[np.float64] | None = None
+        self.v: NDArray[np.float64] | None = None
+        self.P: NDArray[np.float64] | None = None
+        self.fixes = 0
+
+    def reset(self, r0: ArrayLike, v0: ArrayLike, rng: np.random.Generator) -> None:
+        """Start from ``N((r0, v0), P0)`` around the surveyed start ``r0``, ``v0`` (L, 2) [m], [m/s]."""
+        r0, v0 = np.asarray(r0, dtype=np.float64), np.asarray(v0, dtype=np.float64)
+        if r0.shape != (self.n_leaders, 2) or v0.shape != r0.shape:
+            raise ValueError(f"r0, v0: expected ({self.n_leaders}, 2), got {r0.shape}, {v0.shape}")
+        draw = rng.standard_normal((2, self.n_leaders, 2)) * np.sqrt(np.diag(self._P0))[:, None, None]
+        self.r, self.v = r0 + draw[0], v0 + draw[1]
+        self.P = self._P0.copy()
+        self.fixes = 0
+
+    def _check_ready(self) -> None:
+        if self.P is None:
+            raise RuntimeError("reset() the leader tracker before using it")
+
+    def predict(self, u: ArrayLike, dt: float) -> None:
+        """Propagate over ``dt`` [s] with the leaders' commanded accelerations ``u`` (L, 2) [m/s²]."""
+        self._check_ready()
+        u = np.asarray(u, dtype=np.float64)
+        if u.shape != (self.n_leaders, 2):
+            raise ValueError(f"u: expected ({self.n_leaders}, 2), got {u.shape}")
+        F, G = models.double_integrator(dt)
+        Q = models.double_integrator_Q(dt, self.process_accel_std)
+        # F and G act on [x, y, vx, vy]; each axis is the same 2x2 system [[1, dt], [0, 1]], input [0, dt]
+        F2, G2, Q2 = F[np.ix_([0, 2], [0, 2])], G[[0, 2], 0], Q[np.ix_([0, 2], [0, 2])]
+        self.r, self.v = self.r + F2[0, 1] * self.v + G2[0] * u, self.v + G2[1] * u
+        P = F2 @ self.P @ F2.T + Q2
+        self.P = 0.5 * (P + P.T)
+
+    def update(self, fix: ArrayLike) -> None:
+        """Fold in one position fix of every leader, ``fix`` (L, 2) [m]."""
+        self._check_ready()
+        z = np.asarray(fix, dtype=np.float64)
+        if z.shape != (self.n_leaders, 2):
+            raise ValueError(f"fix: expected ({self.n_leaders}, 2), got {z.shape}")
+        R = self.gps_std**2
+        S = self.P[0, 0] + R
+        if not S > 0:  # exact fixes of an exactly known position: nothing to learn, nothing to divide by
+            self.r = z.copy()
+            self.fixes += 1
+            return
+        K = self.P[:, 0] / S  # (2,): position and velocity gains
+        y = z - self.r
+        # exact fixes: K[0] = 1, and the position is the fix itself (not r + (z - r), which rounds)
+        self.r, self.v = (z.copy() if R == 0 else self.r + K[0] * y), self.v + K[1] * y
+        I_KH = np.eye(2) - np.outer(K, [1.0, 0.0])
+        P = I_KH @ self.P @ I_KH.T + R * np.outer(K, K)
+        self.P = 0.5 * (P + P.T)
+        self.fixes += 1
+
+    def position_covariances(self) -> NDArray[np.float64]:
+        """(L, 2, 2) position covariance of each leader's estimate [m²]."""
+        self._check_ready()
+        return np.broadcast_to(self.P[0, 0] * np.eye(2), (self.n_leaders, 2, 2)).copy()

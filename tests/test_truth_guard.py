@@ -1,0 +1,139 @@
+"""Nothing true leaks into the loop: control and estimation read only what the sensors deliver.
+
+Every plant the build makes is wrapped in a guard that lets its true state (``r``, ``v``, ``heading``,
+``physics``) be read only by the sensors (``sim/sensors/``), the plant itself (``sim/plants/``), the build
+seam that wires sensors to the physics (``sim/scenario/build.py``) and the loop's two readers of the truth:
+``_observe`` (the sensors' input and the logged arrays) and ``_survey`` (the start the initial estimate is
+drawn around). Any other reader raises. Whole episodes of every plant and estimator then run under it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sim.scenario.build as build
+from sim.episode import run_episode
+from sim.scenario import load_scenario
+from sim.scenario.build import RunOptions, Setup
+from tests.conftest import PAPER10, ROOT, SCENARIOS
+
+GUARDED = frozenset({"r", "v", "heading", "physics"})
+ALLOWED_FOLDERS = (ROOT / "sim" / "sensors", ROOT / "sim" / "plants")
+ALLOWED_FUNCTIONS = {(ROOT / "sim" / "episode.py", "_observe"), (ROOT / "sim" / "episode.py", "_survey")}
+ALLOWED_FILES = {ROOT / "sim" / "scenario" / "build.py"}
+
+
+class TruthLeak(AssertionError):
+    pass
+
+
+class TruthGuard:
+    """A plant whose true state only the allowed readers may see (``isinstance`` sees the wrapped class)."""
+
+    def __init__(self, plant) -> None:
+        object.__setattr__(self, "_plant", plant)
+        object.__setattr__(self, "reads", [])
+
+    @property
+    def __class__(self):  # noqa: D105  (isinstance(guard, MujocoPlant) holds, as for the plant itself)
+        return type(object.__getattribute__(self, "_plant"))
+
+    def __getattr__(self, name: str):
+        if name in GUARDED:
+            caller = sys._getframe(1)
+            path = Path(caller.f_code.co_filename).resolve()
+            allowed = (
+                any(path.is_relative_to(folder) for folder in ALLOWED_FOLDERS)
+                or path in ALLOWED_FILES
+                or (path, caller.f_code.co_name) in ALLOWED_FUNCTIONS
+            )
+            if not allowed:
+                where = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+                raise TruthLeak(f"{where}:{caller.f_lineno} ({caller.f_code.co_name}) read the plant's true {name}")
+            self.reads.append((path.name, caller.f_code.co_name, name))
+        return getattr(object.__getattribute__(self, "_plant"), name)
+
+
+@pytest.fixture
+def guarded(monkeypatch):
+    """Every plant built from now on is guarded; the guards are collected for inspection."""
+    guards = []
+    real = build.make_plant
+
+    def make_guarded_plant(*args, **kwargs):
+        guard = TruthGuard(real(*args, **kwargs))
+        guards.append(guard)
+        return guard
+
+    monkeypatch.setattr(build, "make_plant", make_guarded_plant)
+    return guards
+
+
+def _with(scenario, **sections):
+    return dataclasses.replace(
+        scenario, **{k: dataclasses.replace(getattr(scenario, k), **v) for k, v in sections.items()}
+    )
+
+
+@pytest.mark.parametrize("estimator", ["joint", "decentralized", "naive", "truth"])
+def test_point_plant_episodes_read_the_truth_only_through_sensors(guarded, estimator):
+    setup = Setup.from_scenario(_with(load_scenario(PAPER10), noise={"gps_std": 0.2}))
+    result = run_episode(setup, RunOptions(seed=1, estimator=estimator, duration=3.0))
+    assert np.isfinite(result.r_hat).all() and len(guarded) == 1
+    readers = {(f, fn) for f, fn, _ in guarded[0].reads}
+    assert ("episode.py", "_observe") in readers and ("episode.py", "_survey") in readers
+
+
+@pytest.mark.parametrize("motion_model", ["double_integrator", "unicycle"])
+def test_mujoco_episodes_read_the_truth_only_through_sensors(guarded, motion_model):
+    scenario = _with(load_scenario(SCENARIOS / "paper10_mujoco.toml"), estimator={"motion_model": motion_model})
+    result = run_episode(Setup.from_scenario(scenario), RunOptions(seed=2, duration=2.0))
+    assert np.isfinite(result.r_hat).all()
+    readers = {(f, fn, what) for f, fn, what in guarded[0].reads}
+    assert ("build.py", "make_sensors", "physics") in readers  # the lidar and encoders get the physics
+
+
+def test_the_guard_catches_the_leak_it_exists_for(guarded):
+    """The old loop's leader law read ``plant.r[L]`` inside ``run_episode``: the guard refuses exactly that."""
+    setup = Setup.from_scenario(load_scenario(PAPER10))
+    options = RunOptions(seed=0).resolved(setup.scenario)
+    parts = build.make_components(setup, options, setup.formation.reference, np.zeros((10, 2)),
+                                  np.random.default_rng(0), np.random.default_rng(1))  # fmt: skip
+    plant = parts.plant
+    source = "def run_episode(plant):\n    return plant.r[[0, 1, 2]]\n"
+    leak = compile(source, str(ROOT / "sim" / "episode.py"), "exec")
+    in_estimator = compile("def update(plant):\n    return plant.v\n", str(ROOT / "estimator" / "leak.py"), "exec")
+    for code, name in ((leak, "run_episode"), (in_estimator, "update")):
+        namespace: dict = {}
+        exec(code, namespace)
+        with pytest.raises(TruthLeak, match=r"read the plant's true [rv]"):
+            namespace[name](plant)
+    with pytest.raises(TruthLeak):
+        _ = plant.heading  # this test module is no sensor either
+
+
+def test_gps_noise_reaches_the_leaders_and_no_velocity_is_exact():
+    """Leaders act on their estimates: noisier fixes move their true paths; every velocity is estimated."""
+    base = load_scenario(PAPER10)
+    runs = {}
+    for gps_std in (0.0, 0.5):
+        setup = Setup.from_scenario(_with(base, noise={"gps_std": gps_std}))
+        runs[gps_std] = run_episode(setup, RunOptions(seed=4, duration=5.0))
+    L = Setup.from_scenario(base).formation.leader_index
+    exact, noisy = runs[0.0], runs[0.5]
+    np.testing.assert_array_equal(exact.r[0], noisy.r[0])  # the same start
+    assert np.abs(noisy.r[:, L] - exact.r[:, L]).max() > 0.05  # the fixes' noise moved the leaders
+    for result in runs.values():
+        velocity_error = np.linalg.norm(result.v_hat - result.v, axis=-1)  # (K, N)
+        assert np.all(velocity_error > 0), "a velocity in the loop was exact"
+    # with exact fixes the leaders' positions are the fixes and their velocities one disturbance late
+    # (estimator/leaders.py): the error is ΔT η per axis, so its norm has rms sqrt(2) ΔT σ_a = 0.0707 m/s;
+    # 147 samples (3 leaders x 49 steps) put the sample rms within ±20% of it (measured: 0.069)
+    v_error = np.linalg.norm(exact.v_hat[2:, L] - exact.v[2:, L], axis=-1)
+    np.testing.assert_array_equal(exact.r_hat[:, L], exact.r[:, L])
+    assert np.sqrt(np.mean(v_error**2)) == pytest.approx(np.sqrt(2) * 0.1 * 0.5, rel=0.2)
