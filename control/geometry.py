@@ -97,10 +97,23 @@ def polar_decomposition(Q: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.f
         Rotation (orthogonal, det +1).
     U_D : (..., 2, 2) float
         Symmetric positive definite pure deformation.
+
+    Raises
+    ------
+    ValueError
+        When a ``Q`` has ``det Q <= 0``: a reflection (or a collapse) is no continuous deformation of the
+        formation, and its orthogonal factor would not be a rotation.
     """
     q = np.asarray(Q, dtype=np.float64)
     if q.shape[-2:] != (2, 2):
         raise ValueError(f"Q: expected shape (..., 2, 2), got {q.shape}")
+    det = q[..., 0, 0] * q[..., 1, 1] - q[..., 0, 1] * q[..., 1, 0]
+    if not np.all(det > 0):
+        bad = np.flatnonzero(~(np.ravel(det) > 0))
+        raise ValueError(
+            f"Q: expected det Q > 0 (a rotation times a stretch), got det Q = {np.ravel(det)[bad[0]]:.6g} at "
+            f"index {int(bad[0])} of {np.size(det)} (a reflection or a collapsed formation)"
+        )
     u, s, vt = np.linalg.svd(q)
     R = u @ vt
     U = np.swapaxes(vt, -1, -2) @ (s[..., :, None] * vt)

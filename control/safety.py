@@ -145,14 +145,80 @@ def _point_line_distance(p: NDArray[np.float64], a: NDArray[np.float64], b: NDAr
     return np.abs(cross) / np.linalg.norm(e)
 
 
+def _cross(x: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+    return x[..., 0] * y[..., 1] - x[..., 1] * y[..., 0]
+
+
+SIDES = ((1, 2), (2, 0), (0, 1))  # side k of the leading triangle: the one opposite leader k
+
+
+def containment_lower_bound(
+    leaders: NDArray[np.float64], followers: NDArray[np.float64], Q: NDArray[np.float64], delta: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Guaranteed lower bounds of every follower's containment, for perturbations of at most ``delta``.
+
+    For follower ``p`` and the side ``(a, b)`` opposite leader ``k``, with the desired positions
+    ``x = Q x0 + d`` of the three, ``u = a - p``, ``w = b - p`` and the orientation ``s`` of the reference
+    leading triangle: whatever the actual positions within ``delta`` of the desired ones,
+
+        s · 2 A(p', a', b')  >=  s · cross(u, w)  -  δ (|u| + |w| + |a - b|)  -  3 δ²,
+
+    with ``s · cross(u, w) = det Q · s · cross(u0, w0)`` (``docs/certificate.md`` has the proof; the linear
+    term is attained, so the bound is tight to first order in δ). The follower's barycentric coordinate
+    ``λ_k`` in the actual leading triangle is ``A(p', a', b') / A(k', a', b')``, and the three
+    ``A(p', ·, ·)`` add up to the leading triangle's area, so all three bounds positive means the follower
+    is strictly inside.
+
+    Parameters
+    ----------
+    leaders : (..., 3, 2) float, [m]
+        Reference positions of the leaders.
+    followers : (..., F, 2) float, [m]
+        Reference positions of the followers.
+    Q : (..., 2, 2) float
+        Deformation gradients (``det Q > 0``); the leading axes broadcast against the others'.
+    delta : float or (...) float, [m]
+        Largest deviation of any agent from its desired position (boundedness).
+
+    Returns
+    -------
+    area : (..., F, 3) float, [m²]
+        The lower bound of ``s · 2 A(p, a, b)`` per follower and side k (positive: that side holds).
+    distance : (..., F, 3) float, [m]
+        ``area / (|a - b| + 2δ)``: a lower bound of the follower's distance to that side of the actual
+        leading triangle (the longest that side can be); negative where nothing is shown.
+    """
+    leaders, followers = np.asarray(leaders, dtype=np.float64), np.asarray(followers, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    s = np.sign(_cross(leaders[..., 1, :] - leaders[..., 0, :], leaders[..., 2, :] - leaders[..., 0, :]))
+    p0 = followers[..., :, None, :]  # (..., F, 1, 2)
+    a0 = leaders[..., [a for a, _ in SIDES], :][..., None, :, :]  # (..., 1, 3, 2)
+    b0 = leaders[..., [b for _, b in SIDES], :][..., None, :, :]
+    Qt = np.swapaxes(Q, -1, -2)[..., None, :, :]  # (..., 1, 2, 2): x @ Qᵀ maps reference vectors
+
+    def deformed_length(x0: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.linalg.norm(x0 @ Qt, axis=-1)
+
+    u0, w0 = a0 - p0, b0 - p0
+    det = (Q[..., 0, 0] * Q[..., 1, 1] - Q[..., 0, 1] * Q[..., 1, 0])[..., None, None]
+    twice_area = det * s[..., None, None] * _cross(u0, w0)  # (..., F, 3): exact, the map is affine
+    side = deformed_length(a0 - b0)  # (..., 1, 3)
+    reach = deformed_length(u0) + deformed_length(w0) + side  # (..., F, 3)
+    d = np.asarray(delta, dtype=np.float64)[..., None, None]
+    area = twice_area - d * reach - 3.0 * d**2
+    return area, area / (side + 2.0 * d)
+
+
 @dataclass(frozen=True)
 class Certificate:
     """A-priori safety certificate of a plan (DESIGN.md section 3), valid while boundedness holds.
 
-    Under ``Q = R_D U_D`` every segment is scaled by at least ``λ_min(U_D)``, and so is every distance
-    from a follower to a side of the leading triangle. Two agents each within ``δ`` of their desired
-    positions are then at least ``λ_min d_min - 2δ`` apart, and a follower stays inside while
-    ``λ_min h_min ≥ 2δ`` (a conservative margin: the follower and the side's leaders each move by δ).
+    Collision: two agents each within ``δ`` of their desired positions are at least
+    ``λ_min(U_D) d_min - 2δ`` apart (``|Q x| >= σ_min(Q) |x|``), so no collision while
+    ``λ_min d_min > 2(δ + ε)``. Containment: :func:`containment_lower_bound` at every sampled time, so every
+    follower stays at least ``containment_distance`` inside every side of the actual leading triangle
+    (``docs/certificate.md``). The older condition ``λ_min h_min >= 2δ`` is not sufficient (a follower
+    whose foot on a side lies near or beyond a vertex can be pushed out) and is only reported.
 
     Attributes
     ----------
@@ -162,6 +228,12 @@ class Certificate:
         Smallest reference inter-agent distance.
     h_min : float, [m]
         Smallest reference distance from a follower to a side of the leading triangle.
+    epsilon, delta : float, [m]
+    containment_distance : float, [m]
+        Guaranteed smallest distance of any follower to any side of the actual leading triangle at the
+        sampled times (positive: containment holds); ``nan`` without followers.
+    worst : tuple of (int, int, int)
+        ``(follower row, side k (opposite leader k), time index)`` where that distance is smallest.
     """
 
     lambda_min: float
@@ -169,14 +241,16 @@ class Certificate:
     h_min: float
     epsilon: float
     delta: float
+    containment_distance: float = float("nan")
+    worst: tuple[int, int, int] = (-1, -1, -1)
 
     @property
     def collision(self) -> bool:
-        return self.lambda_min * self.d_min >= 2.0 * (self.delta + self.epsilon)
+        return self.lambda_min * self.d_min > 2.0 * (self.delta + self.epsilon)
 
     @property
     def containment(self) -> bool:
-        return self.lambda_min * self.h_min >= 2.0 * self.delta
+        return bool(self.containment_distance > 0.0)
 
 
 def certificate(formation: Formation, Q: NDArray[np.float64], epsilon: float, delta: float) -> Certificate:
@@ -186,17 +260,21 @@ def certificate(formation: Formation, Q: NDArray[np.float64], epsilon: float, de
     ----------
     formation : Formation
     Q : (K, 2, 2) float
-        ``Q(t)`` sampled densely along the plan.
+        ``Q(t)`` sampled densely along the plan (the containment bound is evaluated at these samples).
     epsilon, delta : float, [m]
     """
     ref = formation.reference
     tri = ref[formation.leader_index]
     followers = ref[formation.follower_index]
     h = np.min([_point_line_distance(followers, tri[a], tri[(a + 1) % 3]) for a in range(3)])
+    _, distance = containment_lower_bound(tri, followers, Q, delta)  # (K, F, 3)
+    t, f, k = np.unravel_index(np.argmin(distance), distance.shape)
     return Certificate(
         lambda_min=float(np.min(deformation_eigenvalues(Q)[..., 0])),
         d_min=float(np.min(pairwise_distances(ref))),
         h_min=float(h),
         epsilon=float(epsilon),
         delta=float(delta),
+        containment_distance=float(distance[t, f, k]),
+        worst=(int(formation.follower_index[f]), int(k), int(t)),
     )

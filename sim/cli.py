@@ -15,8 +15,6 @@ import time
 from pathlib import Path
 from typing import Any, NoReturn
 
-import numpy as np
-
 from sim import CdclError
 from sim.episode import run_episode
 from sim.runs.atomic import to_json, write_json
@@ -180,47 +178,11 @@ def _options(args: argparse.Namespace, noise_default: bool = True) -> RunOptions
     )
 
 
-def check_report(setup: Setup) -> dict[str, Any]:
-    """The ``cdcl check --json`` record."""
-    from control.laws import spectral_radius
-    from control.safety import certificate
-
-    s, f = setup.scenario, setup.formation
-    plan = setup.plan
-    t = np.linspace(0.0, plan.travel_time, 1001)
-    Q, _ = f.transform.solve(plan.state(t)[0])
-    cert = certificate(f, Q, s.safety.epsilon, s.safety.delta)
-    eig = f.eig_A()
-    return {
-        "scenario": s.name,
-        "agents": f.n_agents,
-        "leaders": [int(i) for i in f.leader_ids],
-        "followers": [int(i) for i in f.follower_ids],
-        "weights": {int(i): w.tolist() for i, w in f.weights.items()},
-        "eig_A": [[float(z.real), float(z.imag)] for z in eig],
-        "spectral_radius": spectral_radius(f, s.gains.g1, s.gains.g2, s.time.dt),
-        "lambda_min_UD": cert.lambda_min,
-        "certificate": {"collision": cert.collision, "containment": cert.containment},
-        "d_min_m": cert.d_min,
-        "h_min_m": cert.h_min,
-        "leader_trajectory": plan.kind,
-    }
-
-
 def cmd_check(args: argparse.Namespace) -> int:
+    from sim.studies.check import check_report, describe_check
+
     report = check_report(Setup.from_scenario(load_scenario(args.scenario)))
-    if args.json:
-        print(to_json(report))
-        return 0
-    print(f"{report['scenario']}: {report['agents']} agents, leaders {report['leaders']}: valid")
-    print(f"  follower loop spectral radius at dt: {report['spectral_radius']:.4f} (< 1 is stable)")
-    print(f"  lambda_min(U_D) over the {report['leader_trajectory']} plan: {report['lambda_min_UD']:.4f}")
-    c = report["certificate"]
-    print(
-        f"  a-priori certificate: collision {'holds' if c['collision'] else 'not shown'} "
-        f"(d_min {report['d_min_m']:.3f} m), containment {'holds' if c['containment'] else 'not shown'} "
-        f"(h_min {report['h_min_m']:.3f} m), provided boundedness holds"
-    )
+    print(to_json(report) if args.json else describe_check(report))
     return 0
 
 

@@ -197,6 +197,13 @@ def test_every_filter_runs_finite_with_shapes_and_is_deterministic(kind, method)
     assert isinstance(a, Estimate)
     assert a.r.shape == a.v.shape == (10, 2) and a.P.shape == (10, 2, 2)
     assert np.all(np.isfinite(a.r)) and np.all(np.isfinite(a.P[PAPER_FOLLOWERS]))
+    # and it localises: after 1 s the posterior error is a few centimetres (measured rms 3.6-4.6 cm, at most
+    # 9.6 cm over the kinds and methods; the initial error is 0.5 m)
+    errors = []
+    run(new_filter(kind, update_method=method), steps, seed=5, each=lambda k, f, step: errors.append(
+        np.linalg.norm(f.estimate().r - step.r, axis=-1)[PAPER_FOLLOWERS]))  # fmt: skip
+    late = np.array(errors[10:])
+    assert np.sqrt(np.mean(late**2)) < 0.06 and late.max() < 0.12
     assert np.array_equal(a.r, b.r) and np.array_equal(a.P[3:], b.P[3:])
     assert not np.array_equal(a.r[3:], c.r[3:])  # the initial draw matters
 
@@ -345,19 +352,25 @@ def test_observer_check_is_recorded_before_the_first_predict():
 def test_P_stays_symmetric_positive_definite_over_long_runs(kind, noise, gate):
     range_std, azimuth_std = noise
     steps = simulate(PAPER, 2000, seed=6, range_std=range_std, azimuth_std=azimuth_std)
-    smallest = []
+    smallest, late_errors = [], []
 
     def check(k, f, step):
         assert np.array_equal(f.P, f.P.T), k
         if k % 10 == 0:
             np.linalg.cholesky(f.P)  # raises unless positive definite
             smallest.append(np.linalg.eigvalsh(f.P)[0])
+        if k >= 1900:  # the posterior error of the last 100 updates, against the truth of the same step
+            late_errors.append(np.linalg.norm(f.estimate().r - step.r, axis=-1)[PAPER_FOLLOWERS])
 
     f = run(new_filter(kind, range_std=range_std, azimuth_std=azimuth_std, gate_probability=gate), steps, each=check)
     assert min(smallest) > 0
     assert f.indefinite == 0
     assert f.used >= 0.99 * 9 * 2000  # the gate did not starve the filter
-    assert np.all(np.abs(f.estimate().r - steps[-1].r)[PAPER_FOLLOWERS] < 1.0)
+    # still accurate after 2000 steps: measured rms 2.9 cm (joint), 3.1 cm (decentralized), 5.0 cm (naive)
+    # with the paper's noise, 2e-5 m with 1e-6 noise
+    rms = np.sqrt(np.mean(np.square(late_errors)))
+    limit = (0.06 if kind == "naive" else 0.04) if range_std > 1e-3 else 4e-5  # [m]
+    assert rms < limit
 
 
 # ----------------------------------------------------------------------------------------------------------

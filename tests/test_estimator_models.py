@@ -66,9 +66,10 @@ def test_range_azimuth_jacobians_follow_design_formulas(batch):
     H_a, H_b = models.range_azimuth_jacobians(p_a, p_b)
     dx, dy = (p_b - p_a).T
     rho = np.hypot(dx, dy)
-    assert_allclose(H_a[:, 0], np.stack([-dx / rho, -dy / rho], axis=1))
-    assert_allclose(H_a[:, 1], np.stack([dy / rho**2, -dx / rho**2], axis=1))
-    assert_allclose(H_b, -H_a)
+    assert_allclose(H_a[:, 0], np.stack([-dx / rho, -dy / rho], axis=1), rtol=1e-13)
+    assert_allclose(H_a[:, 1], np.stack([dy / rho**2, -dx / rho**2], axis=1), rtol=1e-13)
+    assert_allclose(H_b[:, 0], np.stack([dx / rho, dy / rho], axis=1), rtol=1e-13)
+    assert_allclose(H_b[:, 1], np.stack([-dy / rho**2, dx / rho**2], axis=1), rtol=1e-13)
 
 
 @settings(max_examples=200, deadline=None)
@@ -124,12 +125,21 @@ def test_unicycle_step_drives_along_its_heading_and_wraps():
 
 
 def test_unicycle_process_noise_is_odometry_noise_through_the_input_jacobian():
-    x, u, dt = np.array([[0.0, 0.0, 0.3]]), np.array([[1.0, 0.2]]), 0.1
-    Q = models.unicycle_Q(x, u, dt, v_std=0.05, omega_std=0.02)
-    _, G = models.unicycle_jacobians(x, u, dt)
-    assert_allclose(Q[0], G[0] @ np.diag([0.05**2, 0.02**2]) @ G[0].T)
-    assert np.all(np.linalg.eigvalsh(Q[0]) >= -1e-18)
-    assert_allclose(Q[0, 2, 2], (dt * 0.02) ** 2)
+    """Q = G diag(σ_v², σ_ω²) Gᵀ with G the input Jacobian, here in closed form for forward Euler:
+    ∂x⁺/∂v = dt [cos θ, sin θ, 0], ∂x⁺/∂ω = [0, 0, dt]; and, independently, the covariance of 200,000
+    one-step propagations with sampled input noise (a linear map of Gaussian noise: exact up to sampling)."""
+    x, u, dt, sv, sw = np.array([[0.0, 0.0, 0.3]]), np.array([[1.0, 0.2]]), 0.1, 0.05, 0.02
+    Q = models.unicycle_Q(x, u, dt, v_std=sv, omega_std=sw)
+    c, s = np.cos(0.3), np.sin(0.3)
+    closed = (dt * sv) ** 2 * np.array([[c * c, c * s, 0], [c * s, s * s, 0], [0, 0, 0]])
+    closed[2, 2] = (dt * sw) ** 2
+    assert_allclose(Q[0], closed, rtol=1e-12, atol=1e-18)
+    rng = np.random.default_rng(4)
+    noisy = u + rng.standard_normal((200_000, 2)) * [sv, sw]
+    steps = models.unicycle_step(np.repeat(x, 200_000, axis=0), noisy, dt)
+    sample = np.cov(steps.T)
+    # the sample covariance of n Gaussian draws has relative standard error about sqrt(2 / n) = 0.3%
+    assert_allclose(np.diag(sample), np.diag(closed), rtol=0.015)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -146,17 +156,20 @@ def test_double_integrator_is_the_papers_forward_euler():
 
 
 def test_double_integrator_process_noise_is_G_diag_sigma2_Gt():
+    """η enters like the input, v(k+1) = v + dt (u + η): only the velocity rows, (σ dt)² each, uncorrelated."""
     dt, sigma = 0.1, 0.5
-    _, G = models.double_integrator(dt)
     Q = models.double_integrator_Q(dt, sigma)
-    assert_allclose(Q, G @ np.diag([sigma**2, sigma**2]) @ G.T)
-    assert_allclose(np.diag(Q), [0, 0, (sigma * dt) ** 2, (sigma * dt) ** 2])  # enters via the velocity
+    expected = np.zeros((4, 4))
+    expected[2, 2] = expected[3, 3] = (sigma * dt) ** 2
+    assert_allclose(Q, expected, rtol=1e-15, atol=0)
 
 
 def test_team_model_is_block_diagonal_with_one_block_per_agent():
     F, G, Q = models.team_double_integrator(3, 0.2, 0.4)
-    F1, G1 = models.double_integrator(0.2)
-    Q1 = models.double_integrator_Q(0.2, 0.4)
+    # one agent's blocks, written out: [x, y, vx, vy], forward Euler with dt = 0.2, σ = 0.4
+    F1 = np.array([[1, 0, 0.2, 0], [0, 1, 0, 0.2], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=float)
+    G1 = np.array([[0, 0], [0, 0], [0.2, 0], [0, 0.2]])
+    Q1 = np.diag([0, 0, 0.08**2, 0.08**2])
     assert F.shape == (12, 12) and G.shape == (12, 6) and Q.shape == (12, 12)
     for i in range(3):
         for j in range(3):

@@ -33,13 +33,29 @@ def rotation(theta: float) -> np.ndarray:
 def test_q_d_map_leaders_onto_desired_positions():
     H = HomogeneousTransform(PAPER10_REFERENCE[:3])
     Q, d = H.solve(PAPER10_FINAL)
-    np.testing.assert_allclose(PAPER10_REFERENCE[:3] @ Q.T + d, PAPER10_FINAL, atol=1e-12)
+    # a second derivation: an affine map carries edge vectors, so Q = [e2 e3]_final [e2 e3]_reference^-1
+    # (edges from leader 1), and d moves the reference centroid onto the final one
+    edges = lambda x: np.column_stack([x[1] - x[0], x[2] - x[0]])  # noqa: E731
+    Q_edges = edges(PAPER10_FINAL) @ np.linalg.inv(edges(PAPER10_REFERENCE[:3]))
+    np.testing.assert_allclose(Q, Q_edges, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(d, PAPER10_FINAL.mean(axis=0) - Q_edges @ PAPER10_REFERENCE[:3].mean(axis=0), atol=1e-12)
+    # the centroid moves by (19.2, 14.4) m and the area is kept (DESIGN.md section 4; positions given to 1 mm)
+    np.testing.assert_allclose(PAPER10_FINAL.mean(axis=0) - PAPER10_REFERENCE[:3].mean(axis=0), [19.2, 14.4], atol=1e-3)
+    assert np.linalg.det(Q) == pytest.approx(1.0, abs=1e-4)
     # DESIGN.md section 4: rotation 30 degrees, principal stretches 1.25 and 0.8
     R, U = polar_decomposition(Q)
     np.testing.assert_allclose(R, rotation(np.pi / 6), atol=1e-4)
     np.testing.assert_allclose(deformation_eigenvalues(Q), [0.8, 1.25], atol=1e-4)
     np.testing.assert_allclose(np.linalg.eigvalsh(U), [0.8, 1.25], atol=1e-4)
     np.testing.assert_allclose(H.solve(PAPER10_REFERENCE[:3])[0], np.eye(2), atol=1e-12)
+
+
+@pytest.mark.parametrize("Q", [np.diag([1.0, -1.0]), np.array([[0.0, 1.0], [1.0, 0.0]]), np.zeros((2, 2))])
+def test_polar_decomposition_refuses_reflections_and_collapses(Q):
+    with pytest.raises(ValueError, match=r"Q: expected det Q > 0 .* \(a reflection or a collapsed formation\)"):
+        polar_decomposition(Q)
+    with pytest.raises(ValueError, match="index 1 of 2"):
+        polar_decomposition(np.stack([np.eye(2), Q]))
 
 
 def test_polar_decomposition_closed_form():

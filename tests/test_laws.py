@@ -71,7 +71,14 @@ def test_follower_error_decays_at_the_spectral_radius(paper10_formation):
         u[f.follower_index] = follower_control(f, plant.r, plant.v, G1, G2)
         plant.step(u)
     errors = np.array(errors)
-    np.testing.assert_allclose(errors[150], np.linalg.matrix_power(Phi, 150) @ e0, atol=1e-12)
+    # over the first 30 steps the error is still 6e-3 or more (far above round-off), and the simulated
+    # error equals Φ^k e0 to round-off (measured 4.9e-15): a Φ whose g2 term is off by 30% misses by 1e-2
+    predicted = np.array([np.linalg.matrix_power(Phi, k) @ e0 for k in range(31)])
+    assert np.abs(errors[:31]).max(axis=(1, 2)).min() > 5e-3
+    np.testing.assert_allclose(errors[:31], predicted, rtol=0, atol=2e-14)
+    wrong = follower_loop_matrix(f, G1, 1.3 * G2, DT)
+    wrong_prediction = np.array([np.linalg.matrix_power(wrong, k) @ e0 for k in range(31)])
+    assert np.abs(errors[1:31] - wrong_prediction[1:31]).max(axis=(1, 2)).min() > 1e-2
     # the observed decay rate (the slope of the log of the per-window peak error) is the spectral radius;
     # the window stays well above the round-off floor of positions near 10 m (rho^160 ~ 6e-15 of 0.3 m)
     starts = np.arange(50, 150, 10)

@@ -49,3 +49,37 @@ def test_full_episode_is_safe_and_close_to_the_point_plant(mujoco10):
     assert physical["max_tracking_error_m"] < 1.5 * ideal["max_tracking_error_m"]
     assert physical["max_estimation_error_m"] < 1.5 * ideal["max_estimation_error_m"]
     assert 0.3 < physical["anees"] < 3.0
+
+
+def _compass_nees(setup, runs: int) -> np.ndarray:
+    """(K, N-3) run-averaged position NEES of the followers over ``runs`` 20-s episodes, 2 s burn-in cut."""
+    from sim.runs.episode import position_nees
+
+    F = setup.formation.follower_index
+    nees = [position_nees(run_episode(setup, RunOptions(seed=m, duration=20.0)), F) for m in range(runs)]
+    return np.mean(nees, axis=0)[20:]
+
+
+@pytest.mark.slow
+def test_compass_noise_is_in_the_filter_model(mujoco10, monkeypatch):
+    """compass_std = 0.02 rad: every world-frame azimuth of a scan shares its observer's heading error.
+
+    With that error in R (common to the azimuths of one observer, estimator/double_integrator.py) the
+    10-run average NEES of each follower is inside its 95% interval [0.96, 3.42] at >= 90% of the times
+    (measured 92-97%); a filter that leaves it out is above the interval most of the time (measured 87%).
+    """
+    import sim.scenario.build as build
+    from estimator.consistency import average_bounds
+
+    base = mujoco10.scenario
+    setup = Setup.from_scenario(base.replace(plant=dataclasses.replace(base.plant, compass_std=0.02)))
+    runs = 10
+    low, high = average_bounds(runs, dof=2)
+    nees = _compass_nees(setup, runs)
+    inside = (nees >= low) & (nees <= high)
+    assert inside.mean(axis=0).min() >= 0.9, inside.mean(axis=0)
+    assert (nees > high).mean() <= 0.05
+    real = build.CooperativeEKF
+    monkeypatch.setattr(build, "CooperativeEKF", lambda *a, **k: real(*a, **{**k, "compass_std": 0.0}))
+    unmodelled = _compass_nees(setup, runs)
+    assert (unmodelled > high).mean() > 0.5

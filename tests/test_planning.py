@@ -183,10 +183,10 @@ def test_constant_area_plan_holds_start_area_at_nodes(paper_plan, big_plan, whic
     rel = np.abs(_area(plan.nodes) / a0 - 1.0)
     assert np.max(rel) <= AREA_HOLD_RTOL
     assert plan.solve_info.max_area_rel_error <= AREA_HOLD_RTOL
-    # Between nodes the piecewise quadratic deviates by O(1/n²) only; plan.area agrees with the positions.
+    # Between nodes the piecewise quadratic deviates by O(1/n²) only (measured with n = 100: 3.9e-8 of the
+    # area for the paper's move, 1.2e-6 for the 150° one), from the positions, by the test's own area
     t = np.linspace(0.0, T, 2001)
-    np.testing.assert_allclose(plan.area(t), _area(plan.state(t)[0]), rtol=1e-14)
-    assert np.max(np.abs(plan.area(t) / a0 - 1.0)) < 1e-5
+    assert np.max(np.abs(_area(plan.state(t)[0]) / a0 - 1.0)) < (2e-7 if which == "paper" else 3e-6)
 
 
 @settings(max_examples=10, derandomize=True, deadline=None)
@@ -284,7 +284,7 @@ def test_constant_area_effort_is_at_least_the_cubic_effort(plans, which):
     plan = plans[f"area-{which}"]
     t_mid = T * (np.arange(20 * N) + 0.5) / (20 * N)
     midpoint = np.sum(plan.state(t_mid)[2] ** 2) * T / (20 * N)
-    assert midpoint == pytest.approx(plan.effort, rel=1e-5)
+    assert midpoint == pytest.approx(plan.effort, rel=1e-6)  # measured 2.3e-7 (paper), 8.6e-8 (150°)
 
 
 def _solution(final: np.ndarray, n: int):
@@ -320,9 +320,10 @@ def test_transcribed_solution_is_a_constrained_local_minimum(final):
 def test_transcription_converges_with_more_nodes():
     coarse = min_effort_constant_area_plan(START, BIG_FINAL, T, nodes=100)
     fine = min_effort_constant_area_plan(START, BIG_FINAL, T, nodes=200)
-    assert fine.effort == pytest.approx(coarse.effort, rel=1e-2)
+    # measured: efforts 1.6e-4 apart relative, positions within 0.48 mm (O(1/n²) convergence)
+    assert fine.effort == pytest.approx(coarse.effort, rel=5e-4)
     t = np.linspace(0.0, T, 31)
-    np.testing.assert_allclose(fine.state(t)[0], coarse.state(t)[0], rtol=0, atol=1e-2)
+    np.testing.assert_allclose(fine.state(t)[0], coarse.state(t)[0], rtol=0, atol=1.5e-3)
 
 
 def test_both_warm_starts_find_the_same_plan(big_plan):

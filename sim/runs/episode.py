@@ -63,10 +63,17 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
     F = formation.follower_index
     estimation = np.zeros_like(tracking)
     estimation[:, F] = np.linalg.norm(result.r_hat[:, F] - result.r[:, F], axis=-1)
-    worst = np.maximum(tracking.max(axis=0), estimation.max(axis=0))
     lengths = path_lengths(result.r_ht)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        fraction = np.where(lengths > 0, worst / lengths, np.inf)
+
+    def fraction_of_distance(error: np.ndarray, rows: np.ndarray) -> float:
+        # each agent's largest error over the length of its own desired path; the worst agent
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = np.where(lengths[rows] > 0, error[:, rows].max(axis=0) / lengths[rows], np.inf)
+        return float(f.max())
+
+    every = np.arange(formation.n_agents)
+    tracking_fraction = fraction_of_distance(tracking, every)
+    estimation_fraction = fraction_of_distance(estimation, F)
     simulated = float(result.t[-1] - result.t[0])
     s = result.safety
     summary: dict[str, Any] = {
@@ -82,10 +89,13 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
         "min_separation_m": float(s.min_separation.min()),
         "min_containment": float(s.min_containment.min()),
         "safe": s.verdict(),
-        "max_error_fraction_of_distance": float(fraction.max()),
+        # the paper's figure of merit lumps two things; the two parts follow, separately
+        "max_error_fraction_of_distance": max(tracking_fraction, estimation_fraction),
         "anees": None,  # filled in below
         "wall_time_s": result.wall_time_s,
         "real_time_factor": simulated / result.wall_time_s if result.wall_time_s > 0 else None,
+        "max_tracking_fraction_of_distance": tracking_fraction,
+        "max_estimation_fraction_of_distance": estimation_fraction,
         # extras
         "settle_time": scenario.time.settle_time,
         "steps": int(result.t.size),

@@ -1,0 +1,74 @@
+"""``cdcl check``: a scenario's formation and plan analysed before any run (DESIGN.md section 6).
+
+The follower loop's spectral radius at dt, the eigenvalues of A, and the a-priori safety certificate of
+the plan (``control/safety.py``, proof in ``docs/certificate.md``): collision and containment hold at every
+sampled time of the plan provided boundedness (every agent within δ of its desired position) holds.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from control.laws import spectral_radius
+from control.safety import SIDES, certificate
+from sim.scenario.build import Setup
+
+PLAN_SAMPLES = 1001  # times over [0, T] at which Q(t) and the certificate are evaluated
+
+
+def check_report(setup: Setup) -> dict[str, Any]:
+    """The ``cdcl check --json`` record."""
+    s, f = setup.scenario, setup.formation
+    plan = setup.plan
+    t = np.linspace(0.0, plan.travel_time, PLAN_SAMPLES)
+    Q, _ = f.transform.solve(plan.state(t)[0])
+    cert = certificate(f, Q, s.safety.epsilon, s.safety.delta)
+    eig = f.eig_A()
+    row, side, k = cert.worst
+    a, b = SIDES[side]
+    leaders = [int(i) for i in f.leader_ids]
+    return {
+        "scenario": s.name,
+        "agents": f.n_agents,
+        "leaders": leaders,
+        "followers": [int(i) for i in f.follower_ids],
+        "weights": {int(i): w.tolist() for i, w in f.weights.items()},
+        "eig_A": [[float(z.real), float(z.imag)] for z in eig],
+        "spectral_radius": spectral_radius(f, s.gains.g1, s.gains.g2, s.time.dt),
+        "lambda_min_UD": cert.lambda_min,
+        "certificate": {"collision": cert.collision, "containment": cert.containment},
+        "d_min_m": cert.d_min,
+        "h_min_m": cert.h_min,
+        # the quantities the certificate bounds, at their worst over the plan's samples
+        "collision_distance_bound_m": cert.lambda_min * cert.d_min - 2.0 * cert.delta,
+        "containment_distance_bound_m": cert.containment_distance,
+        "containment_worst": {
+            "follower": int(f.ids[row]),
+            "side": [leaders[a], leaders[b]],
+            "time_s": float(t[k]),
+        },
+        "delta_m": cert.delta,
+        "epsilon_m": cert.epsilon,
+        "leader_trajectory": plan.kind,
+    }
+
+
+def describe_check(report: dict[str, Any]) -> str:
+    """The human-readable ``cdcl check`` output."""
+    c, w = report["certificate"], report["containment_worst"]
+    return "\n".join(
+        [
+            f"{report['scenario']}: {report['agents']} agents, leaders {report['leaders']}: valid",
+            f"  follower loop spectral radius at dt: {report['spectral_radius']:.4f} (< 1 is stable)",
+            f"  lambda_min(U_D) over the {report['leader_trajectory']} plan: {report['lambda_min_UD']:.4f}",
+            f"  a-priori certificate, provided every agent stays within delta = {report['delta_m']:g} m of its "
+            "desired position:",
+            f"    collision {'holds' if c['collision'] else 'not shown'}: every pair stays at least "
+            f"{report['collision_distance_bound_m']:.3f} m apart (needs > 2 epsilon = {2 * report['epsilon_m']:g} m)",
+            f"    containment {'holds' if c['containment'] else 'not shown'}: every follower stays at least "
+            f"{report['containment_distance_bound_m']:.3f} m inside the actual leading triangle (needs > 0; "
+            f"closest: follower {w['follower']} to side {w['side'][0]}-{w['side'][1]} at t = {w['time_s']:.2f} s)",
+        ]
+    )
