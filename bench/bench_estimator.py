@@ -54,8 +54,8 @@ GATE = 0.9999
 # (label, kind, truncation): the filters compared
 VARIANTS = [
     ("joint", "joint", "conservative"),
-    ("decentralized", "decentralized", "conservative"),
-    ("decentralized plain", "decentralized", "plain"),
+    ("joint_sparse", "joint_sparse", "conservative"),
+    ("joint_sparse plain", "joint_sparse", "plain"),
     ("naive", "naive", "conservative"),
 ]
 

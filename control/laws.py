@@ -28,7 +28,7 @@ def leader_control(
     Parameters
     ----------
     r, v : (3, 2) float, [m], [m/s]
-        The leaders' positions and velocities (GPS).
+        The leaders' positions and velocities: their own estimates (from their GPS fixes) in the loop.
     r_ht, v_ht : (3, 2) float, [m], [m/s]
         Planned positions and velocities.
     g1, g2 : float
@@ -53,7 +53,7 @@ def follower_control(
     ----------
     formation : Formation
     r_hat, v_hat : (N, 2) float, [m], [m/s]
-        Estimated positions and velocities of all agents (leaders' from GPS), rows in id order.
+        Estimated positions and velocities of all agents (leaders' from their GPS filters), rows in id order.
     g1, g2 : float
         Velocity gain [1/s] and position gain [1/s^2].
 

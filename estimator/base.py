@@ -26,11 +26,12 @@ class Estimate:
     Attributes
     ----------
     r : (N, 2) float, [m]
-        Estimated positions, rows in id order (leaders: their GPS fix).
+        Estimated positions, rows in id order (leaders: their own GPS filters, ``estimator/leaders.py``).
     v : (N, 2) float, [m/s]
         Estimated velocities.
     P : (N, 2, 2) float, [m^2]
-        Position covariance of each agent; NaN where the estimator keeps none (truth, leaders).
+        Position covariance of each agent; NaN where the estimator keeps none (``truth``); 0 for a leader
+        with exact GPS fixes.
     """
 
     r: NDArray[np.float64]

@@ -7,9 +7,12 @@ One class, three kinds, one interface (the :class:`estimator.base.Estimator` pro
     ``x = [x, y, vx, vy]``) with every cross-covariance. ``S = H P Hᵀ + R`` over the stacked state and
     ``K = P Hᵀ S⁻¹`` for every follower, so cross-covariances carry each correction to followers that are
     not in the measurement. Joseph form, symmetrized.
-``decentralized``
-    The paper's decentralized variant: each follower stores only its own 4x4 covariance block and its
-    cross-covariance blocks with its localization-graph neighbours (the followers it measures or is measured
+``joint_sparse``
+    Centralized computation with sparse storage (the paper's "decentralized" variant, kept and renamed:
+    its gains use every measurement of the step, so no agent could compute its own update alone; the
+    really decentralized kinds are in ``estimator/split_ci.py``): each follower stores only its own 4x4
+    covariance block and its cross-covariance blocks with its localization-graph neighbours (the followers it
+    measures or is measured
     by, from the ``measures`` argument). It runs the joint filter's predict and update on that sparse P;
     after each of them, every block ``C = P_ij`` of two followers i, j that are not neighbours is dropped
     (set to zero), and the two followers' own blocks are inflated so that the truncated matrix is an upper
@@ -106,7 +109,7 @@ from estimator.covariance import drop_blocks_conservatively, gate_threshold, nis
 from estimator.leaders import LeaderTracker
 from estimator.measurements import Measurements
 
-KINDS = ("joint", "decentralized", "naive")
+KINDS = ("joint", "joint_sparse", "naive")
 TRUNCATIONS = ("conservative", "plain")
 UPDATE_METHODS = ("batch", "sequential")
 MEASUREMENT_MODELS = ("range_azimuth", "relative_position")
@@ -134,7 +137,7 @@ class CooperativeEKF:
 
     Parameters
     ----------
-    kind : {"joint", "decentralized", "naive"}
+    kind : {"joint", "joint_sparse", "naive"}
     n_agents : int
         N, number of agents (rows of every per-agent array, in id order).
     leader_index : sequence of int
@@ -161,10 +164,10 @@ class CooperativeEKF:
     gate_probability : float or None
         Probability of the chi-square(2) gate on each measurement's NIS, in (0, 1); None disables gating.
     measures : mapping of int to sequence of int, optional
-        The localization graph, observer row -> target rows. Required by ``decentralized`` (it fixes which
+        The localization graph, observer row -> target rows. Required by ``joint_sparse`` (it fixes which
         cross-covariances are kept), ignored by the other kinds.
     truncation : {"conservative", "plain"}
-        How ``decentralized`` drops the blocks it does not keep (see the module docstring): with the
+        How ``joint_sparse`` drops the blocks it does not keep (see the module docstring): with the
         conservative bound (default), or by zeroing them only (the paper's literal scheme, inconsistent).
         Ignored by the other kinds.
     measurement_model : {"range_azimuth", "relative_position"}
@@ -188,7 +191,7 @@ class CooperativeEKF:
         Measurements folded in and measurements rejected by the gate since ``reset``.
     indefinite : int
         Measurements rejected because their innovation covariance S was not positive definite (the NIS is
-        then meaningless). Never happens with ``joint``, ``naive`` or the conservative ``decentralized``; it
+        then meaningless). Never happens with ``joint``, ``naive`` or the conservative ``joint_sparse``; it
         does with ``truncation="plain"`` once zeroing blocks has made P indefinite. ``used + gated +
         indefinite`` counts every measurement that involves a follower.
     nis : (M,) float
@@ -283,7 +286,7 @@ class CooperativeEKF:
         self.mask = self._make_mask(kind, measures)
         self._maskf = None if self.mask is None else self.mask.astype(np.float64)
         # The follower pairs (i < j) whose cross-covariance block decentralized drops.
-        self._dropped = np.nonzero(np.triu(~self.mask[::_STATE, ::_STATE], 1)) if kind == "decentralized" else None
+        self._dropped = np.nonzero(np.triu(~self.mask[::_STATE, ::_STATE], 1)) if kind == "joint_sparse" else None
         self._models_cache: dict[float, tuple[NDArray[np.float64], ...]] = {}
         self._patterns: dict[tuple[bytes, bytes], _Pattern] = {}
         self._F_last = self._team_models(self._dt)[2]
@@ -300,9 +303,9 @@ class CooperativeEKF:
         if kind == "joint":
             return None
         blocks = np.eye(n_f, dtype=bool)
-        if kind == "decentralized":
+        if kind == "joint_sparse":
             if measures is None:
-                raise ValueError("the decentralized filter needs the localization graph: pass measures=")
+                raise ValueError("the joint_sparse filter needs the localization graph: pass measures=")
             k_of = {int(r): k for k, r in enumerate(self.follower_index)}
             for observer, targets in measures.items():
                 for target in targets:
@@ -513,10 +516,15 @@ class CooperativeEKF:
         h, H_a, H_b = self._linearized(pos[pattern.obs], pos[pattern.tgt])
         M = h.shape[0]
         R_eff = np.broadcast_to(self.R, (M, 2, 2)).copy()
+        # each measurement's Jacobian with respect to the leader fix it is anchored on (for the fix's noise
+        # shared by every measurement of that leader in this batch); zero where no leader takes part
+        self._anchor_J = np.zeros((M, 2, 2))
+        self._anchor_row = np.full(M, -1, dtype=np.int64)
         if self.gps_std > 0:
-            for sel, J in ((pattern.leader_a, H_a), (pattern.leader_b, H_b)):
+            for sel, J, rows in ((pattern.leader_a, H_a, pattern.obs), (pattern.leader_b, H_b, pattern.tgt)):
                 if sel.size:
                     R_eff[sel] = models.anchored_R(R_eff[sel], J[sel], self._gps_cov)
+                    self._anchor_J[sel], self._anchor_row[sel] = J[sel], rows[sel]
         if pattern.exact_b.size:  # naive: the target follower's estimate taken as an anchor
             cov = P.ravel()[pattern.exact_b_cov]
             R_eff[pattern.exact_b] = models.anchored_R(R_eff[pattern.exact_b], H_b[pattern.exact_b], cov)
@@ -551,6 +559,12 @@ class CooperativeEKF:
         R_big = np.zeros(4 * M * M)
         R_big[pattern.diag_blocks] = R_eff
         R_big = R_big.reshape(2 * M, 2 * M)
+        if self.gps_std > 0:  # two measurements anchored on the same leader share its fix's error
+            J, rows = self._anchor_J, self._anchor_row
+            shared = (rows[:, None] == rows[None, :]) & (rows[:, None] >= 0) & ~np.eye(M, dtype=bool)
+            if shared.any():
+                blocks = self.gps_std**2 * np.einsum("mij,nkj->mnik", J, J) * shared[:, :, None, None]
+                R_big += blocks.transpose(0, 2, 1, 3).reshape(2 * M, 2 * M)
         if self.compass_std > 0:  # one heading error per observer and scan, in all of its azimuths
             same = (obs[:, None] == obs[None, :]).astype(np.float64)
             R_big.reshape(M, 2, M, 2)[:, 1, :, 1] += self.compass_std**2 * same

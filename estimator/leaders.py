@@ -14,8 +14,8 @@ anchored on the raw fix (independent white noise, so its covariance ``σ_gps² I
 
 With exact fixes (``σ_gps = 0``) the position estimate is the fix and the velocity is known one step late:
 ``v(k) = (p(k+1) - p(k)) / ΔT`` exactly, but the disturbance of the last step is not yet seen, so the
-velocity error of the estimate at step k is ``ΔT η(k-1)`` (standard deviation ``ΔT σ_a``, 0.05 m/s with the
-paper's noise), after a transient of two steps from the initial velocity error.
+velocity error of the estimate at step k is ``-ΔT η(k-1)`` (standard deviation ``ΔT σ_a``, 0.05 m/s with
+the paper's noise) from the first step on (the initial velocity error is gone after one fix).
 """
 
 from __future__ import annotations

@@ -21,9 +21,11 @@ Kinds
 ``joint``
     The centralized EKF over all robots with every cross-covariance: a measurement of robot ``b`` by
     robot ``a`` corrects both, and through the cross-covariances every robot correlated with them.
-``decentralized``
-    Each robot keeps its own block and its cross-covariances with its neighbours only (``neighbors``;
-    default: none, every robot keeps only its own 3x3 block). The update is the joint one on the kept P;
+``joint_sparse``
+    Centralized computation with sparse storage (the split-CI ``decentralized`` and ``ci`` kinds, one filter
+    per robot, are ``estimator/split_ci.SplitCIUnicycle``). Each robot keeps its own block and its
+    cross-covariances with its neighbours only (``neighbors``; default: none, every robot keeps only its own
+    3x3 block). The update is the joint one on the kept P;
     then every other cross-covariance block is dropped *conservatively*: for a dropped pair with
     ``C = P_ij``, ``[[0, C], [Cᵀ, 0]] ⪯ [[a aᵀ, 0], [0, b bᵀ]]`` with ``C = a bᵀ`` (``a = L_i U √Σ``,
     ``b = L_j V √Σ`` from the SVD of the whitened ``L_i⁻¹ C L_j⁻ᵀ = U Σ Vᵀ``): the inequality
@@ -51,7 +53,7 @@ from numpy.typing import ArrayLike, NDArray
 from estimator import models
 from estimator.covariance import drop_blocks_conservatively, gate_threshold, nis_2d
 
-KINDS = ("joint", "decentralized", "naive", "odometry")
+KINDS = ("joint", "joint_sparse", "naive", "odometry")
 
 # ----------------------------------------------------------------------------------------------------------
 # odometry: compounding and integration
@@ -238,7 +240,7 @@ class UnicycleCL:
 
     Parameters
     ----------
-    kind : {"joint", "decentralized", "naive", "odometry"}
+    kind : {"joint", "joint_sparse", "naive", "odometry"}
     n_robots : int
         N (>= 1).
     landmarks : (L, 2) float, [m], optional
@@ -248,7 +250,7 @@ class UnicycleCL:
     gate_probability : float or None
         Chi-square(2) quantile of the NIS gate on each measurement, in (0, 1); None disables gating.
     neighbors : mapping of int to sequence of int, optional
-        ``decentralized`` only: robot row -> rows whose cross-covariances it keeps (made symmetric).
+        ``joint_sparse`` only: robot row -> rows whose cross-covariances it keeps (made symmetric).
         Default: none.
 
     Attributes
@@ -292,14 +294,14 @@ class UnicycleCL:
         keep = np.eye(N, dtype=bool)
         if kind == "joint":
             keep[:] = True
-        elif kind == "decentralized" and neighbors:
+        elif kind == "joint_sparse" and neighbors:
             for i, js in neighbors.items():
                 for j in js:
                     if not (0 <= int(i) < N and 0 <= int(j) < N):
                         raise ValueError(f"neighbors: rows must be in [0, {N}), got {i!r} -> {j!r}")
                     keep[int(i), int(j)] = keep[int(j), int(i)] = True
         self.keep = keep
-        self._dropped = np.nonzero(np.triu(~keep, 1)) if kind == "decentralized" else None
+        self._dropped = np.nonzero(np.triu(~keep, 1)) if kind == "joint_sparse" else None
         self._I = np.eye(3 * N)
         self.x: NDArray[np.float64] | None = None
         self.P: NDArray[np.float64] | None = None

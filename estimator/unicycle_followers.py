@@ -17,7 +17,7 @@ step is ``Δp = Δc + b [cos Δθ - 1, sin Δθ]`` (:func:`control_point_increme
 **Odometry.** Encoders only: ``Δs = R_w (Δφ_L + Δφ_R) / 2`` and ``Δθ = R_w (Δφ_R - Δφ_L) / L`` over each
 control step, from the encoder readings the loop passes to ``predict``. The heading sensor is not used: the heading is
 estimated from the lidar bearings (which is why the lidar reports body-frame bearings). The commanded
-accelerations ``u`` are not used either.
+accelerations ``u`` drive only the leaders' own GPS filters.
 
 **Odometry noise** (:data:`ODOMETRY_VAR_RATES`): the encoders are exact, so what the model misses is how the
 soft wheel contacts move relative to the rolling-without-slip kinematics: longitudinal creep, sideways
@@ -30,8 +30,7 @@ term is what a unicycle model cannot have, added as noise in the robot's lateral
 
 **Leaders** are not in the state: their GPS fixes are anchors (the filter's landmarks, refreshed every step,
 with covariance ``gps_std² I``), as in the double-integrator filters; ``estimate()`` reports them as each
-leader's own filter of its fixes and commanded accelerations (:class:`estimator.leaders.LeaderTracker`), the
-GPS fix.
+leader's own filter of its fixes and commanded accelerations (:class:`estimator.leaders.LeaderTracker`).
 """
 
 from __future__ import annotations
@@ -46,6 +45,8 @@ from estimator.base import Estimate, InitialState, Motion
 from estimator.diffdrive import DiffDriveGeometry, body_rates, lookahead_velocity
 from estimator.leaders import LeaderTracker
 from estimator.measurements import EncoderReading, Measurements
+from estimator.split_ci import KINDS as SPLIT_CI_KINDS
+from estimator.split_ci import SplitCIUnicycle
 from estimator.unicycle import UnicycleCL
 
 ODOMETRY_CALIBRATION_STEP = 0.1  # [s] the step over which the rms values of the module docstring were measured
@@ -93,8 +94,9 @@ class UnicycleEstimation:
 
     Parameters
     ----------
-    kind : {"joint", "decentralized", "naive"}
-        The :class:`~estimator.unicycle.UnicycleCL` kind.
+    kind : {"joint", "decentralized", "ci", "joint_sparse", "naive"}
+        The :class:`~estimator.unicycle.UnicycleCL` kind, or a per-robot one of
+        :class:`~estimator.split_ci.SplitCIUnicycle` (``decentralized``, ``ci``).
     geometry : DiffDriveGeometry
         Wheel radius, track and look-ahead b of the robots (read from their model by the plant).
     leader_index, follower_index : sequence of int
@@ -114,7 +116,7 @@ class UnicycleEstimation:
     gate_probability : float or None
         Chi-square(2) NIS gate of each measurement; None disables it.
     measures : mapping of int to sequence of int, optional
-        Localization graph by rows (observer -> targets); for ``decentralized``, the follower pairs in it keep
+        Localization graph by rows (observer -> targets); for ``joint_sparse``, the follower pairs in it keep
         their cross-covariances.
 
     Attributes
@@ -142,8 +144,8 @@ class UnicycleEstimation:
         gate_probability: float | None,
         measures: Mapping[int, Sequence[int]] | None = None,
     ) -> None:
-        if kind not in ("joint", "decentralized", "naive"):
-            raise ValueError(f"kind: expected joint, decentralized or naive, got {kind!r}")
+        if kind not in ("joint", *SPLIT_CI_KINDS, "joint_sparse", "naive"):
+            raise ValueError(f"kind: expected joint, decentralized, ci, joint_sparse or naive, got {kind!r}")
         if min(range_std, azimuth_std, gps_std) < 0 or min(initial_position_std, initial_heading_std) <= 0:
             raise ValueError("noise standard deviations must be >= 0 and initial ones > 0")
         self.name = kind
@@ -163,14 +165,20 @@ class UnicycleEstimation:
                 neighbors[int(self._subject[o])] = kept
         self.gps_std = float(gps_std)
         self._gps_cov = np.broadcast_to(self.gps_std**2 * np.eye(2), (self.leader_index.size, 2, 2)).copy()
-        self.filter = UnicycleCL(
-            kind,
-            n_robots=nf,
-            landmarks=np.zeros((self.leader_index.size, 2)),
-            landmark_cov=self._gps_cov,
-            gate_probability=gate_probability,
-            neighbors=neighbors if kind == "decentralized" else None,
-        )
+        landmarks = np.zeros((self.leader_index.size, 2))
+        if kind in SPLIT_CI_KINDS:
+            self.filter: UnicycleCL | SplitCIUnicycle = SplitCIUnicycle(
+                kind, n_robots=nf, landmarks=landmarks, landmark_cov=self._gps_cov, gate_probability=gate_probability
+            )
+        else:
+            self.filter = UnicycleCL(
+                kind,
+                n_robots=nf,
+                landmarks=landmarks,
+                landmark_cov=self._gps_cov,
+                gate_probability=gate_probability,
+                neighbors=neighbors if kind == "joint_sparse" else None,
+            )
         self.leaders = LeaderTracker(
             self.leader_index.size,
             process_accel_std=process_accel_std,
@@ -218,9 +226,12 @@ class UnicycleEstimation:
         if rel is None or len(rel) == 0:
             return
         obs = np.asarray(rel.observer, dtype=np.int64)
-        if np.any(np.isin(obs, self.leader_index)):
-            raise ValueError("leaders take no lidar measurements (they use GPS)")
-        self.filter.update(self._subject[obs], self._subject[np.asarray(rel.target)], rel.z, self.R)
+        # leaders localise by GPS: what their lidars see (plant.all_detections) enters no filter here
+        keep = ~np.isin(obs, self.leader_index)
+        if not keep.any():
+            return
+        tgt, z = np.asarray(rel.target, dtype=np.int64)[keep], np.asarray(rel.z)[keep]
+        self.filter.update(self._subject[obs[keep]], self._subject[tgt], z, self.R)
 
     def estimate(self) -> Estimate:
         """Control points, their velocities from the encoder speeds and the estimated headings, 2x2 covariances.

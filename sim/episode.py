@@ -40,7 +40,7 @@ class EpisodeResult:
     r_hat, v_hat : (K, N, 2) float, [m], [m/s]
         Posterior estimates used by the control laws.
     P : (K, N, 2, 2) float, [m^2]
-        Position covariance (NaN where not estimated).
+        Position covariance (NaN with the ``truth`` estimator, which keeps none).
     r_ht, v_ht : (K, N, 2) float, [m], [m/s]
         Desired states of the homogeneous transformation.
     u : (K, N, 2) float, [m/s^2]

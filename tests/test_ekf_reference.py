@@ -23,8 +23,9 @@ DT, SIGMA_A, RANGE_STD, AZIMUTH_STD = 0.1, 0.5, 0.03, 0.01
 POSITIONS = np.array([[0, 0], [20, 0], [10, 17.3205], [4.5, 2.6], [15.5, 2.6], [10.0, 12.6], [7.0, 5.8],
                       [13.0, 8.2], [12.9, 4.6], [9.8, 8.6]])  # fmt: skip
 LEADERS, FOLLOWERS = [0, 1, 2], [3, 4, 5, 6, 7, 8, 9]
-# paper10's localization graph, rows: (observer, target)
-PAIRS = [(3, 0), (4, 1), (5, 2), (6, 3), (7, 8), (8, 4), (9, 5), (9, 6), (9, 7)]
+# paper10's localization graph, rows: (observer, target), and two more measurements of leaders 1 and 3, so
+# that leaders' fixes are shared by several measurements of one batch
+PAIRS = [(3, 0), (4, 1), (5, 2), (6, 3), (7, 8), (8, 4), (9, 5), (9, 6), (9, 7), (6, 0), (9, 2)]
 
 
 def wrap(a: float) -> float:
@@ -53,6 +54,15 @@ class ReferenceEKF:
             self.x[c + 2 : c + 4] += DT * u[row]
         self.P = F @ self.P @ F.T + Q
 
+    @staticmethod
+    def anchor_jacobian(position, a: int, b: int, row: int) -> np.ndarray:
+        """Jacobian of the range/azimuth of (a, b) with respect to the position of ``row`` (a or b)."""
+        dx, dy = position[b][0] - position[a][0], position[b][1] - position[a][1]
+        rho2 = dx * dx + dy * dy
+        rho = math.sqrt(rho2)
+        Ha = np.array([[-dx / rho, -dy / rho], [dy / rho2, -dx / rho2]])
+        return Ha if row == a else -Ha
+
     def update(self, gps: np.ndarray, obs: list[int], tgt: list[int], z: np.ndarray) -> None:
         M, n = len(obs), self.n
         H, R, y = np.zeros((2 * M, n)), np.zeros((2 * M, 2 * M)), np.zeros(2 * M)
@@ -74,6 +84,16 @@ class ReferenceEKF:
             for m2 in range(M):  # the compass error of observer a is in all of a's azimuths
                 if obs[m2] == a:
                     R[2 * m + 1, 2 * m2 + 1] += self.compass_std**2
+        # a leader's fix error is shared by every measurement anchored on that leader
+        for m, (a, b) in enumerate(zip(obs, tgt, strict=True)):
+            for m2, (a2, b2) in enumerate(zip(obs, tgt, strict=True)):
+                if m2 == m:
+                    continue
+                for row in (a, b):
+                    if row in LEADERS and row in (a2, b2):
+                        J1 = self.anchor_jacobian(position, a, b, row)
+                        J2 = self.anchor_jacobian(position, a2, b2, row)
+                        R[2 * m : 2 * m + 2, 2 * m2 : 2 * m2 + 2] += self.gps_std**2 * J1 @ J2.T
         S = H @ self.P @ H.T + R
         K = self.P @ H.T @ np.linalg.inv(S)
         self.x = self.x + K @ y

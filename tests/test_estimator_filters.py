@@ -142,14 +142,14 @@ def run(f: CooperativeEKF, steps: list[Step], seed: int = 99, each=None) -> Coop
 
 
 def test_unknown_kind_names_the_valid_ones():
-    with pytest.raises(ValueError, match="unknown filter kind 'centralised'; valid kinds: joint, decentralized, naive"):
+    with pytest.raises(ValueError, match="unknown filter kind 'centralised'; valid kinds: joint, joint_sparse, naive"):
         new_filter("centralised")
 
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        (dict(measures=None), "decentralized filter needs the localization graph"),
+        (dict(measures=None), "joint_sparse filter needs the localization graph"),
         (dict(measures={3: [12]}), r"measures: row 12 not in \[0, 10\)"),
         (dict(update_method="parallel"), "unknown update_method 'parallel'"),
         (dict(truncation="exact"), "unknown truncation 'exact'; valid: conservative, plain"),
@@ -164,7 +164,7 @@ def test_unknown_kind_names_the_valid_ones():
 )
 def test_constructor_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
-        new_filter("decentralized", **kwargs)
+        new_filter("joint_sparse", **kwargs)
 
 
 def test_misuse_is_reported():
@@ -343,10 +343,10 @@ def test_observer_check_is_recorded_before_the_first_predict():
         ("joint", (RANGE_STD, AZIMUTH_STD), 0.9999),
         ("joint", (1e-6, 1e-6), 0.9999),
         ("naive", (RANGE_STD, AZIMUTH_STD), 0.9999),
-        ("decentralized", (RANGE_STD, AZIMUTH_STD), 0.9999),
+        ("joint_sparse", (RANGE_STD, AZIMUTH_STD), 0.9999),
         # Ungated: with sensors this precise the EKF's first steps (0.5 m initial error) are far from linear
         # and the gate can lock a follower out for good, in every kind (seed-dependent); not what this tests.
-        ("decentralized", (1e-6, 1e-6), None),
+        ("joint_sparse", (1e-6, 1e-6), None),
     ],
 )
 def test_P_stays_symmetric_positive_definite_over_long_runs(kind, noise, gate):
@@ -420,7 +420,7 @@ def test_a_follower_that_measures_nobody_stays_bounded_through_the_measurement_c
     steps = simulate(CHAIN, 800, seed=8)
     early, late = variance_at("joint", CHAIN, steps, 4, (400, 799))
     assert late < 1.1 * early < 0.05  # [m^2]: bounded and small
-    assert variance_at("decentralized", CHAIN, steps, 4, (400, 799))[1] < 0.05  # A, B are neighbours
+    assert variance_at("joint_sparse", CHAIN, steps, 4, (400, 799))[1] < 0.05  # A, B are neighbours
     # Without the A -> B measurement nothing informs B: its variance grows without bound (like t^3).
     no_chain = Scene(CHAIN.positions, CHAIN.followers, {3: [0]})
     steps_no_chain = simulate(no_chain, 800, seed=8)
@@ -471,7 +471,7 @@ def test_decentralized_keeps_exactly_the_localization_graph_neighbour_blocks(tru
         if k > 0:
             assert np.all(blocks[keep] > 0.0)
 
-    run(new_filter("decentralized", truncation=truncation), simulate(PAPER, 50, seed=10), each=check)
+    run(new_filter("joint_sparse", truncation=truncation), simulate(PAPER, 50, seed=10), each=check)
 
 
 def test_decentralized_equals_joint_when_nothing_nonzero_is_dropped():
@@ -479,7 +479,7 @@ def test_decentralized_equals_joint_when_nothing_nonzero_is_dropped():
     steps = simulate(PAPER, 200, seed=11)
     complete = {o: [t for t in PAPER_FOLLOWERS if t != o] for o in PAPER_FOLLOWERS}
     joint = run(new_filter("joint"), steps)
-    dec = run(new_filter("decentralized", measures=complete), steps)
+    dec = run(new_filter("joint_sparse", measures=complete), steps)
     assert_allclose(dec.x, joint.x, atol=1e-10)
     assert_allclose(dec.P, joint.P, atol=1e-12)
     # (b) the follower graph's components are cliques: the joint filter's dropped blocks are exactly zero
@@ -490,7 +490,7 @@ def test_decentralized_equals_joint_when_nothing_nonzero_is_dropped():
     )
     steps = simulate(scene, 200, seed=12)
     joint = run(new_filter("joint", scene), steps)
-    dec = run(new_filter("decentralized", scene), steps)
+    dec = run(new_filter("joint_sparse", scene), steps)
     assert np.all(joint.P[0:8, 8:16] == 0.0)  # components {3, 4} and {5, 6} never correlate
     assert_allclose(dec.x, joint.x, atol=1e-12)
     assert_allclose(dec.P, joint.P, atol=1e-14)
@@ -554,7 +554,7 @@ def test_decentralized_covariance_dominates_the_joint_covariance_for_a_linear_mo
     # (linear) measurements, P_decentralized - P_joint stays PSD at every step.
     steps = simulate(PAPER, 300, seed=17, model="relative_position", dropout=0.2)
     options = dict(measurement_model="relative_position", gate_probability=None)
-    joint, dec = new_filter("joint", **options), new_filter("decentralized", **options)
+    joint, dec = new_filter("joint", **options), new_filter("joint_sparse", **options)
     for f in (joint, dec):
         f.reset(InitialState(steps[0].r, steps[0].v), np.random.default_rng(0))
     gaps = []
@@ -641,7 +641,7 @@ def consistent_or_pessimistic(anees: np.ndarray, high: float) -> np.ndarray:
 @pytest.mark.slow
 def test_decentralized_is_consistent_or_pessimistic_and_does_not_diverge_without_the_gate():
     low, high = average_bounds(DEC_RUNS, dof=2)
-    nees, error = decentralized_monte_carlo("decentralized", gate_probability=None)
+    nees, error = decentralized_monte_carlo("joint_sparse", gate_probability=None)
     anees = nees.mean(axis=0)[BURN_IN:]  # (steps, follower): average over the runs
     assert consistent_or_pessimistic(anees, high).mean() >= 0.9  # measured: 1.0
     assert 0.7 < anees.mean() < 2.5  # measured 1.13: pessimistic, but not uselessly so
@@ -650,7 +650,7 @@ def test_decentralized_is_consistent_or_pessimistic_and_does_not_diverge_without
     rms, joint_rms = np.sqrt(np.mean(error[:, BURN_IN:] ** 2)), np.sqrt(np.mean(joint_error[:, BURN_IN:] ** 2))
     assert rms < 1.15 * joint_rms  # measured 1.05
     # The test can tell: zeroing the blocks alone fails it even with the gate (measured: 0.03).
-    plain, _ = decentralized_monte_carlo("decentralized", truncation="plain")
+    plain, _ = decentralized_monte_carlo("joint_sparse", truncation="plain")
     assert consistent_or_pessimistic(plain.mean(axis=0)[BURN_IN:], high).mean() < 0.5
 
 

@@ -162,7 +162,7 @@ def make(kind: str, n: int = 3, **kwargs) -> UnicycleCL:
 
 
 def test_unknown_kind_and_bad_shapes_are_errors():
-    with pytest.raises(ValueError, match="valid kinds: joint, decentralized, naive, odometry"):
+    with pytest.raises(ValueError, match="valid kinds: joint, joint_sparse, naive, odometry"):
         UnicycleCL("ukf", n_robots=2, gate_probability=None)
     f = make("joint")
     with pytest.raises(ValueError, match="x0: expected shape"):
@@ -258,7 +258,7 @@ def test_3x3_block_truncation_is_an_upper_bound_with_zero_dropped_blocks():
 
 def test_decentralized_with_every_neighbour_equals_joint():
     everyone = {0: [1, 2], 1: [2]}
-    a, b = make("joint"), make("decentralized", neighbors=everyone)
+    a, b = make("joint"), make("joint_sparse", neighbors=everyone)
     b.x, b.P = a.x.copy(), a.P.copy()
     X = a.poses
     z = models.range_bearing(X[[0, 1]], np.stack([X[2, :2], LANDMARKS[0]])) + [0.05, 0.01]
@@ -270,7 +270,7 @@ def test_decentralized_with_every_neighbour_equals_joint():
 
 def test_decentralized_keeps_only_neighbour_blocks_and_bounds_the_joint_covariance():
     """With the same gains, the decentralized P bounds the joint one: same prior, same measurement."""
-    a, b = make("joint"), make("decentralized", neighbors={0: [1]})
+    a, b = make("joint"), make("joint_sparse", neighbors={0: [1]})
     a.P = b.P.copy()  # an uncorrelated prior, which both kinds hold exactly
     a.x = b.x.copy()
     X = a.poses
@@ -316,7 +316,7 @@ def simulate_team(kind: str, seed: int, steps: int = 400, dt: float = 0.1) -> np
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["joint", "decentralized", "naive"])
+@pytest.mark.parametrize("kind", ["joint", "joint_sparse", "naive"])
 def test_nees_on_a_simulated_team(kind):
     """20 seeded runs of a model-exact simulation. Each run's time-averaged NEES is one sample, so the 95%
     chi-square interval of 20 runs is wide (time averaging only narrows the spread): the joint filter must
@@ -329,11 +329,11 @@ def test_nees_on_a_simulated_team(kind):
     anees = per_run.mean(axis=0)
     if kind == "joint":
         assert np.all((anees > low) & (anees < high)), anees
-    elif kind == "decentralized":
+    elif kind == "joint_sparse":
         assert np.all(anees < high), anees
     else:
         assert anees[0] > 10 * high and anees[1] > 3 * high, anees
 
 
 def test_kinds_are_the_documented_ones():
-    assert KINDS == ("joint", "decentralized", "naive", "odometry")
+    assert KINDS == ("joint", "joint_sparse", "naive", "odometry")

@@ -141,3 +141,30 @@ def test_max_range_drops_measurements(paper10_setup):
     full = summarize(paper10_setup, run_episode(paper10_setup, RunOptions(seed=2)))
     short = summarize(limited, run_episode(limited, RunOptions(seed=2)))
     assert short["measurements"]["used"] < full["measurements"]["used"]
+
+
+def _monte_carlo(setup: Setup, estimator: str, runs: int = RUNS, travel_time: float = 25.0):
+    """Run-averaged follower NEES (K, N-3), every run's safety, and the position RMSE over runs and steps."""
+    F = setup.formation.follower_index
+    seeds = np.random.SeedSequence(2027).spawn(runs)
+    nees, safe, squared = [], [], []
+    for s in seeds:
+        result = run_episode(setup, RunOptions(seed=s, estimator=estimator, travel_time=travel_time))
+        nees.append(position_nees(result, F))
+        safe.append(result.safety.safe)
+        squared.append(np.sum((result.r_hat[:, F] - result.r[:, F]) ** 2, axis=-1))
+    return np.mean(nees, axis=0), np.array(safe), float(np.sqrt(np.mean(squared)))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("estimator", ["decentralized", "ci"])
+def test_per_agent_filters_are_never_overconfident_and_safe(paper10_setup, bounds, estimator):
+    """One filter per follower (estimator/split_ci.py), 50 runs at T = 25 s: the run-averaged NEES is above
+    its 95% interval at no more than 5% of the update times, every run is safe, and the position RMSE is
+    within 1.5x of the joint filter's (measured: bench/README.md, "Decentralized filters")."""
+    low, high = bounds
+    nees, safe, rmse = _monte_carlo(paper10_setup, estimator)
+    _, _, joint_rmse = _monte_carlo(paper10_setup, "joint")
+    assert np.mean(nees > high) <= 0.05, np.mean(nees > high, axis=0)
+    assert safe.all()
+    assert rmse <= 1.5 * joint_rmse, (rmse, joint_rmse)

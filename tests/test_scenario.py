@@ -407,7 +407,8 @@ CASES = [
     ),
     (
         put("estimator", "kind", value="ekf"),
-        r'estimator\.kind: expected one of "joint", "decentralized", "naive", "truth", got "ekf"$',
+        r'estimator\.kind: expected one of "joint", "decentralized", "ci", "joint_sparse", "naive", "truth", '
+        r'got "ekf"$',
     ),
     (put("plant", "kind", value="gazebo"), r'plant\.kind: expected one of "point", "mujoco", got "gazebo"$'),
     # the MuJoCo plant's keys

@@ -1,10 +1,13 @@
 """Nothing true leaks into the loop: control and estimation read only what the sensors deliver.
 
 Every plant the build makes is wrapped in a guard that lets its true state (``r``, ``v``, ``heading``,
-``physics``) be read only by the sensors (``sim/sensors/``), the plant itself (``sim/plants/``), the build
-seam that wires sensors to the physics (``sim/scenario/build.py``) and the loop's two readers of the truth:
-``_observe`` (the sensors' input and the logged arrays) and ``_survey`` (the start the initial estimate is
-drawn around). Any other reader raises. Whole episodes of every plant and estimator then run under it.
+``odometry``, ``physics``) be read only by the sensors (``sim/sensors/``), the plant itself
+(``sim/plants/``), the build seam's ``make_sensors`` (which hands the physics to the lidar and encoders) and
+``make_estimator`` (which may read the robots' geometry, a model constant, and nothing else of the physics),
+and the loop's two readers of the truth: ``_observe`` (the sensors' input and the logged arrays) and
+``_survey`` (the start the initial estimate is drawn around). The physics is guarded the same way, so no
+component can reach the truth through it either. Any other reader raises. Whole episodes of every plant and
+estimator then run under it.
 """
 
 from __future__ import annotations
@@ -22,14 +25,54 @@ from sim.scenario import load_scenario
 from sim.scenario.build import RunOptions, Setup
 from tests.conftest import PAPER10, ROOT, SCENARIOS
 
-GUARDED = frozenset({"r", "v", "heading", "physics"})
+GUARDED = frozenset({"r", "v", "heading", "odometry", "physics"})
+PHYSICS_CONSTANTS = frozenset({"geometry", "n_robots", "robot", "ids"})  # the model, not the state
 ALLOWED_FOLDERS = (ROOT / "sim" / "sensors", ROOT / "sim" / "plants")
-ALLOWED_FUNCTIONS = {(ROOT / "sim" / "episode.py", "_observe"), (ROOT / "sim" / "episode.py", "_survey")}
-ALLOWED_FILES = {ROOT / "sim" / "scenario" / "build.py"}
+BUILD = ROOT / "sim" / "scenario" / "build.py"
+ALLOWED_FUNCTIONS = {
+    (ROOT / "sim" / "episode.py", "_observe"),
+    (ROOT / "sim" / "episode.py", "_survey"),
+    (BUILD, "make_sensors"),
+    (BUILD, "make_estimator"),
+}
 
 
 class TruthLeak(AssertionError):
     pass
+
+
+def _caller_allowed(frame) -> tuple[bool, Path]:
+    path = Path(frame.f_code.co_filename).resolve()
+    allowed = any(path.is_relative_to(folder) for folder in ALLOWED_FOLDERS) or (
+        (path, frame.f_code.co_name) in ALLOWED_FUNCTIONS
+    )
+    return allowed, path
+
+
+def _leak(frame, path: Path, what: str) -> TruthLeak:
+    where = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+    return TruthLeak(f"{where}:{frame.f_lineno} ({frame.f_code.co_name}) read the plant's true {what}")
+
+
+class PhysicsGuard:
+    """The plant's physics: its state only for the sensors and the plant; its model constants for anyone."""
+
+    def __init__(self, physics, reads: list) -> None:
+        object.__setattr__(self, "_physics", physics)
+        object.__setattr__(self, "_reads", reads)
+
+    @property
+    def __class__(self):  # noqa: D105
+        return type(object.__getattribute__(self, "_physics"))
+
+    def __getattr__(self, name: str):
+        if name not in PHYSICS_CONSTANTS:
+            frame = sys._getframe(1)
+            path = Path(frame.f_code.co_filename).resolve()
+            if not any(path.is_relative_to(folder) for folder in ALLOWED_FOLDERS):
+                raise _leak(frame, path, f"physics.{name}")
+            object.__getattribute__(self, "_reads").append((path.name, frame.f_code.co_name, f"physics.{name}"))
+        return getattr(object.__getattribute__(self, "_physics"), name)
 
 
 class TruthGuard:
@@ -44,19 +87,16 @@ class TruthGuard:
         return type(object.__getattribute__(self, "_plant"))
 
     def __getattr__(self, name: str):
+        value = getattr(object.__getattribute__(self, "_plant"), name)
         if name in GUARDED:
-            caller = sys._getframe(1)
-            path = Path(caller.f_code.co_filename).resolve()
-            allowed = (
-                any(path.is_relative_to(folder) for folder in ALLOWED_FOLDERS)
-                or path in ALLOWED_FILES
-                or (path, caller.f_code.co_name) in ALLOWED_FUNCTIONS
-            )
+            frame = sys._getframe(1)
+            allowed, path = _caller_allowed(frame)
             if not allowed:
-                where = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
-                raise TruthLeak(f"{where}:{caller.f_lineno} ({caller.f_code.co_name}) read the plant's true {name}")
-            self.reads.append((path.name, caller.f_code.co_name, name))
-        return getattr(object.__getattribute__(self, "_plant"), name)
+                raise _leak(frame, path, name)
+            self.reads.append((path.name, frame.f_code.co_name, name))
+            if name == "physics":
+                return PhysicsGuard(value, self.reads)
+        return value
 
 
 @pytest.fixture
@@ -96,6 +136,7 @@ def test_mujoco_episodes_read_the_truth_only_through_sensors(guarded, motion_mod
     assert np.isfinite(result.r_hat).all()
     readers = {(f, fn, what) for f, fn, what in guarded[0].reads}
     assert ("build.py", "make_sensors", "physics") in readers  # the lidar and encoders get the physics
+    assert any(f == "lidar.py" and what.startswith("physics.") for f, _, what in readers)  # and read it
 
 
 def test_the_guard_catches_the_leak_it_exists_for(guarded):
@@ -115,6 +156,25 @@ def test_the_guard_catches_the_leak_it_exists_for(guarded):
             namespace[name](plant)
     with pytest.raises(TruthLeak):
         _ = plant.heading  # this test module is no sensor either
+
+
+def test_the_physics_is_guarded_too(guarded):
+    """A component handed the physics (say, by build.py) could read the truth through it: the guard refuses."""
+    scenario = load_scenario(SCENARIOS / "paper10_mujoco.toml")
+    setup = Setup.from_scenario(scenario)
+    options = RunOptions(seed=0).resolved(setup.scenario)
+    parts = build.make_components(setup, options, setup.formation.reference, np.zeros((10, 2)),
+                                  np.random.default_rng(0), np.random.default_rng(1))  # fmt: skip
+    physics = parts.sensors.relative.physics  # the lidar holds the (guarded) physics
+    assert physics.geometry.lookahead > 0  # a model constant: anyone may read it
+    source = "def update(physics):\n    return physics.headings()\n"
+    in_estimator = compile(source, str(ROOT / "estimator" / "leak.py"), "exec")
+    namespace: dict = {}
+    exec(in_estimator, namespace)
+    with pytest.raises(TruthLeak, match=r"read the plant's true physics.headings"):
+        namespace["update"](physics)
+    with pytest.raises(TruthLeak, match="odometry"):
+        _ = parts.plant.odometry
 
 
 def test_gps_noise_reaches_the_leaders_and_no_velocity_is_exact():

@@ -19,6 +19,8 @@ from control.formation import Formation, FormationError
 from control.planning import LeaderPlan, PlanningError, make_plan
 from estimator.base import Estimator
 from estimator.double_integrator import CooperativeEKF
+from estimator.split_ci import KINDS as SPLIT_CI_KINDS
+from estimator.split_ci import SplitCIFollowers
 from estimator.truth import TruthEstimator
 from sim.plants.point import PointPlant
 from sim.plants.protocol import Plant
@@ -240,6 +242,15 @@ def make_estimator(setup: Setup, scenario: Scenario, plant: Plant) -> Estimator:
             initial_velocity_std=est.initial_velocity_std, initial_heading_std=est.initial_heading_std,
             gate_probability=gate, measures=measures,
         )  # fmt: skip
+    compass = scenario.plant.compass_std if scenario.plant.kind == "mujoco" else 0.0
+    if est.kind in SPLIT_CI_KINDS:  # one filter per follower, fused with its neighbours' broadcasts
+        return SplitCIFollowers(
+            est.kind, n_agents=formation.n_agents, leader_index=formation.leader_index,
+            follower_index=formation.follower_index, dt=scenario.time.dt, process_accel_std=noise.process_accel_std,
+            range_std=noise.range_std, azimuth_std=noise.azimuth_std, gps_std=noise.gps_std, compass_std=compass,
+            initial_position_std=est.initial_position_std, initial_velocity_std=est.initial_velocity_std,
+            gate_probability=gate,
+        )  # fmt: skip
     return CooperativeEKF(
         est.kind,
         n_agents=formation.n_agents,
@@ -251,7 +262,7 @@ def make_estimator(setup: Setup, scenario: Scenario, plant: Plant) -> Estimator:
         azimuth_std=noise.azimuth_std,
         gps_std=noise.gps_std,
         # the world-frame azimuth of the MuJoCo lidar carries its observer's compass error (sim/sensors/lidar.py)
-        compass_std=scenario.plant.compass_std if scenario.plant.kind == "mujoco" else 0.0,
+        compass_std=compass,
         initial_position_std=est.initial_position_std,
         initial_velocity_std=est.initial_velocity_std,
         gate_probability=gate,

@@ -21,13 +21,16 @@ from numpy.typing import ArrayLike, NDArray
 
 from control.planning import KINDS as PLAN_KINDS
 from estimator.double_integrator import KINDS as FILTER_KINDS
+from estimator.split_ci import KINDS as SPLIT_CI_KINDS
 from estimator.unicycle import KINDS as UNICYCLE_KINDS
 from sim import CdclError
 
 ROLES = ("leader", "follower")
 TRAJECTORIES = PLAN_KINDS  # the planner's own list (control/planning.py)
-ESTIMATORS = (*FILTER_KINDS, "truth")  # what the episode loop can run
-MRCLAM_ESTIMATORS = UNICYCLE_KINDS  # what `cdcl mrclam` replays
+# what the episode loop can run: the joint filter, the per-agent (split) CI filters, the sparse and naive ones
+ESTIMATORS = (FILTER_KINDS[0], *SPLIT_CI_KINDS, *FILTER_KINDS[1:], "truth")
+# what `cdcl mrclam` replays: the same kinds of the unicycle family, and dead reckoning
+MRCLAM_ESTIMATORS = (UNICYCLE_KINDS[0], *SPLIT_CI_KINDS, *UNICYCLE_KINDS[1:])
 MOTION_MODELS = ("double_integrator", "unicycle")  # what the filters assume of each robot's motion
 PLANTS = ("point", "mujoco")
 ROBOTS = ("diffdrive", "omni")  # folders of models/ (sim/plants/mujoco/scene.py)
@@ -237,7 +240,8 @@ class EstimatorConfig:
     Attributes
     ----------
     kind : str
-        ``"joint"``, ``"decentralized"``, ``"naive"`` or ``"truth"``.
+        ``"joint"``, ``"decentralized"`` (split CI, per agent), ``"ci"``, ``"joint_sparse"``, ``"naive"`` or
+        ``"truth"`` (DESIGN.md section 5).
     initial_position_std, initial_velocity_std : float
         Standard deviations of the initial estimate, in m and m/s: P0 is diagonal with their squares, and the
         initial estimate is drawn from N(truth, P0).

@@ -495,7 +495,7 @@ def record_episode(
     summary : mapping
         The run's ``summary.json`` record (``sim.runs.episode.summarize``).
     measured : (K, M) bool, optional
-        Which localization pair (``sim.episode.localization_pairs`` rows) delivered a measurement at each
+        Which localization pair (``sim.scenario.build.localization_pairs`` rows) delivered a measurement at each
         step; reconstructed from the scenario when None (:func:`measurement_mask`).
     lidar : mapping agent id -> (K, R, 2) float, [m], optional
         World-frame lidar hit points, NaN rows where a ray hit nothing.

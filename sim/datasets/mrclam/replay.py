@@ -18,11 +18,15 @@ from numpy.typing import NDArray
 
 from estimator.consistency import average_bounds, nees
 from estimator.models import wrap_angle
-from estimator.unicycle import KINDS as ESTIMATORS
+from estimator.split_ci import KINDS as SPLIT_CI_KINDS
+from estimator.split_ci import SplitCIUnicycle
+from estimator.unicycle import KINDS as UNICYCLE_KINDS
 from estimator.unicycle import UnicycleCL, odometry_increments
 from sim.datasets.mrclam.calibration import NOISE, NoiseModel
 from sim.datasets.mrclam.loader import Dataset, MrclamError, Robot, load_dataset
 from sim.runs.mrclam import MEASUREMENT_SETS, MrclamRun
+
+ESTIMATORS = (UNICYCLE_KINDS[0], *SPLIT_CI_KINDS, *UNICYCLE_KINDS[1:])  # what a replay can run
 
 # ----------------------------------------------------------------------------------------------------------
 # replay
@@ -165,8 +169,9 @@ def run_mrclam(
     ----------
     dataset : str, Path or Dataset
         A dataset folder (read with :func:`load_dataset`) or a loaded dataset.
-    estimator : {"joint", "decentralized", "naive", "odometry"}
-        The filter kind (:mod:`estimator.unicycle`).
+    estimator : {"joint", "decentralized", "ci", "joint_sparse", "naive", "odometry"}
+        The filter kind (:mod:`estimator.unicycle`; ``decentralized`` and ``ci``: one filter per robot,
+        :class:`estimator.split_ci.SplitCIUnicycle`).
     measurements : {"landmarks", "robots", "all"}
         Which range/bearing measurements are used: of landmarks, of other robots, or both.
     anchor : int, optional
@@ -185,7 +190,7 @@ def run_mrclam(
     gate_probability : float or None
         NIS gate (chi-square, 2 dof) on each measurement.
     neighbors : dict, optional
-        Robot id -> robot ids whose cross-covariances ``decentralized`` keeps (default: none).
+        Robot id -> robot ids whose cross-covariances ``joint_sparse`` keeps (default: none).
     keep_arrays : bool
         Keep the recorded arrays in the result (what ``sim.runs.mrclam.write_mrclam_run`` saves).
 
@@ -242,14 +247,24 @@ def run_mrclam(
         gps_z = data.robot(int(anchor)).pose_at(plan.gps_t)[:, :2] + gps_std * rng.standard_normal((plan.gps_t.size, 2))
     R_gps = gps_std**2 * np.eye(2)
 
-    filt = UnicycleCL(
-        estimator,
-        n_robots=N,
-        landmarks=data.landmarks,
-        landmark_cov=np.stack([np.diag(s**2) for s in data.landmark_std]),
-        gate_probability=gate_probability,
-        neighbors=None if not neighbors else {int(i) - 1: [int(j) - 1 for j in js] for i, js in neighbors.items()},
-    )
+    landmark_cov = np.stack([np.diag(s**2) for s in data.landmark_std])
+    if estimator in SPLIT_CI_KINDS:
+        filt: UnicycleCL | SplitCIUnicycle = SplitCIUnicycle(
+            estimator,
+            n_robots=N,
+            landmarks=data.landmarks,
+            landmark_cov=landmark_cov,
+            gate_probability=gate_probability,
+        )
+    else:
+        filt = UnicycleCL(
+            estimator,
+            n_robots=N,
+            landmarks=data.landmarks,
+            landmark_cov=landmark_cov,
+            gate_probability=gate_probability,
+            neighbors=None if not neighbors else {int(i) - 1: [int(j) - 1 for j in v] for i, v in neighbors.items()},
+        )
     x0 = np.stack([r.pose_at(t_start)[0] for r in data.robots])
     filt.reset(x0, np.diag([initial_position_std**2, initial_position_std**2, initial_heading_std**2]))
 

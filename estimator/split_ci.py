@@ -1,0 +1,550 @@
+"""Decentralized cooperative localization: one filter per agent, fused by (split) covariance intersection.
+
+Every agent keeps only its own state and covariance, and at each measurement time fuses what it measured
+with what each measured neighbour broadcast: that neighbour's estimate and covariance (for split CI, the
+covariance split into an independent and a dependent part). No matrix spans more than one agent plus the
+one neighbour being fused, and agent i's update is a function of its own prior, its own measurements and
+its targets' broadcasts only (:func:`fuse` is the step one robot runs). All agents broadcast their priors of
+the current time, so the updates of one time do not depend on each other; an agent that measures several
+neighbours fuses them one after another. Everything is vectorised over the agents that fuse at once, so a
+step costs O(measurements) and memory is O(agents).
+
+**Split covariance intersection** (kind ``decentralized``; Julier & Uhlmann 2001, Li & Nashashibi 2013).
+An estimate's covariance is ``P = P_i + P_d``: ``P_i`` holds errors known to be independent of everybody
+else's (the initial error, process noise, each measurement's own noise), ``P_d`` those that may be
+correlated with other agents' estimates in unknown ways (what was learnt from a neighbour's estimate). The
+prior ``(x, P_i + P_d)`` and the measurement, whose effective noise is ``R_i + R_d`` (``R_i``: the sensor
+noise and the neighbour's independent part through its Jacobian; ``R_d``: the neighbour's dependent part,
+and a compass error shared by the azimuths of one scan), are fused for ``ω`` in (0, 1) as a Kalman update
+with ``P1 = P_d / ω + P_i`` and ``R1 = R_d / (1 - ω) + R_i``. Whatever the correlation of the two dependent
+parts, ``P1`` and ``R1`` bound them jointly, so the result is consistent without tracking any cross-
+covariance. After the update ``P_i⁺ = (I - KH) P_i (I - KH)ᵀ + K R Kᵀ`` with R the sensor's own noise only
+(a neighbour's independent error, once fused, is shared with that neighbour) and ``P_d⁺ = P⁺ - P_i⁺``.
+
+**Covariance intersection** (kind ``ci``): the same with everything counted as dependent (``P_i = 0``,
+``R_i = 0``), the classical CI of two estimates with unknown correlation; more conservative.
+
+**ω** minimises the determinant of the posterior covariance (invariant to the units of the state, unlike
+the trace), over a grid of :data:`OMEGAS`. A measurement with no dependent part on either side (an anchor
+such as a landmark or a leader's GPS fix, before anything was learnt from a neighbour) is an exact Kalman
+update (``ω`` plays no role). In ``ci`` a measurement of an anchor is fused exactly as well: an anchor's
+error is independent of the observer's (as CoLo's LS-CI does).
+
+Gating: a measurement is rejected when its NIS ``yᵀ S⁻¹ y``, with ``S = H (P_i + P_d) Hᵀ + R_i + R_d``,
+exceeds the chi-square(2) gate.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from estimator import models
+from estimator.base import Estimate, InitialState, Motion
+from estimator.covariance import gate_threshold, nis_2d
+from estimator.leaders import LeaderTracker
+from estimator.measurements import Measurements
+
+KINDS = ("decentralized", "ci")
+OMEGAS = (np.arange(40) + 0.5) / 40  # the grid ω is chosen on, in (0, 1)
+
+
+def _sym(P: NDArray[np.float64]) -> NDArray[np.float64]:
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+def _logdet(P: NDArray[np.float64]) -> NDArray[np.float64]:
+    sign, value = np.linalg.slogdet(P)
+    return np.where(sign > 0, value, np.inf)
+
+
+def _logdet2(A: NDArray[np.float64]) -> NDArray[np.float64]:
+    """log det of (..., 2, 2) matrices in closed form; inf where not positive."""
+    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(det > 0, np.log(np.where(det > 0, det, 1.0)), np.inf)
+
+
+def fuse(
+    x: NDArray[np.float64],
+    P_i: NDArray[np.float64],
+    P_d: NDArray[np.float64],
+    H: NDArray[np.float64],
+    y: NDArray[np.float64],
+    R_i: NDArray[np.float64],
+    R_d: NDArray[np.float64],
+    R_fresh: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Split-CI update of M independent agents, each with one 2-D measurement (module docstring).
+
+    Parameters
+    ----------
+    x : (M, n) float
+        Prior states.
+    P_i, P_d : (M, n, n) float
+        Independent and dependent parts of the prior covariances.
+    H : (M, 2, n) float
+        Jacobian of each measurement with respect to its agent's state.
+    y : (M, 2) float
+        Innovations ``z - h(x)`` (angles wrapped).
+    R_i, R_d : (M, 2, 2) float
+        Independent and dependent parts of each measurement's effective noise (relative to the prior).
+    R_fresh : (M, 2, 2) float
+        The part of ``R_i`` that is independent of every other agent's estimate too (the sensor's own
+        noise): only it stays independent in the posterior. A neighbour's independent error, once fused, is
+        shared with that neighbour, so it becomes dependent.
+
+    Returns
+    -------
+    x, P_i, P_d : the posteriors, shapes as given
+    omega : (M,) float
+        The ω chosen; 1 (0) where the measurement (the prior) had no dependent part, an exact Kalman update.
+    """
+    M, n = x.shape
+    prior_free = ~P_d.reshape(M, -1).any(axis=1)  # nothing dependent in the prior: ω -> 0 is exact
+    meas_free = ~R_d.reshape(M, -1).any(axis=1)  # nothing dependent in the measurement: ω -> 1 is exact
+    exact = prior_free | meas_free
+    w = np.broadcast_to(OMEGAS[:, None], (OMEGAS.size, M)).copy()  # (G, M)
+    w[:, meas_free] = 1.0
+    w[:, prior_free & ~meas_free] = 0.0
+    best = np.zeros(M, dtype=np.int64)
+    search = np.flatnonzero(~exact)
+    if search.size:
+        best[search] = _best_omega(P_i[search], P_d[search], H[search], R_i[search], R_d[search])
+    m = np.arange(M)
+    omega = w[best, m]
+    P1 = np.where(exact[:, None, None], P_i + P_d, P_d / np.where(exact, 1.0, omega)[:, None, None] + P_i)
+    with np.errstate(divide="ignore"):
+        R1 = np.where(exact[:, None, None], R_i + R_d, R_d / np.where(exact, 0.5, 1.0 - omega)[:, None, None] + R_i)
+    PHt = P1 @ np.swapaxes(H, -1, -2)  # (M, n, 2)
+    S = H @ PHt + R1
+    K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)  # P1 Hᵀ S⁻¹
+    I_KH = np.eye(n) - K @ H
+    P = _sym(I_KH @ P1 @ np.swapaxes(I_KH, -1, -2) + K @ R1 @ np.swapaxes(K, -1, -2))  # Joseph form
+    x_post = x + np.einsum("mij,mj->mi", K, y)
+    P_i_post = _sym(I_KH @ P_i @ np.swapaxes(I_KH, -1, -2) + K @ R_fresh @ np.swapaxes(K, -1, -2))
+    return x_post, P_i_post, _sym(P - P_i_post), omega
+
+
+def _best_omega(P_i, P_d, H, R_i, R_d) -> NDArray[np.int64]:
+    """Index in :data:`OMEGAS` of the ω minimising det P⁺ for each of M fusions, in closed form per ω.
+
+    The posterior of the optimal gain has ``det P⁺ = det P1 det R1 / det S`` (the matrix determinant lemma on
+    ``P⁺⁻¹ = P1⁻¹ + Hᵀ R1⁻¹ H``). With ``P_i = L Lᵀ`` and λ the eigenvalues of ``L⁻¹ P_d L⁻ᵀ``,
+    ``det P1 = det P_i Π (1 + λ / ω)``; S and R1 are 2x2 sums of fixed matrices scaled by 1/ω and 1/(1 - ω).
+    So one eigen-decomposition per fusion serves every ω (``P_i = 0``, plain CI: ``det P1 = det P_d ω⁻ⁿ``).
+    """
+    M, n = P_i.shape[:2]
+    w = OMEGAS[:, None]  # (G, 1)
+    ci = ~P_i.reshape(M, -1).any(axis=1)
+    logdet_P1 = np.empty((OMEGAS.size, M))
+    if ci.any():
+        logdet_P1[:, ci] = _logdet(P_d[ci])[None] - n * np.log(w)
+    if (~ci).any():
+        L = np.linalg.cholesky(P_i[~ci])
+        Linv = np.linalg.inv(L)
+        lam = np.linalg.eigvalsh(_sym(Linv @ P_d[~ci] @ np.swapaxes(Linv, -1, -2)))  # (M', n)
+        lam = np.maximum(lam, 0.0)
+        logdet_Pi = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+        logdet_P1[:, ~ci] = logdet_Pi[None] + np.sum(np.log1p(lam[None] / w[..., None]), axis=-1)
+    Ht = np.swapaxes(H, -1, -2)
+    A, B = H @ P_d @ Ht, H @ P_i @ Ht  # (M, 2, 2)
+    R1 = R_d[None] / (1.0 - w)[..., None, None] + R_i[None]  # (G, M, 2, 2)
+    S = A[None] / w[..., None, None] + B[None] + R1
+    return np.argmin(logdet_P1 + _logdet2(R1) - _logdet2(S), axis=0)
+
+
+def _rounds(observer: NDArray[np.int64]) -> list[NDArray[np.int64]]:
+    """Measurement indices grouped so that no group has an observer twice: the k-th of every observer."""
+    order = np.argsort(observer, kind="stable")
+    sorted_obs = observer[order]
+    first = np.searchsorted(sorted_obs, sorted_obs, side="left")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size) - first
+    return [np.flatnonzero(rank == k) for k in range(int(rank.max(initial=-1)) + 1)]
+
+
+class SplitCIFollowers:
+    """Per-follower double-integrator filters fused by split CI (``decentralized``) or CI (``ci``).
+
+    The :class:`estimator.base.Estimator` of the episode loop. Leaders localise with their own GPS filters
+    (:class:`estimator.leaders.LeaderTracker`) and broadcast their latest fix, an anchor whose noise
+    ``gps_std² I`` is independent of everything.
+
+    Parameters
+    ----------
+    kind : {"decentralized", "ci"}
+    n_agents, leader_index, follower_index, dt, process_accel_std, range_std, azimuth_std, gps_std,
+    compass_std, initial_position_std, initial_velocity_std, gate_probability
+        As :class:`estimator.double_integrator.CooperativeEKF`.
+
+    Attributes
+    ----------
+    x : (n_f, 4) float
+        Each follower's ``[x, y, vx, vy]``, in ``follower_index`` order.
+    P_i, P_d : (n_f, 4, 4) float
+        The independent and dependent parts of each follower's covariance.
+    used, gated : int
+    omega : list of (M,) float arrays
+        The ω of every fused measurement, one array per fusion round.
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        *,
+        n_agents: int,
+        leader_index: ArrayLike,
+        follower_index: ArrayLike,
+        dt: float,
+        process_accel_std: float,
+        range_std: float,
+        azimuth_std: float,
+        gps_std: float,
+        compass_std: float,
+        initial_position_std: float,
+        initial_velocity_std: float,
+        gate_probability: float | None,
+    ) -> None:
+        if kind not in KINDS:
+            raise ValueError(f"unknown filter kind {kind!r}; valid kinds: {', '.join(KINDS)}")
+        self.name = kind
+        self.n_agents = int(n_agents)
+        self.leader_index = np.asarray(leader_index, dtype=np.int64)
+        self.follower_index = np.asarray(follower_index, dtype=np.int64)
+        if np.sort(np.concatenate([self.leader_index, self.follower_index])).tolist() != list(range(self.n_agents)):
+            raise ValueError("leader_index and follower_index must partition the rows 0..n_agents-1")
+        self._row = np.full(self.n_agents, -1, dtype=np.int64)  # agent row -> follower position, -1: leader
+        self._row[self.follower_index] = np.arange(self.follower_index.size)
+        self._dt = models.positive(dt, "dt")
+        self._sigma_accel = models.positive(process_accel_std, "process_accel_std", allow_zero=True)
+        sr, sa = models.positive(range_std, "range_std"), models.positive(azimuth_std, "azimuth_std")
+        self.R = np.diag([sr**2, sa**2])
+        self.gps_std = models.positive(gps_std, "gps_std", allow_zero=True)
+        self.compass_std = models.positive(compass_std, "compass_std", allow_zero=True)
+        sp = models.positive(initial_position_std, "initial_position_std")
+        sv = models.positive(initial_velocity_std, "initial_velocity_std")
+        self._P0_diag = np.array([sp**2, sp**2, sv**2, sv**2])
+        self.gate_threshold = gate_threshold(gate_probability)
+        self.leaders = LeaderTracker(
+            self.leader_index.size, process_accel_std=self._sigma_accel, gps_std=self.gps_std,
+            initial_position_std=sp, initial_velocity_std=sv,
+        )  # fmt: skip
+        self.x: NDArray[np.float64] | None = None
+
+    # ------------------------------------------------------------------------------------------------------
+    # Estimator protocol
+
+    def reset(self, initial: InitialState, rng: np.random.Generator) -> None:
+        """Draw each follower's start from N(survey, P0) (the same draws as the joint filter), then the leaders'."""
+        r0, v0 = np.asarray(initial.r, dtype=np.float64), np.asarray(initial.v, dtype=np.float64)
+        F = self.follower_index
+        truth = np.concatenate([r0[F], v0[F]], axis=1)
+        self.x = truth + (rng.standard_normal(4 * F.size) * np.sqrt(np.tile(self._P0_diag, F.size))).reshape(-1, 4)
+        P0 = np.broadcast_to(np.diag(self._P0_diag), (F.size, 4, 4)).copy()
+        zero = np.zeros_like(P0)
+        # the initial errors are independent; CI counts every error as possibly correlated
+        self.P_i, self.P_d = (P0, zero) if self.name == "decentralized" else (zero, P0)
+        self.leaders.reset(r0[self.leader_index], v0[self.leader_index], rng)
+        self._fix = self.leaders.r.copy()
+        self.used = self.gated = 0
+        self.omega: list[NDArray[np.float64]] = []
+
+    def _check_ready(self) -> None:
+        if self.x is None:
+            raise RuntimeError("reset() the filter before using it")
+
+    def predict(self, motion: Motion) -> None:
+        """Each follower with its own input: ``x⁻ = F x + G u``; ``P_i⁻ = F P_i Fᵀ + Q``, ``P_d⁻ = F P_d Fᵀ``."""
+        self._check_ready()
+        u = np.asarray(motion.u, dtype=np.float64)
+        if u.shape != (self.n_agents, 2):
+            raise ValueError(f"u: expected shape ({self.n_agents}, 2), got {u.shape}")
+        F, G = models.double_integrator(motion.dt)
+        Q = models.double_integrator_Q(motion.dt, self._sigma_accel)
+        self.x = self.x @ F.T + u[self.follower_index] @ G.T
+        # process noise is each agent's own: independent (for CI, counted as dependent like everything)
+        if self.name == "decentralized":
+            self.P_i, self.P_d = _sym(F @ self.P_i @ F.T + Q), _sym(F @ self.P_d @ F.T)
+        else:
+            self.P_i, self.P_d = _sym(F @ self.P_i @ F.T), _sym(F @ self.P_d @ F.T + Q)
+        self.leaders.predict(u[self.leader_index], motion.dt)
+
+    def broadcasts(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """What every agent broadcasts now: position (N, 2) [m] and its covariance split (N, 2, 2) [m²].
+
+        Followers: their estimate; leaders: their latest GPS fix, with independent noise ``gps_std² I``.
+        """
+        N, F, L = self.n_agents, self.follower_index, self.leader_index
+        p, C_i, C_d = np.empty((N, 2)), np.zeros((N, 2, 2)), np.zeros((N, 2, 2))
+        p[F], C_i[F], C_d[F] = self.x[:, :2], self.P_i[:, :2, :2], self.P_d[:, :2, :2]
+        p[L], C_i[L] = self._fix, self.gps_std**2 * np.eye(2)
+        return p, C_i, C_d
+
+    def update(self, measurements: Measurements) -> None:
+        """Leaders' fixes into their own filters; each follower fuses its own measurements (module docstring)."""
+        self._check_ready()
+        L = self.leader_index.size
+        fix = np.asarray(measurements.gps_r, dtype=np.float64)
+        if fix.shape != (L, 2):
+            raise ValueError(f"gps_r: expected ({L}, 2), got {fix.shape}")
+        self._fix = fix.copy()
+        self.leaders.update(fix)
+        rel = measurements.relative
+        if rel is None or len(rel) == 0:
+            return
+        obs, tgt = np.asarray(rel.observer, dtype=np.int64), np.asarray(rel.target, dtype=np.int64)
+        z = np.asarray(rel.z, dtype=np.float64)
+        keep = self._row[obs] >= 0  # leaders localise by GPS: what their lidars see enters no filter here
+        obs, tgt, z = obs[keep], tgt[keep], z[keep]
+        if np.any(obs == tgt):
+            raise ValueError("relative: an agent cannot measure itself (observer == target)")
+        p_b, Ci_b, Cd_b = self.broadcasts()  # priors of this time: every update below reads these only
+        for group in _rounds(obs):
+            self._fuse(obs[group], tgt[group], z[group], p_b, Ci_b, Cd_b)
+
+    def _fuse(self, obs, tgt, z, p_b, Ci_b, Cd_b) -> None:
+        k = self._row[obs]
+        M = k.size
+        h, H_a, H_b = models.range_azimuth_linearized(self.x[k, :2], p_b[tgt])
+        y = models.range_azimuth_residual(z, h)
+        H = np.zeros((M, 2, 4))
+        H[:, :, :2] = H_a
+        compass = np.diag([0.0, self.compass_std**2])  # one heading error per observer and scan: dependent
+        # the sensor's noise is independent of everything; a neighbour's whole error may be correlated with
+        # the observer's prior (the observer fused its earlier broadcasts, and errors persist in time), while
+        # an anchor's (a leader's fix) is independent of it
+        neighbour = self._row[tgt] >= 0
+        spread_i = H_b @ Ci_b[tgt] @ np.swapaxes(H_b, -1, -2)
+        spread_d = H_b @ Cd_b[tgt] @ np.swapaxes(H_b, -1, -2)
+        R_i = self.R + np.where(neighbour[:, None, None], 0.0, spread_i)
+        R_d = compass + spread_d + np.where(neighbour[:, None, None], spread_i, 0.0)
+        R_fresh = np.broadcast_to(self.R, (M, 2, 2))
+        P_i, P_d = self.P_i[k], self.P_d[k]
+        if self.name == "ci":  # everything counts as possibly correlated (an anchor's error is independent)
+            R_d = np.where(neighbour[:, None, None], R_i + R_d, R_d)
+            R_i = np.where(neighbour[:, None, None], 0.0, R_i)
+            R_fresh = np.zeros((M, 2, 2))
+        S = H @ (P_i + P_d) @ np.swapaxes(H, -1, -2) + R_i + R_d
+        with np.errstate(invalid="ignore"):
+            accept = nis_2d(S, y) <= self.gate_threshold
+        self.used += int(accept.sum())
+        self.gated += int(M - accept.sum())
+        if not accept.any():
+            return
+        a = np.flatnonzero(accept)
+        x, P_i_post, P_d_post, omega = fuse(self.x[k[a]], P_i[a], P_d[a], H[a], y[a], R_i[a], R_d[a], R_fresh[a])
+        self.x[k[a]], self.P_i[k[a]], self.P_d[k[a]] = x, P_i_post, P_d_post
+        self.omega.append(omega)
+
+    def estimate(self) -> Estimate:
+        """Every follower's own estimate and position covariance; the leaders' from their GPS filters."""
+        self._check_ready()
+        N, F, L = self.n_agents, self.follower_index, self.leader_index
+        r, v, P = np.empty((N, 2)), np.empty((N, 2)), np.empty((N, 2, 2))
+        r[F], v[F], P[F] = self.x[:, :2], self.x[:, 2:], (self.P_i + self.P_d)[:, :2, :2]
+        r[L], v[L], P[L] = self.leaders.r, self.leaders.v, self.leaders.position_covariances()
+        return Estimate(r, v, P)
+
+    def stats(self) -> dict[str, Any]:
+        """Measurements used and gated, and the ω chosen (the observer check of the joint filter is not kept)."""
+        omega = np.concatenate(self.omega) if self.omega else np.empty(0)
+        return {
+            "measurements": {"used": int(self.used), "gated": int(self.gated), "indefinite": 0},
+            "sigma_max_obs": {"mean": None, "max": None},
+            "omega": {
+                "mean": float(omega.mean()) if omega.size else None,
+                "exact_fraction": float(np.mean((omega == 0.0) | (omega == 1.0))) if omega.size else None,
+            },
+        }
+
+
+class SplitCIUnicycle:
+    """Per-robot unicycle filters fused by split CI (``decentralized``) or CI (``ci``).
+
+    The interface of :class:`estimator.unicycle.UnicycleCL` that the MRCLAM replay and the episode adapter
+    use (``reset``, ``predict_increment``, ``update``, ``update_position``, ``poses``,
+    ``position_covariances``, ``pose_covariances``, ``x``, ``used``, ``gated``, settable ``landmarks``).
+    Subjects ``0..N-1`` are the robots, ``N..N+L-1`` the landmarks (anchors, independent survey error).
+    In one :meth:`update` every robot fuses its own measurements, one after another, with the broadcasts
+    (pose position and covariance split) its targets had at the start of the update.
+
+    Parameters
+    ----------
+    kind : {"decentralized", "ci"}
+    n_robots : int
+    landmarks : (L, 2) float, [m], optional
+    landmark_cov : (L, 2, 2) float, [m²], optional
+    gate_probability : float or None
+    """
+
+    def __init__(
+        self,
+        kind: str,
+        *,
+        n_robots: int,
+        landmarks: ArrayLike | None = None,
+        landmark_cov: ArrayLike | None = None,
+        gate_probability: float | None,
+    ) -> None:
+        if kind not in KINDS:
+            raise ValueError(f"unknown filter kind {kind!r}; valid kinds: {', '.join(KINDS)}")
+        self.name = kind
+        self.n_robots = int(n_robots)
+        if self.n_robots < 1:
+            raise ValueError(f"n_robots must be >= 1, got {n_robots!r}")
+        lm = np.zeros((0, 2)) if landmarks is None else np.asarray(landmarks, dtype=np.float64)
+        if lm.ndim != 2 or lm.shape[1] != 2:
+            raise ValueError(f"landmarks: expected shape (L, 2), got {lm.shape}")
+        self.landmarks = lm
+        cov = np.zeros((lm.shape[0], 2, 2)) if landmark_cov is None else np.asarray(landmark_cov, dtype=np.float64)
+        if cov.shape != (lm.shape[0], 2, 2):
+            raise ValueError(f"landmark_cov: expected shape ({lm.shape[0]}, 2, 2), got {cov.shape}")
+        self.landmark_cov = cov
+        self.gate_threshold = gate_threshold(gate_probability)
+        self.X: NDArray[np.float64] | None = None
+
+    def reset(self, x0: ArrayLike, P0: ArrayLike) -> None:
+        """Start from poses ``x0`` (N, 3) with covariance ``P0`` (3, 3) or (N, 3, 3), all independent."""
+        N = self.n_robots
+        x0 = np.asarray(x0, dtype=np.float64)
+        if x0.shape != (N, 3):
+            raise ValueError(f"x0: expected shape ({N}, 3), got {x0.shape}")
+        P0 = np.broadcast_to(np.asarray(P0, dtype=np.float64), (N, 3, 3)).copy()
+        self.X = x0.copy()
+        self.X[:, 2] = models.wrap_angle(self.X[:, 2])
+        zero = np.zeros_like(P0)
+        self.P_i, self.P_d = (P0, zero) if self.name == "decentralized" else (zero, P0)
+        self.used = self.gated = 0
+        self.omega: list[NDArray[np.float64]] = []
+
+    def _check_ready(self) -> None:
+        if self.X is None:
+            raise RuntimeError("reset() the filter before using it")
+
+    @property
+    def x(self) -> NDArray[np.float64]:
+        """(3N,) stacked poses (as UnicycleCL's state)."""
+        self._check_ready()
+        return self.X.ravel()
+
+    @property
+    def poses(self) -> NDArray[np.float64]:
+        self._check_ready()
+        return self.X.copy()
+
+    def pose_covariances(self) -> NDArray[np.float64]:
+        self._check_ready()
+        return self.P_i + self.P_d
+
+    def position_covariances(self) -> NDArray[np.float64]:
+        return self.pose_covariances()[:, :2, :2].copy()
+
+    def predict_increment(self, delta: ArrayLike, cov: ArrayLike) -> None:
+        """Compound every robot's pose with its odometry increment; its noise is the robot's own."""
+        from estimator.unicycle import compound, compound_jacobians  # the unicycle family's motion model
+
+        self._check_ready()
+        N = self.n_robots
+        D, Sig = np.asarray(delta, dtype=np.float64), np.asarray(cov, dtype=np.float64)
+        if D.shape != (N, 3) or Sig.shape != (N, 3, 3):
+            raise ValueError(f"delta (N, 3) and cov (N, 3, 3) expected with N={N}, got {D.shape}, {Sig.shape}")
+        F, G = compound_jacobians(self.X, D)
+        self.X = compound(self.X, D)
+        Q = G @ Sig @ np.swapaxes(G, 1, 2)
+        Ft = np.swapaxes(F, 1, 2)
+        if self.name == "decentralized":
+            self.P_i, self.P_d = _sym(F @ self.P_i @ Ft + Q), _sym(F @ self.P_d @ Ft)
+        else:
+            self.P_i, self.P_d = _sym(F @ self.P_i @ Ft), _sym(F @ self.P_d @ Ft + Q)
+
+    def update(self, observer: ArrayLike, target: ArrayLike, z: ArrayLike, R: ArrayLike) -> NDArray[np.bool_]:
+        """Range/body-frame bearing measurements ``z`` (M, 2) of ``target`` subjects by ``observer`` robots.
+
+        Returns
+        -------
+        (M,) bool
+            Which measurements passed the gate.
+        """
+        self._check_ready()
+        N = self.n_robots
+        obs = np.atleast_1d(np.asarray(observer, dtype=np.int64))
+        tgt = np.atleast_1d(np.asarray(target, dtype=np.int64))
+        z = np.asarray(z, dtype=np.float64).reshape(-1, 2)
+        M = obs.size
+        if tgt.shape != (M,) or z.shape != (M, 2):
+            raise ValueError(f"observer (M,), target (M,), z (M, 2) expected, got {obs.shape}, {tgt.shape}, {z.shape}")
+        if obs.min(initial=0) < 0 or obs.max(initial=0) >= N:
+            raise ValueError(f"observer rows must be in [0, {N})")
+        if tgt.min(initial=0) < 0 or tgt.max(initial=0) >= N + self.landmarks.shape[0]:
+            raise ValueError(f"target rows must be in [0, {N + self.landmarks.shape[0]})")
+        if np.any(obs == tgt):
+            raise ValueError("a robot cannot measure itself (observer == target)")
+        R = np.broadcast_to(np.asarray(R, dtype=np.float64), (M, 2, 2))
+        accepted = np.zeros(M, dtype=bool)
+        # the broadcasts of this time: robots' positions and covariance splits, landmarks' surveys
+        L = self.landmarks.shape[0]
+        p_b = np.concatenate([self.X[:, :2], self.landmarks])
+        Ci_b = np.concatenate([self.P_i[:, :2, :2], self.landmark_cov])
+        Cd_b = np.concatenate([self.P_d[:, :2, :2], np.zeros((L, 2, 2))])
+        for group in _rounds(obs):
+            accepted[group] = self._fuse(obs[group], tgt[group], z[group], R[group], p_b, Ci_b, Cd_b)
+        return accepted
+
+    def _fuse(self, o, t, z, R, p_b, Ci_b, Cd_b) -> NDArray[np.bool_]:
+        h = models.range_bearing(self.X[o], p_b[t])
+        H, H_b = models.range_bearing_jacobians(self.X[o], p_b[t])
+        y = models.range_azimuth_residual(z, h)
+        Hbt = np.swapaxes(H_b, -1, -2)
+        R_i, R_d, R_fresh = R + H_b @ Ci_b[t] @ Hbt, H_b @ Cd_b[t] @ Hbt, np.array(R)
+        if self.name == "ci":  # a robot neighbour's estimate counts as possibly correlated; landmarks do not
+            robot = t < self.n_robots
+            R_d = np.where(robot[:, None, None], R_i + R_d, R_d)
+            R_i = np.where(robot[:, None, None], 0.0, R_i)
+            R_fresh = np.zeros_like(R_fresh)
+        accept = self._gate(H, y, o, R_i, R_d)
+        if accept.any():
+            self._apply(o, accept, H, y, R_i, R_d, R_fresh)
+        return accept
+
+    def update_position(self, robot: ArrayLike, z: ArrayLike, R: ArrayLike) -> NDArray[np.bool_]:
+        """Absolute position fixes (GPS) ``z`` (M, 2) [m] of ``robot`` rows: independent measurements."""
+        self._check_ready()
+        N = self.n_robots
+        rob = np.atleast_1d(np.asarray(robot, dtype=np.int64))
+        z = np.asarray(z, dtype=np.float64).reshape(-1, 2)
+        M = rob.size
+        if z.shape != (M, 2) or rob.min(initial=0) < 0 or rob.max(initial=0) >= N:
+            raise ValueError(f"robot (M,) rows in [0, {N}) and z (M, 2) expected, got {rob.shape}, {z.shape}")
+        R_i = np.broadcast_to(np.asarray(R, dtype=np.float64), (M, 2, 2)).copy()
+        accepted = np.zeros(M, dtype=bool)
+        for group in _rounds(rob):
+            o = rob[group]
+            H = np.zeros((o.size, 2, 3))
+            H[:, 0, 0] = H[:, 1, 1] = 1.0
+            y = z[group] - self.X[o, :2]
+            R_d = np.zeros_like(R_i[group])
+            accept = self._gate(H, y, o, R_i[group], R_d)
+            if accept.any():
+                fresh = R_i[group] if self.name == "decentralized" else np.zeros_like(R_d)
+                self._apply(o, accept, H, y, R_i[group], R_d, fresh)
+            accepted[group] = accept
+        return accepted
+
+    def _gate(self, H, y, o, R_i, R_d) -> NDArray[np.bool_]:
+        S = H @ (self.P_i[o] + self.P_d[o]) @ np.swapaxes(H, -1, -2) + R_i + R_d
+        with np.errstate(invalid="ignore"):
+            accept = nis_2d(S, y) <= self.gate_threshold
+        self.used += int(accept.sum())
+        self.gated += int(accept.size - accept.sum())
+        return accept
+
+    def _apply(self, o, accept, H, y, R_i, R_d, R_fresh) -> None:
+        a = np.flatnonzero(accept)
+        k = o[a]
+        x, P_i, P_d, omega = fuse(self.X[k], self.P_i[k], self.P_d[k], H[a], y[a], R_i[a], R_d[a], R_fresh[a])
+        x[:, 2] = models.wrap_angle(x[:, 2])
+        self.X[k], self.P_i[k], self.P_d[k] = x, P_i, P_d
+        self.omega.append(omega)

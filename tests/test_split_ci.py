@@ -1,0 +1,167 @@
+"""Decentralized cooperative localization (estimator/split_ci.py): locality, the fusion against closed
+forms, and consistency.
+
+Locality is the point of these filters: an agent's update may use only its own prior, its own measurements
+and what its measured neighbours broadcast, so perturbing one measurement must leave every other agent's
+update bit-identical.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+
+from estimator.base import InitialState, Motion
+from estimator.measurements import Measurements, RangeAzimuth
+from estimator.split_ci import KINDS, OMEGAS, SplitCIFollowers, SplitCIUnicycle, fuse
+from tests.test_estimator_filters import AZIMUTH_STD, DT, LEADERS, PAPER, RANGE_STD, SIGMA_ACCEL, simulate
+
+
+def followers(kind: str, compass_std: float = 0.0, gps_std: float = 0.0) -> SplitCIFollowers:
+    return SplitCIFollowers(
+        kind, n_agents=PAPER.n, leader_index=LEADERS, follower_index=PAPER.followers, dt=DT,
+        process_accel_std=SIGMA_ACCEL, range_std=RANGE_STD, azimuth_std=AZIMUTH_STD, gps_std=gps_std,
+        compass_std=compass_std, initial_position_std=0.5, initial_velocity_std=0.1, gate_probability=0.9999,
+    )  # fmt: skip
+
+
+def warmed(kind: str, steps, k: int, **kw) -> SplitCIFollowers:
+    f = followers(kind, **kw)
+    f.reset(InitialState(steps[0].r, steps[0].v), np.random.default_rng(3))
+    for step in steps[:k]:
+        f.update(step.measurements)
+        f.predict(Motion(step.u, DT))
+    return f
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("compass_std", [0.0, 0.01])
+def test_perturbing_one_measurement_changes_only_its_observer(kind, compass_std):
+    steps = simulate(PAPER, 40, seed=2)
+    step = steps[30]
+    rel = step.measurements.relative
+    m = int(np.flatnonzero((rel.observer == 9) & (rel.target == 7))[0])  # 10 measures 8 (rows 9 and 7)
+    z = rel.z.copy()
+    z[m] += [0.02, 0.003]
+    perturbed = Measurements(step.measurements.gps_r, RangeAzimuth(rel.observer, rel.target, z))
+    a, b = warmed(kind, steps, 30, compass_std=compass_std), warmed(kind, steps, 30, compass_std=compass_std)
+    a.update(step.measurements)
+    b.update(perturbed)
+    changed = np.flatnonzero(np.any(a.x != b.x, axis=1) | np.any(a.P_i != b.P_i, axis=(1, 2)))
+    assert np.asarray(PAPER.followers)[changed].tolist() == [9]  # agent 10 only: the rows of everyone else are equal
+    for name in ("x", "P_i", "P_d"):
+        other = np.arange(len(PAPER.followers)) != 6
+        assert_array_equal(getattr(a, name)[other], getattr(b, name)[other])
+
+
+def test_an_agent_measuring_nobody_keeps_its_prediction():
+    steps = simulate(PAPER, 5, seed=4)
+    f = warmed("decentralized", steps, 4)
+    before = f.x.copy(), f.P_i.copy(), f.P_d.copy()
+    rel = steps[4].measurements.relative
+    only_10 = rel.observer == 9
+    f.update(
+        Measurements(
+            steps[4].measurements.gps_r, RangeAzimuth(rel.observer[only_10], rel.target[only_10], rel.z[only_10])
+        )
+    )
+    assert_array_equal(f.x[:6], before[0][:6]) and assert_array_equal(f.P_i[:6], before[1][:6])
+
+
+def test_the_fusion_is_a_kalman_update_when_nothing_is_dependent():
+    """P_d = 0 and R_d = 0: split CI is the Kalman filter, written out here."""
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(5, 4))
+    A = rng.normal(size=(5, 4, 4))
+    P = A @ np.swapaxes(A, 1, 2) + np.eye(4)
+    H = rng.normal(size=(5, 2, 4))
+    y = rng.normal(size=(5, 2))
+    R = 0.1 * np.eye(2) + np.zeros((5, 2, 2))
+    xs, P_i, P_d, omega = fuse(x, P, 0 * P, H, y, R, 0 * R, R)
+    for m in range(5):
+        S = H[m] @ P[m] @ H[m].T + R[m]
+        K = P[m] @ H[m].T @ np.linalg.inv(S)
+        assert_allclose(xs[m], x[m] + K @ y[m], rtol=1e-12)
+        assert_allclose(P_i[m], (np.eye(4) - K @ H[m]) @ P[m], rtol=1e-10, atol=1e-12)
+    assert_allclose(P_d, 0.0, atol=1e-12)
+
+
+def test_the_fusion_bounds_every_correlation_of_the_dependent_parts():
+    """Covariance intersection's promise: for any correlation between the two dependent parts, the fused
+    covariance bounds the actual error covariance (checked exactly, with the actual gain)."""
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        n = 2
+        Ai, Ad = rng.normal(size=(n, n)), rng.normal(size=(n, n))
+        P_i, P_d = Ai @ Ai.T + 0.1 * np.eye(n), Ad @ Ad.T
+        Bi, Bd = rng.normal(size=(2, 2)), rng.normal(size=(2, 2))
+        R_i, R_d = Bi @ Bi.T + 0.1 * np.eye(2), Bd @ Bd.T
+        H = np.eye(2)
+        _, Pi_post, Pd_post, omega = fuse(np.zeros((1, n)), P_i[None], P_d[None], H[None], np.zeros((1, 2)),
+                                          R_i[None], R_d[None], R_i[None])  # fmt: skip
+        # the worst correlation: the prior's and the measurement's dependent errors, C = L_p V L_mᵀ for any
+        # orthogonal V (|C| as large as the two parts allow); the gain of the chosen ω
+        P1 = P_d / omega[0] + P_i
+        R1 = R_d / (1 - omega[0]) + R_i if omega[0] < 1 else R_i + R_d
+        K = P1 @ H.T @ np.linalg.inv(H @ P1 @ H.T + R1)
+        Lp, Lm = np.linalg.cholesky(P_d + 1e-12 * np.eye(n)), np.linalg.cholesky(R_d + 1e-12 * np.eye(2))
+        for angle in np.linspace(0, 2 * np.pi, 9):
+            for flip in (1.0, -1.0):
+                V = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]) @ np.diag([1, flip])
+                C = Lp @ V @ Lm.T  # cov(prior dependent error, measurement dependent error)
+                I_KH = np.eye(n) - K @ H
+                actual = I_KH @ (P_i + P_d) @ I_KH.T + K @ (R_i + R_d) @ K.T + I_KH @ C @ (-K.T) + (-K) @ C.T @ I_KH.T
+                assert np.linalg.eigvalsh(Pi_post[0] + Pd_post[0] - actual).min() > -1e-9
+
+
+def test_omega_is_chosen_on_its_grid_and_exact_updates_are_marked():
+    steps = simulate(PAPER, 30, seed=5)
+    f = warmed("decentralized", steps, 30)
+    omega = np.concatenate(f.omega)
+    inside = (omega > 0) & (omega < 1)
+    assert np.isin(omega[inside], OMEGAS).all()
+    assert 0 < inside.mean() < 1  # some fusions are exact (anchors), others intersect
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_unicycle_version_is_local_too(kind):
+    rng = np.random.default_rng(6)
+    landmarks = np.array([[3.0, 0.0], [0.0, 3.0]])
+    f = SplitCIUnicycle(kind, n_robots=4, landmarks=landmarks, landmark_cov=np.zeros((2, 2, 2)), gate_probability=None)
+    x0 = rng.normal(size=(4, 3))
+    f.reset(x0, np.diag([0.04, 0.04, 0.01]))
+    f.update([0, 1], [4, 5], [[3.0, 0.1], [3.0, -0.2]], np.diag([0.01, 0.001]))  # landmarks: anchors
+    g = SplitCIUnicycle(kind, n_robots=4, landmarks=landmarks, landmark_cov=np.zeros((2, 2, 2)), gate_probability=None)
+    g.reset(x0, np.diag([0.04, 0.04, 0.01]))
+    g.update([0, 1], [4, 5], [[3.0, 0.1], [3.0, -0.2]], np.diag([0.01, 0.001]))
+    z = np.array([[1.5, 0.3], [2.0, -1.0], [1.0, 2.0]])
+    f.update([2, 3, 2], [0, 1, 3], z, np.diag([0.01, 0.001]))
+    z[1] += [0.05, 0.01]  # robot 3's measurement of robot 1
+    g.update([2, 3, 2], [0, 1, 3], z, np.diag([0.01, 0.001]))
+    assert_array_equal(f.X[[0, 1, 2]], g.X[[0, 1, 2]]) and not np.array_equal(f.X[3], g.X[3])
+    assert_array_equal(f.P_d[[0, 1, 2]], g.P_d[[0, 1, 2]])
+
+
+@pytest.mark.parametrize("ci", [False, True])
+def test_omega_minimises_the_posterior_determinant_over_the_grid(ci):
+    """The closed-form score picks the grid point a brute-force search over full posteriors picks."""
+    from estimator.split_ci import _best_omega
+
+    rng = np.random.default_rng(8)
+    M, n = 50, 4
+    A, B = rng.normal(size=(M, n, n)), rng.normal(size=(M, n, n))
+    P_i = np.zeros((M, n, n)) if ci else A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(n)
+    P_d = B @ np.swapaxes(B, 1, 2) + 0.05 * np.eye(n)
+    C, D = rng.normal(size=(M, 2, 2)), rng.normal(size=(M, 2, 2))
+    R_i, R_d = C @ np.swapaxes(C, 1, 2) + 0.01 * np.eye(2), D @ np.swapaxes(D, 1, 2) + 0.01 * np.eye(2)
+    H = rng.normal(size=(M, 2, n))
+    best = _best_omega(P_i, P_d, H, R_i, R_d)
+    for m in range(M):
+        dets = []
+        for w in OMEGAS:
+            P1, R1 = P_d[m] / w + P_i[m], R_d[m] / (1 - w) + R_i[m]
+            K = P1 @ H[m].T @ np.linalg.inv(H[m] @ P1 @ H[m].T + R1)
+            I_KH = np.eye(n) - K @ H[m]
+            dets.append(np.linalg.slogdet(I_KH @ P1 @ I_KH.T + K @ R1 @ K.T)[1])
+        assert best[m] == int(np.argmin(dets)), m
