@@ -4,10 +4,11 @@ Every agent keeps only its own state and covariance, and at each measurement tim
 with what each measured neighbour broadcast: that neighbour's estimate and covariance (for split CI, the
 covariance split into an independent and a dependent part). No matrix spans more than one agent plus the
 one neighbour being fused, and agent i's update is a function of its own prior, its own measurements and
-its targets' broadcasts only (:func:`fuse` is the step one robot runs). All agents broadcast their priors of
-the current time, so the updates of one time do not depend on each other; an agent that measures several
-neighbours fuses them one after another. Everything is vectorised over the agents that fuse at once, so a
-step costs O(measurements) and memory is O(agents).
+its targets' broadcasts only (:func:`fuse` is the step one robot runs). A target broadcasts once it has fused
+its own measurements of the time, so the measurements of one time are fused in waves (:func:`_waves`: first
+those of anchors, then those whose target is done; agents measuring each other in a cycle use what they
+have); an agent that measures several neighbours fuses them one after another. Everything is vectorised
+over the agents that fuse at once, so a step costs O(measurements) and memory is O(agents).
 
 **Split covariance intersection** (kind ``decentralized``; Julier & Uhlmann 2001, Li & Nashashibi 2013).
 An estimate's covariance is ``P = P_i + P_d``: ``P_i`` holds errors known to be independent of everybody
@@ -46,6 +47,7 @@ from estimator.base import Estimate, InitialState, Motion
 from estimator.covariance import gate_threshold, nis_2d
 from estimator.leaders import LeaderTracker
 from estimator.measurements import Measurements
+from estimator.unicycle import check_fixes, check_landmarks, check_relative, check_start, compound, compound_jacobians
 
 KINDS = ("decentralized", "ci")
 OMEGAS = (np.arange(40) + 0.5) / 40  # the grid ω is chosen on, in (0, 1)
@@ -154,6 +156,27 @@ def _best_omega(P_i, P_d, H, R_i, R_d) -> NDArray[np.int64]:
     R1 = R_d[None] / (1.0 - w)[..., None, None] + R_i[None]  # (G, M, 2, 2)
     S = A[None] / w[..., None, None] + B[None] + R1
     return np.argmin(logdet_P1 + _logdet2(R1) - _logdet2(S), axis=0)
+
+
+def _waves(observer: NDArray[np.int64], target: NDArray[np.int64], row: NDArray[np.int64]) -> list[NDArray[np.int64]]:
+    """Measurement indices in waves: a measurement waits until its target has fused its own measurements.
+
+    First the measurements of anchors (leaders: ``row < 0``), then, wave after wave, those whose target has
+    nothing left to fuse, so that each observer fuses its targets' estimates of this time, as each target
+    broadcasts once it is done. Agents that measure each other in a cycle are fused together in the last wave
+    with what they had.
+    """
+    pending = np.ones(observer.size, dtype=bool)
+    waves = []
+    while pending.any():
+        busy = np.zeros(row.size, dtype=bool)
+        busy[observer[pending]] = True  # agents that still have measurements to fuse
+        ready = pending & ~busy[target]
+        if not ready.any():  # a cycle: fuse what is left with the current broadcasts
+            ready = pending.copy()
+        waves.append(np.flatnonzero(ready))
+        pending &= ~ready
+    return waves
 
 
 def _rounds(observer: NDArray[np.int64]) -> list[NDArray[np.int64]]:
@@ -301,9 +324,10 @@ class SplitCIFollowers:
         obs, tgt, z = obs[keep], tgt[keep], z[keep]
         if np.any(obs == tgt):
             raise ValueError("relative: an agent cannot measure itself (observer == target)")
-        p_b, Ci_b, Cd_b = self.broadcasts()  # priors of this time: every update below reads these only
-        for group in _rounds(obs):
-            self._fuse(obs[group], tgt[group], z[group], p_b, Ci_b, Cd_b)
+        for wave in _waves(obs, tgt, self._row):
+            p_b, Ci_b, Cd_b = self.broadcasts()  # the targets' current estimates
+            for group in _rounds(obs[wave]):
+                self._fuse(obs[wave][group], tgt[wave][group], z[wave][group], p_b, Ci_b, Cd_b)
 
     def _fuse(self, obs, tgt, z, p_b, Ci_b, Cd_b) -> None:
         k = self._row[obs]
@@ -368,8 +392,8 @@ class SplitCIUnicycle:
     use (``reset``, ``predict_increment``, ``update``, ``update_position``, ``poses``,
     ``position_covariances``, ``pose_covariances``, ``x``, ``used``, ``gated``, settable ``landmarks``).
     Subjects ``0..N-1`` are the robots, ``N..N+L-1`` the landmarks (anchors, independent survey error).
-    In one :meth:`update` every robot fuses its own measurements, one after another, with the broadcasts
-    (pose position and covariance split) its targets had at the start of the update.
+    In one :meth:`update` every robot fuses its own measurements, one after another, with what its targets
+    broadcast once they have fused theirs (pose position and covariance split; :func:`_waves`).
 
     Parameters
     ----------
@@ -395,26 +419,13 @@ class SplitCIUnicycle:
         self.n_robots = int(n_robots)
         if self.n_robots < 1:
             raise ValueError(f"n_robots must be >= 1, got {n_robots!r}")
-        lm = np.zeros((0, 2)) if landmarks is None else np.asarray(landmarks, dtype=np.float64)
-        if lm.ndim != 2 or lm.shape[1] != 2:
-            raise ValueError(f"landmarks: expected shape (L, 2), got {lm.shape}")
-        self.landmarks = lm
-        cov = np.zeros((lm.shape[0], 2, 2)) if landmark_cov is None else np.asarray(landmark_cov, dtype=np.float64)
-        if cov.shape != (lm.shape[0], 2, 2):
-            raise ValueError(f"landmark_cov: expected shape ({lm.shape[0]}, 2, 2), got {cov.shape}")
-        self.landmark_cov = cov
+        self.landmarks, self.landmark_cov = check_landmarks(landmarks, landmark_cov)
         self.gate_threshold = gate_threshold(gate_probability)
         self.X: NDArray[np.float64] | None = None
 
     def reset(self, x0: ArrayLike, P0: ArrayLike) -> None:
         """Start from poses ``x0`` (N, 3) with covariance ``P0`` (3, 3) or (N, 3, 3), all independent."""
-        N = self.n_robots
-        x0 = np.asarray(x0, dtype=np.float64)
-        if x0.shape != (N, 3):
-            raise ValueError(f"x0: expected shape ({N}, 3), got {x0.shape}")
-        P0 = np.broadcast_to(np.asarray(P0, dtype=np.float64), (N, 3, 3)).copy()
-        self.X = x0.copy()
-        self.X[:, 2] = models.wrap_angle(self.X[:, 2])
+        self.X, P0 = check_start(x0, P0, self.n_robots)
         zero = np.zeros_like(P0)
         self.P_i, self.P_d = (P0, zero) if self.name == "decentralized" else (zero, P0)
         self.used = self.gated = 0
@@ -444,8 +455,6 @@ class SplitCIUnicycle:
 
     def predict_increment(self, delta: ArrayLike, cov: ArrayLike) -> None:
         """Compound every robot's pose with its odometry increment; its noise is the robot's own."""
-        from estimator.unicycle import compound, compound_jacobians  # the unicycle family's motion model
-
         self._check_ready()
         N = self.n_robots
         D, Sig = np.asarray(delta, dtype=np.float64), np.asarray(cov, dtype=np.float64)
@@ -470,27 +479,20 @@ class SplitCIUnicycle:
         """
         self._check_ready()
         N = self.n_robots
-        obs = np.atleast_1d(np.asarray(observer, dtype=np.int64))
-        tgt = np.atleast_1d(np.asarray(target, dtype=np.int64))
-        z = np.asarray(z, dtype=np.float64).reshape(-1, 2)
+        obs, tgt, z = check_relative(observer, target, z, N, self.landmarks.shape[0])
         M = obs.size
-        if tgt.shape != (M,) or z.shape != (M, 2):
-            raise ValueError(f"observer (M,), target (M,), z (M, 2) expected, got {obs.shape}, {tgt.shape}, {z.shape}")
-        if obs.min(initial=0) < 0 or obs.max(initial=0) >= N:
-            raise ValueError(f"observer rows must be in [0, {N})")
-        if tgt.min(initial=0) < 0 or tgt.max(initial=0) >= N + self.landmarks.shape[0]:
-            raise ValueError(f"target rows must be in [0, {N + self.landmarks.shape[0]})")
-        if np.any(obs == tgt):
-            raise ValueError("a robot cannot measure itself (observer == target)")
         R = np.broadcast_to(np.asarray(R, dtype=np.float64), (M, 2, 2))
         accepted = np.zeros(M, dtype=bool)
-        # the broadcasts of this time: robots' positions and covariance splits, landmarks' surveys
         L = self.landmarks.shape[0]
-        p_b = np.concatenate([self.X[:, :2], self.landmarks])
-        Ci_b = np.concatenate([self.P_i[:, :2, :2], self.landmark_cov])
-        Cd_b = np.concatenate([self.P_d[:, :2, :2], np.zeros((L, 2, 2))])
-        for group in _rounds(obs):
-            accepted[group] = self._fuse(obs[group], tgt[group], z[group], R[group], p_b, Ci_b, Cd_b)
+        subjects = np.concatenate([np.arange(N), np.full(L, -1)])  # landmarks are anchors
+        for wave in _waves(obs, tgt, subjects):
+            # what the targets broadcast now: robots' positions and covariance splits, landmarks' surveys
+            p_b = np.concatenate([self.X[:, :2], self.landmarks])
+            Ci_b = np.concatenate([self.P_i[:, :2, :2], self.landmark_cov])
+            Cd_b = np.concatenate([self.P_d[:, :2, :2], np.zeros((L, 2, 2))])
+            for group in _rounds(obs[wave]):
+                g = wave[group]
+                accepted[g] = self._fuse(obs[g], tgt[g], z[g], R[g], p_b, Ci_b, Cd_b)
         return accepted
 
     def _fuse(self, o, t, z, R, p_b, Ci_b, Cd_b) -> NDArray[np.bool_]:
@@ -512,12 +514,8 @@ class SplitCIUnicycle:
     def update_position(self, robot: ArrayLike, z: ArrayLike, R: ArrayLike) -> NDArray[np.bool_]:
         """Absolute position fixes (GPS) ``z`` (M, 2) [m] of ``robot`` rows: independent measurements."""
         self._check_ready()
-        N = self.n_robots
-        rob = np.atleast_1d(np.asarray(robot, dtype=np.int64))
-        z = np.asarray(z, dtype=np.float64).reshape(-1, 2)
+        rob, z = check_fixes(robot, z, self.n_robots)
         M = rob.size
-        if z.shape != (M, 2) or rob.min(initial=0) < 0 or rob.max(initial=0) >= N:
-            raise ValueError(f"robot (M,) rows in [0, {N}) and z (M, 2) expected, got {rob.shape}, {z.shape}")
         R_i = np.broadcast_to(np.asarray(R, dtype=np.float64), (M, 2, 2)).copy()
         accepted = np.zeros(M, dtype=bool)
         for group in _rounds(rob):

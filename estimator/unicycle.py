@@ -235,6 +235,60 @@ def odometry_increments(
 # the filter
 
 
+# ----------------------------------------------------------------------------------------------------------
+# argument checks shared by the unicycle filters (UnicycleCL here, SplitCIUnicycle in split_ci.py)
+
+
+def check_landmarks(landmarks: ArrayLike | None, landmark_cov: ArrayLike | None) -> tuple[NDArray, NDArray]:
+    """Landmarks (L, 2) [m] and their survey covariances (L, 2, 2) [m²] (zero when None)."""
+    lm = np.zeros((0, 2)) if landmarks is None else np.asarray(landmarks, dtype=np.float64)
+    if lm.ndim != 2 or lm.shape[1] != 2:
+        raise ValueError(f"landmarks: expected shape (L, 2), got {lm.shape}")
+    L = lm.shape[0]
+    cov = np.zeros((L, 2, 2)) if landmark_cov is None else np.asarray(landmark_cov, dtype=np.float64)
+    if cov.shape != (L, 2, 2):
+        raise ValueError(f"landmark_cov: expected shape ({L}, 2, 2), got {cov.shape}")
+    return lm, cov
+
+
+def check_start(x0: ArrayLike, P0: ArrayLike, n_robots: int) -> tuple[NDArray, NDArray]:
+    """Poses (N, 3), headings wrapped, and their covariances broadcast to (N, 3, 3)."""
+    x = np.asarray(x0, dtype=np.float64)
+    if x.shape != (n_robots, 3):
+        raise ValueError(f"x0: expected shape ({n_robots}, 3), got {x.shape}")
+    x = x.copy()
+    x[:, 2] = models.wrap_angle(x[:, 2])
+    return x, np.broadcast_to(np.asarray(P0, dtype=np.float64), (n_robots, 3, 3)).copy()
+
+
+def check_relative(
+    observer: ArrayLike, target: ArrayLike, z: ArrayLike, n_robots: int, n_landmarks: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+    """A batch of range/bearing measurements: observer (M,) robot rows, target (M,) subject rows, z (M, 2)."""
+    obs = np.atleast_1d(np.asarray(observer, dtype=np.int64))
+    tgt = np.atleast_1d(np.asarray(target, dtype=np.int64))
+    z = np.asarray(z, dtype=np.float64).reshape(-1, 2)
+    M = obs.size
+    if tgt.shape != (M,) or z.shape != (M, 2) or obs.ndim != 1:
+        raise ValueError(f"observer (M,), target (M,), z (M, 2) expected, got {obs.shape}, {tgt.shape}, {z.shape}")
+    if obs.min(initial=0) < 0 or obs.max(initial=0) >= n_robots:
+        raise ValueError(f"observer rows must be in [0, {n_robots})")
+    if tgt.min(initial=0) < 0 or tgt.max(initial=0) >= n_robots + n_landmarks:
+        raise ValueError(f"target rows must be in [0, {n_robots + n_landmarks})")
+    if np.any(obs == tgt):
+        raise ValueError("a robot cannot measure itself (observer == target)")
+    return obs, tgt, z
+
+
+def check_fixes(robot: ArrayLike, z: ArrayLike, n_robots: int) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """A batch of position fixes: robot (M,) rows and z (M, 2) [m]."""
+    rob = np.atleast_1d(np.asarray(robot, dtype=np.int64))
+    z = np.asarray(z, dtype=np.float64).reshape(-1, 2)
+    if z.shape != (rob.size, 2) or rob.min(initial=0) < 0 or rob.max(initial=0) >= n_robots:
+        raise ValueError(f"robot (M,) rows in [0, {n_robots}) and z (M, 2) expected, got {rob.shape}, {z.shape}")
+    return rob, z
+
+
 class UnicycleCL:
     """Cooperative-localization EKF of N unicycle robots (see the module docstring for the kinds).
 
@@ -281,15 +335,7 @@ class UnicycleCL:
         if self.n_robots < 1:
             raise ValueError(f"n_robots must be >= 1, got {n_robots!r}")
         N = self.n_robots
-        lm = np.zeros((0, 2)) if landmarks is None else np.asarray(landmarks, dtype=np.float64)
-        if lm.ndim != 2 or lm.shape[1] != 2:
-            raise ValueError(f"landmarks: expected shape (L, 2), got {lm.shape}")
-        self.landmarks = lm
-        L = lm.shape[0]
-        cov = np.zeros((L, 2, 2)) if landmark_cov is None else np.asarray(landmark_cov, dtype=np.float64)
-        if cov.shape != (L, 2, 2):
-            raise ValueError(f"landmark_cov: expected shape ({L}, 2, 2), got {cov.shape}")
-        self.landmark_cov = cov
+        self.landmarks, self.landmark_cov = check_landmarks(landmarks, landmark_cov)
         self.gate_threshold = gate_threshold(gate_probability)
         keep = np.eye(N, dtype=bool)
         if kind == "joint":
@@ -311,12 +357,8 @@ class UnicycleCL:
     def reset(self, x0: ArrayLike, P0: ArrayLike) -> None:
         """Start from poses ``x0`` (N, 3) [m, m, rad] with covariance ``P0`` (3, 3) for every robot or (N, 3, 3)."""
         N = self.n_robots
-        x0 = np.asarray(x0, dtype=np.float64)
-        if x0.shape != (N, 3):
-            raise ValueError(f"x0: expected shape ({N}, 3), got {x0.shape}")
-        P0 = np.broadcast_to(np.asarray(P0, dtype=np.float64), (N, 3, 3))
-        self.x = x0.ravel().copy()
-        self.x[2::3] = models.wrap_angle(self.x[2::3])
+        x0, P0 = check_start(x0, P0, N)
+        self.x = x0.ravel()
         self.P = np.zeros((3 * N, 3 * N))
         k = np.arange(N)
         self.P.reshape(N, 3, N, 3)[k, :, k, :] = P0
@@ -432,18 +474,8 @@ class UnicycleCL:
         """
         self._check_ready()
         N = self.n_robots
-        obs = np.atleast_1d(np.asarray(observer, dtype=np.int64))
-        tgt = np.atleast_1d(np.asarray(target, dtype=np.int64))
-        z = np.asarray(z, dtype=np.float64).reshape(-1, 2)
+        obs, tgt, z = check_relative(observer, target, z, N, self.landmarks.shape[0])
         M = obs.size
-        if tgt.shape != (M,) or z.shape != (M, 2) or obs.ndim != 1:
-            raise ValueError(f"observer (M,), target (M,), z (M, 2) expected, got {obs.shape}, {tgt.shape}, {z.shape}")
-        if obs.min(initial=0) < 0 or obs.max(initial=0) >= N:
-            raise ValueError(f"observer rows must be in [0, {N})")
-        if tgt.min(initial=0) < 0 or tgt.max(initial=0) >= N + self.landmarks.shape[0]:
-            raise ValueError(f"target rows must be in [0, {N + self.landmarks.shape[0]})")
-        if np.any(obs == tgt):
-            raise ValueError("a robot cannot measure itself (observer == target)")
         R = np.broadcast_to(np.asarray(R, dtype=np.float64), (M, 2, 2)).copy()
         if self.name == "odometry" or M == 0:
             return np.zeros(M, dtype=bool)
@@ -492,11 +524,8 @@ class UnicycleCL:
         """
         self._check_ready()
         N = self.n_robots
-        rob = np.atleast_1d(np.asarray(robot, dtype=np.int64))
-        z = np.asarray(z, dtype=np.float64).reshape(-1, 2)
+        rob, z = check_fixes(robot, z, N)
         M = rob.size
-        if z.shape != (M, 2) or rob.min(initial=0) < 0 or rob.max(initial=0) >= N:
-            raise ValueError(f"robot (M,) rows in [0, {N}) and z (M, 2) expected, got {rob.shape}, {z.shape}")
         R = np.broadcast_to(np.asarray(R, dtype=np.float64), (M, 2, 2)).copy()
         if self.name == "odometry" or M == 0:
             return np.zeros(M, dtype=bool)

@@ -137,10 +137,24 @@ def test_the_unicycle_version_is_local_too(kind):
     g.update([0, 1], [4, 5], [[3.0, 0.1], [3.0, -0.2]], np.diag([0.01, 0.001]))
     z = np.array([[1.5, 0.3], [2.0, -1.0], [1.0, 2.0]])
     f.update([2, 3, 2], [0, 1, 3], z, np.diag([0.01, 0.001]))
-    z[1] += [0.05, 0.01]  # robot 3's measurement of robot 1
+    z[0] += [0.05, 0.01]  # robot 2's measurement of robot 0: nobody fuses robot 2 this time
     g.update([2, 3, 2], [0, 1, 3], z, np.diag([0.01, 0.001]))
-    assert_array_equal(f.X[[0, 1, 2]], g.X[[0, 1, 2]]) and not np.array_equal(f.X[3], g.X[3])
-    assert_array_equal(f.P_d[[0, 1, 2]], g.P_d[[0, 1, 2]])
+    assert_array_equal(f.X[[0, 1, 3]], g.X[[0, 1, 3]]) and not np.array_equal(f.X[2], g.X[2])
+    assert_array_equal(f.P_d[[0, 1, 3]], g.P_d[[0, 1, 3]])
+
+
+def test_a_target_broadcasts_after_fusing_its_own_measurements():
+    """Robot 2 measures robot 3, which measures robot 1: robot 2 fuses robot 3's estimate of this time."""
+    landmarks = np.zeros((0, 2))
+    x0 = np.array([[0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [0.0, 3.0, 0.0], [2.0, 2.0, 0.5]])
+    out = []
+    for z31 in ([2.83, -1.3], [2.90, -1.3]):
+        f = SplitCIUnicycle("decentralized", n_robots=4, landmarks=landmarks, gate_probability=None)
+        f.reset(x0, np.diag([0.04, 0.04, 0.01]))
+        f.update([2, 3], [3, 1], [[2.24, -0.46], z31], np.diag([0.01, 0.001]))
+        out.append(f.X.copy())
+    assert_array_equal(out[0][[0, 1]], out[1][[0, 1]])
+    assert not np.array_equal(out[0][2], out[1][2]) and not np.array_equal(out[0][3], out[1][3])
 
 
 @pytest.mark.parametrize("ci", [False, True])
