@@ -92,7 +92,7 @@ def main() -> None:
             print(f"  {kind:14s} N = {n:5d}: {1e3 * t:8.2f} ms/step, {1e6 * per_agent[kind, n]:7.1f} us per follower, "
                   f"{ratio:.2f}x the N = 10 figure (target <= {FLAT_TARGET})")  # fmt: skip
     for n in (10, 100):
-        t = seconds_per_step("joint", n, max(5, args.steps // 5))
+        t = seconds_per_step("joint", n, max(10, args.steps // 2))
         per_agent["joint", n] = t / (n - 3)
         print(f"  {'joint':14s} N = {n:5d}: {1e3 * t:8.2f} ms/step, {1e6 * per_agent['joint', n]:7.1f} us per follower")
     speedup = per_agent["joint", 100] / per_agent["decentralized", 100]
