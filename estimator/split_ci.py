@@ -111,15 +111,22 @@ def fuse(
     w = np.broadcast_to(OMEGAS[:, None], (OMEGAS.size, M)).copy()  # (G, M)
     w[:, meas_free] = 1.0
     w[:, prior_free & ~meas_free] = 0.0
-    best = np.zeros(M, dtype=np.int64)
-    search = np.flatnonzero(~exact)
-    if search.size:
+    if not exact.any():  # the common case, without the masking below (the same arithmetic)
+        omega = OMEGAS[_best_omega(P_i, P_d, H, R_i, R_d)]
+        P1 = P_d / omega[:, None, None] + P_i
+        R1 = R_d / (1.0 - omega)[:, None, None] + R_i
+    elif exact.all():
+        omega = w[0]
+        P1, R1 = P_i + P_d, R_i + R_d
+    else:
+        best = np.zeros(M, dtype=np.int64)
+        search = np.flatnonzero(~exact)
         best[search] = _best_omega(P_i[search], P_d[search], H[search], R_i[search], R_d[search])
-    m = np.arange(M)
-    omega = w[best, m]
-    P1 = np.where(exact[:, None, None], P_i + P_d, P_d / np.where(exact, 1.0, omega)[:, None, None] + P_i)
-    with np.errstate(divide="ignore"):
-        R1 = np.where(exact[:, None, None], R_i + R_d, R_d / np.where(exact, 0.5, 1.0 - omega)[:, None, None] + R_i)
+        omega = w[best, np.arange(M)]
+        P1 = np.where(exact[:, None, None], P_i + P_d, P_d / np.where(exact, 1.0, omega)[:, None, None] + P_i)
+        with np.errstate(divide="ignore"):
+            safe = np.where(exact, 0.5, 1.0 - omega)[:, None, None]
+            R1 = np.where(exact[:, None, None], R_i + R_d, R_d / safe + R_i)
     PHt = P1 @ np.swapaxes(H, -1, -2)  # (M, n, 2)
     S = H @ PHt + R1
     K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)  # P1 Hᵀ S⁻¹
@@ -141,21 +148,36 @@ def _best_omega(P_i, P_d, H, R_i, R_d) -> NDArray[np.int64]:
     M, n = P_i.shape[:2]
     w = OMEGAS[:, None]  # (G, 1)
     ci = ~P_i.reshape(M, -1).any(axis=1)
-    logdet_P1 = np.empty((OMEGAS.size, M))
-    if ci.any():
-        logdet_P1[:, ci] = _logdet(P_d[ci])[None] - n * np.log(w)
-    if (~ci).any():
-        L = np.linalg.cholesky(P_i[~ci])
+
+    def split_logdet(P_i, P_d):
+        L = np.linalg.cholesky(P_i)
         Linv = np.linalg.inv(L)
-        lam = np.linalg.eigvalsh(_sym(Linv @ P_d[~ci] @ np.swapaxes(Linv, -1, -2)))  # (M', n)
+        lam = np.linalg.eigvalsh(_sym(Linv @ P_d @ np.swapaxes(Linv, -1, -2)))  # (M', n)
         lam = np.maximum(lam, 0.0)
         logdet_Pi = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
-        logdet_P1[:, ~ci] = logdet_Pi[None] + np.sum(np.log1p(lam[None] / w[..., None]), axis=-1)
+        return logdet_Pi[None] + np.sum(np.log1p(lam[None] / w[..., None]), axis=-1)
+
+    if not ci.any():  # split CI (the same arithmetic as the masked case, without the copies)
+        logdet_P1 = split_logdet(P_i, P_d)
+    elif ci.all():  # plain CI
+        logdet_P1 = _logdet(P_d)[None] - n * np.log(w)
+    else:
+        logdet_P1 = np.empty((OMEGAS.size, M))
+        logdet_P1[:, ci] = _logdet(P_d[ci])[None] - n * np.log(w)
+        logdet_P1[:, ~ci] = split_logdet(P_i[~ci], P_d[~ci])
     Ht = np.swapaxes(H, -1, -2)
     A, B = H @ P_d @ Ht, H @ P_i @ Ht  # (M, 2, 2)
-    R1 = R_d[None] / (1.0 - w)[..., None, None] + R_i[None]  # (G, M, 2, 2)
-    S = A[None] / w[..., None, None] + B[None] + R1
-    return np.argmin(logdet_P1 + _logdet2(R1) - _logdet2(S), axis=0)
+    # R1 = R_d / (1 - ω) + R_i and S = A / ω + B + R1, entry by entry on the (G, M) grid
+    R1 = [[R_d[:, i, j] / (1.0 - w) + R_i[:, i, j] for j in range(2)] for i in range(2)]
+    S = [[A[:, i, j] / w + B[:, i, j] + R1[i][j] for j in range(2)] for i in range(2)]
+    return np.argmin(logdet_P1 + _logdet_entries(R1) - _logdet_entries(S), axis=0)
+
+
+def _logdet_entries(A: list[list[NDArray[np.float64]]]) -> NDArray[np.float64]:
+    """log det of 2x2 matrices given entry by entry (``A[i][j]`` arrays); inf where not positive."""
+    det = A[0][0] * A[1][1] - A[0][1] * A[1][0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(det > 0, np.log(np.where(det > 0, det, 1.0)), np.inf)
 
 
 def _waves(observer: NDArray[np.int64], target: NDArray[np.int64], row: NDArray[np.int64]) -> list[NDArray[np.int64]]:
@@ -358,9 +380,11 @@ class SplitCIFollowers:
         self.gated += int(M - accept.sum())
         if not accept.any():
             return
-        a = np.flatnonzero(accept)
-        x, P_i_post, P_d_post, omega = fuse(self.x[k[a]], P_i[a], P_d[a], H[a], y[a], R_i[a], R_d[a], R_fresh[a])
-        self.x[k[a]], self.P_i[k[a]], self.P_d[k[a]] = x, P_i_post, P_d_post
+        if not accept.all():
+            a = np.flatnonzero(accept)
+            k, P_i, P_d, H, y, R_i, R_d, R_fresh = k[a], P_i[a], P_d[a], H[a], y[a], R_i[a], R_d[a], R_fresh[a]
+        x, P_i_post, P_d_post, omega = fuse(self.x[k], P_i, P_d, H, y, R_i, R_d, R_fresh)
+        self.x[k], self.P_i[k], self.P_d[k] = x, P_i_post, P_d_post
         self.omega.append(omega)
 
     def estimate(self) -> Estimate:
