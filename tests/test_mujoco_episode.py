@@ -83,3 +83,13 @@ def test_compass_noise_is_in_the_filter_model(mujoco10, monkeypatch):
     monkeypatch.setattr(build, "CooperativeEKF", lambda *a, **k: real(*a, **{**k, "compass_std": 0.0}))
     unmodelled = _compass_nees(setup, runs)
     assert (unmodelled > high).mean() > 0.5
+
+
+@pytest.mark.parametrize("kind", ["joint", "decentralized"])
+def test_all_detections_run_with_every_double_integrator_filter(mujoco10, kind):
+    """plant.all_detections adds the leaders' own detections: the joint filter folds them in (a leader is an
+    anchor), the per-agent filters leave them out (leaders localise by GPS)."""
+    base = mujoco10.scenario
+    scenario = base.replace(plant=dataclasses.replace(base.plant, all_detections=True))
+    result = run_episode(Setup.from_scenario(scenario), RunOptions(seed=1, estimator=kind, duration=1.0))
+    assert np.isfinite(result.r_hat).all()

@@ -169,3 +169,13 @@ def test_full_episode_is_safe_and_estimates_as_well_as_the_double_integrator_fil
     assert unicycle["max_tracking_error_m"] < 1.5 * di["max_tracking_error_m"]
     # the odometry noise is about twice what the physics shows (estimator/unicycle_followers.py): conservative
     assert 0.2 < unicycle["anees"] < 1.5
+
+
+@pytest.mark.parametrize("kind", ["joint", "decentralized"])
+def test_leaders_lidar_detections_enter_no_filter(unicycle10, kind):
+    """With plant.all_detections the leaders' lidars report robots too; leaders localise by GPS, so the
+    filters leave those measurements out instead of failing (as they once did, exit 1)."""
+    base = unicycle10.scenario
+    scenario = base.replace(plant=dataclasses.replace(base.plant, all_detections=True))
+    result = run_episode(Setup.from_scenario(scenario), RunOptions(seed=1, estimator=kind, duration=1.0))
+    assert np.isfinite(result.r_hat).all()
