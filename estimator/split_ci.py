@@ -62,11 +62,13 @@ def _logdet(P: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.where(sign > 0, value, np.inf)
 
 
-def _logdet2(A: NDArray[np.float64]) -> NDArray[np.float64]:
-    """log det of (..., 2, 2) matrices in closed form; inf where not positive."""
-    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(det > 0, np.log(np.where(det > 0, det, 1.0)), np.inf)
+def _propagate(P_i, P_d, F, Q, split: bool):
+    """``F P Fᵀ`` of both parts, the process noise Q joining the independent part (split CI) or, for CI,
+    the dependent one (everything counts as possibly correlated)."""
+    Ft = np.swapaxes(F, -1, -2)
+    if split:
+        return _sym(F @ P_i @ Ft + Q), _sym(F @ P_d @ Ft)
+    return _sym(F @ P_i @ Ft), _sym(F @ P_d @ Ft + Q)
 
 
 def fuse(
@@ -269,6 +271,7 @@ class SplitCIFollowers:
         self.R = np.diag([sr**2, sa**2])
         self.gps_std = models.positive(gps_std, "gps_std", allow_zero=True)
         self.compass_std = models.positive(compass_std, "compass_std", allow_zero=True)
+        self._compass = np.diag([0.0, self.compass_std**2])  # one heading error per observer and scan: dependent
         sp = models.positive(initial_position_std, "initial_position_std")
         sv = models.positive(initial_velocity_std, "initial_velocity_std")
         self._P0_diag = np.array([sp**2, sp**2, sv**2, sv**2])
@@ -311,10 +314,7 @@ class SplitCIFollowers:
         Q = models.double_integrator_Q(motion.dt, self._sigma_accel)
         self.x = self.x @ F.T + u[self.follower_index] @ G.T
         # process noise is each agent's own: independent (for CI, counted as dependent like everything)
-        if self.name == "decentralized":
-            self.P_i, self.P_d = _sym(F @ self.P_i @ F.T + Q), _sym(F @ self.P_d @ F.T)
-        else:
-            self.P_i, self.P_d = _sym(F @ self.P_i @ F.T), _sym(F @ self.P_d @ F.T + Q)
+        self.P_i, self.P_d = _propagate(self.P_i, self.P_d, F, Q, self.name == "decentralized")
         self.leaders.predict(u[self.leader_index], motion.dt)
 
     def broadcasts(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
@@ -358,7 +358,6 @@ class SplitCIFollowers:
         y = models.range_azimuth_residual(z, h)
         H = np.zeros((M, 2, 4))
         H[:, :, :2] = H_a
-        compass = np.diag([0.0, self.compass_std**2])  # one heading error per observer and scan: dependent
         # the sensor's noise is independent of everything; a neighbour's whole error may be correlated with
         # the observer's prior (the observer fused its earlier broadcasts, and errors persist in time), while
         # an anchor's (a leader's fix) is independent of it
@@ -366,7 +365,7 @@ class SplitCIFollowers:
         spread_i = H_b @ Ci_b[tgt] @ np.swapaxes(H_b, -1, -2)
         spread_d = H_b @ Cd_b[tgt] @ np.swapaxes(H_b, -1, -2)
         R_i = self.R + np.where(neighbour[:, None, None], 0.0, spread_i)
-        R_d = compass + spread_d + np.where(neighbour[:, None, None], spread_i, 0.0)
+        R_d = self._compass + spread_d + np.where(neighbour[:, None, None], spread_i, 0.0)
         R_fresh = np.broadcast_to(self.R, (M, 2, 2))
         P_i, P_d = self.P_i[k], self.P_d[k]
         if self.name == "ci":  # everything counts as possibly correlated (an anchor's error is independent)
@@ -487,11 +486,7 @@ class SplitCIUnicycle:
         F, G = compound_jacobians(self.X, D)
         self.X = compound(self.X, D)
         Q = G @ Sig @ np.swapaxes(G, 1, 2)
-        Ft = np.swapaxes(F, 1, 2)
-        if self.name == "decentralized":
-            self.P_i, self.P_d = _sym(F @ self.P_i @ Ft + Q), _sym(F @ self.P_d @ Ft)
-        else:
-            self.P_i, self.P_d = _sym(F @ self.P_i @ Ft), _sym(F @ self.P_d @ Ft + Q)
+        self.P_i, self.P_d = _propagate(self.P_i, self.P_d, F, Q, self.name == "decentralized")
 
     def update(self, observer: ArrayLike, target: ArrayLike, z: ArrayLike, R: ArrayLike) -> NDArray[np.bool_]:
         """Range/body-frame bearing measurements ``z`` (M, 2) of ``target`` subjects by ``observer`` robots.
