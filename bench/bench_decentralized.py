@@ -1,6 +1,6 @@
 """Cost of the per-agent (split) CI filters against the joint filter as the team grows, measured in one run.
 
-    .venv/bin/python bench/bench_decentralized.py [--steps 50]
+    .venv/bin/python bench/bench_decentralized.py [--steps 50] [--repeats 3]
 
 A synthetic team: 3 leaders and N - 3 followers on a jittered grid, each follower measuring its two nearest
 agents (range/azimuth with the paper's noise), moving as double integrators. Printed, for N = 10, 100 and
@@ -58,12 +58,13 @@ def make(kind: str, n: int, leaders, followers, pairs):
     return CooperativeEKF(kind, measures=measures, **common)
 
 
-def seconds_per_step(kind: str, n: int, steps: int) -> float:
+def episode(kind: str, n: int, steps: int):
+    """A pass over ``steps`` pre-drawn steps of the synthetic team, as a function returning seconds per step."""
     r, leaders, followers, pairs = team(n)
     rng = np.random.default_rng(1)
     v = np.zeros_like(r)
+    r0, v0 = r.copy(), v.copy()
     f = make(kind, n, leaders, followers, pairs)
-    f.reset(InitialState(r, v), np.random.default_rng(2))
     data = []
     for _ in range(steps):
         z = models.range_azimuth(r[pairs[:, 0]], r[pairs[:, 1]]) + rng.standard_normal((len(pairs), 2)) * [0.03, 0.01]
@@ -71,30 +72,40 @@ def seconds_per_step(kind: str, n: int, steps: int) -> float:
         u = 0.2 * rng.standard_normal(r.shape)
         data.append((Measurements(r[leaders].copy(), RangeAzimuth(pairs[:, 0], pairs[:, 1], z)), u))
         r, v = r + DT * v, v + DT * (u + SIGMA_A * rng.standard_normal(r.shape))
-    start = time.perf_counter()
-    for m, u in data:
-        f.update(m)
-        f.predict(Motion(u, DT))
-    return (time.perf_counter() - start) / steps
+
+    def one_pass() -> float:
+        f.reset(InitialState(r0, v0), np.random.default_rng(2))
+        start = time.perf_counter()
+        for m, u in data:
+            f.update(m)
+            f.predict(Motion(u, DT))
+        return (time.perf_counter() - start) / steps
+
+    return one_pass
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--steps", type=int, default=50)
+    parser.add_argument("--repeats", type=int, default=3, help="passes per figure; the fastest is kept")
     args = parser.parse_args()
-    print(f"per-follower cost of one update + predict ({args.steps} steps; two measurements per follower)")
-    per_agent: dict[tuple[str, int], float] = {}
+    print(f"per-follower cost of one update + predict ({args.steps} steps, fastest of {args.repeats} interleaved "
+          "passes; two measurements per follower)")  # fmt: skip
+    configs = [(kind, n) for kind in ("decentralized", "ci") for n in (10, 100, 1000)] + [("joint", 10), ("joint", 100)]
+    passes = {(k, n): episode(k, n, max(10, args.steps // 2) if k == "joint" else args.steps) for k, n in configs}
+    seconds = dict.fromkeys(configs, np.inf)
+    for _ in range(args.repeats):  # round-robin, so that a burst of other load on this shared machine hits one
+        for c in configs:  # pass of each figure at most, and the fastest pass of each is kept
+            seconds[c] = min(seconds[c], passes[c]())
+    per_agent = {(k, n): seconds[k, n] / (n - 3) for k, n in configs}
+    for kind, n in configs:
+        line = f"  {kind:14s} N = {n:5d}: {1e3 * seconds[kind, n]:8.2f} ms/step, "
+        line += f"{1e6 * per_agent[kind, n]:7.1f} us per follower"
+        if kind != "joint":
+            line += f", {per_agent[kind, n] / per_agent[kind, 10]:.2f}x the N = 10 figure (target <= {FLAT_TARGET})"
+        print(line)
     for kind in ("decentralized", "ci"):
-        for n in (10, 100, 1000):
-            t = seconds_per_step(kind, n, args.steps)
-            per_agent[kind, n] = t / (n - 3)
-            ratio = per_agent[kind, n] / per_agent[kind, 10]
-            print(f"  {kind:14s} N = {n:5d}: {1e3 * t:8.2f} ms/step, {1e6 * per_agent[kind, n]:7.1f} us per follower, "
-                  f"{ratio:.2f}x the N = 10 figure (target <= {FLAT_TARGET})")  # fmt: skip
-    for n in (10, 100):
-        t = seconds_per_step("joint", n, max(10, args.steps // 2))
-        per_agent["joint", n] = t / (n - 3)
-        print(f"  {'joint':14s} N = {n:5d}: {1e3 * t:8.2f} ms/step, {1e6 * per_agent['joint', n]:7.1f} us per follower")
+        print(f"  {kind}: N = 1000 / N = 100 per follower {per_agent[kind, 1000] / per_agent[kind, 100]:.2f}x")
     speedup = per_agent["joint", 100] / per_agent["decentralized", 100]
     print(f"  joint / decentralized at N = 100: {speedup:.1f}x (target >= {SPEEDUP_TARGET})")
 

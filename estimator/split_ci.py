@@ -52,14 +52,18 @@ from estimator.unicycle import check_fixes, check_landmarks, check_relative, che
 KINDS = ("decentralized", "ci")
 OMEGAS = (np.arange(40) + 0.5) / 40  # the grid ω is chosen on, in (0, 1)
 
+# On the grid, with u = 1/ω and v = 1/(1 - ω): S = u A + v R_d + C (A = H P_d Hᵀ, C = H P_i Hᵀ + R_i) and
+# R1 = v R_d + R_i. Their determinants are linear in the mixed terms m of the pairs below, with the
+# coefficients of the rows of _DET_S and _DET_R1 (one row per grid point).
+_PAIRS = np.array([(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2), (3, 3), (1, 3)])  # of (A, R_d, C, R_i)
+_U, _V = 1.0 / OMEGAS, 1.0 / (1.0 - OMEGAS)
+_ZERO, _HALF = np.zeros_like(_U), np.full_like(_U, 0.5)
+_DET_S = np.stack([_U**2 / 2, _V**2 / 2, _HALF, _U * _V, _U, _V, _ZERO, _ZERO], axis=1)  # (G, 8)
+_DET_R1 = np.stack([_ZERO, _V**2 / 2, _ZERO, _ZERO, _ZERO, _ZERO, _HALF, _V], axis=1)
+
 
 def _sym(P: NDArray[np.float64]) -> NDArray[np.float64]:
     return 0.5 * (P + np.swapaxes(P, -1, -2))
-
-
-def _logdet(P: NDArray[np.float64]) -> NDArray[np.float64]:
-    sign, value = np.linalg.slogdet(P)
-    return np.where(sign > 0, value, np.inf)
 
 
 def _propagate(P_i, P_d, F, Q, split: bool):
@@ -109,34 +113,50 @@ def fuse(
     M, n = x.shape
     prior_free = ~P_d.reshape(M, -1).any(axis=1)  # nothing dependent in the prior: ω -> 0 is exact
     meas_free = ~R_d.reshape(M, -1).any(axis=1)  # nothing dependent in the measurement: ω -> 1 is exact
-    exact = prior_free | meas_free
-    w = np.broadcast_to(OMEGAS[:, None], (OMEGAS.size, M)).copy()  # (G, M)
-    w[:, meas_free] = 1.0
-    w[:, prior_free & ~meas_free] = 0.0
-    if not exact.any():  # the common case, without the masking below (the same arithmetic)
-        omega = OMEGAS[_best_omega(P_i, P_d, H, R_i, R_d)]
-        P1 = P_d / omega[:, None, None] + P_i
-        R1 = R_d / (1.0 - omega)[:, None, None] + R_i
-    elif exact.all():
-        omega = w[0]
-        P1, R1 = P_i + P_d, R_i + R_d
+    search = ~(prior_free | meas_free)
+    omega = np.where(meas_free, 1.0, 0.0)
+    # P1 = P_i + a P_d and R1 = R_i + b R_d, with a = 1/ω and b = 1/(1 - ω) where ω is searched; an exact
+    # update has a = b = 1 (the side with no dependent part plays no role)
+    if search.all():  # the common case, without the masking below (the same arithmetic)
+        best = _best_omega(P_i, P_d, H, R_i, R_d)
+        omega, a, b = OMEGAS[best], _U[best], _V[best]
     else:
-        best = np.zeros(M, dtype=np.int64)
-        search = np.flatnonzero(~exact)
-        best[search] = _best_omega(P_i[search], P_d[search], H[search], R_i[search], R_d[search])
-        omega = w[best, np.arange(M)]
-        P1 = np.where(exact[:, None, None], P_i + P_d, P_d / np.where(exact, 1.0, omega)[:, None, None] + P_i)
-        with np.errstate(divide="ignore"):
-            safe = np.where(exact, 0.5, 1.0 - omega)[:, None, None]
-            R1 = np.where(exact[:, None, None], R_i + R_d, R_d / safe + R_i)
+        a, b = np.ones(M), np.ones(M)
+        if search.any():
+            best = _best_omega(P_i[search], P_d[search], H[search], R_i[search], R_d[search])
+            omega[search], a[search], b[search] = OMEGAS[best], _U[best], _V[best]
+    P1 = P_i + a[:, None, None] * P_d
+    R1 = R_i + b[:, None, None] * R_d
     PHt = P1 @ np.swapaxes(H, -1, -2)  # (M, n, 2)
-    S = H @ PHt + R1
-    K = np.swapaxes(np.linalg.solve(S, np.swapaxes(PHt, -1, -2)), -1, -2)  # P1 Hᵀ S⁻¹
+    K = PHt @ _inv_2x2(H @ PHt + R1)  # P1 Hᵀ S⁻¹
     I_KH = np.eye(n) - K @ H
-    P = _sym(I_KH @ P1 @ np.swapaxes(I_KH, -1, -2) + K @ R1 @ np.swapaxes(K, -1, -2))  # Joseph form
+    # Joseph form of both parts at once: the independent part keeps only the sensor's own noise, the
+    # dependent part takes the rest of P1 (P_d / ω) and of R1; their sum is the Joseph form of (P1, R1)
+    parts = np.stack([P_i, P1 - P_i], axis=1)  # (M, 2, n, n)
+    noise = np.stack([R_fresh, R1 - R_fresh], axis=1)  # (M, 2, 2, 2)
+    A, Kb = I_KH[:, None], K[:, None]
+    post = _sym(A @ parts @ np.swapaxes(A, -1, -2) + Kb @ noise @ np.swapaxes(Kb, -1, -2))
     x_post = x + np.einsum("mij,mj->mi", K, y)
-    P_i_post = _sym(I_KH @ P_i @ np.swapaxes(I_KH, -1, -2) + K @ R_fresh @ np.swapaxes(K, -1, -2))
-    return x_post, P_i_post, _sym(P - P_i_post), omega
+    return x_post, post[:, 0], post[:, 1], omega
+
+
+_SIGN_2x2 = np.array([[1.0, -1.0], [-1.0, 1.0]])
+
+
+def _inv_2x2(S: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Inverses of M 2x2 matrices (M, 2, 2) in closed form, ``adj(S) / det S`` (a batched solve costs more)."""
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    return np.swapaxes(S[:, ::-1, ::-1], -1, -2) * _SIGN_2x2 / det[:, None, None]
+
+
+def _mixed_2x2(X: NDArray[np.float64], Y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``det(X + Y) - det X - det Y`` of 2x2 matrices (..., 2, 2): the bilinear part of the determinant.
+
+    ``det(a X + b Y) = a² det X + a b m(X, Y) + b² det Y``, and ``m(X, X) = 2 det X``. For positive
+    semidefinite X and Y, m(X, Y) >= 0, so a determinant of a positive combination is a sum of terms >= 0.
+    """
+    diagonal = X[..., 0, 0] * Y[..., 1, 1] + X[..., 1, 1] * Y[..., 0, 0]
+    return diagonal - X[..., 0, 1] * Y[..., 1, 0] - X[..., 1, 0] * Y[..., 0, 1]
 
 
 def _best_omega(P_i, P_d, H, R_i, R_d) -> NDArray[np.int64]:
@@ -144,42 +164,39 @@ def _best_omega(P_i, P_d, H, R_i, R_d) -> NDArray[np.int64]:
 
     The posterior of the optimal gain has ``det P⁺ = det P1 det R1 / det S`` (the matrix determinant lemma on
     ``P⁺⁻¹ = P1⁻¹ + Hᵀ R1⁻¹ H``). With ``P_i = L Lᵀ`` and λ the eigenvalues of ``L⁻¹ P_d L⁻ᵀ``,
-    ``det P1 = det P_i Π (1 + λ / ω)``; S and R1 are 2x2 sums of fixed matrices scaled by 1/ω and 1/(1 - ω).
-    So one eigen-decomposition per fusion serves every ω (``P_i = 0``, plain CI: ``det P1 = det P_d ω⁻ⁿ``).
+    ``det P1 = det P_i Π (1 + λ / ω)`` (plain CI, ``P_i = 0``: ``det P1 = det P_d ω⁻ⁿ``), and the factor
+    ``det P_i`` (``det P_d``) does not depend on ω. S and R1 are 2x2 sums of fixed matrices scaled by 1/ω and
+    1/(1 - ω), whose determinants are quadratic in 1/ω and 1/(1 - ω) (:func:`_mixed_2x2`). So one
+    eigen-decomposition per fusion and one small product with the grid serve every ω. A grid point whose S
+    or R1 is not positive definite is never chosen.
     """
     M, n = P_i.shape[:2]
-    w = OMEGAS[:, None]  # (G, 1)
     ci = ~P_i.reshape(M, -1).any(axis=1)
 
-    def split_logdet(P_i, P_d):
+    def split_factor(P_i, P_d):  # Π (1 + λ / ω) on the grid, (G, M')
         L = np.linalg.cholesky(P_i)
         Linv = np.linalg.inv(L)
-        lam = np.linalg.eigvalsh(_sym(Linv @ P_d @ np.swapaxes(Linv, -1, -2)))  # (M', n)
-        lam = np.maximum(lam, 0.0)
-        logdet_Pi = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
-        return logdet_Pi[None] + np.sum(np.log1p(lam[None] / w[..., None]), axis=-1)
+        lam = np.linalg.eigvalsh(Linv @ P_d @ np.swapaxes(Linv, -1, -2))  # (M', n), from the lower triangle
+        lam = np.ascontiguousarray(np.maximum(lam, 0.0).T)  # (n, M'): the product runs over the outer axis, fast
+        return np.prod(1.0 + lam[:, None, :] * _U[None, :, None], axis=0)
 
     if not ci.any():  # split CI (the same arithmetic as the masked case, without the copies)
-        logdet_P1 = split_logdet(P_i, P_d)
+        factor = split_factor(P_i, P_d)
     elif ci.all():  # plain CI
-        logdet_P1 = _logdet(P_d)[None] - n * np.log(w)
+        factor = _U[:, None] ** n
     else:
-        logdet_P1 = np.empty((OMEGAS.size, M))
-        logdet_P1[:, ci] = _logdet(P_d[ci])[None] - n * np.log(w)
-        logdet_P1[:, ~ci] = split_logdet(P_i[~ci], P_d[~ci])
+        factor = np.empty((OMEGAS.size, M))
+        factor[:, ci] = _U[:, None] ** n
+        factor[:, ~ci] = split_factor(P_i[~ci], P_d[~ci])
     Ht = np.swapaxes(H, -1, -2)
-    A, B = H @ P_d @ Ht, H @ P_i @ Ht  # (M, 2, 2)
-    # R1 = R_d / (1 - ω) + R_i and S = A / ω + B + R1, entry by entry on the (G, M) grid
-    R1 = [[R_d[:, i, j] / (1.0 - w) + R_i[:, i, j] for j in range(2)] for i in range(2)]
-    S = [[A[:, i, j] / w + B[:, i, j] + R1[i][j] for j in range(2)] for i in range(2)]
-    return np.argmin(logdet_P1 + _logdet_entries(R1) - _logdet_entries(S), axis=0)
-
-
-def _logdet_entries(A: list[list[NDArray[np.float64]]]) -> NDArray[np.float64]:
-    """log det of 2x2 matrices given entry by entry (``A[i][j]`` arrays); inf where not positive."""
-    det = A[0][0] * A[1][1] - A[0][1] * A[1][0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(det > 0, np.log(np.where(det > 0, det, 1.0)), np.inf)
+    HPH = H[:, None] @ np.stack([P_d, P_i], axis=1) @ Ht[:, None]  # (M, 2, 2, 2)
+    mats = np.stack([HPH[:, 0], R_d, HPH[:, 1] + R_i, R_i])  # (4, M, 2, 2): A, R_d, C, R_i
+    mixed = _mixed_2x2(mats[_PAIRS[:, 0]], mats[_PAIRS[:, 1]])  # (8, M)
+    det_S, det_R1 = _DET_S @ mixed, _DET_R1 @ mixed  # (G, M)
+    valid = (det_S > 0) & (det_R1 > 0)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        ratio = factor * det_R1 / det_S  # det P⁺ up to a factor of the fusion's own
+    return np.argmin(np.where(valid, ratio, np.inf), axis=0)
 
 
 def _waves(observer: NDArray[np.int64], target: NDArray[np.int64], row: NDArray[np.int64]) -> list[NDArray[np.int64]]:
@@ -362,8 +379,9 @@ class SplitCIFollowers:
         # the observer's prior (the observer fused its earlier broadcasts, and errors persist in time), while
         # an anchor's (a leader's fix) is independent of it
         neighbour = self._row[tgt] >= 0
-        spread_i = H_b @ Ci_b[tgt] @ np.swapaxes(H_b, -1, -2)
-        spread_d = H_b @ Cd_b[tgt] @ np.swapaxes(H_b, -1, -2)
+        Hb = H_b[:, None]
+        spread = Hb @ np.stack([Ci_b[tgt], Cd_b[tgt]], axis=1) @ np.swapaxes(Hb, -1, -2)
+        spread_i, spread_d = spread[:, 0], spread[:, 1]
         R_i = self.R + np.where(neighbour[:, None, None], 0.0, spread_i)
         R_d = self._compass + spread_d + np.where(neighbour[:, None, None], spread_i, 0.0)
         R_fresh = np.broadcast_to(self.R, (M, 2, 2))

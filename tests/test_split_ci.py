@@ -179,3 +179,41 @@ def test_omega_minimises_the_posterior_determinant_over_the_grid(ci):
             I_KH = np.eye(n) - K @ H[m]
             dets.append(np.linalg.slogdet(I_KH @ P1 @ I_KH.T + K @ R1 @ K.T)[1])
         assert best[m] == int(np.argmin(dets)), m
+
+
+def test_a_batch_of_mixed_fusions_equals_each_fusion_alone_written_out():
+    """Rows with nothing dependent in the prior, nothing dependent in the measurement, and both, fused in
+    one batch: each row equals the split-CI update written out here for that row alone (ω from a brute-force
+    search over full posteriors; P_i⁺, P_d⁺ from the Joseph form of each part)."""
+    rng = np.random.default_rng(11)
+    M, n = 9, 4
+    A, B = rng.normal(size=(M, n, n)), rng.normal(size=(M, n, n))
+    P_i, P_d = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(n), B @ np.swapaxes(B, 1, 2)
+    C, D = rng.normal(size=(M, 2, 2)), rng.normal(size=(M, 2, 2))
+    R_i, R_d = C @ np.swapaxes(C, 1, 2) + 0.01 * np.eye(2), D @ np.swapaxes(D, 1, 2)
+    P_d[:3] = 0.0  # prior free of dependent errors: ω = 0
+    R_d[3:6] = 0.0  # measurement free of them: ω = 1
+    P_d[8, 2:, :] = P_d[8, :, 2:] = 0.0  # a singular dependent part
+    H, y, x = rng.normal(size=(M, 2, n)), rng.normal(size=(M, 2)), rng.normal(size=(M, n))
+    R_fresh = 0.5 * R_i
+    xs, Pi_post, Pd_post, omega = fuse(x, P_i, P_d, H, y, R_i, R_d, R_fresh)
+    for m in range(M):
+        if m < 6:
+            w, P1, R1 = (0.0 if m < 3 else 1.0), P_i[m] + P_d[m], R_i[m] + R_d[m]
+        else:
+
+            def posterior_logdet(w, m=m):
+                P1, R1 = P_d[m] / w + P_i[m], R_d[m] / (1 - w) + R_i[m]
+                S = H[m] @ P1 @ H[m].T + R1
+                return np.linalg.slogdet(P1 - P1 @ H[m].T @ np.linalg.inv(S) @ H[m] @ P1)[1]
+
+            w = OMEGAS[int(np.argmin([posterior_logdet(w) for w in OMEGAS]))]
+            P1, R1 = P_d[m] / w + P_i[m], R_d[m] / (1 - w) + R_i[m]
+        K = P1 @ H[m].T @ np.linalg.inv(H[m] @ P1 @ H[m].T + R1)
+        I_KH = np.eye(n) - K @ H[m]
+        Pi = I_KH @ P_i[m] @ I_KH.T + K @ R_fresh[m] @ K.T
+        P = I_KH @ P1 @ I_KH.T + K @ R1 @ K.T
+        assert omega[m] == w, m
+        assert_allclose(xs[m], x[m] + K @ y[m], rtol=1e-10, atol=1e-12)
+        assert_allclose(Pi_post[m], Pi, rtol=1e-9, atol=1e-12)
+        assert_allclose(Pd_post[m], P - Pi, rtol=1e-9, atol=1e-11)
