@@ -7,7 +7,7 @@ export OPENBLAS_NUM_THREADS ?= 1
 export OMP_NUM_THREADS ?= 1
 STAMP := $(VENV)/.installed
 
-.PHONY: paper10 test test-fast lint bench env golden
+.PHONY: paper10 test test-fast lint bench env golden screenshot
 
 env: $(STAMP)
 
@@ -40,3 +40,7 @@ golden: $(STAMP)
 	@for s in paper10 paper10_mujoco; do \
 	  $(VENV)/bin/cdcl run scenarios/$$s.toml --seed 0 --out tests/golden/$${s}_seed0 --no-rrd --no-figures || exit 1; \
 	done
+
+# The README's pictures: a still of paper10 on MuJoCo mid-manoeuvre (t = 15 s of its 30-s travel time).
+screenshot: $(STAMP)
+	$(VENV)/bin/cdcl render scenarios/paper10_mujoco.toml docs/mujoco.png --time 15 --size 1280x720

@@ -15,6 +15,11 @@ import os
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+# MuJoCo picks its OpenGL backend when it is first imported. Headless software EGL works on a machine without
+# a display (GLFW needs one, OSMesa a library Debian does not install by default); a user's choice wins.
+# No GL context is made unless something is rendered (``--render``, ``cdcl render``).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 
 class CdclError(Exception):
     """A user error: bad input (a scenario, a flag, a dataset, a run folder) or an unmet precondition.

@@ -21,8 +21,15 @@ from sim.runs.atomic import to_json, write_json
 from sim.runs.episode import summarize, write_trajectory
 from sim.runs.mrclam import MEASUREMENT_SETS
 from sim.scenario import load_scenario
-from sim.scenario.build import RunOptions, Setup
-from sim.scenario.config import ESTIMATORS, MRCLAM_ESTIMATORS, PLANTS
+from sim.scenario.build import RenderOptions, RunOptions, Setup
+from sim.scenario.config import (
+    ESTIMATORS,
+    MRCLAM_ESTIMATORS,
+    PLANTS,
+    RENDER_RATE_HZ,
+    RENDER_SIZE,
+    RENDER_SIZE_RANGE,
+)
 
 EXIT_BAD_INPUT = 2
 EXIT_UNSAFE = 3
@@ -88,6 +95,37 @@ def build_parser() -> argparse.ArgumentParser:
         help="reproduce Monte Carlo run M of --seed (seed SeedSequence(seed).spawn()[M])",
     )
     _add_run_flags(p)
+    p.add_argument("--render", action="store_true", help="record MuJoCo camera views (top, chase) into run.rrd")
+    p.add_argument(
+        "--render-rate",
+        type=_positive(float),
+        metavar="HZ",
+        help=f"with --render: frames per simulated second per camera (default {RENDER_RATE_HZ:g})",
+    )
+    p.add_argument(
+        "--render-size",
+        type=_size,
+        metavar="WxH",
+        help=f"with --render: frame size in pixels (default {RENDER_SIZE[0]}x{RENDER_SIZE[1]})",
+    )
+    p.add_argument(
+        "--render-follow",
+        type=int,
+        metavar="ID",
+        help="with --render: the agent the chase camera follows (default: the first follower)",
+    )
+
+    p = sub.add_parser("render", help="render a still of a scenario's MuJoCo scene at a time of its run (PNG)")
+    p.add_argument("scenario", type=Path)
+    p.add_argument("out", type=Path, metavar="OUT.png")
+    p.add_argument(
+        "--time",
+        type=_positive(float),
+        metavar="T",
+        help="simulated time of the still [s] (default: half the travel time, mid-manoeuvre)",
+    )
+    p.add_argument("--size", type=_size, metavar="WxH", help="image size in pixels (default 1280x720)")
+    _add_run_flags(p)
 
     p = sub.add_parser("mrclam", help="replay a UTIAS MRCLAM dataset through a cooperative-localization filter")
     p.add_argument("dataset_dir", type=Path)
@@ -132,6 +170,28 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_flags(p)
     _add_execution_flags(p)
     return parser
+
+
+def _size(text: str) -> tuple[int, int]:
+    """``WxH`` in pixels, each side within RENDER_SIZE_RANGE."""
+    low, high = RENDER_SIZE_RANGE
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in pixels such as 640x480, got {text!r}")
+    w, h = (int(p) for p in parts)
+    if not (low <= w <= high and low <= h <= high):
+        raise argparse.ArgumentTypeError(f"expected each side in [{low}, {high}] pixels, got {text!r}")
+    return w, h
+
+
+def _render_options(args: argparse.Namespace) -> RenderOptions | None:
+    given = [f for f in ("render_rate", "render_size", "render_follow") if getattr(args, f) is not None]
+    if not args.render:
+        if given:
+            raise BadInput(f"cdcl run: --{given[0].replace('_', '-')} needs --render")
+        return None
+    w, h = args.render_size or RENDER_SIZE
+    return RenderOptions(args.render_rate or RENDER_RATE_HZ, w, h, args.render_follow)
 
 
 def _fraction(text: str) -> float:
@@ -196,7 +256,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.run < 0:
             raise BadInput(f"cdcl run: --run: expected a run index >= 0, got {args.run}")
         options = dataclasses.replace(options, seed=run_seed(args.seed, args.run))
-    options = dataclasses.replace(options, record_lidar=not args.no_rrd)
+    render = _render_options(args)
+    if render is not None and (args.no_rrd or args.spawn):
+        raise BadInput("cdcl run: --render records into run.rrd: it cannot go with --no-rrd or --spawn")
+    options = dataclasses.replace(options, record_lidar=not args.no_rrd, render=render)
     result = run_episode(setup, options)
     summary = summarize(setup, result)
     out = args.out or Path("runs") / scenario.name
@@ -237,6 +300,20 @@ def cmd_run(args: argparse.Namespace) -> int:
             f"  wrote in {out}: {', '.join(written)}"
         )
     return EXIT_UNSAFE if args.strict and not summary["safe"]["all"] else 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from sim.studies.still import STILL_SIZE, render_still
+
+    if args.out.suffix.lower() != ".png":
+        raise BadInput(f"cdcl render: OUT: expected a .png file, got {str(args.out)!r}")
+    if args.out.is_dir():
+        raise BadInput(f"cdcl render: OUT: {args.out} is a folder; expected a .png file")
+    setup = Setup.from_scenario(load_scenario(args.scenario))
+    w, h = args.size or STILL_SIZE
+    t = render_still(setup, _options(args), args.out, time=args.time, width=w, height=h)
+    print(f"{setup.scenario.name}: wrote {args.out} ({w}x{h}, t = {t:g} s)")
+    return 0
 
 
 def cmd_tstar(args: argparse.Namespace) -> int:
@@ -368,6 +445,7 @@ COMMANDS = {
     "tstar": cmd_tstar,
     "montecarlo": cmd_montecarlo,
     "mrclam": cmd_mrclam,
+    "render": cmd_render,
 }
 
 

@@ -56,6 +56,8 @@ class EpisodeResult:
     lidar_hits : (K, N, R, 2) float32 or None, [m]
         World-frame lidar hit points when ``options.record_lidar`` and the sensor scans (NaN where a ray
         hit nothing or no scan was taken at that step).
+    frames : sim.plants.mujoco.camera.Frames or None
+        Camera views (JPEG) when ``options.render``; rendered after the loop, so not in ``wall_time_s``.
     """
 
     options: RunOptions
@@ -73,6 +75,7 @@ class EpisodeResult:
     estimator_stats: dict[str, Any]
     plant_stats: dict[str, Any] = dataclasses.field(default_factory=dict)
     lidar_hits: NDArray[np.float32] | None = None
+    frames: Any = None
 
 
 def _seed_sequence(seed: int | np.random.SeedSequence) -> np.random.SeedSequence:
@@ -145,8 +148,11 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
 
     estimator.reset(_survey(plant, sensors), rng_estimator)
     start = time.perf_counter()
+    film = parts.film
     for k in range(K):
         r[k], v[k], measurements = _observe(plant, sensors, k)
+        if film is not None:  # a copy of the physics state; rendered after the loop
+            film.capture(k, t[k])
         if hits is not None and measurements.relative is not None:
             hits[k] = sensors.world_hits()
         estimator.update(measurements)
@@ -160,8 +166,9 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
             plant.step(uk)
             estimator.predict(Motion(uk, dt, sensors.odometry()))
     wall = time.perf_counter() - start
+    frames = None if film is None else film.develop()  # off the loop: its wall time is not in ``wall``
 
     safety = monitor(formation, r, r_ht, scenario.safety.epsilon, scenario.safety.delta)
     hardware = {**plant.stats(), **sensors.stats()}
     stats = estimator.stats()
-    return EpisodeResult(options, t, r, v, r_hat, v_hat, P, r_ht, v_ht, u, safety, wall, stats, hardware, hits)
+    return EpisodeResult(options, t, r, v, r_hat, v_hat, P, r_ht, v_ht, u, safety, wall, stats, hardware, hits, frames)

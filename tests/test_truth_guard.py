@@ -2,7 +2,8 @@
 
 Every plant the build makes is wrapped in a guard that lets its true state (``r``, ``v``, ``heading``,
 ``odometry``, ``physics``) be read only by the sensors (``sim/sensors/``), the plant itself
-(``sim/plants/``), the build seam's ``make_sensors`` (which hands the physics to the lidar and encoders) and
+(``sim/plants/``), the build seam's ``make_sensors`` (which hands the physics to the lidar and encoders),
+``make_film`` (which hands it to the cameras of a ``--render`` run, ``sim/plants/mujoco/camera.py``) and
 ``make_estimator`` (which may read the robots' geometry, a model constant, and nothing else of the physics),
 and the loop's two readers of the truth: ``_observe`` (the sensors' input and the logged arrays) and
 ``_survey`` (the start the initial estimate is drawn around). The physics is guarded the same way, so no
@@ -34,6 +35,7 @@ ALLOWED_FUNCTIONS = {
     (ROOT / "sim" / "episode.py", "_survey"),
     (BUILD, "make_sensors"),
     (BUILD, "make_estimator"),
+    (BUILD, "make_film"),  # hands the physics to the cameras (sim/plants/mujoco/camera.py), as to the lidar
 }
 
 
@@ -137,6 +139,18 @@ def test_mujoco_episodes_read_the_truth_only_through_sensors(guarded, motion_mod
     readers = {(f, fn, what) for f, fn, what in guarded[0].reads}
     assert ("build.py", "make_sensors", "physics") in readers  # the lidar and encoders get the physics
     assert any(f == "lidar.py" and what.startswith("physics.") for f, _, what in readers)  # and read it
+
+
+def test_a_rendering_episode_hands_the_physics_to_the_cameras_only(guarded):
+    """``--render``: the build hands the physics to the cameras, which copy its state; the loop stays clean."""
+    from sim.scenario.build import RenderOptions
+
+    setup = Setup.from_scenario(load_scenario(SCENARIOS / "paper10_mujoco.toml"))
+    result = run_episode(setup, RunOptions(seed=2, duration=0.4, render=RenderOptions(width=64, height=48)))
+    assert result.frames is not None and len(result.frames.t) == 3
+    readers = {(f, fn, what) for f, fn, what in guarded[0].reads}
+    assert ("build.py", "make_film", "physics") in readers
+    assert any(f == "camera.py" and what.startswith("physics.") for f, _, what in readers)
 
 
 def test_the_guard_catches_the_leak_it_exists_for(guarded):

@@ -110,6 +110,8 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
     summary.update(result.estimator_stats)
     if result.plant_stats:
         summary["plant_stats"] = result.plant_stats
+    if result.frames is not None:  # camera views: their cost, kept apart from the loop's wall time
+        summary["render"] = result.frames.stats()
     return summary
 
 

@@ -10,7 +10,9 @@ file and key.
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -24,7 +26,7 @@ from estimator.split_ci import SplitCIFollowers
 from estimator.truth import TruthEstimator
 from sim.plants.point import PointPlant
 from sim.plants.protocol import Plant
-from sim.scenario.config import Scenario, ScenarioError
+from sim.scenario.config import PERIOD_RTOL, RENDER_RATE_HZ, RENDER_SIZE, Scenario, ScenarioError
 from sim.sensors.gps import LeaderGps
 from sim.sensors.range_azimuth import RangeAzimuthSensor
 from sim.sensors.suite import FullStateSensor, Sensors, SensorSuite
@@ -88,6 +90,21 @@ class Setup:
 
 
 @dataclass(frozen=True)
+class RenderOptions:
+    """Camera views of a MuJoCo run: ``rate_hz`` frames per simulated second per camera, ``width`` x
+    ``height`` pixels, the chase camera behind agent ``follow_id`` (None: the first follower); which
+    ``cameras``, their ``encoding`` (JPEG or PNG) and whether to draw ``shadows`` (``sim/plants/mujoco/camera.py``)."""
+
+    rate_hz: float = RENDER_RATE_HZ
+    width: int = RENDER_SIZE[0]
+    height: int = RENDER_SIZE[1]
+    follow_id: int | None = None
+    cameras: tuple[str, ...] = ("top", "chase")
+    encoding: str = "JPEG"
+    shadows: bool = False
+
+
+@dataclass(frozen=True)
 class RunOptions:
     """Choices of one run, overriding the scenario's where given.
 
@@ -107,6 +124,8 @@ class RunOptions:
         Keep every lidar scan's world-frame hit points (MuJoCo plant), for the recording.
     duration : float or None
         Stop after this simulated time [s] instead of at ``travel_time + settle_time`` (short episodes).
+    render : RenderOptions or None
+        Record camera views of the MuJoCo scene (``sim/plants/mujoco/camera.py``); None: no rendering.
     """
 
     seed: int | np.random.SeedSequence = 0
@@ -117,6 +136,7 @@ class RunOptions:
     feedforward: bool = False
     record_lidar: bool = False
     duration: float | None = None
+    render: RenderOptions | None = None
 
     def resolved(self, scenario: Scenario) -> RunOptions:
         return dataclasses.replace(
@@ -162,10 +182,22 @@ def make_plant(
     """The scenario's plant with agents at ``r0`` (N, 2) [m] moving at ``v0`` (N, 2) [m/s]."""
     sigma = scenario.noise.process_accel_std if noise_on else 0.0
     if scenario.plant.kind == "mujoco":
-        from sim.plants.mujoco.plant import MujocoPlant  # imports mujoco: only when asked for
-
         try:
-            return MujocoPlant(r0, v0, scenario.time.dt, sigma, rng, scenario.plant, formation.ids)
+            from sim.plants.mujoco.plant import MujocoPlant  # imports mujoco: only when asked for
+        except RuntimeError as err:  # mujoco refuses an unknown MUJOCO_GL when it is imported
+            if "MUJOCO_GL" not in str(err):
+                raise
+            raise ScenarioError(
+                f"environment variable MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r}: MuJoCo refuses it; "
+                "expected egl, osmesa, glfw or disable (or unset it: cdcl then uses egl)"
+            ) from None
+        from sim.viz.colors import role_rgba
+
+        leader = np.isin(np.arange(formation.n_agents), formation.leader_index)
+        try:
+            return MujocoPlant(
+                r0, v0, scenario.time.dt, sigma, rng, scenario.plant, formation.ids, rgba=role_rgba(leader)
+            )
         except ValueError as err:  # overlapping robots
             raise ScenarioError(f"{scenario.source}: plant: {err}") from None
     return PointPlant(r0, v0, scenario.time.dt, sigma, rng)
@@ -287,6 +319,36 @@ class Components:
     plant: Plant
     estimator: Estimator
     sensors: Sensors
+    film: Any = None  # sim.plants.mujoco.camera.Film when the run renders
+
+
+def make_film(setup: Setup, scenario: Scenario, options: RunOptions, plant: Plant) -> Any:
+    """The cameras of a ``--render`` run (a GL context is made here, before the loop), or None."""
+    render = options.render
+    if render is None:
+        return None
+    if scenario.plant.kind != "mujoco":
+        raise ScenarioError(
+            f"{scenario.source}: --render needs the MuJoCo plant (--plant mujoco), not {scenario.plant.kind!r}"
+        )
+    formation, dt = setup.formation, scenario.time.dt
+    if not 0 < render.rate_hz <= 1.0 / dt * (1 + PERIOD_RTOL):
+        raise ScenarioError(
+            f"--render-rate: expected a rate in (0, {1.0 / dt:g}] Hz (at most a frame per step), got {render.rate_hz:g}"
+        )
+    ids = [int(i) for i in formation.ids]
+    first_follower = int(formation.ids[formation.follower_index[0]])
+    follow = first_follower if render.follow_id is None else int(render.follow_id)
+    if follow not in ids:
+        listed = ", ".join(map(str, ids))
+        raise ScenarioError(f"--render-follow: expected an agent id of the scenario ({listed}), got {follow}")
+    from sim.plants.mujoco.camera import Film  # imports mujoco's renderer: only when asked for
+
+    stride = max(1, int(round(1.0 / (render.rate_hz * dt))))
+    return Film(
+        plant.physics, render.width, render.height, stride, formation.leader_index, ids.index(follow), follow,
+        render.cameras, render.encoding, render.shadows,
+    )  # fmt: skip
 
 
 def make_components(
@@ -308,4 +370,4 @@ def make_components(
     plant = make_plant(scenario, setup.formation, options.noise, r0, v0, rng_plant)
     estimator = make_estimator(setup, scenario, plant)
     sensors = make_sensors(setup, scenario, options.noise, plant, rng_sensors)
-    return Components(scenario, plant, estimator, sensors)
+    return Components(scenario, plant, estimator, sensors, make_film(setup, scenario, options, plant))

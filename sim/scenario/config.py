@@ -43,6 +43,11 @@ MIN_AGENTS = NUM_LEADERS + 1
 # measurement_period / dt may differ from an integer by this much, relative: 0.3 / 0.1 is 2.9999999999999996.
 PERIOD_RTOL = 1e-9
 
+# Camera views of a MuJoCo run (``cdcl run --render``, ``cdcl render``): defaults and bounds
+RENDER_RATE_HZ = 5.0  # frames per second of simulated time, per camera
+RENDER_SIZE = (640, 480)  # [px] width, height
+RENDER_SIZE_RANGE = (16, 4096)  # [px] smallest and largest side
+
 
 class ScenarioError(CdclError, ValueError):
     """A scenario file or dict that violates the contract of DESIGN.md section 5.

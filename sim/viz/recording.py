@@ -18,7 +18,9 @@ Entity paths (the contract of issue 5):
 - ``plots/tracking_error/<id>``, ``plots/estimation_error/<id>`` (x, y, norm), ``plots/nees`` (followers'
   mean NEES and its 95% interval), ``plots/safety/{min_separation,min_containment,max_deviation}`` (value
   and threshold);
-- ``run/scenario`` (the TOML text) and ``run/summary`` (``summary.json``) as static text documents.
+- ``run/scenario`` (the TOML text) and ``run/summary`` (``summary.json``) as static text documents;
+- ``cameras/top`` and ``cameras/chase``: the MuJoCo camera views of a ``--render`` run (JPEG images, one per
+  frame), shown in the blueprint's "cameras" tab.
 
 Adding a stream is one function ``(rec, ctx) -> None`` appended to :data:`STREAMS`.
 
@@ -59,14 +61,13 @@ from sim.runs.atomic import atomic_path
 from sim.runs.mrclam import MrclamRun, read_mrclam_run
 from sim.scenario.build import Setup, localization_pairs
 from sim.sensors.range_azimuth import segment_blocked
+from sim.viz.colors import FOLLOWER, LEADER
 
 CHI2_2DOF_95 = 5.991  # 95% quantile of the chi-square distribution with 2 degrees of freedom
 ELLIPSE_POINTS = 21  # vertices of a covariance ellipse, the first repeated at the end (closed strip)
 APPLICATION_ID = "cdcl"
 
 # colours, RGBA 0-255
-LEADER = (214, 39, 40)
-FOLLOWER = (31, 119, 180)
 ESTIMATE = (255, 127, 14)
 DESIRED = (127, 127, 127)
 COMMUNICATION = (90, 90, 90, 110)
@@ -404,6 +405,18 @@ def _plain(x: Any) -> Any:
     return x
 
 
+def log_cameras(rec: rr.RecordingStream, ctx: Context) -> None:
+    """``cameras/top`` and ``cameras/chase``: the MuJoCo camera views (JPEG), on the ``sim_time`` timeline."""
+    frames = ctx.result.frames
+    if frames is None:
+        return
+    steps = np.searchsorted(ctx.result.t, frames.t)
+    for name, images in frames.images.items():
+        blobs = [np.frombuffer(image, dtype=np.uint8) for image in images]
+        columns = rr.EncodedImage.columns(blob=blobs, media_type=[frames.media_type] * len(blobs))
+        rec.send_columns(f"cameras/{name}", indexes=ctx.columns(steps), columns=columns)
+
+
 STREAMS: tuple[Callable[[rr.RecordingStream, Context], None], ...] = (
     log_documents,
     log_agents,
@@ -415,6 +428,7 @@ STREAMS: tuple[Callable[[rr.RecordingStream, Context], None], ...] = (
     log_errors,
     log_nees,
     log_safety,
+    log_cameras,
 )
 
 
@@ -425,8 +439,9 @@ def _trail(*timelines: str) -> rrb.VisibleTimeRanges:
     return rrb.VisibleTimeRanges([rrb.VisibleTimeRange(t, start=start, end=end) for t in timelines])
 
 
-def default_blueprint() -> rrb.Blueprint:
-    """A 2-D map of the world (paths drawn as trails) beside tabs of time series and the run's documents.
+def default_blueprint(cameras: bool = False) -> rrb.Blueprint:
+    """A 2-D map of the world (paths drawn as trails) beside tabs of time series and the run's documents;
+    with ``cameras``, a tab of the MuJoCo camera views (top and chase) joins the time series.
 
     Kept small on purpose: every view and container is a few more chunks to encode, and the blueprint is
     a fixed cost of each recording.
@@ -442,6 +457,17 @@ def default_blueprint() -> rrb.Blueprint:
             rrb.TimeSeriesView(name="tracking error", origin="plots/tracking_error"),
             rrb.TimeSeriesView(name="estimation error", origin="plots/estimation_error"),
             rrb.TimeSeriesView(name="NEES", origin="plots/nees"),
+            *(
+                [
+                    rrb.Vertical(
+                        rrb.Spatial2DView(name="camera: top", origin="cameras/top"),
+                        rrb.Spatial2DView(name="camera: chase", origin="cameras/chase"),
+                        name="cameras",
+                    )
+                ]
+                if cameras
+                else []
+            ),  # fmt: skip
         ),
         rrb.Tabs(
             rrb.TimeSeriesView(name="safety margins", origin="plots/safety"),
@@ -510,7 +536,7 @@ def record_episode(
     ctx = _context(setup, result, summary, measured, lidar)
     with atomic_path(path) as tmp:
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
-        rec.save(str(tmp), default_blueprint=default_blueprint())
+        rec.save(str(tmp), default_blueprint=default_blueprint(cameras=result.frames is not None))
         with rec:  # leaving the block flushes and finalizes the file sink (footer written)
             _log_all(rec, ctx)
         rec.disconnect()
@@ -829,9 +855,8 @@ def spawn_episode(
     ctx = _context(setup, result, summary, measured, lidar)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
     try:
-        rr.spawn(
-            port=VIEWER_PORT, executable_path=viewer_executable(), default_blueprint=default_blueprint(), recording=rec
-        )
+        blueprint = default_blueprint(cameras=result.frames is not None)
+        rr.spawn(port=VIEWER_PORT, executable_path=viewer_executable(), default_blueprint=blueprint, recording=rec)
     except Exception as err:  # the bindings raise assorted errors with paragraphs of advice; keep the first line
         first = " ".join(str(err).split()).split(". ")[0].rstrip(".")
         raise RecordingError(f"--spawn: could not start the Rerun viewer: {first}") from None

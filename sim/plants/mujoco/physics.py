@@ -190,6 +190,14 @@ class Physics:
         w, x, y, z = self._sensordata[self._heading_quat_t]
         return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
+    def poses_of(self, data: mujoco.MjData) -> NDArray[np.float64]:
+        """(N, 3) control point (x, y) [m] and heading [rad] in another ``MjData`` of this model (a camera's
+        replay), after ``mj_forward`` on it."""
+        sensordata = data.sensordata
+        w, x, y, z = sensordata[self._heading_quat_t]
+        heading = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        return np.column_stack([sensordata[self._cp_pos[:, :2]], heading])
+
     def yaw_rates(self) -> NDArray[np.float64]:
         """Body-frame z angular velocity from each gyro (N,) [rad/s]."""
         return self._sensordata[self._gyro[:, 2]]

@@ -25,6 +25,7 @@ Only ``sim/plants/mujoco/`` and ``sim/sensors/lidar.py`` import ``mujoco`` (DESI
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -88,6 +89,8 @@ class MujocoPlant:
         ``initial_heading`` [rad]; its lidar keys are the sensor's (``sim/sensors/lidar.py``).
     ids : (N,) int, optional
         Agent ids (name prefixes ``agent<id>/``); 1..N when None.
+    rgba : (N, 4) float, optional
+        Chassis colours (the build colours robots by role, as the map does); the model's when None.
 
     Attributes
     ----------
@@ -119,6 +122,7 @@ class MujocoPlant:
         rng: np.random.Generator,
         config: PlantConfig,
         ids: NDArray[np.int64] | None = None,
+        rgba: Sequence[Sequence[float]] | None = None,
     ) -> None:
         r0, v0 = check_initial_state(r0, v0, dt, process_accel_std)
         n = r0.shape[0]
@@ -134,7 +138,9 @@ class MujocoPlant:
             moving = speed > 0
             heading[moving] = np.arctan2(v0[moving, 1], v0[moving, 0])
 
-        spec = compose_scene(robot, r0, heading, ids, arena=config.arena, physics_rate_hz=config.physics_rate_hz)
+        spec = compose_scene(
+            robot, r0, heading, ids, arena=config.arena, physics_rate_hz=config.physics_rate_hz, rgba=rgba
+        )
         self.physics = Physics(spec.compile(), ids, robot)
         if n > 1:
             gap = np.linalg.norm(r0[:, None, :] - r0[None, :, :], axis=2) + np.diag(np.full(n, np.inf))

@@ -8,6 +8,7 @@ lidar (models/*/README.md).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import mujoco
@@ -23,6 +24,8 @@ FLOOR_GROUP = 0
 OBSTACLE_GROUP = 1  # walls and pillars: seen, they occlude, they are not robots
 BODY_GROUP = 2  # the chassis cylinder of each robot: the only robot geom the lidar sees
 WHEEL_GROUP = 3  # wheels and casters: masked out of the lidar
+LABEL_GROUP = 4  # the id-label site on top of each robot (the cameras show only this site group's labels)
+LABEL_HEIGHT = 0.45  # [m] above the floor: over the lidar puck, so the label is not hidden by the body
 
 
 def robot_prefix(agent_id: int) -> str:
@@ -42,6 +45,7 @@ def compose_scene(
     *,
     arena: str,
     physics_rate_hz: float,
+    rgba: Sequence[Sequence[float]] | None = None,
 ) -> mujoco.MjSpec:
     """An arena with one ``robot`` per agent, placed at its position and heading.
 
@@ -59,6 +63,13 @@ def compose_scene(
         ``"floor"`` or ``"walled"`` (a file of ``models/arenas/``).
     physics_rate_hz : float
         Physics rate; the timestep is its inverse, in seconds.
+    rgba : (N, 4) float, optional
+        Colour (0-1) of each robot's chassis, e.g. by role (``sim.viz.colors.role_rgba``); the model's own
+        when None.
+
+    Every robot carries a site named by its id (``"7"``, group :data:`LABEL_GROUP`: a white dot, no mass,
+    no contact, unseen by the lidar) on its chassis axis, so a camera that shows site labels prints the id
+    on the robot.
 
     Returns
     -------
@@ -79,6 +90,8 @@ def compose_scene(
         raise ValueError(f"ids: expected {n} distinct ids, got {ids}")
     if not physics_rate_hz > 0:
         raise ValueError(f"physics_rate_hz must be > 0, got {physics_rate_hz}")
+    if rgba is not None and np.shape(rgba) != (n, 4):
+        raise ValueError(f"rgba: expected ({n}, 4), got {np.shape(rgba)}")
 
     scene = mujoco.MjSpec.from_file(str(MODELS / "arenas" / f"{arena}.xml"))
     scene.copy_during_attach = True  # the same robot spec is attached once per agent
@@ -92,4 +105,10 @@ def compose_scene(
         prefix = robot_prefix(agent_id)
         frame = scene.worldbody.add_frame(name=f"{prefix}start", pos=[x, y, 0.0], quat=_yaw_quat(yaw))
         scene.attach(part, prefix=prefix, frame=frame)
+        base = scene.body(f"{prefix}base")
+        base.add_site(name=str(int(agent_id)), pos=[0.0, 0.0, LABEL_HEIGHT], size=[0.04, 0, 0],
+                      group=LABEL_GROUP, rgba=[1, 1, 1, 1])  # fmt: skip
+    if rgba is not None:
+        for agent_id, color in zip(ids, rgba, strict=True):
+            scene.geom(f"{robot_prefix(agent_id)}chassis").rgba = list(map(float, color))
     return scene

@@ -1,0 +1,41 @@
+"""A still of a scenario's MuJoCo scene at a time of its run (``cdcl render``; the README's picture).
+
+The scenario runs on the MuJoCo plant (whatever its ``[plant] kind``) with the run's options up to time T,
+and the scene is rendered there by the overview camera (``sim/plants/mujoco/camera.py``: from the south,
+35 degrees down, on the leading triangle), robots coloured by role and labelled by id.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from sim.episode import run_episode, step_times
+from sim.runs.atomic import atomic_path
+from sim.scenario.build import RenderOptions, RunOptions, Setup
+from sim.scenario.config import ScenarioError
+
+STILL_SIZE = (1280, 720)  # [px] the default of ``cdcl render``
+
+
+def render_still(
+    setup: Setup, options: RunOptions, out: str | Path, *, time: float | None, width: int, height: int
+) -> float:
+    """Simulate ``setup`` on the MuJoCo plant up to ``time`` [s] (None: half the travel time) and write the
+    overview camera's view there to ``out`` (PNG, atomically). Returns the time rendered, on the step grid."""
+    options = dataclasses.replace(options, plant="mujoco").resolved(setup.scenario)
+    dt = setup.scenario.time.dt
+    end = float(step_times(options.travel_time, setup.scenario.time.settle_time, dt)[-1])
+    t = 0.5 * options.travel_time if time is None else float(time)
+    if not 0 < t <= end:
+        raise ScenarioError(f"--time: expected a time in (0, {end:g}] s (travel time plus settle time), got {t:g}")
+    k = max(1, int(round(t / dt)))
+    render = RenderOptions(rate_hz=1.0 / (k * dt), width=width, height=height, cameras=("overview",), encoding="PNG",
+                           shadows=True)  # fmt: skip
+    result = run_episode(setup, dataclasses.replace(options, duration=k * dt, render=render))
+    image = result.frames.images["overview"][-1]  # frames at steps 0 and k: the last is at time k dt
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(out) as tmp:
+        Path(tmp).write_bytes(image)
+    return float(result.frames.t[-1])
