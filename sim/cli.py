@@ -8,9 +8,12 @@ stderr, no traceback: any :class:`sim.CdclError`, mapped in :func:`main` alone),
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import os
+import re
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, NoReturn
@@ -19,9 +22,10 @@ from sim import CdclError
 from sim.episode import run_episode
 from sim.runs.atomic import to_json, write_json
 from sim.runs.episode import summarize, write_trajectory
+from sim.runs.folder import RunFolder
 from sim.runs.mrclam import MEASUREMENT_SETS
 from sim.scenario import load_scenario
-from sim.scenario.build import RenderOptions, RunOptions, Setup
+from sim.scenario.build import RenderOptions, RunOptions, Setup, check_run_size
 from sim.scenario.config import (
     ESTIMATORS,
     MRCLAM_ESTIMATORS,
@@ -59,7 +63,7 @@ def _positive(kind: type) -> Any:
 
 
 def _add_run_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seed", type=int, default=0, help="root seed of all randomness (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="root seed of all randomness (default 0)")
     p.add_argument("--plant", choices=PLANTS, help="plant kind (default: the scenario's [plant] kind)")
     p.add_argument("--estimator", choices=ESTIMATORS, help="estimator (default: the scenario's)")
     p.add_argument("--noise", choices=("on", "off"), help="process and measurement noise")
@@ -81,6 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="simulate one episode and write summary.json and trajectory.npz")
     p.add_argument("scenario", type=Path)
     p.add_argument("--out", type=Path, help="output folder (default runs/<scenario name>)")
+    p.add_argument("--force", action="store_true", help="replace --out even if it holds something other than a run")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--strict", action="store_true", help="exit 3 when the run violated safety")
     rec = p.add_mutually_exclusive_group()
@@ -137,6 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive(float), metavar="S", help="replay only the first S seconds")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", type=Path, help="write summary.json, trajectory.npz, run.rrd and figures/ here")
+    p.add_argument("--force", action="store_true", help="replace --out even if it holds something other than a run")
     p.add_argument("--no-rrd", action="store_true", help="with --out: no Rerun recording")
     p.add_argument("--no-figures", action="store_true", help="with --out: no PNG figures")
 
@@ -166,10 +172,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=_positive(int), required=True, help="number of seeded runs")
     p.add_argument("--no-figures", action="store_true", help="no histogram and envelope PNGs")
     p.add_argument("--out", type=Path, help="output folder (default runs/<scenario name>-montecarlo)")
+    p.add_argument("--force", action="store_true", help="replace --out even if it holds something other than a run")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     _add_run_flags(p)
     _add_execution_flags(p)
     return parser
+
+
+def _scheduler(text: str) -> str:
+    """A Dask scheduler address, ``PROTOCOL://HOST:PORT``."""
+    if not re.fullmatch(r"(tcp|tls|ws|wss|ucx)://[^\s:/]+:\d{1,5}", text):
+        raise argparse.ArgumentTypeError(f"expected a scheduler address such as tcp://127.0.0.1:8786, got {text!r}")
+    return text
+
+
+def _seed(text: str) -> int:
+    """A root seed: an integer >= 0 (numpy's SeedSequence takes no negative entropy)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _size_sources(args: argparse.Namespace) -> str | None:
+    """Where a run's travel time came from, for the size check's message."""
+    return "--travel-time" if getattr(args, "travel_time", None) is not None else None
+
+
+def _check_writable_file(path: Path, flag: str) -> None:
+    """Refuse (exit 2) an output file that is a folder or whose folder cannot be written, before any work."""
+    if path.is_dir():
+        raise BadInput(f"{flag} {path}: is a folder; expected a file name")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        raise BadInput(f"{flag} {path}: cannot write in {err.filename or path.parent} ({err.strerror or err})") from None
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -206,17 +249,25 @@ def _fraction(text: str) -> float:
 
 def _add_execution_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=_positive(int), help="local worker processes (default: all cores)")
-    p.add_argument("--scheduler", metavar="ADDRESS", help="run on a Dask distributed cluster (tcp://host:port)")
+    p.add_argument(
+        "--scheduler", type=_scheduler, metavar="ADDRESS",
+        help="run on a Dask distributed cluster (tcp://host:port; gives up after 10 s without an answer)",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
 def _executor(args: argparse.Namespace) -> Any:
     from sim.studies.montecarlo import make_executor
 
+    from sim.studies.montecarlo import CONNECT_TIMEOUT_S
+
+    if args.scheduler and sys.stderr.isatty():  # a wait worth announcing (errors alone stay one line)
+        print(f"connecting to the Dask scheduler at {args.scheduler} (up to {CONNECT_TIMEOUT_S} s)", file=sys.stderr)
     try:
         return make_executor(args.workers, args.scheduler)
-    except OSError as err:  # an unreachable scheduler
-        raise BadInput(f"--scheduler {args.scheduler}: cannot connect ({err})") from None
+    except (OSError, ValueError) as err:  # an unreachable scheduler, an address Dask cannot parse
+        reason = " ".join(str(err).split())
+        raise BadInput(f"--scheduler {args.scheduler}: no Dask scheduler answered ({reason})") from None
 
 
 def _progress(args: argparse.Namespace, total: int | None, unit: str = "run") -> Any:
@@ -241,7 +292,9 @@ def _options(args: argparse.Namespace, noise_default: bool = True) -> RunOptions
 def cmd_check(args: argparse.Namespace) -> int:
     from sim.studies.check import check_report, describe_check
 
-    report = check_report(Setup.from_scenario(load_scenario(args.scenario)))
+    setup = Setup.from_scenario(load_scenario(args.scenario))
+    check_run_size(setup, RunOptions())  # a valid file must also make a run that fits (steps, agents, memory)
+    report = check_report(setup)
     print(to_json(report) if args.json else describe_check(report))
     return 0
 
@@ -260,32 +313,43 @@ def cmd_run(args: argparse.Namespace) -> int:
     if render is not None and (args.no_rrd or args.spawn):
         raise BadInput("cdcl run: --render records into run.rrd: it cannot go with --no-rrd or --spawn")
     options = dataclasses.replace(options, record_lidar=not args.no_rrd, render=render)
-    result = run_episode(setup, options)
-    summary = summarize(setup, result)
+    check_run_size(setup, options, _size_sources(args))
     out = args.out or Path("runs") / scenario.name
-    rrd = None if args.no_rrd or args.spawn else (args.rrd or out / "run.rrd")
-    lidar = None
-    if result.lidar_hits is not None:
-        lidar = {int(i): result.lidar_hits[:, k] for k, i in enumerate(setup.formation.ids)}
-    pending = None
-    if rrd is not None:  # recorded in a thread while the arrays and figures are written
-        from sim.viz.recording import record_in_background
+    rrd_outside = args.rrd is not None and args.rrd.resolve().parent != out.resolve()
+    if args.rrd is not None:
+        _check_writable_file(args.rrd, "--rrd")
+    folder = RunFolder(out, force=args.force)
+    with folder as staging:  # the run appears in `out` whole, or not at all
+        result = run_episode(setup, options)
+        summary = summarize(setup, result)
+        rrd = None if args.no_rrd or args.spawn else (args.rrd if rrd_outside else staging / (args.rrd or Path("run.rrd")).name)
+        lidar = None
+        if result.lidar_hits is not None:
+            lidar = {int(i): result.lidar_hits[:, k] for k, i in enumerate(setup.formation.ids)}
+        pending = None
+        if rrd is not None:  # recorded in a thread while the arrays and figures are written
+            from sim.viz.recording import record_in_background
 
-        pending = record_in_background(rrd, setup, result, summary, lidar=lidar)
-    write_trajectory(out / "trajectory.npz", setup, result)
-    write_json(out / "summary.json", summary)
-    if args.spawn:
-        from sim.viz.recording import spawn_episode
+            pending = record_in_background(rrd, setup, result, summary, lidar=lidar)
+        try:
+            write_trajectory(staging / "trajectory.npz", setup, result)
+            write_json(staging / "summary.json", summary)
+            if args.spawn:
+                from sim.viz.recording import spawn_episode
 
-        spawn_episode(setup, result, summary, lidar=lidar)
-    figures = []
-    if not args.no_figures:
-        from sim.viz.figures import draw_figures
+                spawn_episode(setup, result, summary, lidar=lidar)
+            figures = []
+            if not args.no_figures:
+                from sim.viz.figures import draw_figures
 
-        figures = draw_figures(out)
-    if pending is not None:
-        pending.result()
-    written = ["summary.json", "trajectory.npz"] + ([str(rrd)] if rrd else [])
+                figures = draw_figures(staging)
+        except BaseException:
+            if pending is not None:  # let the recording thread finish before the staging folder goes
+                concurrent.futures.wait([pending])
+            raise
+        if pending is not None:
+            pending.result()
+    written = ["summary.json", "trajectory.npz"] + ([str(rrd) if rrd_outside else rrd.name] if rrd else [])
     written += [f"figures/ ({len(figures)} PNG)"] if figures else []
     if args.json:
         print(to_json(summary))
@@ -325,6 +389,14 @@ def cmd_tstar(args: argparse.Namespace) -> int:
     options = _options(args, noise_default=args.runs > 1 or args.estimator not in (None, "truth"))
     if options.estimator is None and options.noise is False:
         options = dataclasses.replace(options, estimator="truth")
+    from sim.studies.tstar import MAX_TRAVEL_TIME
+
+    largest = max(float(options.resolved(setup.scenario).travel_time), MAX_TRAVEL_TIME)  # the longest candidate
+    check_run_size(setup, dataclasses.replace(options, travel_time=largest), _size_sources(args))
+    if args.out is not None:
+        if args.out.exists() and not args.out.is_dir():
+            raise BadInput(f"--out {args.out}: is a file; expected a folder (tstar.json and the run journal go there)")
+        _check_writable_file(args.out / "tstar.json", "--out")
     rule = Feasibility(args.confidence, args.max_violation)
     start = time.perf_counter()
     executor = _executor(args)
@@ -363,20 +435,22 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     setup = Setup.from_scenario(scenario)
     options = _options(args)
-    start = time.perf_counter()
-    executor = _executor(args)
-    try:
-        with _progress(args, args.runs) as bar:
-            summary, envelope = monte_carlo(setup, options, args.runs, executor, progress=bar)
-    finally:
-        executor.close()
-    summary["wall_time_s"] = time.perf_counter() - start
+    check_run_size(setup, options.resolved(scenario), _size_sources(args))
     out = args.out or Path("runs") / f"{scenario.name}-montecarlo"
-    write_montecarlo_run(out, summary, envelope)
-    if not args.no_figures:
-        from sim.viz.figures import draw_montecarlo_figures
+    with RunFolder(out, force=args.force) as staging:  # the job appears in `out` whole, or not at all
+        start = time.perf_counter()
+        executor = _executor(args)
+        try:
+            with _progress(args, args.runs) as bar:
+                summary, envelope = monte_carlo(setup, options, args.runs, executor, progress=bar)
+        finally:
+            executor.close()
+        summary["wall_time_s"] = time.perf_counter() - start
+        write_montecarlo_run(staging, summary, envelope)
+        if not args.no_figures:
+            from sim.viz.figures import draw_montecarlo_figures
 
-        draw_montecarlo_figures(out)
+            draw_montecarlo_figures(staging)
     if args.json:
         print(to_json(summary))
     else:
@@ -399,24 +473,33 @@ def cmd_mrclam(args: argparse.Namespace) -> int:
     from sim.datasets.mrclam.replay import run_mrclam
     from sim.runs.mrclam import write_mrclam_run
 
-    run = run_mrclam(
-        args.dataset_dir,
-        args.estimator,
-        args.measurements,
-        args.anchor,
-        args.duration,
-        keep_arrays=args.out is not None,
-    )
-    if args.out:
-        write_mrclam_run(run, args.out)
-        if not args.no_rrd:
-            from sim.viz.recording import record_mrclam
+    folder = RunFolder(args.out, force=args.force) if args.out else None
+    staging = folder.open() if folder else None  # a bad --out is refused before the replay
+    try:
+        run = run_mrclam(
+            args.dataset_dir,
+            args.estimator,
+            args.measurements,
+            args.anchor,
+            args.duration,
+            keep_arrays=args.out is not None,
+        )
+        if staging is not None:
+            write_mrclam_run(run, staging)
+            if not args.no_rrd:
+                from sim.viz.recording import record_mrclam
 
-            record_mrclam(Path(args.out) / "run.rrd", run)
-        if not args.no_figures:
-            from sim.viz.figures import draw_mrclam_figures
+                record_mrclam(staging / "run.rrd", run)
+            if not args.no_figures:
+                from sim.viz.figures import draw_mrclam_figures
 
-            draw_mrclam_figures(args.out)
+                draw_mrclam_figures(staging)
+    except BaseException:
+        if folder is not None:
+            folder.abort()
+        raise
+    if folder is not None:
+        folder.commit()
     print(to_json(run.summary) if args.json else run.describe())
     return 0
 

@@ -22,7 +22,7 @@ from control.laws import follower_control, leader_control
 from control.safety import SafetyReport, monitor
 from estimator.base import Estimate, InitialState, Motion
 from sim.plants.protocol import Plant
-from sim.scenario.build import RunOptions, Setup, make_components, run_scenario
+from sim.scenario.build import RunOptions, Setup, check_run_size, make_components, run_scenario
 from sim.sensors.suite import Sensors
 
 __all__ = ["EpisodeResult", "RunOptions", "Setup", "run_episode", "step_times"]
@@ -122,6 +122,7 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
     """
     options = (options or RunOptions()).resolved(setup.scenario)
     scenario, formation = run_scenario(setup.scenario, options), setup.formation  # the schema checks overrides
+    check_run_size(setup, options)  # before any array is allocated
     plan = setup.plan_for(options.travel_time)
     rng_plant, rng_sensor, rng_estimator = (np.random.default_rng(s) for s in _seed_sequence(options.seed).spawn(3))
     dt, g1, g2 = scenario.time.dt, scenario.gains.g1, scenario.gains.g2

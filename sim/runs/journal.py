@@ -6,6 +6,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from sim.runs import RunFolderError
+
 
 class Journal:
     """Append-only record of finished runs of one job, ``OUT/runs-<job key>.jsonl`` (one JSON line a run).
@@ -21,12 +23,27 @@ class Journal:
         self.path = None if folder is None else Path(folder) / f"runs-{job_key}.jsonl"
         self.done: dict[tuple[str, int], dict[str, Any]] = {}
         if self.path is not None and self.path.exists():
-            for line in self.path.read_text().splitlines():
+            if not self.path.is_file():
+                raise RunFolderError(f"journal {self.path}: is not a file")
+            for number, raw in enumerate(self.path.read_bytes().splitlines(), start=1):
+                try:
+                    line = raw.decode("utf-8")
+                except UnicodeDecodeError:
+                    raise RunFolderError(
+                        f"journal {self.path}, line {number}: not UTF-8 text (not written by cdcl); "
+                        "delete the file to start the job afresh"
+                    ) from None
                 try:
                     rec = json.loads(line)
                 except json.JSONDecodeError:
-                    continue
-                self.done[(_tkey(rec["travel_time"]), int(rec["m"]))] = rec
+                    continue  # a torn line (an interrupted write): that run is simply run again
+                try:
+                    self.done[(_tkey(rec["travel_time"]), int(rec["m"]))] = rec
+                except (TypeError, KeyError, ValueError):
+                    raise RunFolderError(
+                        f"journal {self.path}, line {number}: expected a run record with travel_time and m; "
+                        "delete the file to start the job afresh"
+                    ) from None
         self.resumed = len(self.done)
 
     def get(self, travel_time: float, m: int) -> dict[str, Any] | None:

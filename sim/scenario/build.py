@@ -147,6 +147,67 @@ class RunOptions:
         )
 
 
+# Bounds on one run's size, checked before it starts (cdcl run, tstar, montecarlo, check); each can be raised
+# with its environment variable.
+RUN_LIMITS = {"steps": ("CDCL_MAX_STEPS", 10_000_000), "agents": ("CDCL_MAX_AGENTS", 5_000),
+              "memory_gb": ("CDCL_MAX_MEMORY_GB", 8.0)}  # fmt: skip
+BYTES_PER_AGENT_STEP = 8 * (7 * 2 + 4)  # r, v, r_hat, v_hat, r_ht, v_ht, u (2 floats each) and P (4)
+LIDAR_BYTES_PER_RAY = 4 * 2  # float32 (x, y) hit points, when a recording keeps the scans
+
+
+def run_limit(name: str) -> float:
+    """The limit ``name`` of :data:`RUN_LIMITS`, from its environment variable when set."""
+    var, default = RUN_LIMITS[name]
+    text = os.environ.get(var)
+    if text is None:
+        return default
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0:
+        raise ScenarioError(f"environment variable {var}={text!r}: expected a positive number")
+    return value
+
+
+def run_size(setup: Setup, options: RunOptions) -> tuple[int, int, float]:
+    """Steps, agents and the predicted memory [bytes] of the arrays one run keeps (``options`` resolved)."""
+    scenario = setup.scenario
+    travel = float(options.travel_time or scenario.time.travel_time)
+    span = travel + scenario.time.settle_time if options.duration is None else min(options.duration, travel + scenario.time.settle_time)
+    steps = int(min(span / scenario.time.dt, 1e18)) + 1
+    n = setup.formation.n_agents
+    per_step = n * BYTES_PER_AGENT_STEP
+    if options.record_lidar and (options.plant or scenario.plant.kind) == "mujoco":
+        per_step += n * scenario.plant.lidar_rays * LIDAR_BYTES_PER_RAY
+    return steps, n, float(steps) * per_step
+
+
+def check_run_size(setup: Setup, options: RunOptions, source: str | None = None) -> None:
+    """Refuse (ScenarioError, one line) a run whose steps, agents or memory exceed :data:`RUN_LIMITS`.
+
+    ``source`` names where the travel time came from for the message (a flag such as ``--travel-time``);
+    by default the scenario file's ``time.travel_time``.
+    """
+    scenario = setup.scenario
+    steps, n, size = run_size(setup, options)
+    where = source or f"{scenario.source}: time.travel_time"
+    travel = float(options.travel_time or scenario.time.travel_time)
+    what = f"{where}: a run of {travel:g} s (plus {scenario.time.settle_time:g} s settle) at dt {scenario.time.dt:g} s"
+    if steps > run_limit("steps"):
+        var = RUN_LIMITS["steps"][0]
+        raise ScenarioError(f"{what} is {steps:.3g} steps, over the limit of {run_limit('steps'):.3g} (set {var} to raise it)")
+    if n > run_limit("agents"):
+        var = RUN_LIMITS["agents"][0]
+        raise ScenarioError(f"{scenario.source}: {n} agents, over the limit of {run_limit('agents'):g} (set {var} to raise it)")
+    if size > run_limit("memory_gb") * 1e9:
+        var = RUN_LIMITS["memory_gb"][0]
+        raise ScenarioError(
+            f"{what} keeps about {size / 1e9:.3g} GB of arrays ({steps:.3g} steps of {n} agents), over the limit of "
+            f"{run_limit('memory_gb'):g} GB (set {var} to raise it)"
+        )
+
+
 def run_scenario(scenario: Scenario, options: RunOptions) -> Scenario:
     """The scenario with the run's plant and estimator kinds, validated again by the schema.
 

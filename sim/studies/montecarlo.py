@@ -205,6 +205,9 @@ class LocalExecutor:
             self._pool = None
 
 
+CONNECT_TIMEOUT_S = 10  # [s] how long to wait for a Dask scheduler to answer before giving up
+
+
 class DaskExecutor:
     """Runs tasks on a Dask distributed cluster; Dask resubmits a task whose worker died (``retries``).
 
@@ -220,7 +223,7 @@ class DaskExecutor:
     def __init__(self, address: Any, retries: int = 3) -> None:
         from distributed import Client
 
-        self.client = address if isinstance(address, Client) else Client(address, timeout="20s")
+        self.client = address if isinstance(address, Client) else Client(address, timeout=f"{CONNECT_TIMEOUT_S}s")
         self._own = not isinstance(address, Client)
         self.retries = int(retries)
         self.retried = 0

@@ -18,6 +18,7 @@ since the first ground-truth sample of any robot) and interpolates ground truth,
 
 from __future__ import annotations
 
+import codecs
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,26 +43,134 @@ class DatasetError(MrclamError):
 # ----------------------------------------------------------------------------------------------------------
 # loading
 
+BARCODE_COLUMNS = ("subject", "barcode")
+LANDMARK_COLUMNS = ("subject", "x [m]", "y [m]", "x std [m]", "y std [m]")
+GROUNDTRUTH_COLUMNS = ("time [s]", "x [m]", "y [m]", "heading [rad]")
+ODOMETRY_COLUMNS = ("time [s]", "forward speed [m/s]", "yaw rate [rad/s]")
+MEASUREMENT_COLUMNS = ("time [s]", "barcode", "range [m]", "bearing [rad]")
+_FOLDER = "an MRCLAM dataset folder holds Barcodes.dat, Landmark_Groundtruth.dat and Robot{1..5}_*.dat"
 
-def _read_table(path: Path, columns: int) -> NDArray[np.float64]:
+
+def _text(path: Path) -> str:
+    """The text of a file: UTF-8 (a byte-order mark dropped), or a :class:`DatasetError` naming the line."""
     if not path.is_file():
-        raise DatasetError(f"{path}: missing")
+        raise DatasetError(f"{path}: missing ({_FOLDER})")
     try:
-        with open(path) as f:
-            rows = [line.split() for line in f if line.strip() and not line.lstrip().startswith("#")]
-        data = np.array(rows, dtype=np.float64).reshape(len(rows), -1)
-    except ValueError as err:
-        raise DatasetError(f"{path}: not a table of numbers ({err})") from None
-    if data.shape[1] != columns:
-        raise DatasetError(f"{path}: expected {columns} columns, got {data.shape[1]}")
-    if not np.isfinite(data).all():
-        raise DatasetError(f"{path}: non-finite values")
+        raw = path.read_bytes()
+    except OSError as err:
+        raise DatasetError(f"{path}: cannot be read ({err.strerror or err})") from None
+    if raw.startswith(codecs.BOM_UTF8):
+        raw = raw[len(codecs.BOM_UTF8) :]
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = raw.count(b"\n", 0, err.start) + 1
+        raise DatasetError(
+            f"{path}: not a table of numbers: byte 0x{raw[err.start]:02x} at line {line} is not UTF-8 text; "
+            "expected ASCII numbers and # comments"
+        ) from None
+
+
+def _fields(text: str) -> list[tuple[int, list[str]]]:
+    """Line number (from 1) and whitespace-separated fields of each row: lines neither blank nor ``#``."""
+    return [(k, f) for k, f in enumerate(map(str.split, text.split("\n")), 1) if f and f[0][0] != "#"]
+
+
+def _row_error(path: Path, text: str, columns: tuple[str, ...]) -> DatasetError | None:
+    """The error of the first row that has the wrong number of fields or a field that is not a number."""
+    for k, f in _fields(text):
+        if len(f) != len(columns):
+            return DatasetError(
+                f"{path}: expected {len(columns)} columns, got {len(f)} at line {k} ({', '.join(columns)})"
+            )
+        for j, (token, name) in enumerate(zip(f, columns, strict=True)):
+            try:
+                float(token)
+            except ValueError:
+                return DatasetError(
+                    f"{path}: not a table of numbers: {token[:40]!r} at line {k}, column {j + 1}; "
+                    f"expected a number ({name})"
+                )
+    return None
+
+
+def _at(path: Path, row: int) -> tuple[int, list[str]]:
+    """Line number and fields of row ``row`` (from 0) of a file that has been read (for error messages)."""
+    return _fields(_text(path))[row]
+
+
+def _read_table(path: Path, columns: tuple[str, ...]) -> NDArray[np.float64]:
+    """Read a whitespace-separated table of finite numbers with ``#`` comment lines.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    columns : tuple of str
+        What each column holds (for error messages); their number is the number of fields of every row.
+
+    Returns
+    -------
+    (K, C) float
+        The rows in file order, K >= 1.
+
+    Raises
+    ------
+    DatasetError
+        When the file is missing, unreadable, not UTF-8 text, holds no rows, or a row has the wrong number
+        of fields, a field that is not a number, or one that is not finite: one line naming the file, the
+        line and what was expected. The table is parsed by numpy in one go; only when that or a check fails
+        is the text scanned again for the offending line.
+    """
+    text = _text(path)
+    rows = [f for f in map(str.split, text.split("\n")) if f and f[0][0] != "#"]
+    expected = f"expected rows of {len(columns)} numbers ({', '.join(columns)})"
+    if not rows:
+        if not text:
+            raise DatasetError(f"{path}: no rows: the file is empty; {expected}")
+        last = text.count("\n") + (not text.endswith("\n"))
+        raise DatasetError(f"{path}: no rows: only comments and blank lines up to line {last}, the last; {expected}")
+    try:
+        data = np.array(rows, dtype=np.float64)
+    except ValueError as err:  # ragged rows or a field that is not a number
+        raise _row_error(path, text, columns) or DatasetError(f"{path}: not a table of numbers ({err})") from None
+    if data.shape[1] != len(columns):  # every row has the same wrong number of fields
+        raise _row_error(path, text, columns) or DatasetError(f"{path}: expected {len(columns)} columns")
+    finite = np.isfinite(data)
+    if not finite.all():
+        row, col = (int(i) for i in np.argwhere(~finite)[0])
+        k, f = _fields(text)[row]
+        raise DatasetError(
+            f"{path}: non-finite value {f[col]!r} at line {k}, column {col + 1}; "
+            f"expected a finite number ({columns[col]})"
+        )
     return data
 
 
-def _sorted_by_time(data: NDArray[np.float64], path: Path) -> NDArray[np.float64]:
-    if data.shape[0] == 0:
-        raise DatasetError(f"{path}: no rows")
+def _whole(data: NDArray[np.float64], path: Path, columns: tuple[str, ...], which: tuple[int, ...]) -> None:
+    """Check that columns ``which`` of a table read by :func:`_read_table` hold whole numbers (below 2^31)."""
+    part = data[:, which]
+    bad = (part != np.round(part)) | (np.abs(part) >= 2.0**31)
+    if bad.any():
+        row, j = (int(i) for i in np.argwhere(bad)[0])
+        k, f = _at(path, row)
+        col = which[j]
+        raise DatasetError(
+            f"{path}: expected a whole number ({columns[col]}), got {f[col]!r} at line {k}, column {col + 1}"
+        )
+
+
+def _first_repeat(values: NDArray[np.float64]) -> tuple[int, int] | None:
+    """Rows (from 0) of the first value that repeats an earlier one, and of that earlier one; None if distinct."""
+    unique, first = np.unique(values, return_index=True)
+    if unique.size == values.size:
+        return None
+    row = int(np.flatnonzero(np.isin(np.arange(values.size), first, invert=True))[0])
+    return row, int(first[np.searchsorted(unique, values[row])])
+
+
+def _sorted_by_time(data: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The rows in time order (stable): times that go backwards are sorted, not rejected."""
     if np.any(np.diff(data[:, 0]) < 0):  # never seen in the published files; cheap insurance
         data = data[np.argsort(data[:, 0], kind="stable")]
     return data
@@ -186,32 +295,51 @@ def load_dataset(path: str | Path) -> Dataset:
     Raises
     ------
     DatasetError
-        When the folder or a file is missing or malformed (the message names the file).
+        When the folder or a file is missing or malformed: one line naming the file and, for a malformed
+        row, its line number and what was expected (:func:`_read_table`). Rows out of time order are sorted,
+        not rejected.
     """
     path = Path(path)
     if not path.is_dir():
         raise DatasetError(f"{path}: not a folder (an MRCLAM dataset folder, e.g. MRCLAM_Dataset7)")
-    bc = _read_table(path / "Barcodes.dat", 2).astype(np.int64)
+    file = path / "Barcodes.dat"
+    bc = _read_table(file, BARCODE_COLUMNS)
+    _whole(bc, file, BARCODE_COLUMNS, (0, 1))
+    bc = bc.astype(np.int64)
+    if (rows := _first_repeat(bc[:, 1])) is not None:
+        (k, f), (k0, _) = _at(file, rows[0]), _at(file, rows[1])
+        raise DatasetError(
+            f"{file}: barcode {f[1]} at line {k} is also at line {k0}; expected distinct barcodes of subjects 1-20"
+        )
+    if missing := sorted(set(ROBOT_IDS) | set(LANDMARK_IDS) - set(bc[:, 0].tolist())):
+        raise DatasetError(f"{file}: expected distinct barcodes of subjects 1-20, none for {missing}")
     barcodes = {int(b): int(s) for s, b in bc}
-    subjects = set(barcodes.values())
-    if not set(ROBOT_IDS) | set(LANDMARK_IDS) <= subjects or len(barcodes) != len(bc):
-        raise DatasetError(f"{path / 'Barcodes.dat'}: expected distinct barcodes of subjects 1-20")
-    lm = _read_table(path / "Landmark_Groundtruth.dat", 5)
+
+    file = path / "Landmark_Groundtruth.dat"
+    lm = _read_table(file, LANDMARK_COLUMNS)
+    _whole(lm, file, LANDMARK_COLUMNS, (0,))
+    if not np.isin(lm[:, 0], LANDMARK_IDS).all():
+        k, f = _at(file, int(np.flatnonzero(~np.isin(lm[:, 0], LANDMARK_IDS))[0]))
+        raise DatasetError(f"{file}: expected a landmark subject 6-20, got {f[0]!r} at line {k}, column 1")
+    if (rows := _first_repeat(lm[:, 0])) is not None:
+        (k, f), (k0, _) = _at(file, rows[0]), _at(file, rows[1])
+        raise DatasetError(f"{file}: landmark {f[0]} at line {k} is also at line {k0}; expected each landmark once")
     lm = lm[np.argsort(lm[:, 0])]
     landmark_ids = lm[:, 0].astype(np.int64)
-    if not set(landmark_ids) <= set(LANDMARK_IDS):
-        raise DatasetError(f"{path / 'Landmark_Groundtruth.dat'}: subjects must be landmarks 6-20")
 
     raw = []
     for rid in ROBOT_IDS:
-        files = [path / f"Robot{rid}_{kind}.dat" for kind in ("Groundtruth", "Odometry", "Measurement")]
-        g, o, m = (_sorted_by_time(_read_table(f, c), f) for f, c in zip(files, (4, 3, 4), strict=True))
-        raw.append((g, o, m))
+        g = _read_table(path / f"Robot{rid}_Groundtruth.dat", GROUNDTRUTH_COLUMNS)
+        o = _read_table(path / f"Robot{rid}_Odometry.dat", ODOMETRY_COLUMNS)
+        file = path / f"Robot{rid}_Measurement.dat"
+        m = _read_table(file, MEASUREMENT_COLUMNS)
+        _whole(m, file, MEASUREMENT_COLUMNS, (1,))
+        raw.append(tuple(_sorted_by_time(a) for a in (g, o, m)))
     t0 = min(g[0, 0] for g, _, _ in raw)
 
-    # A lookup table barcode -> subject (-1: unknown barcode, a misread).
-    table = np.full(max(barcodes) + 1, -1, dtype=np.int64)
-    table[list(barcodes)] = list(barcodes.values())
+    # Barcode -> subject by binary search in the sorted barcodes (-1: unknown barcode, a misread).
+    codes = np.array(sorted(barcodes), dtype=np.int64)
+    subjects = np.array([barcodes[int(b)] for b in codes], dtype=np.int64)
     robots = []
     for rid, (g, o, m) in zip(ROBOT_IDS, raw, strict=True):
         g, o, m = g.copy(), o.copy(), m.copy()
@@ -219,7 +347,8 @@ def load_dataset(path: str | Path) -> Dataset:
             a[:, 0] -= t0
         g[:, 3] = wrap_angle(g[:, 3])
         code = m[:, 1].astype(np.int64)
-        subject = np.where((code >= 0) & (code < table.size), table[np.clip(code, 0, table.size - 1)], -1)
+        i = np.minimum(np.searchsorted(codes, code), codes.size - 1)
+        subject = np.where(codes[i] == code, subjects[i], -1)
         known = (subject > 0) & (subject != rid)
         m[:, 1] = subject
         robots.append(Robot(rid, g, o, m[known], int((~known).sum()), np.unwrap(g[:, 3])))

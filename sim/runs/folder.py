@@ -1,0 +1,162 @@
+"""A run folder holds one whole run: staged in a hidden sibling, swapped into place when complete.
+
+``cdcl run``, ``cdcl montecarlo`` and ``cdcl mrclam`` write every output of a run into a staging folder
+``.<name>.staging-<pid>-<token>`` beside ``--out``, created before anything is simulated (so a folder that
+cannot be written is refused at once, and nothing is computed for nothing). When every file is written, the
+staging folder replaces ``--out``: by an atomic exchange of the two names (Linux ``renameat2`` with
+``RENAME_EXCHANGE``), else by two renames (a reader then sees the old run, briefly no folder, then the new
+run). A reader never sees a mix of two runs; an interrupted run (Ctrl-C, an error) leaves the old folder as
+it was and removes its staging folder. A killed run (SIGKILL) leaves its staging folder behind: the next run
+into the same ``--out`` removes the staging and old folders of processes that no longer exist.
+
+``--out`` must be a new folder, an empty one or a previous run's (a folder holding one of
+:data:`RUN_MARKERS`); anything else is refused unless ``force`` (``--force``), which replaces it whole.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import errno
+import os
+import secrets
+import shutil
+from pathlib import Path
+from types import TracebackType
+
+from sim.runs import RunFolderError
+
+RUN_MARKERS = ("summary.json", "montecarlo.json")  # a folder holding one of these is a cdcl run's
+_AT_FDCWD, _RENAME_EXCHANGE = -100, 2
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap the names ``a`` and ``b`` atomically (Linux renameat2); False where the system cannot."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP, errno.EXDEV):
+        return False
+    raise OSError(code, os.strerror(code), str(b))
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # somebody else's process
+        return True
+    return True
+
+
+def clean_stale(out: Path) -> list[Path]:
+    """Remove the staging and old folders that killed runs into ``out`` left beside it; returns them."""
+    removed = []
+    if not out.parent.is_dir():
+        return removed
+    for kind in ("staging", "old"):
+        for path in out.parent.glob(f".{out.name}.{kind}-*-*"):
+            pid = path.name.removeprefix(f".{out.name}.{kind}-").split("-")[0]
+            if pid.isdigit() and not _alive(int(pid)) and path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+                removed.append(path)
+    return removed
+
+
+class RunFolder:
+    """Context manager staging one run of ``out`` (module docstring).
+
+    Parameters
+    ----------
+    out : path
+        The run folder.
+    force : bool
+        Replace ``out`` even when it holds something other than a cdcl run.
+    flag : str
+        How the user named ``out``, for messages (``--out``).
+
+    Attributes
+    ----------
+    staging : Path
+        Where to write the run's files (valid inside the ``with`` block).
+    """
+
+    def __init__(self, out: str | Path, *, force: bool = False, flag: str = "--out") -> None:
+        self.out = Path(out)
+        self.force = bool(force)
+        self.flag = flag
+        self.staging: Path | None = None
+
+    def _refuse(self, why: str) -> RunFolderError:
+        return RunFolderError(f"{self.flag} {self.out}: {why}")
+
+    def open(self) -> Path:
+        """Check ``out`` and create the staging folder; raises RunFolderError (one line) when it cannot."""
+        out = self.out
+        if out.exists() and not out.is_dir():
+            raise self._refuse("is a file; expected a folder (new, empty, or a previous run's)")
+        if out.is_dir() and not self.force:
+            try:
+                names = sorted(p.name for p in out.iterdir())
+            except OSError as err:
+                raise self._refuse(f"cannot be read ({err.strerror})") from None
+            if names and not any((out / m).is_file() for m in RUN_MARKERS):
+                shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+                raise self._refuse(
+                    f"holds files that are not a cdcl run ({shown}); choose another folder or pass --force to replace it"
+                )
+        if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
+            raise self._refuse("is not writable")
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            clean_stale(out)
+            staging = out.parent / f".{out.name}.staging-{os.getpid()}-{secrets.token_hex(4)}"
+            staging.mkdir()
+        except OSError as err:
+            where = err.filename or out.parent
+            raise self._refuse(f"cannot write in {where} ({err.strerror or err})") from None
+        self.staging = staging
+        return staging
+
+    def commit(self) -> Path:
+        """Put the staged run in place of ``out`` (old run removed); returns ``out``."""
+        staging, out = self.staging, self.out
+        if staging is None:
+            raise RuntimeError("commit() before open()")
+        try:
+            if not out.exists():
+                os.rename(staging, out)
+            elif _exchange(staging, out):
+                shutil.rmtree(staging, ignore_errors=True)  # now the old run
+            else:
+                old = out.parent / f".{out.name}.old-{os.getpid()}-{secrets.token_hex(4)}"
+                os.rename(out, old)
+                os.rename(staging, out)
+                shutil.rmtree(old, ignore_errors=True)
+        except OSError as err:
+            raise self._refuse(f"cannot replace it ({err.strerror or err})") from None
+        self.staging = None
+        return out
+
+    def abort(self) -> None:
+        """Remove the staging folder; ``out`` stays as it was."""
+        if self.staging is not None:
+            shutil.rmtree(self.staging, ignore_errors=True)
+            self.staging = None
+
+    def __enter__(self) -> Path:
+        return self.open()
+
+    def __exit__(
+        self, kind: type[BaseException] | None, value: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if kind is None:
+            self.commit()
+        else:
+            self.abort()
