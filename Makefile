@@ -13,6 +13,7 @@ env: $(STAMP)
 
 # Reinstall when the dependencies change; an editable install picks up code changes without it.
 $(STAMP): pyproject.toml
+	@echo "installing cdcl and its dependencies into $(VENV) (a minute or two on a fresh machine; once)"
 	@test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(VENV)/bin/python -m pip install --quiet -e '.[dev]'

@@ -204,15 +204,16 @@ def _size_sources(args: argparse.Namespace) -> str | None:
 
 def _check_writable_file(path: Path, flag: str) -> None:
     """Refuse (exit 2) an output file that is a folder or whose folder cannot be written, before any work."""
-    if path.is_dir():
-        raise BadInput(f"{flag} {path}: is a folder; expected a file name")
     try:
+        if path.is_dir():
+            raise BadInput(f"{flag} {path}: is a folder; expected a file name")
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
         os.close(fd)
         os.unlink(probe)
     except OSError as err:
-        raise BadInput(f"{flag} {path}: cannot write in {err.filename or path.parent} ({err.strerror or err})") from None
+        where = err.filename or path.parent
+        raise BadInput(f"{flag} {path}: cannot write in {where} ({err.strerror or err})") from None
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -257,9 +258,7 @@ def _add_execution_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _executor(args: argparse.Namespace) -> Any:
-    from sim.studies.montecarlo import make_executor
-
-    from sim.studies.montecarlo import CONNECT_TIMEOUT_S
+    from sim.studies.montecarlo import CONNECT_TIMEOUT_S, make_executor
 
     if args.scheduler and sys.stderr.isatty():  # a wait worth announcing (errors alone stay one line)
         print(f"connecting to the Dask scheduler at {args.scheduler} (up to {CONNECT_TIMEOUT_S} s)", file=sys.stderr)
@@ -312,7 +311,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     render = _render_options(args)
     if render is not None and (args.no_rrd or args.spawn):
         raise BadInput("cdcl run: --render records into run.rrd: it cannot go with --no-rrd or --spawn")
-    options = dataclasses.replace(options, record_lidar=not args.no_rrd, render=render)
+    options = dataclasses.replace(options, record_lidar=not args.no_rrd, render=render, progress=True)
     check_run_size(setup, options, _size_sources(args))
     out = args.out or Path("runs") / scenario.name
     rrd_outside = args.rrd is not None and args.rrd.resolve().parent != out.resolve()
@@ -322,7 +321,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     with folder as staging:  # the run appears in `out` whole, or not at all
         result = run_episode(setup, options)
         summary = summarize(setup, result)
-        rrd = None if args.no_rrd or args.spawn else (args.rrd if rrd_outside else staging / (args.rrd or Path("run.rrd")).name)
+        rrd_name = (args.rrd or Path("run.rrd")).name
+        rrd = None if args.no_rrd or args.spawn else (args.rrd if rrd_outside else staging / rrd_name)
         lidar = None
         if result.lidar_hits is not None:
             lidar = {int(i): result.lidar_hits[:, k] for k, i in enumerate(setup.formation.ids)}

@@ -78,6 +78,45 @@ class EpisodeResult:
     frames: Any = None
 
 
+class LoopProgress:
+    """A tqdm bar on stderr for a loop that turns out to be long: shown only on a terminal, and only once
+    the loop, 0.5 s in, is on course to take more than ``min_seconds``.
+
+    ``update(k)`` costs a bit test on most steps (a clock read every 32), so it can sit in a hot loop.
+    """
+
+    def __init__(self, total: int, enabled: bool, *, unit: str = "step", desc: str = "", min_seconds: float = 2.0):
+        import sys
+
+        self.total, self.unit, self.desc, self.min_seconds = int(total), unit, desc, float(min_seconds)
+        self.stream = sys.stderr
+        self.enabled = bool(enabled) and self.stream.isatty()
+        self.start = time.perf_counter()
+        self.bar: Any = None
+
+    def update(self, k: int) -> None:
+        """``k`` steps of ``total`` are done."""
+        if not self.enabled or k & 31:
+            return
+        if self.bar is None:
+            elapsed = time.perf_counter() - self.start
+            if k == 0 or elapsed < 0.5:
+                return
+            if elapsed / k * self.total < self.min_seconds:
+                self.enabled = False  # a short loop: never a bar
+                return
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, initial=k, unit=self.unit, desc=self.desc, file=self.stream, leave=False)
+        else:
+            self.bar.update(k - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
 def _seed_sequence(seed: int | np.random.SeedSequence) -> np.random.SeedSequence:
     # SeedSequence.spawn is stateful (each call yields new children): rebuild a fresh copy so that the same
     # seed gives the same run however often it is used
@@ -150,7 +189,9 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
     estimator.reset(_survey(plant, sensors), rng_estimator)
     start = time.perf_counter()
     film = parts.film
+    progress = LoopProgress(K, options.progress, desc=f"{scenario.name} ({formation.n_agents} agents)")
     for k in range(K):
+        progress.update(k)
         r[k], v[k], measurements = _observe(plant, sensors, k)
         if film is not None:  # a copy of the physics state; rendered after the loop
             film.capture(k, t[k])
@@ -167,6 +208,7 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
             plant.step(uk)
             estimator.predict(Motion(uk, dt, sensors.odometry()))
     wall = time.perf_counter() - start
+    progress.close()
     frames = None if film is None else film.develop()  # off the loop: its wall time is not in ``wall``
 
     safety = monitor(formation, r, r_ht, scenario.safety.epsilon, scenario.safety.delta)

@@ -98,6 +98,13 @@ class RunFolder:
 
     def open(self) -> Path:
         """Check ``out`` and create the staging folder; raises RunFolderError (one line) when it cannot."""
+        try:
+            return self._open()
+        except OSError as err:  # a folder on the way that cannot be searched, a full disk, ...
+            where = err.filename or self.out
+            raise self._refuse(f"cannot use {where} ({err.strerror or err})") from None
+
+    def _open(self) -> Path:
         out = self.out
         if out.exists() and not out.is_dir():
             raise self._refuse("is a file; expected a folder (new, empty, or a previous run's)")
@@ -109,7 +116,8 @@ class RunFolder:
             if names and not any((out / m).is_file() for m in RUN_MARKERS):
                 shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
                 raise self._refuse(
-                    f"holds files that are not a cdcl run ({shown}); choose another folder or pass --force to replace it"
+                    f"holds files that are not a cdcl run ({shown}); choose another folder or pass --force to "
+                    "replace it"
                 )
         if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
             raise self._refuse("is not writable")
@@ -153,9 +161,7 @@ class RunFolder:
     def __enter__(self) -> Path:
         return self.open()
 
-    def __exit__(
-        self, kind: type[BaseException] | None, value: BaseException | None, tb: TracebackType | None
-    ) -> None:
+    def __exit__(self, kind: type[BaseException] | None, value: BaseException | None, tb: TracebackType | None) -> None:
         if kind is None:
             self.commit()
         else:

@@ -126,6 +126,8 @@ class RunOptions:
         Stop after this simulated time [s] instead of at ``travel_time + settle_time`` (short episodes).
     render : RenderOptions or None
         Record camera views of the MuJoCo scene (``sim/plants/mujoco/camera.py``); None: no rendering.
+    progress : bool
+        A progress bar on stderr (a terminal only) when the episode turns out to take over 2 s.
     """
 
     seed: int | np.random.SeedSequence = 0
@@ -137,6 +139,7 @@ class RunOptions:
     record_lidar: bool = False
     duration: float | None = None
     render: RenderOptions | None = None
+    progress: bool = False
 
     def resolved(self, scenario: Scenario) -> RunOptions:
         return dataclasses.replace(
@@ -174,7 +177,9 @@ def run_size(setup: Setup, options: RunOptions) -> tuple[int, int, float]:
     """Steps, agents and the predicted memory [bytes] of the arrays one run keeps (``options`` resolved)."""
     scenario = setup.scenario
     travel = float(options.travel_time or scenario.time.travel_time)
-    span = travel + scenario.time.settle_time if options.duration is None else min(options.duration, travel + scenario.time.settle_time)
+    span = travel + scenario.time.settle_time
+    if options.duration is not None:
+        span = min(options.duration, span)
     steps = int(min(span / scenario.time.dt, 1e18)) + 1
     n = setup.formation.n_agents
     per_step = n * BYTES_PER_AGENT_STEP
@@ -196,10 +201,12 @@ def check_run_size(setup: Setup, options: RunOptions, source: str | None = None)
     what = f"{where}: a run of {travel:g} s (plus {scenario.time.settle_time:g} s settle) at dt {scenario.time.dt:g} s"
     if steps > run_limit("steps"):
         var = RUN_LIMITS["steps"][0]
-        raise ScenarioError(f"{what} is {steps:.3g} steps, over the limit of {run_limit('steps'):.3g} (set {var} to raise it)")
+        limit = run_limit("steps")
+        raise ScenarioError(f"{what} is {steps:.3g} steps, over the limit of {limit:.3g} (set {var} to raise it)")
     if n > run_limit("agents"):
         var = RUN_LIMITS["agents"][0]
-        raise ScenarioError(f"{scenario.source}: {n} agents, over the limit of {run_limit('agents'):g} (set {var} to raise it)")
+        limit = run_limit("agents")
+        raise ScenarioError(f"{scenario.source}: {n} agents, over the limit of {limit:g} (set {var} to raise it)")
     if size > run_limit("memory_gb") * 1e9:
         var = RUN_LIMITS["memory_gb"][0]
         raise ScenarioError(

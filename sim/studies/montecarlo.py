@@ -12,12 +12,14 @@ Workers receive the scenario as plain data and rebuild (and cache) the solved pl
 from __future__ import annotations
 
 import concurrent.futures as cf
+import ctypes
 import dataclasses
 import hashlib
 import json
 import math
 import multiprocessing
 import os
+import signal
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -75,7 +77,8 @@ class Job:
     def key(self) -> str:
         """Digest of everything that determines the runs' results (for the journal)."""
         o = dataclasses.asdict(self.options)
-        o.pop("travel_time")
+        for name in ("travel_time", "render", "progress"):  # none of them changes a run's results
+            o.pop(name)
         text = json.dumps([self.scenario, o, self.runs], sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -143,6 +146,21 @@ def _run_one(job: Job, travel_time: float, m: int) -> dict[str, Any]:
 # Executors: yield (task index, record) as runs finish; retry runs whose worker died
 
 
+def die_with_parent(parent_pid: int) -> None:
+    """Worker initializer: the kernel kills this worker when the process that started it dies.
+
+    Linux ``prctl(PR_SET_PDEATHSIG, SIGKILL)``; a parent killed with SIGKILL runs no clean-up of its own, and
+    without this its pool workers (and through their pipes multiprocessing's resource tracker) live on,
+    reparented. Where prctl is missing the worker still exits if its parent is already gone.
+    """
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux
+        pass
+    if os.getppid() != parent_pid:  # the parent died before prctl took effect
+        os._exit(1)
+
+
 class LocalExecutor:
     """Runs tasks in this process (``workers == 1``) or on a process pool that is rebuilt when a worker dies.
 
@@ -164,7 +182,10 @@ class LocalExecutor:
 
     def _new_pool(self) -> cf.ProcessPoolExecutor:
         # spawn, not fork: the parent may run threads (progress bar, Dask), and fork copies them badly
-        return cf.ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+        return cf.ProcessPoolExecutor(
+            self.workers, mp_context=multiprocessing.get_context("spawn"), initializer=die_with_parent,
+            initargs=(os.getpid(),),
+        )  # fmt: skip
 
     def run(self, fn: Callable[..., Any], tasks: list[tuple], stop: Callable[[], bool]) -> Iterator[tuple[int, Any]]:
         if self.workers == 1:
@@ -232,11 +253,13 @@ class DaskExecutor:
         from distributed import as_completed
 
         futures = {self.client.submit(fn, *args, pure=False, retries=self.retries): i for i, args in enumerate(tasks)}
-        for fut in as_completed(list(futures)):
-            yield futures[fut], fut.result()
-            if stop():
-                self.client.cancel(list(futures))
-                return
+        try:
+            for fut in as_completed(list(futures)):
+                yield futures[fut], fut.result()
+                if stop():
+                    return
+        finally:  # stopped, interrupted (Ctrl-C) or failed: the cluster drops what is left of the job
+            self.client.cancel([f for f in futures if not f.done()])
 
     def close(self) -> None:
         if self._own:

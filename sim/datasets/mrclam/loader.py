@@ -311,8 +311,11 @@ def load_dataset(path: str | Path) -> Dataset:
         raise DatasetError(
             f"{file}: barcode {f[1]} at line {k} is also at line {k0}; expected distinct barcodes of subjects 1-20"
         )
-    if missing := sorted(set(ROBOT_IDS) | set(LANDMARK_IDS) - set(bc[:, 0].tolist())):
-        raise DatasetError(f"{file}: expected distinct barcodes of subjects 1-20, none for {missing}")
+    if missing := sorted((set(ROBOT_IDS) | set(LANDMARK_IDS)) - set(bc[:, 0].tolist())):
+        raise DatasetError(
+            f"{file}: no barcode for subjects {', '.join(map(str, missing))}; "
+            "expected distinct barcodes of subjects 1-20"
+        )
     barcodes = {int(b): int(s) for s, b in bc}
 
     file = path / "Landmark_Groundtruth.dat"

@@ -1,0 +1,363 @@
+"""Hard edges (issue 15): every bad input ends with exit 2, one line and nothing written; a run folder holds
+one whole run; workers die with their parent; interruptions leave the old run or the new one, whole.
+
+The commands run as subprocesses (``python -m sim.cli``), as a user runs them. Read-only folders are tested
+as the unprivileged user ``nobody`` (``setpriv``): the tests run as root here, and root writes anywhere.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from sim.runs.folder import RunFolder, clean_stale
+from tests.conftest import PAPER10, ROOT
+
+MRCLAM7 = ROOT.parent / "shared" / "data" / "mrclam" / "MRCLAM_Dataset7"
+NOBODY = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"]
+
+
+def cdcl(*args: str, as_nobody: bool = False, timeout: float = 300, **popen) -> subprocess.CompletedProcess:
+    env = {**os.environ, "MPLCONFIGDIR": "/tmp/cdcl-mpl"}
+    command = [*(NOBODY if as_nobody else []), sys.executable, "-m", "sim.cli", *map(str, args)]
+    return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env, **popen)
+
+
+def one_line_exit_2(done: subprocess.CompletedProcess, needle: str) -> None:
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode == 2, (done.returncode, done.stderr[-2000:])
+    assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
+    assert needle in lines[0], lines[0]
+
+
+def listing(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder)) for p in folder.rglob("*")) if folder.exists() else []
+
+
+@pytest.fixture
+def huge(tmp_path) -> Path:
+    text = PAPER10.read_text().replace("travel_time = 12.0", "travel_time = 1e9")
+    assert "travel_time = 1e9" in text
+    path = tmp_path / "huge.toml"
+    path.write_text(text)
+    return path
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Bad input: exit 2, one line naming the file or flag, nothing written
+
+
+@pytest.mark.parametrize("command", ["check", "run", "tstar", "montecarlo"])
+def test_a_run_too_long_for_memory_is_refused_before_it_starts(tmp_path, huge, command):
+    out = tmp_path / "out"
+    extra = {"check": [], "run": ["--out", out], "tstar": ["--out", out], "montecarlo": ["--runs", "2", "--out", out]}
+    done = cdcl(command, huge, *extra[command])
+    one_line_exit_2(done, "huge.toml: time.travel_time")
+    assert "CDCL_MAX_STEPS" in done.stderr and not out.exists()
+
+
+def test_the_limits_name_their_variable_and_can_be_raised(tmp_path):
+    out = tmp_path / "out"
+    done = cdcl("run", PAPER10, "--travel-time", "1e12", "--out", out)
+    one_line_exit_2(done, "--travel-time")
+    assert not out.exists()
+    env = {"CDCL_MAX_MEMORY_GB": "0.0001"}  # 100 kB: paper10's 271 steps x 10 agents x 144 B = 390 kB
+    done = subprocess.run([sys.executable, "-m", "sim.cli", "run", str(PAPER10), "--out", str(out)], cwd=ROOT,
+                          capture_output=True, text=True, env={**os.environ, **env})  # fmt: skip
+    one_line_exit_2(done, "CDCL_MAX_MEMORY_GB")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["run", PAPER10, "--seed", "-1"], "--seed"),
+        (["tstar", PAPER10, "--scheduler", "notaurl"], "--scheduler"),
+        (["montecarlo", PAPER10, "--runs", "2", "--scheduler", "tcp://nohost"], "--scheduler"),
+    ],
+)
+def test_bad_flags(tmp_path, args, needle):
+    done = cdcl(*args, "--out", tmp_path / "out")
+    one_line_exit_2(done, needle)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("command", ["run", "tstar", "montecarlo"])
+def test_out_naming_a_regular_file(tmp_path, command):
+    target = tmp_path / "a_file"
+    target.write_text("mine\n")
+    extra = ["--runs", "2"] if command == "montecarlo" else []
+    one_line_exit_2(cdcl(command, PAPER10, "--out", target, *extra), "is a file")
+    assert target.read_text() == "mine\n" and listing(tmp_path) == ["a_file"]
+
+
+def test_rrd_naming_a_folder_writes_nothing(tmp_path):
+    out, rrd = tmp_path / "out", tmp_path / "rrd_folder"
+    rrd.mkdir()
+    one_line_exit_2(cdcl("run", PAPER10, "--out", out, "--rrd", rrd), "--rrd")
+    assert listing(tmp_path) == ["rrd_folder"]
+
+
+@pytest.fixture
+def readonly(tmp_path) -> Path:
+    """A folder (root's, mode 755) that ``nobody`` can read but not write."""
+    if shutil.which("setpriv") is None or os.geteuid() != 0:
+        pytest.skip("needs root and setpriv to act as an unprivileged user")
+    tmp_path.chmod(0o755)
+    folder = tmp_path / "ro"
+    folder.mkdir(mode=0o755)
+    return folder
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["run", PAPER10, "--no-figures"],
+        ["montecarlo", PAPER10, "--runs", "2", "--workers", "1"],
+        ["mrclam", MRCLAM7, "--duration", "5"],
+    ],
+)
+@pytest.mark.parametrize("inside", [True, False])
+def test_out_under_or_at_a_read_only_folder(readonly, command, inside):
+    out = readonly / "sub" if inside else readonly
+    done = cdcl(*command, "--out", out, as_nobody=True)
+    one_line_exit_2(done, "--out")
+    assert listing(readonly) == []
+
+
+def test_a_journal_with_non_utf8_bytes_is_named_with_its_line(tmp_path):
+    out = tmp_path / "search"
+    done = cdcl("tstar", PAPER10, "--out", out, "--tol", "1")
+    assert done.returncode == 0, done.stderr
+    (journal,) = out.glob("runs-*.jsonl")
+    lines = journal.read_bytes().splitlines()
+    journal.write_bytes(b"\n".join([lines[0], b"\xff\xfe{garbage", *lines[1:]]) + b"\n")
+    one_line_exit_2(cdcl("tstar", PAPER10, "--out", out, "--tol", "1"), f"{journal.name}, line 2: not UTF-8")
+
+
+def test_the_output_line_names_files_inside_the_folder_once(tmp_path):
+    out = tmp_path / "out"
+    done = cdcl("run", PAPER10, "--out", out, "--no-figures")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == f"  wrote in {out}: summary.json, trajectory.npz, run.rrd"
+
+
+def test_the_readme_lists_every_exit_code():
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    line = next(ln for ln in readme.splitlines() if ln.startswith("Exit codes:"))
+    for code in ("0 done", "2 bad input", "3 unsafe", "130 interrupted", "1 internal"):
+        assert code in line or code in readme[readme.index(line) : readme.index(line) + 400], code
+
+
+# ------------------------------------------------------------------------------------------------------------
+# A run folder holds one run
+
+
+def test_a_rerun_replaces_the_whole_folder(tmp_path):
+    out = tmp_path / "out"
+    assert cdcl("run", PAPER10, "--out", out, "--seed", "1").returncode == 0
+    assert "run.rrd" in listing(out) and any(p.startswith("figures/") for p in listing(out))
+    assert cdcl("run", PAPER10, "--out", out, "--seed", "2", "--no-rrd", "--no-figures").returncode == 0
+    assert listing(out) == ["summary.json", "trajectory.npz"]  # no stale recording or figures of seed 1
+    assert json.loads((out / "summary.json").read_text())["seed"] == 2
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no staging folder left
+
+
+def test_a_folder_with_foreign_files_is_refused_unless_forced(tmp_path):
+    out = tmp_path / "notes"
+    out.mkdir()
+    (out / "thesis.tex").write_text("precious\n")
+    one_line_exit_2(cdcl("run", PAPER10, "--out", out, "--no-rrd", "--no-figures"), "--force")
+    assert listing(out) == ["thesis.tex"]
+    assert cdcl("run", PAPER10, "--out", out, "--no-rrd", "--no-figures", "--force").returncode == 0
+    assert listing(out) == ["summary.json", "trajectory.npz"]
+
+
+def test_stale_staging_folders_of_dead_processes_are_cleaned(tmp_path):
+    out = tmp_path / "out"
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".out.staging-{dead.pid}-abcd1234"
+    stale.mkdir()
+    (stale / ".run.rrd.x.tmp").write_bytes(b"0" * 1000)
+    live = tmp_path / f".out.staging-{os.getpid()}-abcd1234"  # this process is alive: kept
+    live.mkdir()
+    assert clean_stale(out) == [stale]
+    assert not stale.exists() and live.exists()
+
+
+def test_an_error_inside_the_block_leaves_the_old_run(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text('{"old": true}\n')
+    with pytest.raises(KeyboardInterrupt), RunFolder(out) as staging:
+        (staging / "summary.json").write_text('{"new": true}\n')
+        raise KeyboardInterrupt
+    assert json.loads((out / "summary.json").read_text()) == {"old": True}
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Processes die with their parent; interruptions leave a whole run or none
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(entry))
+    return found
+
+
+def _alive(pids: list[int]) -> list[int]:
+    out = []
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            out.append(pid)
+    return out
+
+
+def test_killing_tstar_kills_its_workers_and_the_resource_tracker():
+    command = [sys.executable, "-m", "sim.cli", "tstar", str(PAPER10), "--runs", "40", "--estimator", "joint",
+               "--workers", "2", "--no-progress"]  # fmt: skip
+    parent = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline, kids = time.monotonic() + 60, []
+    while time.monotonic() < deadline and len(kids) < 3:  # two workers and the resource tracker
+        time.sleep(0.2)
+        kids = _children(parent.pid)
+    assert len(kids) >= 2, kids
+    time.sleep(1.0)
+    kids = _children(parent.pid)
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 10
+    while _alive(kids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _alive(kids) == [], f"children {kids} outlived their parent"
+
+
+def _whole_episode(out: Path) -> int | None:
+    """The seed of the one run ``out`` holds (its files agree with each other), or None when absent."""
+    if not out.exists():
+        return None
+    names = set(listing(out))
+    assert {"summary.json", "trajectory.npz", "run.rrd"} <= names, names
+    summary = json.loads((out / "summary.json").read_text())
+    with np.load(out / "trajectory.npz") as z:
+        tracking = float(np.max(np.linalg.norm(z["r"] - z["r_ht"], axis=-1)))
+    assert tracking == pytest.approx(summary["max_tracking_error_m"], rel=1e-9)
+    assert sum(1 for _ in RrdReader(out / "run.rrd").stream()) > 10  # the recording reads back whole
+    return int(summary["seed"])
+
+
+def _whole_montecarlo(out: Path) -> int | None:
+    if not out.exists():
+        return None
+    summary = json.loads((out / "montecarlo.json").read_text())
+    with np.load(out / "envelope.npz") as z:
+        assert all(np.all(np.isfinite(z[k]) | np.isnan(z[k])) for k in z.files)
+    return int(summary["runs"])
+
+
+def _whole_mrclam(out: Path) -> float | None:
+    if not out.exists():
+        return None
+    summary = json.loads((out / "summary.json").read_text())
+    with np.load(out / "trajectory.npz") as z:
+        assert z["t"].size == summary["samples"]
+    assert sum(1 for _ in RrdReader(out / "run.rrd").stream()) > 5
+    return float(summary["duration_s"])
+
+
+CASES = {
+    # command maker (old/new variant) -> checker; old and new differ in a value the checker returns
+    "run": (lambda out, v: ["run", PAPER10, "--out", out, "--seed", v, "--no-figures"], _whole_episode, (1, 2)),
+    "montecarlo": (
+        lambda out, v: [
+            "montecarlo",
+            PAPER10,
+            "--out",
+            out,
+            "--runs",
+            v,
+            "--workers",
+            "2",
+            "--no-progress",
+            "--no-figures",
+        ],
+        _whole_montecarlo,
+        (2, 3),
+    ),  # fmt: skip
+    "mrclam": (
+        lambda out, v: ["mrclam", MRCLAM7, "--out", out, "--duration", v, "--no-figures"],
+        _whole_mrclam,
+        (20, 30),
+    ),  # fmt: skip
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command", [*CASES, "tstar"])
+def test_killed_at_random_moments_the_folder_holds_the_old_run_or_the_new_one(tmp_path, command):
+    """10 trials per command (40 in all): a new run into a folder holding an old one is killed (SIGKILL or
+    SIGINT) at a random moment; the folder then holds the old run or the new one, whole, and no process the
+    command started is alive."""
+    rng = random.Random(f"hard-edges-{command}")
+    for trial in range(10):
+        out = tmp_path / f"{command}{trial}"
+        if command == "tstar":
+
+            def make(v, out=out):
+                return ["tstar", PAPER10, "--out", out, "--runs", "4", "--estimator", "joint", "--tol", v,
+                        "--workers", "2", "--no-progress"]  # fmt: skip
+
+            old, new = "2", "0.5"
+        else:
+            maker, check, (old, new) = CASES[command]
+
+            def make(v, out=out, maker=maker):
+                return maker(out, v)
+
+        first = subprocess.run([sys.executable, "-m", "sim.cli", *map(str, make(old))], cwd=ROOT, capture_output=True)
+        assert first.returncode == 0, first.stderr[-2000:]
+        before = json.loads((out / "tstar.json").read_text()) if command == "tstar" else check(out)
+        proc = subprocess.Popen([sys.executable, "-m", "sim.cli", *map(str, make(new))], cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+        time.sleep(rng.uniform(0.3, 4.0))
+        kids = _children(proc.pid)
+        proc.send_signal(rng.choice([signal.SIGKILL, signal.SIGINT]))
+        proc.wait(timeout=120)
+        deadline = time.monotonic() + 15
+        while _alive(kids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _alive(kids) == [], (trial, kids)
+        if command == "tstar":  # tstar.json is written whole; the journal may end in a torn line only
+            after = json.loads((out / "tstar.json").read_text())
+            assert after == before or after["tol"] == 0.5
+            lines = [ln for p in out.glob("runs-*.jsonl") for ln in p.read_text().splitlines()]
+            assert all(json.loads(ln) for ln in lines[:-1])
+        else:
+            assert before == old and check(out) in (old, new), trial
+        leftovers = [p.name for p in tmp_path.iterdir() if p.name.startswith(f".{out.name}.")]
+        if leftovers:  # a SIGKILL leaves its staging folder; the next run into `out` cleans it
+            assert all(".staging-" in name for name in leftovers), leftovers
