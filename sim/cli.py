@@ -12,6 +12,7 @@ import concurrent.futures
 import dataclasses
 import os
 import re
+import signal
 import sys
 import tempfile
 import time
@@ -483,6 +484,7 @@ def cmd_mrclam(args: argparse.Namespace) -> int:
             args.anchor,
             args.duration,
             keep_arrays=args.out is not None,
+            show_progress=True,
         )
         if staging is not None:
             write_mrclam_run(run, staging)
@@ -532,8 +534,13 @@ COMMANDS = {
 }
 
 
+def _terminated(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``cdcl`` console script; returns the exit code."""
+    signal.signal(signal.SIGTERM, _terminated)  # a polite kill cleans up like Ctrl-C (exit 130)
     try:
         args = build_parser().parse_args(argv)
         return COMMANDS[args.command](args)

@@ -80,16 +80,27 @@ class EpisodeResult:
 
 class LoopProgress:
     """A tqdm bar on stderr for a loop that turns out to be long: shown only on a terminal, and only once
-    the loop, 0.5 s in, is on course to take more than ``min_seconds``.
+    the loop, ``delay`` (0.5 s) in, is on course to take more than ``min_seconds`` (2 s).
 
     ``update(k)`` costs a bit test on most steps (a clock read every 32), so it can sit in a hot loop.
     """
 
-    def __init__(self, total: int, enabled: bool, *, unit: str = "step", desc: str = "", min_seconds: float = 2.0):
+    def __init__(
+        self,
+        total: int,
+        enabled: bool,
+        *,
+        unit: str = "step",
+        desc: str = "",
+        min_seconds: float = 2.0,
+        delay: float = 0.5,
+        stream: Any = None,
+    ) -> None:
         import sys
 
         self.total, self.unit, self.desc, self.min_seconds = int(total), unit, desc, float(min_seconds)
-        self.stream = sys.stderr
+        self.delay = float(delay)
+        self.stream = sys.stderr if stream is None else stream
         self.enabled = bool(enabled) and self.stream.isatty()
         self.start = time.perf_counter()
         self.bar: Any = None
@@ -100,7 +111,7 @@ class LoopProgress:
             return
         if self.bar is None:
             elapsed = time.perf_counter() - self.start
-            if k == 0 or elapsed < 0.5:
+            if k == 0 or elapsed < self.delay:
                 return
             if elapsed / k * self.total < self.min_seconds:
                 self.enabled = False  # a short loop: never a bar

@@ -7,6 +7,7 @@ as the unprivileged user ``nobody`` (``setpriv``): the tests run as root here, a
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import random
@@ -22,7 +23,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from sim.runs.folder import RunFolder, clean_stale
-from tests.conftest import PAPER10, ROOT
+from tests.conftest import PAPER10, ROOT, SCENARIOS
 
 MRCLAM7 = ROOT.parent / "shared" / "data" / "mrclam" / "MRCLAM_Dataset7"
 NOBODY = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"]
@@ -256,6 +257,19 @@ def test_killing_tstar_kills_its_workers_and_the_resource_tracker():
     assert _alive(kids) == [], f"children {kids} outlived their parent"
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupted_run_exits_130_and_leaves_nothing(tmp_path, sig):
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "sim.cli", "run", str(SCENARIOS / "paper10_mujoco.toml"), "--out",
+                             str(out), "--no-figures"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    time.sleep(2.5)  # set-up done, inside the 2-s loop or the output phase
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and err.strip() == "interrupted", (proc.returncode, err)
+    assert list(tmp_path.iterdir()) == []
+
+
 def _whole_episode(out: Path) -> int | None:
     """The seed of the one run ``out`` holds (its files agree with each other), or None when absent."""
     if not out.exists():
@@ -319,8 +333,8 @@ CASES = {
 @pytest.mark.slow
 @pytest.mark.parametrize("command", [*CASES, "tstar"])
 def test_killed_at_random_moments_the_folder_holds_the_old_run_or_the_new_one(tmp_path, command):
-    """10 trials per command (40 in all): a new run into a folder holding an old one is killed (SIGKILL or
-    SIGINT) at a random moment; the folder then holds the old run or the new one, whole, and no process the
+    """10 trials per command (40 in all): a new run into a folder holding an old one is killed (SIGKILL,
+    SIGINT or SIGTERM) at a random moment; the folder then holds the old run or the new one, whole, and no process the
     command started is alive."""
     rng = random.Random(f"hard-edges-{command}")
     for trial in range(10):
@@ -345,7 +359,7 @@ def test_killed_at_random_moments_the_folder_holds_the_old_run_or_the_new_one(tm
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
         time.sleep(rng.uniform(0.3, 4.0))
         kids = _children(proc.pid)
-        proc.send_signal(rng.choice([signal.SIGKILL, signal.SIGINT]))
+        proc.send_signal(rng.choice([signal.SIGKILL, signal.SIGINT, signal.SIGTERM]))
         proc.wait(timeout=120)
         deadline = time.monotonic() + 15
         while _alive(kids) and time.monotonic() < deadline:
@@ -361,3 +375,31 @@ def test_killed_at_random_moments_the_folder_holds_the_old_run_or_the_new_one(tm
         leftovers = [p.name for p in tmp_path.iterdir() if p.name.startswith(f".{out.name}.")]
         if leftovers:  # a SIGKILL leaves its staging folder; the next run into `out` cleans it
             assert all(".staging-" in name for name in leftovers), leftovers
+
+
+# ------------------------------------------------------------------------------------------------------------
+# Progress on long work
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def _loop(progress, steps: int, pause: float) -> None:
+    for k in range(steps):
+        progress.update(k)
+        time.sleep(pause)
+    progress.close()
+
+
+def test_a_long_loop_on_a_terminal_shows_a_bar_and_a_short_or_piped_one_does_not():
+    from sim.episode import LoopProgress
+
+    long_tty, short_tty, long_pipe = _Terminal(), _Terminal(), io.StringIO()
+    # 256 steps of 2 ms: 0.5 s, on course for it from the first check (delay 0.05 s): over min_seconds 0.2
+    _loop(LoopProgress(256, True, delay=0.05, min_seconds=0.2, stream=long_tty, desc="long"), 256, 0.002)
+    _loop(LoopProgress(256, True, delay=0.05, min_seconds=60.0, stream=short_tty), 256, 0.002)
+    _loop(LoopProgress(256, True, delay=0.05, min_seconds=0.2, stream=long_pipe), 256, 0.002)
+    assert "long" in long_tty.getvalue() and "step" in long_tty.getvalue()
+    assert short_tty.getvalue() == "" and long_pipe.getvalue() == ""

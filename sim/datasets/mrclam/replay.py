@@ -24,6 +24,7 @@ from estimator.unicycle import KINDS as UNICYCLE_KINDS
 from estimator.unicycle import UnicycleCL, odometry_increments
 from sim.datasets.mrclam.calibration import NOISE, NoiseModel
 from sim.datasets.mrclam.loader import Dataset, MrclamError, Robot, load_dataset
+from sim.episode import LoopProgress
 from sim.runs.mrclam import MEASUREMENT_SETS, MrclamRun
 
 ESTIMATORS = (UNICYCLE_KINDS[0], *SPLIT_CI_KINDS, *UNICYCLE_KINDS[1:])  # what a replay can run
@@ -158,6 +159,7 @@ def run_mrclam(
     neighbors: dict[int, list[int]] | None = None,
     seed: int = 0,
     keep_arrays: bool = True,
+    show_progress: bool = False,
 ) -> MrclamRun:
     """Replay an MRCLAM dataset through a cooperative-localization filter and score it against ground truth.
 
@@ -193,6 +195,8 @@ def run_mrclam(
         Robot id -> robot ids whose cross-covariances ``joint_sparse`` keeps (default: none).
     keep_arrays : bool
         Keep the recorded arrays in the result (what ``sim.runs.mrclam.write_mrclam_run`` saves).
+    show_progress : bool
+        A progress bar on stderr (a terminal only) when the replay turns out to take over 2 s.
 
     Returns
     -------
@@ -274,7 +278,9 @@ def run_mrclam(
     observer, target, z = meas[:, 1].astype(np.int64), meas[:, 2].astype(np.int64), meas[:, 3:5]
     accepted = np.zeros(len(meas), dtype=bool)
     gps_accepted = np.zeros(plan.gps_t.size, dtype=bool)
+    progress = LoopProgress(E, show_progress, unit="event", desc=f"{data.name} ({estimator})")
     for e in range(E):
+        progress.update(e)
         filt.predict_increment(deltas[e], covs[e])
         a, b = plan.m_slices[e]
         if b > a:
@@ -287,6 +293,7 @@ def run_mrclam(
             est[s] = filt.x.reshape(N, 3)
             P_rec[s] = filt.position_covariances()
     wall = time.perf_counter() - wall
+    progress.close()
 
     truth = np.stack([r.pose_at(plan.samples) for r in data.robots], axis=1)  # (K, N, 3)
     err = est[:, :, :2] - truth[:, :, :2]
