@@ -403,3 +403,24 @@ def test_a_long_loop_on_a_terminal_shows_a_bar_and_a_short_or_piped_one_does_not
     _loop(LoopProgress(256, True, delay=0.05, min_seconds=0.2, stream=long_pipe), 256, 0.002)
     assert "long" in long_tty.getvalue() and "step" in long_tty.getvalue()
     assert short_tty.getvalue() == "" and long_pipe.getvalue() == ""
+
+
+def test_a_stopped_or_interrupted_dask_job_cancels_what_is_left():
+    from distributed import Client, LocalCluster
+
+    from sim.studies.montecarlo import DaskExecutor
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        with Client(cluster) as client:
+            executor = DaskExecutor(client)
+            job = executor.run(time.sleep, [(0.1,)] + [(3.0,)] * 6, stop=lambda: False)
+            assert next(job)[0] == 0
+            job.close()  # what an interrupt (KeyboardInterrupt in the consumer) does to the generator
+
+            def left(dask_scheduler):
+                return len(dask_scheduler.tasks)
+
+            deadline = time.monotonic() + 10
+            while client.run_on_scheduler(left) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert client.run_on_scheduler(left) == 0
