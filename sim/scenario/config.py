@@ -12,6 +12,7 @@ estimator and controller is ``sim/scenario/build.py``.
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,11 +43,17 @@ NUM_IN_NEIGHBORS = 3  # a follower's weights are barycentric coordinates in its 
 MIN_AGENTS = NUM_LEADERS + 1
 # measurement_period / dt may differ from an integer by this much, relative: 0.3 / 0.1 is 2.9999999999999996.
 PERIOD_RTOL = 1e-9
+# [m] largest |x| or |y| of a position: the geometry multiplies coordinates (areas, squared distances, the
+# plan's Gram matrices), and beyond sqrt(float max) ~ 1.3e154 those overflow to inf and the solvers fail.
+COORDINATE_LIMIT = 1e150
 
 # Camera views of a MuJoCo run (``cdcl run --render``, ``cdcl render``): defaults and bounds
 RENDER_RATE_HZ = 5.0  # frames per second of simulated time, per camera
 RENDER_SIZE = (640, 480)  # [px] width, height
 RENDER_SIZE_RANGE = (16, 4096)  # [px] smallest and largest side
+
+# The recording's exaggerated covariance ellipses (world/covariance_x10/<id>; cdcl run --ellipse-scale)
+ELLIPSE_SCALE = 10.0
 
 
 class ScenarioError(CdclError, ValueError):
@@ -64,17 +71,25 @@ class ScenarioError(CdclError, ValueError):
     """
 
     def __init__(self, message: str, *, source: str = "", key: str = "", detail: str = "") -> None:
-        message = " ".join(message.splitlines())
-        super().__init__(message)
-        self.source = source
-        self.key = key
-        self.detail = detail
+        super().__init__(_one_line(message))
+        # the parts as they read in the message (a key may hold a line break: "odd\nkey")
+        self.source = _one_line(source)
+        self.key = _one_line(key)
+        self.detail = _one_line(detail)
 
     @classmethod
     def at(cls, source: str, key: str, detail: str) -> ScenarioError:
         """Error about ``key`` (a path such as ``agents[5].in_neighbors``; empty for the whole file)."""
         prefix = f"{source}: {key}: " if key else f"{source}: "
         return cls(prefix + detail, source=source, key=key, detail=detail)
+
+
+# What str.splitlines() breaks a line at; each becomes a space, in the message and in its parts alike.
+_LINE_BREAK = re.compile("\r\n|[\n\r\v\f\x1c\x1d\x1e\x85\u2028\u2029]")
+
+
+def _one_line(text: str) -> str:
+    return _LINE_BREAK.sub(" ", text)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ import difflib
 import math
 import numbers
 import re
+import sys
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -37,6 +38,7 @@ from numpy.typing import NDArray
 
 from sim.scenario.config import (
     ARENAS,
+    COORDINATE_LIMIT,
     ESTIMATORS,
     MIN_AGENTS,
     MOTION_MODELS,
@@ -80,7 +82,7 @@ def _describe(v: Any) -> str:
     if isinstance(v, bool):
         return f"boolean {str(v).lower()}"
     if isinstance(v, numbers.Integral):
-        return f"integer {v}"
+        return f"integer {_render(v)}"
     if isinstance(v, numbers.Real):
         return f"float {_render(v)}"
     if isinstance(v, str):
@@ -97,8 +99,10 @@ def _render(v: Any, limit: int = 60) -> str:
         text = str(v).lower()
     elif isinstance(v, str):
         text = '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    elif isinstance(v, numbers.Integral):
+        text = _int_text(int(v))
     elif isinstance(v, numbers.Real):
-        text = repr(float(v)) if not isinstance(v, numbers.Integral) else str(int(v))
+        text = repr(float(v))
     elif isinstance(v, list | tuple | np.ndarray):
         text = "[" + ", ".join(_render(x, limit) for x in v) + "]"
     elif isinstance(v, Mapping):
@@ -107,6 +111,13 @@ def _render(v: Any, limit: int = 60) -> str:
         text = str(v)
     text = " ".join(text.splitlines())  # a string value with a line break must not break the one-line rule
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _int_text(v: int) -> str:
+    try:
+        return str(v)
+    except ValueError:  # more digits than sys.get_int_max_str_digits() allows converting
+        return f"{'-' if v < 0 else ''}an integer of about {int(abs(v).bit_length() * math.log10(2))} digits"
 
 
 def _is_integer(v: Any) -> bool:
@@ -129,12 +140,13 @@ def _unit(unit: str) -> str:
 
 @dataclass(frozen=True)
 class _Number:
-    """A finite number (an integer is accepted), optionally bounded below."""
+    """A finite number (an integer is accepted), optionally bounded."""
 
     above: float | None = None  # strict lower bound
     at_least: float | None = None  # inclusive lower bound
     unit: str = ""
     below: float | None = None  # strict upper bound
+    magnitude: float | None = None  # inclusive bound on the absolute value (its own message)
 
     @property
     def expects(self) -> str:
@@ -146,7 +158,10 @@ class _Number:
     def __call__(self, v: Any) -> float:
         if not _is_number(v):
             raise _Invalid(f"expected {self.expects}, got {_describe(v)}")
-        x = float(v)
+        try:
+            x = float(v)
+        except OverflowError:  # an integer beyond the largest float (tomllib reads integers of any size)
+            x = math.inf
         if not math.isfinite(x):  # TOML has nan and inf literals
             raise _Invalid(f"expected {self.expects}, got {_describe(v)}")
         if (
@@ -155,6 +170,10 @@ class _Number:
             or (self.below is not None and not x < self.below)
         ):
             raise _Invalid(f"expected {self.expects}, got {_render(v)}")
+        if self.magnitude is not None and abs(x) > self.magnitude:
+            raise _Invalid(
+                f"expected a number of magnitude at most {self.magnitude:g}{_unit(self.unit)}, got {_render(v)}"
+            )
         return x
 
 
@@ -180,6 +199,10 @@ class _Text:
         return v
 
 
+# TOML integers are 64-bit signed (TOML 1.0, "Integer"); tomllib reads any size, and ids go into int64 arrays.
+_INT64_MAX = 2**63 - 1
+
+
 @dataclass(frozen=True)
 class _Integer:
     """An integer (not a float, not a boolean), at least ``at_least``."""
@@ -194,7 +217,9 @@ class _Integer:
         if not _is_integer(v):
             raise _Invalid(f"expected {self.expects}, got {_describe(v)}")
         if v < self.at_least:
-            raise _Invalid(f"expected {self.expects}, got {int(v)}")
+            raise _Invalid(f"expected {self.expects}, got {_render(v)}")
+        if v > _INT64_MAX:
+            raise _Invalid(f"expected {self.expects} that fits in 64 bits, got {_render(v)}")
         return int(v)
 
 
@@ -220,7 +245,9 @@ class _AgentId:
         if not _is_integer(v):
             raise _Invalid(f"expected {self.expects}, got {_describe(v)}")
         if v < 1:
-            raise _Invalid(f"expected {self.expects}, got {int(v)}")
+            raise _Invalid(f"expected {self.expects}, got {_render(v)}")
+        if v > _INT64_MAX:
+            raise _Invalid(f"expected {self.expects} that fits in 64 bits, got {_render(v)}")
         return int(v)
 
 
@@ -258,7 +285,7 @@ class _Points:
     def _pair(self, v: Any) -> list[float]:
         if not _is_array(v) or len(v) != 2:
             raise _Invalid(f"expected [x, y], two finite numbers{_unit(self.unit)}, got {_describe(v)}")
-        coordinate = _Number(unit=self.unit)
+        coordinate = _Number(unit=self.unit, magnitude=COORDINATE_LIMIT)
         out = []
         for k, x in enumerate(v):
             try:
@@ -482,7 +509,7 @@ def _read_agents(raw: Any, source: str) -> tuple[AgentSpec, ...]:
         path = f"agents[{index}]"
         # The id makes every later message about this entry easier to act on; it may itself be invalid.
         raw_id = table.get("id")
-        tag = f" (agent {raw_id})" if _is_integer(raw_id) and raw_id >= 1 else ""
+        tag = f" (agent {raw_id})" if _is_integer(raw_id) and 1 <= raw_id <= _INT64_MAX else ""
         values = _read_table(table, _AGENT_KEYS, path, source, tag)
         agent_id, role = values["id"], values["role"]
         if agent_id in first_index:
@@ -563,12 +590,29 @@ def _check_id_list(a: AgentSpec, key: str, known: Mapping[int, int], source: str
             raise ScenarioError.at(source, f"{path}[{k}]", f"no agent has id {j} (existing ids: {existing}){tag}")
 
 
+def _whole(ratio: float) -> bool:
+    """``ratio`` is a positive integer, but for float rounding (False for inf: 1e308 / 0.1, 0.1 / 5e-324)."""
+    return math.isfinite(ratio) and round(ratio) >= 1 and abs(ratio - round(ratio)) <= PERIOD_RTOL * ratio
+
+
 def _check_measurement_period(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
-    """Measurements arrive on control steps, so their period must be a whole number of steps."""
-    dt, period = sections["time"].dt, sections["noise"].measurement_period
+    """Measurements arrive on control steps, so their period must be a whole number of steps.
+
+    A period shorter than one step is the period's fault, unless the step is not even shorter than the
+    manoeuvre (``dt = 100`` with T = 12 s): then ``time.dt`` is the value to fix.
+    """
+    timing = sections["time"]
+    dt, period = timing.dt, sections["noise"].measurement_period
     steps = period / dt
-    if round(steps) >= 1 and abs(period - round(steps) * dt) <= PERIOD_RTOL * period:
+    if _whole(steps):
         return
+    if steps < 1 and dt >= timing.travel_time:
+        raise ScenarioError.at(
+            source,
+            "time.dt",
+            f"expected a sample time shorter than time.travel_time = {timing.travel_time:g} [s] and at most "
+            f"noise.measurement_period = {period:g} [s], got {dt:g}",
+        )
     key = "noise.measurement_period"
     if "measurement_period" in data.get("noise", {}):
         detail = f"expected an integer multiple of time.dt = {dt:g} [s], got {period:g} ({steps:.6g} dt)"
@@ -586,6 +630,7 @@ def _check_plant_rates(data: Mapping[str, Any], sections: Mapping[str, Any], sou
     if plant.kind != "mujoco":
         return
     given = data.get("plant", {})
+    scan = plant.lidar_rate_hz * dt  # 0.0 when the product underflows (5e-324 Hz)
     for key, ratio, what in (
         ("control_rate_hz", dt * plant.control_rate_hz, f"time.dt * control_rate_hz (dt = {dt:g} s)"),
         (
@@ -593,9 +638,9 @@ def _check_plant_rates(data: Mapping[str, Any], sections: Mapping[str, Any], sou
             plant.physics_rate_hz / plant.control_rate_hz,
             f"physics_rate_hz / control_rate_hz (control_rate_hz = {plant.control_rate_hz:g} Hz)",
         ),
-        ("lidar_rate_hz", 1.0 / (plant.lidar_rate_hz * dt), f"1 / (lidar_rate_hz * time.dt) (dt = {dt:g} s)"),
+        ("lidar_rate_hz", 1.0 / scan if scan else math.inf, f"1 / (lidar_rate_hz * time.dt) (dt = {dt:g} s)"),
     ):
-        if round(ratio) >= 1 and abs(ratio - round(ratio)) <= PERIOD_RTOL * ratio:
+        if _whole(ratio):
             continue
         value = getattr(plant, key)
         origin = "" if key in given else "the default "
@@ -689,6 +734,12 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>", *, path:
 
 
 _TOML_LOCATION = re.compile(r"\(at line (\d+), column \d+\)$")
+_DIGITS = re.compile(r"[0-9A-Fa-f_]+")
+
+
+def _longest_number(line: str) -> int:
+    """Digits in the longest run of (hexadecimal) digits of ``line``, underscores not counted."""
+    return max((len(m[0]) - m[0].count("_") for m in _DIGITS.finditer(line)), default=0)
 
 
 def load_scenario(path: str | Path) -> Scenario:
@@ -732,4 +783,16 @@ def load_scenario(path: str | Path) -> Scenario:
         m = _TOML_LOCATION.search(message)
         line = int(m.group(1)) if m else max(1, len(text.splitlines()))  # "(at end of document)"
         raise ScenarioError.at(source, f"line {line}", f"TOML syntax error: {message}") from None
+    except ValueError as e:  # tomllib's int() refuses a literal of more than sys.get_int_max_str_digits() digits
+        limit = sys.get_int_max_str_digits()
+        line = next((k for k, t in enumerate(text.splitlines(), 1) if _longest_number(t) > limit), None)
+        if line is None:
+            raise ScenarioError.at(source, "line 1", f"TOML syntax error: {e}") from None
+        raise ScenarioError.at(
+            source, f"line {line}", f"an integer literal of more than {limit} digits (TOML integers are 64-bit)"
+        ) from None
+    except RecursionError:  # tomllib reads nested arrays and inline tables recursively
+        lines = text.splitlines() or [""]
+        line = max(range(len(lines)), key=lambda k: lines[k].count("[") + lines[k].count("{")) + 1
+        raise ScenarioError.at(source, f"line {line}", "arrays or inline tables nested too deeply to read") from None
     return _parse(data, source, p)
