@@ -42,6 +42,8 @@ golden: $(STAMP)
 	  $(VENV)/bin/cdcl run scenarios/$$s.toml --seed 0 --out tests/golden/$${s}_seed0 --no-rrd --no-figures || exit 1; \
 	done
 
-# The README's pictures: a still of paper10 on MuJoCo mid-manoeuvre (t = 15 s of its 30-s travel time).
+# The README's pictures: a still of paper10 on MuJoCo mid-manoeuvre (t = 15 s of its 30-s travel time), and
+# the recordings of paper10 and MRCLAM in the Rerun web viewer (the browser test's screenshots; needs chromium).
 screenshot: $(STAMP)
 	$(VENV)/bin/cdcl render scenarios/paper10_mujoco.toml docs/mujoco.png --time 15 --size 1280x720
+	CDCL_SCREENSHOT_DIR=docs $(VENV)/bin/python -m pytest -q -m browser tests/test_viewer_browser.py

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
+import math
 import os
 import re
 import signal
@@ -28,6 +29,7 @@ from sim.runs.mrclam import MEASUREMENT_SETS
 from sim.scenario import load_scenario
 from sim.scenario.build import RenderOptions, RunOptions, Setup, check_run_size
 from sim.scenario.config import (
+    ELLIPSE_SCALE,
     ESTIMATORS,
     MRCLAM_ESTIMATORS,
     PLANTS,
@@ -94,6 +96,13 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--no-rrd", action="store_true", help="no Rerun recording")
     rec.add_argument("--spawn", action="store_true", help="stream to a live Rerun viewer instead of a file")
     p.add_argument("--no-figures", action="store_true", help="no PNG figures")
+    p.add_argument(
+        "--ellipse-scale",
+        type=_scale,
+        default=ELLIPSE_SCALE,
+        metavar="K",
+        help=f"also draw the ellipses K times larger in run.rrd (default {ELLIPSE_SCALE:g}; 0: no)",
+    )
     p.add_argument(
         "--run",
         type=int,
@@ -185,6 +194,16 @@ def _scheduler(text: str) -> str:
     if not re.fullmatch(r"(tcp|tls|ws|wss|ucx)://[^\s:/]+:\d{1,5}", text):
         raise argparse.ArgumentTypeError(f"expected a scheduler address such as tcp://127.0.0.1:8786, got {text!r}")
     return text
+
+
+def _scale(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and 0 <= value <= 1e6):
+        raise argparse.ArgumentTypeError(f"expected a factor in [0, 1e6], got {text!r}")
+    return value
 
 
 def _seed(text: str) -> int:
@@ -331,7 +350,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if rrd is not None:  # recorded in a thread while the arrays and figures are written
             from sim.viz.recording import record_in_background
 
-            pending = record_in_background(rrd, setup, result, summary, lidar=lidar)
+            pending = record_in_background(rrd, setup, result, summary, lidar=lidar, ellipse_scale=args.ellipse_scale)
         try:
             write_trajectory(staging / "trajectory.npz", setup, result)
             write_json(staging / "summary.json", summary)

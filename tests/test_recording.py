@@ -119,15 +119,42 @@ def test_agent_7_position_equals_trajectory(run):
     np.testing.assert_allclose(estimated, traj["r_hat"][STEP], rtol=0, atol=1e-5)
 
 
-def test_disks_have_radius_epsilon_and_role_colours(run, paper10_setup):
+def _rgb(packed: int) -> tuple[int, int, int]:
+    """Rerun's packed 0xRRGGBBAA colour as (r, g, b)."""
+    return (packed >> 24) & 255, (packed >> 16) & 255, (packed >> 8) & 255
+
+
+def test_one_colour_per_agent_on_the_map_and_in_the_plots(run, paper10_setup):
+    """Each agent's ε-disk, estimate, trail, ellipse and error series carry its own colour, distinct from
+    every other agent's; the leaders have a halo in the role colour."""
+    from sim.viz.colors import LEADER, agent_colors
+
     _, _, traj, rrd = run
     static = rrd["world/agents/true"]["static"]
     assert static["Points2D:radii"] == pytest.approx([paper10_setup.scenario.safety.epsilon])
-    colors = static["Points2D:colors"]
-    leaders = traj["roles"] == "leader"
-    assert len({colors[k] for k in np.flatnonzero(leaders)}) == 1
-    assert len({colors[k] for k in np.flatnonzero(~leaders)}) == 1
-    assert colors[int(np.flatnonzero(leaders)[0])] != colors[int(np.flatnonzero(~leaders)[0])]
+    expected = [tuple(int(c) for c in rgb) for rgb in agent_colors(traj["ids"].size)]
+    assert len(set(expected)) == traj["ids"].size
+    for entity in ("world/agents/true", "world/agents/estimated", "world/paths/true"):
+        colors = rrd[entity]["static"][entity.split("/")[1] == "paths" and "LineStrips2D:colors" or "Points2D:colors"]
+        assert [_rgb(c) for c in colors] == expected, entity
+    for k, i in enumerate(traj["ids"]):
+        names = rrd[f"plots/tracking_error/{int(i)}"]["static"]["SeriesLines:names"]
+        assert names == [f"agent {int(i)} x [m]", f"agent {int(i)} y [m]", f"agent {int(i)} [m]"]
+        assert _rgb(rrd[f"plots/tracking_error/{int(i)}"]["static"]["SeriesLines:colors"][2]) == expected[k]
+        assert rrd[f"plots/tracking_error/{int(i)}"]["static"]["SeriesLines:visible_series"] == [False, False, True]
+        if traj["roles"][k] == "follower":
+            assert _rgb(rrd[f"world/covariance/{int(i)}"]["static"]["LineStrips2D:colors"][0]) == expected[k]
+    assert _rgb(rrd["world/agents/leaders"]["static"]["Points2D:colors"][0]) == LEADER
+    halos = np.array(at_step(rrd["world/agents/leaders"], "Points2D:positions", STEP))  # (3, 2)
+    np.testing.assert_allclose(halos, traj["r"][STEP, traj["roles"] == "leader"], atol=1e-5)
+    assert rrd["world/agents/leaders"]["static"]["Points2D:radii"] > static["Points2D:radii"]
+
+
+def test_the_map_is_mirrored_for_display_and_its_data_stay_in_world_coordinates(run):
+    _, _, traj, rrd = run
+    assert rrd["world"]["static"]["Transform3D:scale"] == [pytest.approx([1.0, -1.0, 1.0])]
+    true = np.array(at_step(rrd["world/agents/true"], "Points2D:positions", STEP))
+    np.testing.assert_allclose(true, traj["r"][STEP], atol=1e-5)  # y as in the world, not flipped
 
 
 def test_error_series_equal_trajectory(run):
@@ -139,7 +166,8 @@ def test_error_series_equal_trajectory(run):
     d = traj["r"][STEP, row] - traj["r_ht"][STEP, row]
     logged = at_step(rrd["plots/tracking_error/7"], "Scalars:scalars", STEP)
     np.testing.assert_allclose(logged, [d[0], d[1], np.linalg.norm(d)], rtol=1e-12, atol=1e-12)
-    assert rrd["plots/tracking_error/7"]["static"]["SeriesLines:names"] == ["x [m]", "y [m]", "norm [m]"]
+    names = rrd["plots/tracking_error/7"]["static"]["SeriesLines:names"]
+    assert names == ["agent 7 x [m]", "agent 7 y [m]", "agent 7 [m]"]
 
 
 def test_paths_grow_by_one_segment_per_step(run):
@@ -159,6 +187,11 @@ def test_covariance_ellipse_is_the_95_percent_contour(run):
     d = strip - traj["r_hat"][STEP, row]
     q = np.einsum("ni,ij,nj->n", d, np.linalg.inv(traj["P"][STEP, row]), d)
     np.testing.assert_allclose(q, CHI2_2DOF_95, rtol=2e-3)  # float32 vertices, ellipse ~5 cm across
+    followers = [int(i) for i, role in zip(traj["ids"], traj["roles"], strict=True) if role == "follower"]
+    big = np.array(at_step(rrd["world/covariance_x10"], "LineStrips2D:strips", STEP))[followers.index(7)]
+    d = big - traj["r_hat"][STEP, row]
+    q = np.einsum("ni,ij,nj->n", d, np.linalg.inv(traj["P"][STEP, row]), d)
+    np.testing.assert_allclose(q, 100 * CHI2_2DOF_95, rtol=2e-3)  # ten times the size about the estimate
 
 
 def test_safety_series_carry_constant_thresholds(run):

@@ -11,3 +11,26 @@ FOLLOWER = (31, 119, 180)  # tab:blue
 def role_rgba(is_leader, alpha: float = 1.0) -> list[tuple[float, float, float, float]]:
     """MuJoCo ``rgba`` (0-1) of each robot from a sequence of booleans (True: a leader)."""
     return [(*(c / 255.0 for c in (LEADER if lead else FOLLOWER)), alpha) for lead in is_leader]
+
+
+# matplotlib's tab10 and tab20's light variants without red, blue and grey, which mean something already
+# (leaders, followers and desired paths): agents get colours nobody reads as a role
+AGENT_BASE = ((255, 127, 14), (44, 160, 44), (148, 103, 189), (140, 86, 75), (227, 119, 194), (188, 189, 34),
+              (23, 190, 207), (255, 187, 120), (152, 223, 138), (197, 176, 213), (196, 156, 148),
+              (247, 182, 210), (219, 219, 141), (158, 218, 229))  # fmt: skip
+
+
+def agent_colors(n: int):
+    """(n, 3) uint8: one colour per agent row, the same on the map, in the plots and in the figures.
+
+    The first 14 rows: :data:`AGENT_BASE`; beyond, hues spaced by the golden angle (distinct for neighbours
+    in row order, as generated formations number them). Row k has the same colour whatever n.
+    """
+    import colorsys
+
+    import numpy as np
+
+    base = list(AGENT_BASE[:n])
+    hues = (np.arange(len(base), n) * 0.618033988749895) % 1.0
+    extra = [tuple(round(255 * c) for c in colorsys.hsv_to_rgb(h, 0.75, 0.85)) for h in hues]
+    return np.array([*base, *extra], dtype=np.uint8).reshape(n, 3)

@@ -23,12 +23,12 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import matplotlib
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
+from matplotlib.ticker import MaxNLocator
 from numpy.typing import NDArray
 from scipy.ndimage import uniform_filter1d
 
@@ -40,10 +40,11 @@ from sim.runs.atomic import atomic_write
 from sim.runs.episode import EpisodeRun, read_run
 from sim.runs.montecarlo import read_montecarlo_run
 from sim.runs.mrclam import MrclamRun, read_mrclam_run
+from sim.viz.colors import agent_colors
 
 FIGSIZE = (8.0, 6.0)  # [in]
 DPI = 120  # so every figure is 960 x 720 pixels
-AGENT_COLORS = "tab10"  # colour of agent k: the k-th of this colormap (cycled)
+# colour of agent row k: sim.viz.colors.agent_colors, the same as on the recording's map and in its plots
 THRESHOLD = {"color": "tab:red", "linestyle": "--", "linewidth": 1.2}
 
 
@@ -61,9 +62,11 @@ def _write_png(fig: Figure, path: Path) -> Path:
     return atomic_write(path, lambda f: f.write(data))
 
 
+_PALETTE = agent_colors(256) / 255.0  # rows beyond 256 are not drawn apart (the recording has its own)
+
+
 def _color(k: int) -> Any:
-    cmap = matplotlib.colormaps[AGENT_COLORS]
-    return cmap(k % cmap.N)
+    return tuple(_PALETTE[int(k) % len(_PALETTE)])
 
 
 def _end_of_travel(ax: Axes, run: EpisodeRun | MrclamRun) -> None:
@@ -125,42 +128,81 @@ def figure_paths(run: EpisodeRun) -> Figure:
     ]
     if eps is not None:
         styles.append(Line2D([], [], marker="o", linestyle="", color="0.5", alpha=0.5, label="ε-disk at the end"))
+    _zoom_inset(ax, run)
     _agent_legend(fig, run, np.arange(run.ids.size), styles)
     return fig
 
 
-def _xy_figure(run: EpisodeRun, error: NDArray[np.float64], rows: NDArray[np.int64], what: str) -> Figure:
+def _zoom_inset(ax: Axes, run: EpisodeRun) -> None:
+    """Where the three paths of an agent overlap at the map's scale, a zoomed inset shows them apart: the
+    agent (a follower when there are estimates) whose estimate strays most, around the time it does."""
+    rows = run.followers if run.followers.size else np.arange(run.ids.size)
+    gap = np.maximum(np.linalg.norm(run.r_hat - run.r, axis=-1), np.linalg.norm(run.r - run.r_ht, axis=-1))[:, rows]
+    if not np.isfinite(gap).any():
+        return
+    step, col = np.unravel_index(np.nanargmax(gap), gap.shape)
+    k = int(rows[col])
+    window = slice(max(0, step - 15), step + 16)
+    pts = np.concatenate([run.r[window, k], run.r_ht[window, k], run.r_hat[window, k]])
+    centre, half = pts.mean(axis=0), max(0.25, 0.6 * float(np.ptp(pts, axis=0).max()))
+    inset = ax.inset_axes((0.62, 0.04, 0.36, 0.36))
+    c = _color(k)
+    inset.plot(run.r_ht[:, k, 0], run.r_ht[:, k, 1], color=c, linestyle="--", linewidth=0.9, alpha=0.8)
+    if k in run.followers:
+        inset.plot(run.r_hat[:, k, 0], run.r_hat[:, k, 1], color=c, linestyle=":", linewidth=1.2)
+    inset.plot(run.r[:, k, 0], run.r[:, k, 1], color=c, linewidth=1.4)
+    inset.set_xlim(centre[0] - half, centre[0] + half)
+    inset.set_ylim(centre[1] - half, centre[1] + half)
+    inset.set_aspect("equal")
+    inset.tick_params(labelsize=6)
+    inset.set_title(f"agent {int(run.ids[k])} near t = {run.t[step]:.1f} s ({2 * half:.2g} m across)", fontsize=7)
+    ax.indicate_inset_zoom(inset, edgecolor="0.4")
+
+
+def _envelope_figure(
+    run: EpisodeRun, error: NDArray[np.float64], rows: NDArray[np.int64], what: str, bound: float | None = None
+) -> Figure:
+    """The error norm of every agent in ``rows`` as an envelope (min to max, median line) with the worst agent
+    (largest norm over the run) highlighted in its colour; below, that agent's x and y components."""
     fig, axes = _new_figure(2)
-    for axis, (ax, name) in enumerate(zip(axes, ("x", "y"), strict=True)):
-        for k in rows:
-            ax.plot(run.t, error[:, k, axis], color=_color(k), linewidth=1.0)
-        ax.set_ylabel(f"{what} in {name} [m]")
+    norm = np.linalg.norm(error[:, rows], axis=-1)  # (K, R)
+    worst = int(rows[int(np.nanargmax(np.nanmax(norm, axis=0)))])
+    ax = axes[0]
+    ax.fill_between(
+        run.t, np.nanmin(norm, axis=1), np.nanmax(norm, axis=1), color="0.8", label=f"all {rows.size}: min to max"
+    )
+    ax.plot(run.t, np.nanmedian(norm, axis=1), color="0.45", linewidth=1.0, label="median")
+    ax.plot(run.t, np.linalg.norm(error[:, worst], axis=-1), color=_color(worst), linewidth=1.4,
+            label=f"worst: agent {int(run.ids[worst])}")  # fmt: skip
+    if bound is not None:
+        ax.axhline(bound, **THRESHOLD, label=f"δ = {bound:g} m")
+    ax.set_ylabel(f"|{what}| [m]")
+    ax.set_ylim(bottom=0.0)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+    ax = axes[1]
+    for axis, (name, style) in enumerate((("x", "-"), ("y", "--"))):
+        ax.plot(run.t, error[:, worst, axis], color=_color(worst), linestyle=style, linewidth=1.0, label=name)
+    if bound is not None:
+        ax.axhline(bound, **THRESHOLD)
+        ax.axhline(-bound, **THRESHOLD)
+    ax.set_ylabel(f"agent {int(run.ids[worst])}: x, y [m]")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
     _time_axes(axes, run)
     return fig
 
 
 def figure_estimation_error(run: EpisodeRun) -> Figure:
-    """Followers' position estimation errors ``r̂ - r`` in x and y."""
-    F = run.followers
-    fig = _xy_figure(run, run.r_hat - run.r, F, "estimation error")
+    """Followers' position estimation errors ``|r̂ - r|``: their envelope and the worst follower."""
+    fig = _envelope_figure(run, run.r_hat - run.r, run.followers, "estimation error")
     fig.suptitle(run.title("Position estimation errors of the followers"), fontsize=10)
-    _agent_legend(fig, run, F)
     return fig
 
 
 def figure_tracking_error(run: EpisodeRun) -> Figure:
-    """Every agent's tracking error ``r - r_HT`` in x and y, with the boundedness margin ±δ."""
+    """Every agent's tracking error ``|r - r_HT|``: the envelope, the worst agent, and the margin δ."""
     rows = np.arange(run.ids.size)
-    fig = _xy_figure(run, run.r - run.r_ht, rows, "tracking error")
-    delta = run.get("thresholds", "delta_m")
-    extra = []
-    if delta is not None:
-        for ax in fig.axes:
-            ax.axhline(delta, **THRESHOLD)
-            ax.axhline(-delta, **THRESHOLD)
-        extra.append(Line2D([], [], **THRESHOLD, label=f"±δ = ±{delta:g} m"))
+    fig = _envelope_figure(run, run.r - run.r_ht, rows, "tracking error", run.get("thresholds", "delta_m"))
     fig.suptitle(run.title("Tracking errors r - r_HT"), fontsize=10)
-    _agent_legend(fig, run, rows, extra)
     return fig
 
 
@@ -222,7 +264,7 @@ def figure_safety(run: EpisodeRun) -> Figure:
     rows = [
         ("min_separation", "min separation [m]", run.get("thresholds", "collision_m"), "collision: 2ε = {:g} m"),
         ("max_deviation", "max deviation [m]", run.get("thresholds", "delta_m"), "boundedness: δ = {:g} m"),
-        ("min_containment", "min containment [-]", 0.0, "containment: {:g}"),
+        ("min_containment", "min containment [-]", 0.0, "containment: {:g} (the leading triangle's edge)"),
     ]
     for ax, (key, label, threshold, name) in zip(axes, rows, strict=True):
         ax.plot(run.t, m[key], color="k", linewidth=1.2)
@@ -234,6 +276,9 @@ def figure_safety(run: EpisodeRun) -> Figure:
     verdict = run.get("safe", "all")
     state = "" if verdict is None else (": safe" if verdict else ": UNSAFE")
     fig.suptitle(run.title("Safety margins" + state), fontsize=10)
+    axes[2].annotate("containment: the smallest barycentric coordinate of any follower in the actual leading "
+                     "triangle (1 at a vertex, 0 on an edge, < 0 outside)", (0.0, -0.55), xycoords="axes fraction",
+                     fontsize=7, color="0.3")  # fmt: skip
     return fig
 
 
@@ -288,11 +333,20 @@ def _histogram(ax: Axes, dist: dict[str, Any], label: str, threshold: float | No
         return
     edges = np.asarray(h["edges"])
     ax.bar(edges[:-1], h["counts"], width=np.diff(edges), align="edge", color="tab:blue", alpha=0.7)
+    span = max(float(edges[-1] - edges[0]), 1e-9)
+    low, high = edges[0] - 0.08 * span, edges[-1] + 0.08 * span  # the data fill the axis
     if threshold is not None:
-        ax.axvline(threshold, label=threshold_label, **THRESHOLD)
-        ax.legend(loc="upper right", fontsize=8)
+        if low <= threshold <= high:
+            ax.axvline(threshold, label=f"{threshold_label} = {threshold:g}", **THRESHOLD)
+            ax.legend(loc="upper right", fontsize=8)
+        else:  # far from the data: said, not drawn (it would squeeze the bars into a sliver)
+            side = "left" if threshold < low else "right"
+            ax.text(0.01 if side == "left" else 0.99, 0.92, f"{threshold_label} = {threshold:g}: off the {side}",
+                    transform=ax.transAxes, ha=side, fontsize=8, color=THRESHOLD["color"])  # fmt: skip
+    ax.set_xlim(low, high)
     ax.set_xlabel(label)
     ax.set_ylabel("runs")
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax.grid(alpha=0.3)
 
 

@@ -8,15 +8,19 @@ is how Rerun draws trails without resending the whole path at every step.
 
 Entity paths (the contract of issue 5):
 
-- ``world/agents/true`` ε-disks coloured by role, labelled by id; ``world/agents/estimated``;
+- the map is shown x right and y up: a static mirror transform at ``world`` (:data:`WORLD_UP`);
+- ``world/agents/true`` ε-disks in each agent's colour (``sim.viz.colors.agent_colors``, the same in every
+  plot), labelled by id; ``world/agents/leaders`` a red halo under each leader; ``world/agents/estimated``;
 - ``world/paths/{true,estimated,desired}`` one segment per agent and step (a growing strip in the viewer);
 - ``world/leading_triangle/{actual,desired}``;
 - ``world/graph/communication`` (arrows j → i, i receives from j) and ``world/graph/localization``
   (observer → target, only at steps when that measurement arrived);
-- ``world/covariance/<id>`` the 95% ellipse of each follower's position covariance (closed line strip);
+- ``world/covariance/<id>`` the 95% ellipse of each follower's position covariance (closed line strip), and
+  ``world/covariance_x10`` all of them ten times larger (``ellipse_scale``; one entity, a strip per follower);
 - ``world/lidar/<id>`` lidar hit points, when given;
-- ``plots/tracking_error/<id>``, ``plots/estimation_error/<id>`` (x, y, norm), ``plots/nees`` (followers'
-  mean NEES and its 95% interval), ``plots/safety/{min_separation,min_containment,max_deviation}`` (value
+- ``plots/tracking_error/<id>``, ``plots/estimation_error/<id>`` (x, y, norm; named ``agent <id>``, in the
+  agent's colour, the norm shown and x, y hidden until selected), ``plots/nees`` (followers' mean NEES and its
+  95% interval), ``plots/safety/{min_separation,min_containment,max_deviation}`` (value
   and threshold);
 - ``run/scenario`` (the TOML text) and ``run/summary`` (``summary.json``) as static text documents;
 - ``cameras/top`` and ``cameras/chase``: the MuJoCo camera views of a ``--render`` run (JPEG images, one per
@@ -60,8 +64,9 @@ from sim.episode import EpisodeResult
 from sim.runs.atomic import atomic_path
 from sim.runs.mrclam import MrclamRun, read_mrclam_run
 from sim.scenario.build import Setup, localization_pairs
+from sim.scenario.config import ELLIPSE_SCALE as _ELLIPSE_SCALE
 from sim.sensors.range_azimuth import segment_blocked
-from sim.viz.colors import FOLLOWER, LEADER
+from sim.viz.colors import LEADER, agent_colors
 
 CHI2_2DOF_95 = 5.991  # 95% quantile of the chi-square distribution with 2 degrees of freedom
 ELLIPSE_POINTS = 21  # vertices of a covariance ellipse, the first repeated at the end (closed strip)
@@ -77,6 +82,9 @@ XY_NORM = [(31, 119, 180), (255, 127, 14), (40, 40, 40)]
 VALUE_LOW_HIGH = [(40, 40, 40), (214, 39, 40), (214, 39, 40)]
 
 DISK_ALPHA = 110  # the ε-disks are translucent so paths and edges under them stay visible
+# the exaggerated covariance ellipses (world/covariance_x10): 3-cm ellipses on a 40-m map
+ELLIPSE_SCALE = _ELLIPSE_SCALE
+ESTIMATE_ALPHA = 170  # an estimate is drawn in its agent's colour, a little lighter than the truth
 ESTIMATE_RADIUS = 0.12  # [m] marker of an estimated position
 LIDAR_RADIUS = 0.04  # [m]
 
@@ -109,10 +117,16 @@ class Context:
     index: list[rr.TimeColumn]
     measured: NDArray[np.bool_]
     lidar: Mapping[int, NDArray[np.float64]]
+    ellipse_scale: float = ELLIPSE_SCALE
 
     @property
     def ids(self) -> NDArray[np.int64]:
         return self.setup.formation.ids
+
+    @property
+    def colors(self) -> NDArray[np.uint8]:
+        """(N, 3) each agent's colour (``sim.viz.colors.agent_colors``), in row order."""
+        return agent_colors(self.ids.size)
 
     def columns(self, steps: NDArray[np.int64]) -> list[rr.TimeColumn]:
         """Time columns of a subset of the steps."""
@@ -211,29 +225,41 @@ def strips_array(points: NDArray[np.float64]) -> pa.Array:
     return pa.ListArray.from_arrays(pa.array(n * np.arange(S + 1, dtype=np.int32)), inner, type=_STRIPS_TYPE)
 
 
-def _role_colors(ctx: Context, alpha: int = 255) -> NDArray[np.uint8]:
-    colors = np.tile(np.array([*FOLLOWER, alpha], dtype=np.uint8), (ctx.ids.size, 1))
-    colors[ctx.setup.formation.leader_index] = (*LEADER, alpha)
-    return colors
+def _with_alpha(colors: NDArray[np.uint8], alpha: int) -> NDArray[np.uint8]:
+    return np.column_stack([colors, np.full(len(colors), alpha, dtype=np.uint8)])
 
 
 def log_agents(rec: rr.RecordingStream, ctx: Context) -> None:
-    """``world/agents/true`` (ε-disks by role, labelled) and ``world/agents/estimated``."""
+    """``world/agents/true`` (ε-disks in each agent's colour, labelled by id), ``world/agents/leaders`` (a red
+    halo under each leader, the role colour of the MuJoCo scene and of the leading triangle) and
+    ``world/agents/estimated`` (each agent's colour)."""
     res, N, K = ctx.result, ctx.ids.size, ctx.result.t.size
     labels = [str(int(i)) for i in ctx.ids]
     eps = ctx.setup.scenario.safety.epsilon
     rec.log(
         "world/agents/true",
-        rr.Points2D.from_fields(radii=eps, colors=_role_colors(ctx, DISK_ALPHA), labels=labels, show_labels=True),
+        rr.Points2D.from_fields(radii=eps, colors=_with_alpha(ctx.colors, DISK_ALPHA), labels=labels, show_labels=True),
         static=True,
+    )
+    L = ctx.setup.formation.leader_index  # a red halo under each leader's disk: three points a step
+    rec.log("world/agents/leaders", rr.Points2D.from_fields(radii=1.2 * eps, colors=(*LEADER, 230), draw_order=5.0),
+            static=True)  # fmt: skip
+    rec.send_columns(
+        "world/agents/leaders",
+        ctx.index,
+        rr.Points2D.columns(positions=res.r[:, L].reshape(-1, 2)).partition([L.size] * K),
     )
     rec.send_columns(
         "world/agents/true", ctx.index, rr.Points2D.columns(positions=res.r.reshape(-1, 2)).partition([N] * K)
     )
-    rec.log("world/agents/estimated", rr.Points2D.from_fields(radii=ESTIMATE_RADIUS, colors=ESTIMATE), static=True)
+    rec.log("world/agents/estimated", rr.Points2D.from_fields(radii=ESTIMATE_RADIUS, colors=ctx.colors), static=True)
     rec.send_columns(
         "world/agents/estimated", ctx.index, rr.Points2D.columns(positions=res.r_hat.reshape(-1, 2)).partition([N] * K)
     )
+
+
+# what is drawn over what on the map: graph edges at the bottom, then desired, estimated and true paths
+PATH_ORDER = {"desired": 10.0, "estimated": 20.0, "true": 25.0}
 
 
 def log_paths(rec: rr.RecordingStream, ctx: Context) -> None:
@@ -242,10 +268,12 @@ def log_paths(rec: rr.RecordingStream, ctx: Context) -> None:
     if K < 2:
         return
     steps = np.arange(1, K)
-    for name, r, color in [("true", res.r, None), ("estimated", res.r_hat, ESTIMATE), ("desired", res.r_ht, DESIRED)]:
+    agents = ctx.colors
+    for name, r, color in [("desired", res.r_ht, (*DESIRED, 110)), ("true", res.r, agents),
+                           ("estimated", res.r_hat, _with_alpha(agents, ESTIMATE_ALPHA))]:  # fmt: skip
         path = f"world/paths/{name}"
-        colors = _role_colors(ctx) if color is None else color
-        rec.log(path, rr.LineStrips2D.from_fields(colors=colors), static=True)
+        colors = color
+        rec.log(path, rr.LineStrips2D.from_fields(colors=colors, draw_order=PATH_ORDER[name]), static=True)
         segments = np.stack([r[:-1], r[1:]], axis=2).reshape(-1, 2, 2)  # (K-1)·N strips of two points
         rec.send_columns(
             path, ctx.columns(steps), rr.LineStrips2D.columns(strips=strips_array(segments)).partition([N] * (K - 1))
@@ -267,7 +295,7 @@ def log_graphs(rec: rr.RecordingStream, ctx: Context) -> None:
     f, r, K = ctx.setup.formation, ctx.result.r, ctx.result.t.size
     row = {int(i): k for k, i in enumerate(f.ids)}
     edges = np.array([(row[j], row[i]) for i, nbrs in f.in_neighbors.items() for j in nbrs], dtype=np.int64)
-    rec.log("world/graph/communication", rr.Arrows2D.from_fields(colors=COMMUNICATION), static=True)
+    rec.log("world/graph/communication", rr.Arrows2D.from_fields(colors=COMMUNICATION, draw_order=5.0), static=True)
     rec.send_columns(
         "world/graph/communication",
         ctx.index,
@@ -277,7 +305,7 @@ def log_graphs(rec: rr.RecordingStream, ctx: Context) -> None:
     )
     pairs = localization_pairs(ctx.setup)
     k, m = np.nonzero(ctx.measured)  # row-major: grouped by step, as the partition needs
-    rec.log("world/graph/localization", rr.Arrows2D.from_fields(colors=LOCALIZATION), static=True)
+    rec.log("world/graph/localization", rr.Arrows2D.from_fields(colors=LOCALIZATION, draw_order=6.0), static=True)
     rec.send_columns(
         "world/graph/localization",
         ctx.index,
@@ -287,20 +315,37 @@ def log_graphs(rec: rr.RecordingStream, ctx: Context) -> None:
     )
 
 
+def exaggerated_path(scale: float) -> str:
+    """Entity folder of the covariance ellipses drawn ``scale`` times their size: ``world/covariance_x10``."""
+    return f"world/covariance_x{scale:g}"
+
+
 def log_covariance(rec: rr.RecordingStream, ctx: Context) -> None:
-    """``world/covariance/<id>``: each follower's 95% position ellipse (nothing without covariances)."""
+    """``world/covariance/<id>``: each follower's 95% position ellipse in its colour (nothing without
+    covariances); with ``ellipse_scale`` > 1 also ``world/covariance_x<scale>``, every follower's ellipse
+    ``scale`` times larger about its estimate, thinner (one batched entity, one strip per follower in row
+    order), so that centimetre ellipses show on a map of tens of metres beside the true-scale ones."""
     F, K = ctx.setup.formation.follower_index, ctx.result.t.size
     P = ctx.result.P[:, F]
     if np.isnan(P).all():
         return
-    ellipses = covariance_ellipses(ctx.result.r_hat[:, F], np.nan_to_num(P))  # (K, F, n, 2)
-    style = rr.LineStrips2D.from_fields(colors=ESTIMATE)
+    P = np.nan_to_num(P)
+    ellipses = covariance_ellipses(ctx.result.r_hat[:, F], P)  # (K, F, n, 2)
     for c, k in enumerate(F):
         path = f"world/covariance/{int(ctx.ids[k])}"
+        style = rr.LineStrips2D.from_fields(colors=[ctx.colors[k]], radii=rr.Radius.ui_points(1.5))
         rec.log(path, style, static=True)
         rec.send_columns(
             path, ctx.index, rr.LineStrips2D.columns(strips=strips_array(ellipses[:, c])).partition([1] * K)
         )
+    if ctx.ellipse_scale > 1.0:  # one batched entity: every follower's exaggerated ellipse, in its colour
+        s = ctx.ellipse_scale
+        big = ctx.result.r_hat[:, F, None] + s * (ellipses - ctx.result.r_hat[:, F, None])  # (K, F, n, 2)
+        path = exaggerated_path(s)
+        rec.log(path, rr.LineStrips2D.from_fields(colors=_with_alpha(ctx.colors[F], 150),
+                                                  radii=rr.Radius.ui_points(1.0)), static=True)  # fmt: skip
+        strips = rr.LineStrips2D.columns(strips=strips_array(big.reshape(-1, *big.shape[2:])))
+        rec.send_columns(path, ctx.index, strips.partition([F.size] * K))
 
 
 def log_lidar(rec: rr.RecordingStream, ctx: Context) -> None:
@@ -328,16 +373,31 @@ def _xy_norm(e: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.concatenate([e, np.linalg.norm(e, axis=-1, keepdims=True)], axis=-1)
 
 
+def agent_series_style(agent_id: int, color: Any, noun: str = "agent") -> rr.SeriesLines:
+    """x, y and norm of one agent's error, named by agent and in its colour; only the norm is shown at
+    first (x and y are one click away: the series' visibility in the selection panel)."""
+    light = tuple(int(c + (255 - c) * 0.45) for c in color)
+    return rr.SeriesLines(
+        names=[f"{noun} {agent_id} x [m]", f"{noun} {agent_id} y [m]", f"{noun} {agent_id} [m]"],
+        colors=[light, light, tuple(color)],
+        widths=[1.0, 1.0, 1.5],
+        visible_series=[False, False, True],
+    )
+
+
 def log_errors(rec: rr.RecordingStream, ctx: Context) -> None:
-    """``plots/tracking_error/<id>`` (every agent) and ``plots/estimation_error/<id>`` (followers) [m]."""
+    """``plots/tracking_error/<id>`` (every agent) and ``plots/estimation_error/<id>`` (followers) [m]:
+    x, y and the norm, named ``agent <id>`` and in the agent's colour (:func:`agent_series_style`)."""
     res, f = ctx.result, ctx.setup.formation
     tracking = _xy_norm(res.r - res.r_ht)  # (K, N, 3)
     estimation = _xy_norm(res.r_hat - res.r)
-    style = rr.SeriesLines(names=["x [m]", "y [m]", "norm [m]"], colors=XY_NORM)
     for k, i in enumerate(f.ids):
-        _series(rec, ctx.index, f"plots/tracking_error/{int(i)}", tracking[:, k], style)
+        _series(
+            rec, ctx.index, f"plots/tracking_error/{int(i)}", tracking[:, k], agent_series_style(int(i), ctx.colors[k])
+        )
     for k in f.follower_index:
-        _series(rec, ctx.index, f"plots/estimation_error/{int(f.ids[k])}", estimation[:, k], style)
+        i = int(f.ids[k])
+        _series(rec, ctx.index, f"plots/estimation_error/{i}", estimation[:, k], agent_series_style(i, ctx.colors[k]))
 
 
 def log_nees(rec: rr.RecordingStream, ctx: Context) -> None:
@@ -379,6 +439,19 @@ def scenario_text(setup: Setup) -> str:
     return json.dumps(s.to_dict(), indent=2)
 
 
+# Rerun's 2-D views draw y downwards and ignore view coordinates (rerun issue #1387, open), so a map logged
+# in world coordinates (x right, y up, as in the paper's figures) shows upside down. The data stay in world
+# coordinates; one static transform at ``world`` mirrors y for display, and the map view is rooted above
+# it (origin "/", contents ``world/**``), so the mirror applies to everything under ``world``. Labels are
+# drawn by the viewer, not transformed, so they stay readable.
+WORLD_UP = rr.Transform3D(scale=[1.0, -1.0, 1.0])
+
+
+def log_world_frame(rec: rr.RecordingStream, ctx: Any) -> None:
+    """``world``: the mirror that shows the world's y axis upwards (comment above)."""
+    rec.log("world", WORLD_UP, static=True)
+
+
 def log_documents(rec: rr.RecordingStream, ctx: Context) -> None:
     """``run/scenario`` and ``run/summary``: static markdown, so that a recording explains itself."""
     s = ctx.setup.scenario
@@ -418,6 +491,7 @@ def log_cameras(rec: rr.RecordingStream, ctx: Context) -> None:
 
 
 STREAMS: tuple[Callable[[rr.RecordingStream, Context], None], ...] = (
+    log_world_frame,
     log_documents,
     log_agents,
     log_paths,
@@ -439,24 +513,53 @@ def _trail(*timelines: str) -> rrb.VisibleTimeRanges:
     return rrb.VisibleTimeRanges([rrb.VisibleTimeRange(t, start=start, end=end) for t in timelines])
 
 
-def default_blueprint(cameras: bool = False) -> rrb.Blueprint:
-    """A 2-D map of the world (paths drawn as trails) beside tabs of time series and the run's documents;
-    with ``cameras``, a tab of the MuJoCo camera views (top and chase) joins the time series.
+def safety_axes(result: EpisodeResult) -> dict[str, tuple[float, float]]:
+    """y range of each safety plot: the data and its threshold, from 0 (a margin is read against zero)."""
+    s = result.safety
+    ranges = {}
+    for name, values, threshold in [("min_separation", s.min_separation, 2.0 * s.epsilon),
+                                    ("max_deviation", s.max_deviation, s.delta),
+                                    ("min_containment", s.min_containment, 0.0)]:  # fmt: skip
+        finite = np.asarray(values, dtype=np.float64)[np.isfinite(values)]
+        low = min(float(finite.min()) if finite.size else threshold, threshold, 0.0)
+        high = max(float(finite.max()) if finite.size else threshold, threshold)
+        ranges[name] = (low, high + 0.15 * max(high - low, 1e-6))
+    return ranges
 
-    Kept small on purpose: every view and container is a few more chunks to encode, and the blueprint is
-    a fixed cost of each recording.
+
+def default_blueprint(cameras: bool = False, safety: Mapping[str, tuple[float, float]] | None = None) -> rrb.Blueprint:
+    """A map of the world, x right and y up (:data:`WORLD_UP`; paths drawn as trails), beside tabs of time
+    series and the run's documents; ``sim_time`` is the timeline shown.
+
+    The per-agent error plots have no legend (ten names would cover the curves): each series is named
+    ``agent <id>`` (on hover) and drawn in the agent's colour, as on the map. The safety margins are three
+    plots whose names say what their thin threshold line is (``safety``: their y ranges, from
+    :func:`safety_axes`, from 0). With ``cameras``, a tab of the MuJoCo camera views joins the time series.
     """
     trail = _trail("sim_time", "step")
     world = rrb.Spatial2DView(
-        name="world",
-        origin="world",
+        name="world (x right, y up)",
+        origin="/",  # above the mirror at `world` (WORLD_UP)
+        contents=["+ /world/**"],
         overrides={f"world/paths/{kind}": trail for kind in ("true", "estimated", "desired")},
     )
+    no_legend = rrb.PlotLegend(visible=False)
+    margins = []  # names say what the thin line is: no legend to cover the curves of these short plots
+    titles = {
+        "min_separation": "min separation [m]; thin line: 2ε",
+        "max_deviation": "max deviation [m]; thin line: δ",
+        "min_containment": "containment: least barycentric coordinate (< 0: outside); line: 0",
+    }
+    for name, title in titles.items():
+        axis = None if safety is None else rrb.ScalarAxis(range=safety[name])
+        margins.append(
+            rrb.TimeSeriesView(name=title, origin=f"plots/safety/{name}", axis_y=axis, plot_legend=no_legend)
+        )
     plots = rrb.Vertical(
         rrb.Tabs(
-            rrb.TimeSeriesView(name="tracking error", origin="plots/tracking_error"),
-            rrb.TimeSeriesView(name="estimation error", origin="plots/estimation_error"),
-            rrb.TimeSeriesView(name="NEES", origin="plots/nees"),
+            rrb.TimeSeriesView(name="tracking error", origin="plots/tracking_error", plot_legend=no_legend),
+            rrb.TimeSeriesView(name="estimation error", origin="plots/estimation_error", plot_legend=no_legend),
+            rrb.TimeSeriesView(name="NEES", origin="plots/nees", plot_legend=rrb.PlotLegend(rrb.Corner2D.RightTop)),
             *(
                 [
                     rrb.Vertical(
@@ -470,12 +573,12 @@ def default_blueprint(cameras: bool = False) -> rrb.Blueprint:
             ),  # fmt: skip
         ),
         rrb.Tabs(
-            rrb.TimeSeriesView(name="safety margins", origin="plots/safety"),
+            rrb.Vertical(*margins, name="safety margins"),
             rrb.TextDocumentView(name="summary", origin="run/summary"),
             rrb.TextDocumentView(name="scenario", origin="run/scenario"),
         ),
     )
-    return rrb.Blueprint(rrb.Horizontal(world, plots, column_shares=[3, 2]))
+    return rrb.Blueprint(rrb.Horizontal(world, plots, column_shares=[3, 2]), rrb.TimePanel(timeline="sim_time"))
 
 
 def _context(
@@ -484,6 +587,7 @@ def _context(
     summary: Mapping[str, Any],
     measured: NDArray[np.bool_] | None,
     lidar: Mapping[int, NDArray[np.float64]] | None,
+    ellipse_scale: float = ELLIPSE_SCALE,
 ) -> Context:
     K = result.t.size
     if measured is None:
@@ -493,7 +597,11 @@ def _context(
     if measured.shape != (K, M):
         raise ValueError(f"measured: expected (K={K}, M={M}) bool over the localization pairs, got {measured.shape}")
     index = [rr.TimeColumn("sim_time", duration=result.t), rr.TimeColumn("step", sequence=np.arange(K))]
-    return Context(setup, result, summary, index, measured, dict(lidar or {}))
+    if not (np.isfinite(ellipse_scale) and ellipse_scale >= 0):
+        raise ValueError(
+            f"ellipse_scale: expected a number >= 0 (0 or 1: no exaggerated ellipses), got {ellipse_scale}"
+        )
+    return Context(setup, result, summary, index, measured, dict(lidar or {}), float(ellipse_scale))
 
 
 def _log_all(rec: rr.RecordingStream, ctx: Context) -> None:
@@ -509,6 +617,7 @@ def record_episode(
     *,
     measured: NDArray[np.bool_] | None = None,
     lidar: Mapping[int, NDArray[np.float64]] | None = None,
+    ellipse_scale: float = ELLIPSE_SCALE,
 ) -> Path:
     """Write the run's recording to ``path`` (``run.rrd``), atomically, with the default blueprint.
 
@@ -525,6 +634,9 @@ def record_episode(
         step; reconstructed from the scenario when None (:func:`measurement_mask`).
     lidar : mapping agent id -> (K, R, 2) float, [m], optional
         World-frame lidar hit points, NaN rows where a ray hit nothing.
+    ellipse_scale : float
+        Also draw the covariance ellipses this many times larger (``world/covariance_x<scale>/<id>``);
+        0 or 1: only the true-scale ones.
 
     Returns
     -------
@@ -533,10 +645,11 @@ def record_episode(
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    ctx = _context(setup, result, summary, measured, lidar)
+    ctx = _context(setup, result, summary, measured, lidar, ellipse_scale)
+    blueprint = default_blueprint(cameras=result.frames is not None, safety=safety_axes(result))
     with atomic_path(path) as tmp:
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
-        rec.save(str(tmp), default_blueprint=default_blueprint(cameras=result.frames is not None))
+        rec.save(str(tmp), default_blueprint=blueprint)
         with rec:  # leaving the block flushes and finalizes the file sink (footer written)
             _log_all(rec, ctx)
         rec.disconnect()
@@ -551,6 +664,7 @@ def record_in_background(
     *,
     measured: NDArray[np.bool_] | None = None,
     lidar: Mapping[int, NDArray[np.float64]] | None = None,
+    ellipse_scale: float = ELLIPSE_SCALE,
 ) -> Future[Path]:
     """:func:`record_episode` in a worker thread; ``.result()`` waits for the file (and re-raises its errors).
 
@@ -558,7 +672,9 @@ def record_in_background(
     most of their time outside the GIL, as rerun's encoder does.
     """
     pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cdcl-rrd")
-    future = pool.submit(record_episode, path, setup, result, summary, measured=measured, lidar=lidar)
+    future = pool.submit(
+        record_episode, path, setup, result, summary, measured=measured, lidar=lidar, ellipse_scale=ellipse_scale
+    )
     pool.shutdown(wait=False)  # the worker finishes its one job; the interpreter joins it at exit
     return future
 
@@ -569,7 +685,6 @@ def record_in_background(
 # robot k has the k-th colour of matplotlib's tab10, as in the figures
 ROBOT_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
                 (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]  # fmt: skip
-MRCLAM_ESTIMATE = (40, 40, 40)  # every robot's estimate (the robots have tab10 colours, orange among them)
 LANDMARK = (90, 90, 90)
 ACCEPTED = (23, 190, 207, 200)  # measurement rays the filter used
 GATED = (255, 0, 255, 255)  # rays its NIS gate rejected
@@ -616,15 +731,20 @@ def log_mrclam_robots(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
             path = f"world/robots/{kind}/{int(i)}"
             if kind == "true":
                 color, radius = _robot_color(k, DISK_ALPHA), ROBOT_RADIUS
-            else:
-                color, radius = MRCLAM_ESTIMATE, ESTIMATE_RADIUS / 2
+            else:  # the robot's colour, lighter: one colour per robot on the map and in the plots
+                color, radius = _robot_color(k, ESTIMATE_ALPHA), ESTIMATE_RADIUS / 2
             style = rr.Points2D.from_fields(radii=radius, colors=color, labels=str(int(i)), show_labels=kind == "true")
             rec.log(path, style, static=True)
             rec.send_columns(path, ctx.index, rr.Points2D.columns(positions=r[:, k]))
             if t.size < 2:
                 continue
-            line = _robot_color(k) if kind == "true" else MRCLAM_ESTIMATE
-            rec.log(f"{path}/path", rr.LineStrips2D.from_fields(colors=line), static=True)
+            # the true path on top (draw order), the estimate thinner and lighter under it
+            line = rr.LineStrips2D.from_fields(
+                colors=_robot_color(k) if kind == "true" else _robot_color(k, 120),
+                radii=rr.Radius.ui_points(2.0 if kind == "true" else 1.0),
+                draw_order=30.0 if kind == "true" else 20.0,
+            )
+            rec.log(f"{path}/path", line, static=True)
             segments = np.stack([r[:-1, k], r[1:, k]], axis=1)  # (K-1, 2, 2)
             rec.send_columns(f"{path}/path", later, rr.LineStrips2D.columns(strips=strips_array(segments)))
 
@@ -647,7 +767,7 @@ def log_mrclam_covariance(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
     ellipses = covariance_ellipses(ctx.a["r_hat"], np.nan_to_num(P))  # (K, N, n, 2)
     for k, i in enumerate(ctx.ids):
         path = f"world/covariance/{int(i)}"
-        rec.log(path, rr.LineStrips2D.from_fields(colors=MRCLAM_ESTIMATE), static=True)
+        rec.log(path, rr.LineStrips2D.from_fields(colors=_robot_color(k)), static=True)
         rec.send_columns(path, ctx.index, rr.LineStrips2D.columns(strips=strips_array(ellipses[:, k])))
 
 
@@ -719,11 +839,11 @@ def log_mrclam_errors(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
     """``plots/position_error/<id>`` (x, y, norm [m]) and ``plots/heading_error/<id>`` ([rad], wrapped)."""
     position = _xy_norm(ctx.a["r_hat"] - ctx.a["r"])  # (K, N, 3)
     heading = wrap_angle(ctx.a["theta_hat"] - ctx.a["theta"])  # (K, N)
-    style = rr.SeriesLines(names=["x [m]", "y [m]", "norm [m]"], colors=XY_NORM)
     for k, i in enumerate(ctx.ids):
+        style = agent_series_style(int(i), _robot_color(k)[:3], noun="robot")
         _series(rec, ctx.index, f"plots/position_error/{int(i)}", position[:, k], style)
         _series(rec, ctx.index, f"plots/heading_error/{int(i)}", heading[:, k, None],
-                rr.SeriesLines(names="heading error [rad]", colors=_robot_color(k)))  # fmt: skip
+                rr.SeriesLines(names=f"robot {int(i)} [rad]", colors=_robot_color(k)))  # fmt: skip
 
 
 def log_mrclam_nees(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
@@ -752,6 +872,7 @@ def log_mrclam_summary(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
 
 
 MRCLAM_STREAMS: tuple[Callable[[rr.RecordingStream, MrclamContext], None], ...] = (
+    log_world_frame,
     log_mrclam_summary,
     log_mrclam_landmarks,
     log_mrclam_robots,
@@ -767,17 +888,22 @@ def mrclam_blueprint(ids: NDArray[np.int64]) -> rrb.Blueprint:
     """The arena map (paths as trails) beside tabs of position error, heading error and NEES, and the summary."""
     trail = _trail("sim_time")
     paths = [f"world/robots/{kind}/{int(i)}/path" for kind in ("true", "estimated") for i in ids]
-    world = rrb.Spatial2DView(name="arena", origin="world", overrides=dict.fromkeys(paths, trail))
+    world = rrb.Spatial2DView(name="arena (x right, y up)", origin="/", contents=["+ /world/**"],
+                              overrides=dict.fromkeys(paths, trail))  # fmt: skip
     plots = rrb.Vertical(
         rrb.Tabs(
-            rrb.TimeSeriesView(name="position error", origin="plots/position_error"),
-            rrb.TimeSeriesView(name="heading error", origin="plots/heading_error"),
+            rrb.TimeSeriesView(
+                name="position error", origin="plots/position_error", plot_legend=rrb.PlotLegend(visible=False)
+            ),
+            rrb.TimeSeriesView(
+                name="heading error", origin="plots/heading_error", plot_legend=rrb.PlotLegend(visible=False)
+            ),
             rrb.TimeSeriesView(name="NEES", origin="plots/nees"),
         ),
         rrb.TextDocumentView(name="summary", origin="run/summary"),
         row_shares=[3, 2],
     )
-    return rrb.Blueprint(rrb.Horizontal(world, plots, column_shares=[3, 2]))
+    return rrb.Blueprint(rrb.Horizontal(world, plots, column_shares=[3, 2]), rrb.TimePanel(timeline="sim_time"))
 
 
 def _mrclam_context(run: MrclamRun | str | Path) -> MrclamContext:
@@ -855,7 +981,7 @@ def spawn_episode(
     ctx = _context(setup, result, summary, measured, lidar)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
     try:
-        blueprint = default_blueprint(cameras=result.frames is not None)
+        blueprint = default_blueprint(cameras=result.frames is not None, safety=safety_axes(result))
         rr.spawn(port=VIEWER_PORT, executable_path=viewer_executable(), default_blueprint=blueprint, recording=rec)
     except Exception as err:  # the bindings raise assorted errors with paragraphs of advice; keep the first line
         first = " ".join(str(err).split()).split(". ")[0].rstrip(".")
