@@ -196,25 +196,24 @@ def _scheduler(text: str) -> str:
     return text
 
 
-def _scale(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (math.isfinite(value) and 0 <= value <= 1e6):
-        raise argparse.ArgumentTypeError(f"expected a factor in [0, 1e6], got {text!r}")
-    return value
+def _bounded(kind: type, low: float, high: float, expected: str) -> Any:
+    """An argparse type: a ``kind`` number within [low, high] (finite), else "expected ``expected``"."""
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+        if not (math.isfinite(value) and low <= value <= high):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+        return value
+
+    return parse
 
 
-def _seed(text: str) -> int:
-    """A root seed: an integer >= 0 (numpy's SeedSequence takes no negative entropy)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
+_scale = _bounded(float, 0.0, 1e6, "a factor in [0, 1e6]")
+# numpy's SeedSequence takes no negative entropy
+_seed = _bounded(int, 0, 2**128 - 1, "an integer >= 0")
 
 
 def _size_sources(args: argparse.Namespace) -> str | None:
