@@ -106,6 +106,50 @@ class SafetyReport:
         return {"condition": name, "time_s": float(t[k]), "step": k, "value": value, "threshold": threshold}
 
 
+DENSE_BUDGET = 1 << 22  # pair distances held at once by min_separation's dense path (32 MB of float64)
+TREE_FROM = 64  # agents from which a k-d tree per step beats all pairs (numpy overhead vs N² work)
+
+
+def min_separation(r: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Smallest distance between two agents at each step, without an all-pairs array over the trajectory.
+
+    Parameters
+    ----------
+    r : (K, N, 2) float, [m]
+
+    Returns
+    -------
+    (K,) float, [m]
+        ``inf`` with fewer than two agents; NaN where a position is not finite.
+
+    Small teams (N < :data:`TREE_FROM`) take all pairs, a block of steps at a time so that at most
+    :data:`DENSE_BUDGET` distances exist at once; larger ones query a k-d tree of each step for every agent's
+    nearest neighbour (scipy's ``cKDTree``): O(N log N) time and O(N) memory per step.
+    """
+    r = np.asarray(r, dtype=np.float64)
+    if r.ndim != 3 or r.shape[-1] != 2:
+        raise ValueError(f"r: expected (K, N, 2), got {r.shape}")
+    K, N = r.shape[:2]
+    out = np.full(K, np.inf)
+    if N < 2:
+        return out
+    bad = ~np.isfinite(r).all(axis=(1, 2))
+    if N < TREE_FROM:
+        i, j = np.triu_indices(N, 1)
+        block = max(1, DENSE_BUDGET // i.size)
+        for start in range(0, K, block):  # blocks of steps, not agents
+            part = r[start : start + block]
+            out[start : start + block] = np.min(np.linalg.norm(part[:, i] - part[:, j], axis=-1), axis=-1)
+    else:
+        from scipy.spatial import cKDTree
+
+        for k in np.flatnonzero(~bad):  # one tree a step: the query is vectorised over the agents
+            distance, _ = cKDTree(r[k]).query(r[k], k=2)
+            out[k] = distance[:, 1].min()
+    out[bad] = np.nan
+    return out
+
+
 def monitor(
     formation: Formation,
     r: NDArray[np.float64],
@@ -130,7 +174,7 @@ def monitor(
     if r.ndim != 3 or r.shape != r_ht.shape or r.shape[1:] != (formation.n_agents, 2):
         raise ValueError(f"r and r_ht: expected (K, {formation.n_agents}, 2), got {r.shape} and {r_ht.shape}")
     return SafetyReport(
-        min_separation=np.min(pairwise_distances(r), axis=-1),
+        min_separation=min_separation(r),
         max_deviation=np.max(np.linalg.norm(r - r_ht, axis=-1), axis=-1),
         min_containment=np.min(formation.containment(r), axis=-1),
         epsilon=float(epsilon),

@@ -188,3 +188,43 @@ def test_the_paper10_plan_is_certified(paper10_setup):
     assert cert.containment_distance == pytest.approx(0.8715, abs=1e-3)
     assert f.ids[cert.worst[0]] == 8 and cert.worst[1] == 0
     assert not certificate(f, Q, s.safety.epsilon, 1.0).containment  # a δ of 1 m is not shown safe
+
+
+# ------------------------------------------------------------------------------------------------------------
+# min_separation: the same minimum as all pairs, without an all-pairs array over the trajectory
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 63, 64, 300])
+def test_min_separation_equals_the_minimum_over_all_pairs(n):
+    from control.safety import min_separation
+
+    rng = np.random.default_rng(n)
+    r = rng.uniform(-20, 20, size=(40, n, 2))
+    if n >= 2:
+        r[3, 1] = r[3, 0]  # two agents on the same spot: distance 0
+    r[7, 0, 0] = np.nan  # a step with a position that is not finite
+    got = min_separation(r)
+    for k in range(r.shape[0]):
+        if n < 2:  # no pair at all: no separation to violate
+            assert got[k] == np.inf
+        elif k == 7:
+            assert np.isnan(got[k])
+        else:
+            d = np.linalg.norm(r[k][:, None] - r[k][None], axis=-1) + np.diag(np.full(n, np.inf))
+            assert got[k] == pytest.approx(d.min(), rel=1e-12, abs=1e-12), k
+
+
+def test_min_separation_of_a_thousand_agents_keeps_memory_flat():
+    """All pairs over 50 steps of 2,000 agents would be 50 x 2e6 x 8 B = 800 MB; the tree path stays small."""
+    import tracemalloc
+
+    import scipy.spatial  # noqa: F401  (its one-off import would count against the peak)
+
+    from control.safety import min_separation
+
+    r = np.random.default_rng(0).uniform(0, 500, size=(50, 2000, 2))
+    tracemalloc.start()
+    min_separation(r)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert peak < 10e6, peak  # measured about 1 MB

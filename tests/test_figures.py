@@ -110,12 +110,13 @@ def test_thresholds_and_bounds_come_from_the_summary(run_dir):
     summary = json.loads((folder / "summary.json").read_text())
     assert run.get("thresholds", "collision_m") == summary["thresholds"]["collision_m"]
     assert figures.nees_bounds(run) == tuple(summary["nees_bounds"])
-    # the tracking figure draws ±δ on both axes
+    # the tracking figure draws δ over the error norms and ±δ around the worst agent's x and y
     fig = figures.figure_tracking_error(run)
     delta = summary["thresholds"]["delta_m"]
-    for ax in fig.axes:
+    wanted = ([delta], [-delta, delta])
+    for ax, levels_wanted in zip(fig.axes, wanted, strict=True):
         levels = sorted(line.get_ydata()[0] for line in ax.get_lines() if len(set(line.get_ydata())) == 1)
-        assert -delta in levels and delta in levels
+        assert levels == levels_wanted
         assert ax.get_ylabel().endswith("[m]")
     assert fig.axes[-1].get_xlabel().startswith("time t [s]")
 

@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from scipy.ndimage import uniform_filter1d
 
 from control.geometry import barycentric
-from control.safety import pairwise_distances
+from control.safety import min_separation
 from estimator.consistency import average_bounds, nees
 from estimator.models import wrap_angle
 from sim.runs.atomic import atomic_write
@@ -251,7 +251,7 @@ def safety_margins(run: EpisodeRun) -> dict[str, NDArray[np.float64]]:
     L, F = run.leaders, run.followers
     alpha = barycentric(run.r[:, L], run.r[:, F])  # (K, F, 3)
     return {
-        "min_separation": np.min(pairwise_distances(run.r), axis=-1),
+        "min_separation": min_separation(run.r),
         "max_deviation": np.max(np.linalg.norm(run.r - run.r_ht, axis=-1), axis=-1),
         "min_containment": np.min(alpha, axis=(-1, -2)),
     }
