@@ -130,6 +130,31 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --render: the agent the chase camera follows (default: the first follower)",
     )
 
+    p = sub.add_parser("generate", help="write a scenario TOML of a generated formation (lattice or Poisson-disk)")
+    p.add_argument("out", type=Path, metavar="OUT.toml")
+    p.add_argument("--followers", type=int, required=True, metavar="N", help="number of followers")
+    p.add_argument("--layout", default="lattice", help="lattice (jittered triangular) or poisson (default lattice)")
+    p.add_argument("--spacing", type=float, default=3.0, metavar="M", help="follower spacing [m] (default 3)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the jitter or the Poisson samples (default 0)")
+    p.add_argument("--rotation", type=float, default=30.0, metavar="DEG", help="final leader rotation (default 30)")
+    p.add_argument("--stretch", type=float, default=1.25, metavar="S", help="principal stretch S, 1/S (default 1.25)")
+    p.add_argument(
+        "--shift", type=float, nargs=2, metavar=("X", "Y"), help="final centroid shift [m] (default: scaled paper10's)"
+    )
+    p.add_argument(
+        "--travel-time", type=float, metavar="T", help="travel time [s] (default: paper10's, scaled with the size)"
+    )
+    graph = p.add_mutually_exclusive_group()
+    graph.add_argument(
+        "--sensing-range", type=float, metavar="R", help="each follower measures every agent within R [m]"
+    )
+    graph.add_argument(
+        "--measure-nearest", type=int, metavar="K", help="each follower measures its K nearest (default 3)"
+    )
+    p.add_argument("--plant", default="point", help="point or mujoco (default point)")
+    p.add_argument("--estimator", default="decentralized", help="estimator kind (default decentralized)")
+    p.add_argument("--force", action="store_true", help="overwrite OUT.toml if it exists")
+
     p = sub.add_parser("render", help="render a still of a scenario's MuJoCo scene at a time of its run (PNG)")
     p.add_argument("scenario", type=Path)
     p.add_argument("out", type=Path, metavar="OUT.png")
@@ -385,6 +410,29 @@ def cmd_run(args: argparse.Namespace) -> int:
     return EXIT_UNSAFE if args.strict and not summary["safe"]["all"] else 0
 
 
+def cmd_generate(args: argparse.Namespace) -> int:
+    from sim.scenario.generate import GenerateOptions, write_generated
+
+    if args.out.suffix.lower() != ".toml":
+        raise BadInput(f"cdcl generate: OUT: expected a .toml file, got {str(args.out)!r}")
+    if args.out.is_dir():
+        raise BadInput(f"cdcl generate: OUT: {args.out} is a folder; expected a .toml file")
+    if args.out.exists() and not args.force:
+        raise BadInput(f"cdcl generate: OUT: {args.out} exists; pass --force to overwrite it")
+    options = GenerateOptions(
+        followers=args.followers, layout=args.layout, spacing=args.spacing, seed=args.seed, rotation=args.rotation,
+        stretch=args.stretch, shift=None if args.shift is None else tuple(args.shift), travel_time=args.travel_time,
+        sensing_range=args.sensing_range, measure_nearest=args.measure_nearest, plant=args.plant,
+        estimator=args.estimator,
+    )  # fmt: skip
+    _check_writable_file(args.out, "OUT")
+    data = write_generated(args.out, options)
+    edges = sum(len(a.get("measures", [])) for a in data["agents"])
+    print(f"{data['name']}: wrote {args.out} ({len(data['agents'])} agents, {edges} localization pairs, "
+          f"travel time {data['time']['travel_time']:g} s); check it with: cdcl check {args.out}")  # fmt: skip
+    return 0
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     from sim.studies.still import STILL_SIZE, render_still
 
@@ -549,6 +597,7 @@ COMMANDS = {
     "montecarlo": cmd_montecarlo,
     "mrclam": cmd_mrclam,
     "render": cmd_render,
+    "generate": cmd_generate,
 }
 
 
@@ -568,6 +617,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # the reader of our output went away (`cdcl check FILE | head`): not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

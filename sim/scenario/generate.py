@@ -1,0 +1,269 @@
+"""Generated formations (``cdcl generate``): followers on a jittered triangular lattice or Poisson-disk samples
+strictly inside an equilateral leading triangle, in-neighbours from the Delaunay link, and a proximity
+localization graph, written as an editable scenario TOML that ``cdcl check`` accepts.
+
+- **Leading triangle:** equilateral, leader 1 at the origin, leader 2 on the x axis, leader 3 on top. Its side
+  is the smallest (on a 1.05 ratio ladder) whose interior, ``margin`` away from every edge, holds N candidate
+  points at the spacing; the N candidates nearest the centroid become the followers (ids 4..N+3, in order of
+  distance to the centroid).
+- **Final leader positions:** the homogeneous map ``r = c + shift + R(rotation) diag(stretch, 1/stretch) (r0 - c)``
+  about the triangle's centroid c (area kept), as paper10's (30°, 1.25, shift (19.2, 14.4) m at side 20 m);
+  the default shift scales with the side.
+- **In-neighbours:** for each follower, among the triangles of three vertices of its Delaunay link (the agents
+  it shares a Delaunay edge with) that hold it, the one whose smallest barycentric weight is largest. The
+  weights are then positive by construction, which is the paper's condition on a follower's three
+  in-neighbours.
+- **Localization graph:** each follower measures every agent within ``sensing_range``, or its
+  ``measure_nearest`` nearest agents; leaders localise by GPS.
+
+Everything else (gains, safety margins, noise, plant keys) is copied from ``scenarios/paper10.toml`` or, for
+the MuJoCo plant, ``scenarios/paper10_mujoco.toml``. The same seed gives the same file.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import Delaunay, cKDTree
+
+from sim.scenario.config import ESTIMATORS, PLANTS, ScenarioError
+
+LAYOUTS = ("lattice", "poisson")
+TEMPLATES = {"point": "paper10.toml", "mujoco": "paper10_mujoco.toml"}
+SCENARIOS = Path(__file__).resolve().parents[2] / "scenarios"
+PAPER_SIDE = 20.0  # [m] paper10's leading triangle, the scale of the default shift and travel time
+PAPER_SHIFT = (19.2, 14.4)  # [m]
+PAPER_TRAVEL_TIME = 12.0  # [s] for paper10's 20-m triangle (point plant); MuJoCo's template uses its own 30 s
+JITTER = 0.15  # lattice jitter, a fraction of the spacing, uniform in each axis
+MAX_FOLLOWERS = 100_000
+
+
+@dataclass(frozen=True)
+class GenerateOptions:
+    """What ``cdcl generate`` takes (module docstring); lengths in metres, angles in degrees."""
+
+    followers: int
+    layout: str = "lattice"
+    spacing: float = 3.0
+    seed: int = 0
+    rotation: float = 30.0
+    stretch: float = 1.25
+    shift: tuple[float, float] | None = None
+    travel_time: float | None = None
+    sensing_range: float | None = None
+    measure_nearest: int | None = None
+    plant: str = "point"
+    estimator: str = "decentralized"
+
+    def checked(self) -> GenerateOptions:
+        def need(ok: bool, flag: str, expected: str, got: Any) -> None:
+            if not ok:
+                raise ScenarioError(f"--{flag}: expected {expected}, got {got!r}")
+
+        need(1 <= self.followers <= MAX_FOLLOWERS, "followers", f"an integer in [1, {MAX_FOLLOWERS}]", self.followers)
+        need(self.layout in LAYOUTS, "layout", " or ".join(LAYOUTS), self.layout)
+        need(
+            math.isfinite(self.spacing) and 0.1 <= self.spacing <= 1e4,
+            "spacing",
+            "a spacing in [0.1, 1e4] m",
+            self.spacing,
+        )
+        need(0 <= self.seed < 2**63, "seed", "an integer >= 0", self.seed)
+        need(math.isfinite(self.rotation), "rotation", "a finite angle [deg]", self.rotation)
+        need(
+            math.isfinite(self.stretch) and 0.1 <= self.stretch <= 10, "stretch", "a stretch in [0.1, 10]", self.stretch
+        )
+        if self.shift is not None:
+            need(
+                all(math.isfinite(v) and abs(v) <= 1e6 for v in self.shift),
+                "shift",
+                "two numbers within 1e6 m",
+                self.shift,
+            )
+        if self.travel_time is not None:
+            need(math.isfinite(self.travel_time) and 0 < self.travel_time <= 1e5, "travel-time", "a time in (0, 1e5] s",
+                 self.travel_time)  # fmt: skip
+        if self.sensing_range is not None and self.measure_nearest is not None:
+            raise ScenarioError("--sensing-range and --measure-nearest: give one of them, not both")
+        if self.sensing_range is not None:
+            need(math.isfinite(self.sensing_range) and self.sensing_range > 0, "sensing-range", "a range > 0 m",
+                 self.sensing_range)  # fmt: skip
+        if self.measure_nearest is not None:
+            need(1 <= self.measure_nearest <= self.followers + 2, "measure-nearest",
+                 f"an integer in [1, {self.followers + 2}] (agents but itself)", self.measure_nearest)  # fmt: skip
+        need(self.plant in PLANTS, "plant", " or ".join(PLANTS), self.plant)
+        need(self.estimator in ESTIMATORS, "estimator", " or ".join(ESTIMATORS), self.estimator)
+        return self
+
+
+# --- geometry ----------------------------------------------------------------------------------------------
+def leading_triangle(side: float) -> NDArray[np.float64]:
+    """(3, 2) the equilateral leading triangle of ``side`` [m]: leaders 1, 2 on the x axis, 3 on top."""
+    return np.array([[0.0, 0.0], [side, 0.0], [side / 2.0, side * math.sqrt(3.0) / 2.0]])
+
+
+def _edge_distances(points: NDArray[np.float64], triangle: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(M, 3) signed distance of each point to each edge of the counter-clockwise ``triangle`` (> 0 inside)."""
+    a, b = triangle, np.roll(triangle, -1, axis=0)  # edges a_k -> b_k
+    e = b - a
+    cross = e[None, :, 0] * (points[:, None, 1] - a[None, :, 1]) - e[None, :, 1] * (points[:, None, 0] - a[None, :, 0])
+    return cross / np.linalg.norm(e, axis=1)[None]
+
+
+def _candidates(layout: str, side: float, spacing: float, rng: np.random.Generator) -> NDArray[np.float64]:
+    """Points of the layout over the triangle's bounding box [m]."""
+    height = side * math.sqrt(3.0) / 2.0
+    if layout == "lattice":
+        rows = np.arange(int(height / (spacing * math.sqrt(3.0) / 2.0)) + 2)
+        cols = np.arange(int(side / spacing) + 2)
+        jj, ii = np.meshgrid(rows, cols, indexing="ij")
+        pts = np.column_stack([(ii + 0.5 * (jj % 2)).ravel() * spacing, jj.ravel() * spacing * math.sqrt(3.0) / 2.0])
+        pts = pts + ((side - pts[:, 0].max()) / 2.0, (height - pts[:, 1].max()) / 2.0)  # centred on the box
+        return pts + rng.uniform(-JITTER, JITTER, pts.shape) * spacing
+    from scipy.stats import qmc
+
+    scale = max(side, height)
+    engine = qmc.PoissonDisk(d=2, radius=spacing / scale, seed=rng)
+    return engine.fill_space() * scale
+
+
+def place_followers(options: GenerateOptions, margin: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The leading triangle (3, 2) and N follower positions (N, 2) [m], at least ``margin`` inside every edge."""
+    n, s = options.followers, options.spacing
+    side = max(3.0 * margin * math.sqrt(3.0) + s, math.sqrt(n * s * s / 0.6))
+    for _ in range(400):
+        rng = np.random.default_rng(options.seed)
+        triangle = leading_triangle(side)
+        pts = _candidates(options.layout, side, s, rng)
+        inside = pts[np.all(_edge_distances(pts, triangle) >= margin, axis=1)]
+        if inside.shape[0] >= n:
+            centroid = triangle.mean(axis=0)
+            order = np.argsort(np.linalg.norm(inside - centroid, axis=1), kind="stable")[:n]
+            return triangle, inside[order]
+        side *= 1.05
+    raise ScenarioError(f"--followers {n}: no layout found with spacing {s:g} m (raise the spacing or lower N)")
+
+
+def delaunay_in_neighbors(points: NDArray[np.float64], followers: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(F, 3) rows of each follower's in-neighbours: three vertices of its Delaunay link whose triangle holds
+    it with the largest smallest barycentric weight (module docstring)."""
+    tri = Delaunay(points)
+    indptr, indices = tri.vertex_neighbor_vertices
+    degree = np.diff(indptr)[followers]
+    D = int(degree.max())
+    link = np.full((followers.size, D), -1, dtype=np.int64)  # padded adjacency of each follower
+    offsets = np.arange(D)[None] + indptr[followers][:, None]
+    valid = np.arange(D)[None] < degree[:, None]
+    link[valid] = indices[offsets[valid]]
+    combos = np.array(list(itertools.combinations(range(D), 3)), dtype=np.int64)  # (C, 3): triples of slots
+    cand = link[:, combos]  # (F, C, 3)
+    ok = (cand >= 0).all(axis=-1)
+    a, b, c = (points[np.where(ok, cand[..., k], 0)] for k in range(3))  # (F, C, 2)
+    p = points[followers][:, None]
+    det = (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (c[..., 0] - a[..., 0]) * (b[..., 1] - a[..., 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        wb = (
+            (p[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (c[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1])
+        ) / det
+        wc = (
+            (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (p[..., 0] - a[..., 0]) * (b[..., 1] - a[..., 1])
+        ) / det
+    smallest = np.where(ok & (np.abs(det) > 1e-12), np.minimum(np.minimum(1.0 - wb - wc, wb), wc), -np.inf)
+    best = np.argmax(smallest, axis=1)
+    if not (smallest[np.arange(followers.size), best] > 0).all():
+        bad = followers[~(smallest[np.arange(followers.size), best] > 0)]
+        raise ScenarioError(f"generate: followers at rows {bad.tolist()[:5]} are in no triangle of their Delaunay link")
+    return cand[np.arange(followers.size), best]
+
+
+def localization(
+    points: NDArray[np.float64], followers: NDArray[np.int64], options: GenerateOptions
+) -> list[list[int]]:
+    """Rows each follower measures: all within ``sensing_range``, or the ``measure_nearest`` nearest (default 3)."""
+    tree = cKDTree(points)
+    if options.sensing_range is not None:
+        found = tree.query_ball_point(points[followers], options.sensing_range)
+        rows = [sorted(int(j) for j in near if j != f) for f, near in zip(followers, found, strict=True)]
+        if any(not r for r in rows):
+            raise ScenarioError(f"--sensing-range {options.sensing_range:g}: a follower would measure nobody "
+                                "(raise the range above the spacing)")  # fmt: skip
+        return rows
+    k = options.measure_nearest or 3
+    _, idx = tree.query(points[followers], k=k + 1)
+    return [sorted(int(j) for j in row if j != f)[:k] for f, row in zip(followers, np.atleast_2d(idx), strict=True)]
+
+
+# --- the file ------------------------------------------------------------------------------------------------
+def generate(options: GenerateOptions) -> dict[str, Any]:
+    """The scenario as TOML data (a dict ready for ``tomli_w``), deterministic in ``options``."""
+    options = options.checked()
+    template = tomllib.loads((SCENARIOS / TEMPLATES[options.plant]).read_text(encoding="utf-8"))
+    eps = float(template["safety"]["epsilon"])
+    margin = max(0.5 * options.spacing, 2.0 * eps)
+    triangle, followers = place_followers(options, margin)
+    points = np.vstack([triangle, followers])
+    n_agents = points.shape[0]
+    ids = np.arange(1, n_agents + 1)
+    rows_f = np.arange(3, n_agents)
+    in_nbrs = delaunay_in_neighbors(points, rows_f)
+    measures = localization(points, rows_f, options)
+
+    side = float(triangle[1, 0])
+    theta = math.radians(options.rotation)
+    R = np.array([[math.cos(theta), -math.sin(theta)], [math.sin(theta), math.cos(theta)]])
+    Q = R @ np.diag([options.stretch, 1.0 / options.stretch])
+    centre = triangle.mean(axis=0)
+    shift = np.asarray(options.shift if options.shift is not None else np.multiply(PAPER_SHIFT, side / PAPER_SIDE))
+    final = centre + shift + (triangle - centre) @ Q.T
+
+    scenario = {k: v for k, v in template.items() if k not in ("agents",)}
+    scenario["name"] = f"generated_{options.layout}_{options.followers}f_seed{options.seed}"
+    scenario["description"] = (
+        f"Generated by cdcl generate: {options.followers} followers on a {options.layout} of spacing "
+        f"{options.spacing:g} m (seed {options.seed}) in an equilateral leading triangle of side {side:.3f} m; "
+        f"in-neighbours from the Delaunay link; each follower measures "
+        + (f"every agent within {options.sensing_range:g} m." if options.sensing_range is not None
+           else f"its {options.measure_nearest or 3} nearest agents.")
+    )  # fmt: skip
+    time = dict(template["time"])
+    if options.travel_time is not None:
+        time["travel_time"] = float(options.travel_time)
+    else:
+        time["travel_time"] = round(float(template["time"]["travel_time"]) * max(1.0, side / PAPER_SIDE), 3)
+    scenario["time"] = time
+    scenario["leaders"] = {**template["leaders"], "final_positions": np.round(final, 4).tolist()}
+    scenario["estimator"] = {**template.get("estimator", {}), "kind": options.estimator}
+    scenario["plant"] = {**template["plant"], "kind": options.plant}
+    agents = [{"id": int(ids[k]), "role": "leader", "position": np.round(points[k], 4).tolist()} for k in range(3)]
+    agents += [
+        {"id": int(ids[r]), "role": "follower", "position": np.round(points[r], 4).tolist(),
+         "in_neighbors": [int(ids[j]) for j in in_nbrs[c]], "measures": [int(ids[j]) for j in measures[c]]}
+        for c, r in enumerate(rows_f)
+    ]  # fmt: skip
+    scenario["agents"] = agents
+    return scenario
+
+
+def write_generated(path: str | Path, options: GenerateOptions) -> dict[str, Any]:
+    """Write the generated scenario to ``path`` (TOML, atomically, with a comment header); returns its data."""
+    import tomli_w
+
+    from sim.runs.atomic import atomic_write
+
+    data = generate(options)
+    given = ", ".join(f"{k}={v}" for k, v in vars(options).items() if v is not None)
+    header = (
+        f"# Generated by `cdcl generate` ({given}).\n"
+        "# Edit freely: `cdcl check` validates the result. Keys: DESIGN.md section 5; how it is laid out:\n"
+        "# sim/scenario/generate.py.\n\n"
+    )
+    text = header + tomli_w.dumps(data)
+    atomic_write(path, lambda f: f.write(text.encode("utf-8")))
+    return data
