@@ -101,7 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=_scale,
         default=ELLIPSE_SCALE,
         metavar="K",
-        help=f"also draw the ellipses K times larger in run.rrd (default {ELLIPSE_SCALE:g}; 0: no)",
+        help=f"also draw the ellipses K times larger in run.rrd (default {ELLIPSE_SCALE:g}; <= 1: no)",
     )
     p.add_argument(
         "--run",
@@ -247,12 +247,19 @@ def _size_sources(args: argparse.Namespace) -> str | None:
 
 
 def _check_writable_file(path: Path, flag: str) -> None:
-    """Refuse (exit 2) an output file that is a folder or whose folder cannot be written, before any work."""
+    """Refuse (exit 2) an output file that is a folder or whose folder cannot be written, before any work.
+
+    Nothing is created: the deepest folder of ``path`` that exists is probed with a temporary file.
+    """
     try:
         if path.is_dir():
             raise BadInput(f"{flag} {path}: is a folder; expected a file name")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
+        base = Path(os.path.abspath(path)).parent
+        while not base.exists():
+            base = base.parent
+        if not base.is_dir():
+            raise BadInput(f"{flag} {path}: {base} is a file, not a folder")
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=base)
         os.close(fd)
         os.unlink(probe)
     except OSError as err:
@@ -358,15 +365,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     options = dataclasses.replace(options, record_lidar=not args.no_rrd, render=render, progress=True)
     check_run_size(setup, options, _size_sources(args))
     out = args.out or Path("runs") / scenario.name
-    rrd_outside = args.rrd is not None and args.rrd.resolve().parent != out.resolve()
+    inside = args.rrd is not None and Path(os.path.abspath(args.rrd)).is_relative_to(Path(os.path.abspath(out)))
+    rrd_outside = args.rrd is not None and not inside
     if args.rrd is not None:
         _check_writable_file(args.rrd, "--rrd")
     folder = RunFolder(out, force=args.force)
     with folder as staging:  # the run appears in `out` whole, or not at all
         result = run_episode(setup, options)
         summary = summarize(setup, result)
-        rrd_name = (args.rrd or Path("run.rrd")).name
-        rrd = None if args.no_rrd or args.spawn else (args.rrd if rrd_outside else staging / rrd_name)
+        where = Path("run.rrd")  # inside the folder: its place relative to it
+        if inside:
+            where = Path(os.path.abspath(args.rrd)).relative_to(Path(os.path.abspath(out)))
+        rrd = None if args.no_rrd or args.spawn else (args.rrd if rrd_outside else staging / where)
         lidar = None
         if result.lidar_hits is not None:
             lidar = {int(i): result.lidar_hits[:, k] for k, i in enumerate(setup.formation.ids)}
@@ -393,7 +403,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise
         if pending is not None:
             pending.result()
-    written = ["summary.json", "trajectory.npz"] + ([str(rrd) if rrd_outside else rrd.name] if rrd else [])
+    written = ["summary.json", "trajectory.npz"] + ([str(rrd) if rrd_outside else str(where)] if rrd else [])
     written += [f"figures/ ({len(figures)} PNG)"] if figures else []
     if args.json:
         print(to_json(summary))
@@ -440,9 +450,13 @@ def cmd_render(args: argparse.Namespace) -> int:
         raise BadInput(f"cdcl render: OUT: expected a .png file, got {str(args.out)!r}")
     if args.out.is_dir():
         raise BadInput(f"cdcl render: OUT: {args.out} is a folder; expected a .png file")
+    _check_writable_file(args.out, "OUT")
     setup = Setup.from_scenario(load_scenario(args.scenario))
     w, h = args.size or STILL_SIZE
-    t = render_still(setup, _options(args), args.out, time=args.time, width=w, height=h)
+    options = _options(args)
+    if args.time is not None:  # the still simulates up to --time only
+        check_run_size(setup, dataclasses.replace(options, duration=args.time), _size_sources(args))
+    t = render_still(setup, options, args.out, time=args.time, width=w, height=h)
     print(f"{setup.scenario.name}: wrote {args.out} ({w}x{h}, t = {t:g} s)")
     return 0
 

@@ -176,9 +176,10 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
     plan = setup.plan_for(options.travel_time)
     rng_plant, rng_sensor, rng_estimator = (np.random.default_rng(s) for s in _seed_sequence(options.seed).spawn(3))
     dt, g1, g2 = scenario.time.dt, scenario.gains.g1, scenario.gains.g2
-    t = step_times(options.travel_time, scenario.time.settle_time, dt)
+    steps = int(round((options.travel_time + scenario.time.settle_time) / dt)) + 1  # as step_times, not built
     if options.duration is not None:
-        t = t[: int(round(options.duration / dt)) + 1]
+        steps = min(steps, int(round(options.duration / dt)) + 1)
+    t = dt * np.arange(steps)
     rL_ht, vL_ht, aL_ht = plan.state(t)  # (K, 3, 2) each
     r_ht = formation.desired_positions(rL_ht)
     v_ht = formation.desired_positions(vL_ht)
@@ -201,27 +202,32 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
     start = time.perf_counter()
     film = parts.film
     progress = LoopProgress(K, options.progress, desc=f"{scenario.name} ({formation.n_agents} agents)")
-    for k in range(K):
-        progress.update(k)
-        r[k], v[k], measurements = _observe(plant, sensors, k)
-        if film is not None:  # a copy of the physics state; rendered after the loop
-            film.capture(k, t[k])
-        if hits is not None and measurements.relative is not None:
-            hits[k] = sensors.world_hits()
-        estimator.update(measurements)
-        est: Estimate = estimator.estimate()
-        r_hat[k], v_hat[k], P[k] = est.r, est.v, est.P
-        # leaders track the plan on their own estimates (from their GPS fixes), as followers act on theirs
-        uk[L] = leader_control(est.r[L], est.v[L], rL_ht[k], vL_ht[k], g1, g2, None if aL_ht is None else aL_ht[k])
-        uk[F] = follower_control(formation, est.r, est.v, g1, g2)
-        u[k] = uk
-        if k + 1 < K:
-            plant.step(uk)
-            estimator.predict(Motion(uk, dt, sensors.odometry()))
-    wall = time.perf_counter() - start
-    progress.close()
-    frames = None if film is None else film.develop()  # off the loop: its wall time is not in ``wall``
-
+    try:
+        for k in range(K):
+            progress.update(k)
+            r[k], v[k], measurements = _observe(plant, sensors, k)
+            if film is not None:  # a copy of the physics state; rendered after the loop
+                film.capture(k, t[k])
+            if hits is not None and measurements.relative is not None:
+                hits[k] = sensors.world_hits()
+            estimator.update(measurements)
+            est: Estimate = estimator.estimate()
+            r_hat[k], v_hat[k], P[k] = est.r, est.v, est.P
+            # leaders track the plan on their own estimates (from their GPS fixes), as followers act on theirs
+            uk[L] = leader_control(est.r[L], est.v[L], rL_ht[k], vL_ht[k], g1, g2, None if aL_ht is None else aL_ht[k])
+            uk[F] = follower_control(formation, est.r, est.v, g1, g2)
+            u[k] = uk
+            if k + 1 < K:
+                plant.step(uk)
+                estimator.predict(Motion(uk, dt, sensors.odometry()))
+        wall = time.perf_counter() - start
+        progress.close()
+        frames = None if film is None else film.develop()  # off the loop: its wall time is not in ``wall``
+    except BaseException:
+        progress.close()
+        if film is not None:  # the GL context made before the loop
+            film.close()
+        raise
     safety = monitor(formation, r, r_ht, scenario.safety.epsilon, scenario.safety.delta)
     hardware = {**plant.stats(), **sensors.stats()}
     stats = estimator.stats()

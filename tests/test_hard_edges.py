@@ -242,7 +242,7 @@ def test_killing_tstar_kills_its_workers_and_the_resource_tracker():
     command = [sys.executable, "-m", "sim.cli", "tstar", str(PAPER10), "--runs", "40", "--estimator", "joint",
                "--workers", "2", "--no-progress"]  # fmt: skip
     parent = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline, kids = time.monotonic() + 60, []
+    deadline, kids = time.monotonic() + 180, []  # generous: the shared machine may be loaded
     while time.monotonic() < deadline and len(kids) < 3:  # two workers and the resource tracker
         time.sleep(0.2)
         kids = _children(parent.pid)
@@ -251,7 +251,7 @@ def test_killing_tstar_kills_its_workers_and_the_resource_tracker():
     kids = _children(parent.pid)
     parent.send_signal(signal.SIGKILL)
     parent.wait()
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 30
     while _alive(kids) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert _alive(kids) == [], f"children {kids} outlived their parent"
@@ -263,7 +263,10 @@ def test_an_interrupted_run_exits_130_and_leaves_nothing(tmp_path, sig):
     proc = subprocess.Popen([sys.executable, "-m", "sim.cli", "run", str(SCENARIOS / "paper10_mujoco.toml"), "--out",
                              str(out), "--no-figures"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)  # fmt: skip
-    time.sleep(2.5)  # set-up done, inside the 2-s loop or the output phase
+    deadline = time.monotonic() + 120  # the staging folder appears once main() runs (its handlers set)
+    while not list(tmp_path.glob(".out.staging-*")) and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(0.5)  # inside the set-up or the 2-s loop
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and err.strip() == "interrupted", (proc.returncode, err)

@@ -144,7 +144,9 @@ def test_every_imported_third_party_package_is_declared():
     ]
     declared = {re.split(r"[<>=!\[; ]", d, maxsplit=1)[0].strip().lower() for d in requirements}
     # import name -> distribution name, where they differ
-    distribution = {"rerun": "rerun-sdk", "distributed": "distributed", "yaml": "pyyaml", "PIL": "pillow", "tomli_w": "tomli-w"}
+    distribution = {
+        "rerun": "rerun-sdk", "distributed": "distributed", "yaml": "pyyaml", "PIL": "pillow", "tomli_w": "tomli-w"
+    }  # fmt: skip
     first_party = {*SOURCE_PACKAGES, "tests", "__future__"}
     used = set()
     for package in (*SOURCE_PACKAGES, "tests", "bench"):

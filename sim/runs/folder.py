@@ -20,6 +20,8 @@ import errno
 import os
 import secrets
 import shutil
+import signal
+import threading
 from pathlib import Path
 from types import TracebackType
 
@@ -56,17 +58,41 @@ def _alive(pid: int) -> bool:
 
 
 def clean_stale(out: Path) -> list[Path]:
-    """Remove the staging and old folders that killed runs into ``out`` left beside it; returns them."""
+    """Remove the staging and old folders that killed runs into ``out`` left beside it; returns them.
+
+    An old folder whose run was killed between the two renames of the fallback swap, with ``out`` missing,
+    is the last whole run: it is put back as ``out`` rather than removed.
+    """
     removed = []
     if not out.parent.is_dir():
         return removed
-    for kind in ("staging", "old"):
-        for path in out.parent.glob(f".{out.name}.{kind}-*-*"):
+    for kind in ("old", "staging"):
+        for path in sorted(out.parent.glob(f".{out.name}.{kind}-*-*")):
             pid = path.name.removeprefix(f".{out.name}.{kind}-").split("-")[0]
-            if pid.isdigit() and not _alive(int(pid)) and path.is_dir():
+            if not (pid.isdigit() and not _alive(int(pid))):
+                continue
+            if path.is_symlink() or not path.is_dir():
+                path.unlink(missing_ok=True)
+            elif kind == "old" and not os.path.lexists(out):
+                os.rename(path, out)
+                continue
+            else:
                 shutil.rmtree(path, ignore_errors=True)
-                removed.append(path)
+            removed.append(path)
     return removed
+
+
+class _SignalsDeferred:
+    """Hold SIGINT and SIGTERM (main thread) for the few system calls that must not be split."""
+
+    def __enter__(self) -> None:
+        self.mask = threading.current_thread() is threading.main_thread() and hasattr(signal, "pthread_sigmask")
+        if self.mask:
+            self.old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+
+    def __exit__(self, *exc: object) -> None:
+        if self.mask:
+            signal.pthread_sigmask(signal.SIG_SETMASK, self.old)
 
 
 class RunFolder:
@@ -88,13 +114,15 @@ class RunFolder:
     """
 
     def __init__(self, out: str | Path, *, force: bool = False, flag: str = "--out") -> None:
-        self.out = Path(out)
+        self.given = Path(out)
+        self.out = Path(os.path.abspath(out))  # "." and "x/.." name their folder: the swap needs a real name
         self.force = bool(force)
         self.flag = flag
         self.staging: Path | None = None
+        self._made: list[Path] = []  # parent folders this run created, removed again if it is abandoned
 
     def _refuse(self, why: str) -> RunFolderError:
-        return RunFolderError(f"{self.flag} {self.out}: {why}")
+        return RunFolderError(f"{self.flag} {self.given}: {why}")
 
     def open(self) -> Path:
         """Check ``out`` and create the staging folder; raises RunFolderError (one line) when it cannot."""
@@ -106,6 +134,11 @@ class RunFolder:
 
     def _open(self) -> Path:
         out = self.out
+        if out.is_symlink():
+            raise self._refuse("is a symbolic link; give the folder it points to")
+        cwd = Path(os.getcwd())
+        if out == cwd or out in cwd.parents:
+            raise self._refuse("is the current folder or one above it; give a folder below it")
         if out.exists() and not out.is_dir():
             raise self._refuse("is a file; expected a folder (new, empty, or a previous run's)")
         if out.is_dir() and not self.force:
@@ -122,7 +155,9 @@ class RunFolder:
         if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
             raise self._refuse("is not writable")
         try:
+            missing = [p for p in [out.parent, *out.parent.parents] if not p.exists()]
             out.parent.mkdir(parents=True, exist_ok=True)
+            self._made = missing  # deepest first
             clean_stale(out)
             staging = out.parent / f".{out.name}.staging-{os.getpid()}-{secrets.token_hex(4)}"
             staging.mkdir()
@@ -138,25 +173,47 @@ class RunFolder:
         if staging is None:
             raise RuntimeError("commit() before open()")
         try:
-            if not out.exists():
-                os.rename(staging, out)
-            elif _exchange(staging, out):
-                shutil.rmtree(staging, ignore_errors=True)  # now the old run
-            else:
-                old = out.parent / f".{out.name}.old-{os.getpid()}-{secrets.token_hex(4)}"
-                os.rename(out, old)
-                os.rename(staging, out)
-                shutil.rmtree(old, ignore_errors=True)
+            with _SignalsDeferred():  # a Ctrl-C waits until the names are consistent again
+                self._swap(staging, out)
         except OSError as err:
+            self.abort()
             raise self._refuse(f"cannot replace it ({err.strerror or err})") from None
         self.staging = None
+        self._made = []
         return out
+
+    @staticmethod
+    def _swap(staging: Path, out: Path) -> None:
+        if not os.path.lexists(out):
+            try:
+                os.rename(staging, out)
+                return
+            except OSError as err:  # another run put a folder there meanwhile: swap with it instead
+                if err.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+                    raise
+        if _exchange(staging, out):
+            shutil.rmtree(staging, ignore_errors=True)  # now the old run
+            return
+        old = out.parent / f".{out.name}.old-{os.getpid()}-{secrets.token_hex(4)}"
+        os.rename(out, old)
+        try:
+            os.rename(staging, out)
+        except OSError:
+            os.rename(old, out)  # the old run goes back: never neither
+            raise
+        shutil.rmtree(old, ignore_errors=True)
 
     def abort(self) -> None:
         """Remove the staging folder; ``out`` stays as it was."""
         if self.staging is not None:
             shutil.rmtree(self.staging, ignore_errors=True)
             self.staging = None
+        for folder in self._made:  # the parents this run created, deepest first, while empty
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+        self._made = []
 
     def __enter__(self) -> Path:
         return self.open()

@@ -8,9 +8,10 @@ and the scene is rendered there by the overview camera (``sim/plants/mujoco/came
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
-from sim.episode import run_episode, step_times
+from sim.episode import run_episode
 from sim.runs.atomic import atomic_path
 from sim.scenario.build import RenderOptions, RunOptions, Setup
 from sim.scenario.config import ScenarioError
@@ -25,10 +26,12 @@ def render_still(
     overview camera's view there to ``out`` (PNG, atomically). Returns the time rendered, on the step grid."""
     options = dataclasses.replace(options, plant="mujoco").resolved(setup.scenario)
     dt = setup.scenario.time.dt
-    end = float(step_times(options.travel_time, setup.scenario.time.settle_time, dt)[-1])
+    end = dt * round((options.travel_time + setup.scenario.time.settle_time) / dt)  # the last step's time
     t = 0.5 * options.travel_time if time is None else float(time)
     if not 0 < t <= end:
         raise ScenarioError(f"--time: expected a time in (0, {end:g}] s (travel time plus settle time), got {t:g}")
+    if not math.isfinite(end):
+        raise ScenarioError(f"--travel-time: expected a finite travel time, got {options.travel_time:g}")
     k = max(1, int(round(t / dt)))
     render = RenderOptions(rate_hz=1.0 / (k * dt), width=width, height=height, cameras=("overview",), encoding="PNG",
                            shadows=True)  # fmt: skip

@@ -24,13 +24,16 @@ def agent_colors(n: int):
     """(n, 3) uint8: one colour per agent row, the same on the map, in the plots and in the figures.
 
     The first 14 rows: :data:`AGENT_BASE`; beyond, hues spaced by the golden angle (distinct for neighbours
-    in row order, as generated formations number them). Row k has the same colour whatever n.
+    in row order, as generated formations number them), without reds and blues. Row k has the same colour
+    whatever n.
     """
     import colorsys
 
     import numpy as np
 
     base = list(AGENT_BASE[:n])
-    hues = (np.arange(len(base), n) * 0.618033988749895) % 1.0
+    # golden-angle hues, skipping those read as red (around 0) or blue (0.55-0.72), which mean roles
+    hues = (np.arange(3 * n + 64) * 0.618033988749895) % 1.0
+    hues = hues[~((hues < 0.04) | (hues > 0.93) | ((hues > 0.55) & (hues < 0.72)))][: n - len(base)]
     extra = [tuple(round(255 * c) for c in colorsys.hsv_to_rgb(h, 0.75, 0.85)) for h in hues]
     return np.array([*base, *extra], dtype=np.uint8).reshape(n, 3)

@@ -635,8 +635,8 @@ def record_episode(
     lidar : mapping agent id -> (K, R, 2) float, [m], optional
         World-frame lidar hit points, NaN rows where a ray hit nothing.
     ellipse_scale : float
-        Also draw the covariance ellipses this many times larger (``world/covariance_x<scale>/<id>``);
-        0 or 1: only the true-scale ones.
+        Also draw the covariance ellipses this many times larger (one entity, ``world/covariance_x<scale>``);
+        at most 1: only the true-scale ones.
 
     Returns
     -------

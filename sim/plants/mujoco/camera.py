@@ -214,6 +214,13 @@ class Film:
         self._option.sitegroup[LABEL_GROUP] = 1  # only the id labels, not the lidar and control-point sites
         self._camera = mujoco.MjvCamera()
 
+    def close(self) -> None:
+        """Release the OpenGL context (after :meth:`develop`, or when the run fails)."""
+        renderer = getattr(self, "_renderer", None)
+        if renderer is not None:
+            renderer.close()
+            self._renderer = None
+
     def capture(self, k: int, t: float) -> None:
         """Save the physics state at control step ``k`` (time ``t`` [s]) if a frame falls there."""
         if k % self.stride == 0:
@@ -249,7 +256,7 @@ class Film:
                 Image.fromarray(self._render(view)).save(buffer, format=self.encoding, **quality)
                 images[name].append(buffer.getvalue())
                 poses[name].append(view)
-        self._renderer.close()
+        self.close()
         media = f"image/{self.encoding.lower()}"
         frames = Frames(np.asarray(self._t), self.width, self.height, images, poses, self.follow_id, media)
         frames.seconds = time.perf_counter() - start
