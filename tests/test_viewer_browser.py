@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -65,6 +66,7 @@ def _screenshot(rrd: Path, out: Path, ready) -> np.ndarray:
     server = subprocess.Popen(
         [str(rerun), str(rrd), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port",
          str(grpc)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, "RERUN_ANALYTICS": "0"},
+        start_new_session=True,  # `rerun` is a Python launcher of the viewer binary: stop the whole group
     )  # fmt: skip
     try:
         with sync_playwright() as p:
@@ -95,8 +97,17 @@ def _screenshot(rrd: Path, out: Path, ready) -> np.ndarray:
                 time.sleep(1.0)
             browser.close()
     finally:
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:  # the viewer binary, a child of the launcher, goes too
+            try:
+                os.killpg(server.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+        else:
+            os.killpg(server.pid, signal.SIGKILL)
     assert image is not None and ready(image), "the recording's data never appeared in the viewer"
     target = os.environ.get("CDCL_SCREENSHOT_DIR")
     if target:
