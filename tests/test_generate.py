@@ -63,7 +63,8 @@ def test_followers_are_inside_the_triangle_with_a_margin_and_spaced(layout):
     assert ids.tolist() == list(range(1, 64)) and [a["role"] for a in data["agents"]].count("leader") == 3
     tri, followers = pos[:3], pos[3:]
     side = np.linalg.norm(tri[1] - tri[0])
-    np.testing.assert_allclose([np.linalg.norm(tri[2] - tri[1]), np.linalg.norm(tri[0] - tri[2])], side, rtol=1e-6)
+    # the file keeps 4 decimals [m]: each side is exact to a few 1e-5 m
+    np.testing.assert_allclose([np.linalg.norm(tri[2] - tri[1]), np.linalg.norm(tri[0] - tri[2])], side, atol=1e-4)
     margin = max(0.5 * options.spacing, 2 * data["safety"]["epsilon"])
     for p in followers:  # distance to each edge line
         for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
@@ -111,22 +112,76 @@ def test_the_final_leader_map_is_the_rotation_stretch_and_shift_asked_for():
     np.testing.assert_allclose(sorted(S), [1 / 1.6, 1.6], rtol=1e-4)
 
 
+def hops_to_leaders(data):
+    """Fewest in-neighbour hops from each agent to a leader, by plain relaxation (a second implementation)."""
+    depth = {a["id"]: 0 for a in data["agents"] if a["role"] == "leader"}
+    followers = [a for a in data["agents"] if a["role"] == "follower"]
+    while len(depth) < len(data["agents"]):
+        new = {a["id"]: 1 + min(depth[j] for j in a["in_neighbors"] if j in depth)
+               for a in followers if a["id"] not in depth and any(j in depth for j in a["in_neighbors"])}  # fmt: skip
+        assert new, "a follower is not reached through the in-neighbour graph"
+        depth.update(new)
+    return depth
+
+
+def expected_measures(data, proximity):
+    """The proximity set, plus the in-neighbour fewest hops from the leaders (then nearest) when no proximity
+    agent is nearer the leaders than the follower (the rule of sim/scenario/generate.py's docstring)."""
+    ids, pos = agents_of(data)
+    where = {int(i): pos[k] for k, i in enumerate(ids)}
+    depth = hops_to_leaders(data)
+    out = {}
+    for agent, near in zip(data["agents"][3:], proximity, strict=True):
+        me = agent["id"]
+        if not any(depth[j] < depth[me] for j in near):
+            best = min(agent["in_neighbors"], key=lambda j: (depth[j], np.linalg.norm(where[j] - where[me])))
+            near = near | {best}
+        out[me] = near
+    return out
+
+
 def test_sensing_range_and_nearest_k_make_the_localization_graph():
     R = 4.0
     data = generate(GenerateOptions(followers=30, sensing_range=R, seed=3))
     ids, pos = agents_of(data)
-    row = {int(i): k for k, i in enumerate(ids)}
     d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-    for agent in data["agents"][3:]:
-        k = row[agent["id"]]
-        within = {int(ids[j]) for j in np.flatnonzero(d[k] <= R) if j != k}
-        assert set(agent["measures"]) == within
+    within = [{int(ids[j]) for j in np.flatnonzero(d[k] <= R) if j != k} for k in range(3, len(ids))]
+    expected = expected_measures(data, within)
+    assert all(set(a["measures"]) == expected[a["id"]] for a in data["agents"][3:])
+    assert sum(len(expected[a["id"]]) > len(w) for a, w in zip(data["agents"][3:], within, strict=True)) >= 1
     data = generate(GenerateOptions(followers=30, measure_nearest=2, seed=3))
-    for agent in data["agents"][3:]:
-        k = row[agent["id"]]
-        nearest = {int(ids[j]) for j in np.argsort(d[k])[1:3]}
-        assert set(agent["measures"]) == nearest
+    nearest = [{int(ids[j]) for j in np.argsort(d[k])[1:3]} for k in range(3, len(ids))]
+    expected = expected_measures(data, nearest)
+    assert all(set(a["measures"]) == expected[a["id"]] for a in data["agents"][3:])
     assert "measures" not in data["agents"][0]  # leaders localise by GPS
+
+
+@pytest.mark.parametrize("option", [dict(measure_nearest=1), dict(measure_nearest=3), dict(sensing_range=3.5)])
+@pytest.mark.parametrize("followers", [30, 300])
+def test_every_follower_has_a_measurement_chain_to_a_leader(option, followers):
+    """Without the chain rule, no follower of these formations measures a leader (the leaders stand
+    several spacings from the nearest follower), and every estimate drifts."""
+    data = generate(GenerateOptions(followers=followers, seed=5, **option))
+    reached = {a["id"] for a in data["agents"] if a["role"] == "leader"}
+    pending = {a["id"]: set(a["measures"]) for a in data["agents"] if a["role"] == "follower"}
+    while pending:
+        new = {i for i, m in pending.items() if m & reached}
+        assert new, f"followers {sorted(pending)[:5]} reach no leader through their measurements"
+        reached |= new
+        pending = {i: m for i, m in pending.items() if i not in new}
+
+
+@pytest.mark.parametrize("layout", ["lattice", "poisson"])
+@pytest.mark.parametrize("followers", [30, 100, 1000])
+def test_the_followers_fill_the_triangle_up_to_its_corners(layout, followers):
+    """The deepest N candidates are chosen, so the shallowest follower is within about one spacing of the
+    margin and each leader has a follower within 2 (margin + spacing) (a corner of 60 degrees doubles depth)."""
+    options = GenerateOptions(followers=followers, layout=layout, seed=2)
+    data = generate(options)
+    _, pos = agents_of(data)
+    margin = max(0.5 * options.spacing, 2 * data["safety"]["epsilon"])
+    nearest = np.linalg.norm(pos[3:, None] - pos[None, :3], axis=-1).min(axis=0)
+    assert (nearest <= 2 * (margin + options.spacing)).all(), nearest
 
 
 def test_plant_estimator_and_travel_time_are_written():

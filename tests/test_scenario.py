@@ -623,3 +623,62 @@ def test_a_zero_noise_model_is_allowed_for_the_truth_estimator_only() -> None:
     # an --estimator override meets the same rule as the file (sim/scenario/build.py re-validates it)
     with pytest.raises(ScenarioError, match=r"^paper10\.toml: noise\.range_std: the naive filter models this noise"):
         s.replace(estimator=dataclasses.replace(s.estimator, kind="naive"))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Observability of the followers through the localization graph
+
+
+def _agent(d: dict[str, Any], agent_id: int) -> dict[str, Any]:
+    return next(a for a in d["agents"] if a["id"] == agent_id)
+
+
+def test_a_follower_with_no_measurement_chain_to_a_leader_is_refused_for_the_kinds_that_need_one() -> None:
+    d = paper10()
+    _agent(d, 4)["measures"] = []  # 4 now measures nobody; 5 measures leader 2 and 4
+    _agent(d, 5)["measures"] = [2, 4]
+    d["estimator"]["kind"] = "joint"  # the joint update corrects 4 through 5's measurement of it
+    parse_scenario(copy.deepcopy(d), "s.toml")
+    for kind in ("decentralized", "ci", "naive"):  # these correct the observer only: 4 and 7 (which measures 4)
+        d["estimator"]["kind"] = kind
+        with pytest.raises(ScenarioError, match=re.escape(f"s.toml: agents[3].measures: the {kind} filter cannot "
+                                                          "localise follower(s) 4, 7: no chain")):  # fmt: skip
+            parse_scenario(copy.deepcopy(d), "s.toml")
+    d["estimator"]["kind"] = "truth"
+    parse_scenario(copy.deepcopy(d), "s.toml")
+    _agent(d, 5)["measures"] = [2]  # now nothing links 4 to a leader in either direction
+    _agent(d, 7)["measures"] = [5]
+    d["estimator"]["kind"] = "joint"
+    with pytest.raises(ScenarioError, match=r"the joint filter cannot localise follower\(s\) 4: no chain of "
+                                            "measurements links them either way to a leader"):  # fmt: skip
+        parse_scenario(copy.deepcopy(d), "s.toml")
+
+
+def _reached_by_relaxation(measures: dict[int, list[int]], leaders: set[int], both_ways: bool) -> set[int]:
+    """A second implementation: grow the set of localisable agents until nothing changes."""
+    reached = set(leaders)
+    while True:
+        new = {i for i, m in measures.items() if i not in reached and set(m) & reached}
+        if both_ways:
+            new |= {j for i, m in measures.items() if i in reached for j in m if j not in reached}
+        if not new:
+            return reached
+        reached |= new
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_localizable_agrees_with_a_relaxation_on_random_graphs(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(4, 40))
+    ids = rng.permutation(np.arange(1, 3 * n))[:n].tolist()  # ids neither dense nor sorted
+    measures = {i: [int(j) for j in rng.choice([k for k in ids if k != i], size=rng.integers(0, 3), replace=False)]
+                for i in ids[3:]}  # fmt: skip
+    agents = tuple(
+        sc.AgentSpec(id=i, role="leader" if k < 3 else "follower", position=(float(k), 0.0),
+                     in_neighbors=(), measures=tuple(measures.get(i, ())), index=k)
+        for k, i in enumerate(ids)
+    )  # fmt: skip
+    for kind, both_ways in (("decentralized", False), ("joint", True)):
+        expected = _reached_by_relaxation(measures, set(ids[:3]), both_ways)
+        got = {a.id for a, ok in zip(agents, schema.localizable(agents, kind), strict=True) if ok}
+        assert got == expected

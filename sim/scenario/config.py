@@ -34,6 +34,10 @@ ESTIMATORS = (FILTER_KINDS[0], *SPLIT_CI_KINDS, *FILTER_KINDS[1:], "truth")
 MRCLAM_ESTIMATORS = (UNICYCLE_KINDS[0], *SPLIT_CI_KINDS, *UNICYCLE_KINDS[1:])
 MOTION_MODELS = ("double_integrator", "unicycle")  # what the filters assume of each robot's motion
 PLANTS = ("point", "mujoco")
+# Filters whose relative update corrects the target as well as the observer (they hold the cross-covariance):
+# a follower is localisable there when it is linked to a leader by measurements in either direction. Every
+# other kind but truth corrects the observer only, so its measurements must lead to a leader.
+BOTH_WAY_KINDS = ("joint", "joint_sparse")
 ROBOTS = ("diffdrive", "omni")  # folders of models/ (sim/plants/mujoco/scene.py)
 ARENAS = ("floor", "walled")  # files of models/arenas/
 SECTIONS = ("time", "gains", "safety", "leaders", "noise", "estimator", "plant", "sensor")  # fields of Scenario

@@ -3,9 +3,10 @@ strictly inside an equilateral leading triangle, in-neighbours from the Delaunay
 localization graph, written as an editable scenario TOML that ``cdcl check`` accepts.
 
 - **Leading triangle:** equilateral, leader 1 at the origin, leader 2 on the x axis, leader 3 on top. Its side
-  is the smallest (on a 1.05 ratio ladder) whose interior, ``margin`` away from every edge, holds N candidate
-  points at the spacing; the N candidates nearest the centroid become the followers (ids 4..N+3, in order of
-  distance to the centroid).
+  is the smallest (on a 1.02 ratio ladder) whose interior, ``margin`` away from every edge, holds N candidate
+  points at the spacing; the N candidates deepest inside (largest distance to the nearest edge) become the
+  followers, so they fill a triangle whose corners lie next to the leaders (ids 4..N+3, in order of distance
+  to the centroid).
 - **Final leader positions:** the homogeneous map ``r = c + shift + R(rotation) diag(stretch, 1/stretch) (r0 - c)``
   about the triangle's centroid c (area kept), as paper10's (30°, 1.25, shift (19.2, 14.4) m at side 20 m);
   the default shift scales with the side.
@@ -14,7 +15,13 @@ localization graph, written as an editable scenario TOML that ``cdcl check`` acc
   weights are then positive by construction, which is the paper's condition on a follower's three
   in-neighbours.
 - **Localization graph:** each follower measures every agent within ``sensing_range``, or its
-  ``measure_nearest`` nearest agents; leaders localise by GPS.
+  ``measure_nearest`` nearest agents; leaders localise by GPS. A follower's position is observable only
+  through a chain of measurements that ends at a leader (``cdcl check`` refuses a graph without one), so a
+  follower none of whose measured agents is fewer in-neighbour hops from the leaders than itself also
+  measures its in-neighbour fewest hops from them (the nearest of those). Every follower then has a measured
+  agent one hop nearer the leaders, and by induction a chain to a leader. Such an added measurement may be
+  longer than ``sensing_range`` (a leader stands a few spacings from the nearest follower); ``cdcl
+  generate`` says how many it added.
 
 Everything else (gains, safety margins, noise, plant keys) is copied from ``scenarios/paper10.toml`` or, for
 the MuJoCo plant, ``scenarios/paper10_mujoco.toml``. The same seed gives the same file.
@@ -138,16 +145,18 @@ def place_followers(options: GenerateOptions, margin: float) -> tuple[NDArray[np
     """The leading triangle (3, 2) and N follower positions (N, 2) [m], at least ``margin`` inside every edge."""
     n, s = options.followers, options.spacing
     side = max(3.0 * margin * math.sqrt(3.0) + s, math.sqrt(n * s * s / 0.6))
-    for _ in range(400):
+    for _ in range(1000):
         rng = np.random.default_rng(options.seed)
         triangle = leading_triangle(side)
         pts = _candidates(options.layout, side, s, rng)
-        inside = pts[np.all(_edge_distances(pts, triangle) >= margin, axis=1)]
-        if inside.shape[0] >= n:
+        depth = _edge_distances(pts, triangle).min(axis=1)
+        inside = depth >= margin
+        if inside.sum() >= n:
+            pts, depth = pts[inside], depth[inside]
+            chosen = pts[np.argsort(-depth, kind="stable")[:n]]
             centroid = triangle.mean(axis=0)
-            order = np.argsort(np.linalg.norm(inside - centroid, axis=1), kind="stable")[:n]
-            return triangle, inside[order]
-        side *= 1.05
+            return triangle, chosen[np.argsort(np.linalg.norm(chosen - centroid, axis=1), kind="stable")]
+        side *= 1.02
     raise ScenarioError(f"--followers {n}: no layout found with spacing {s:g} m (raise the spacing or lower N)")
 
 
@@ -183,10 +192,25 @@ def delaunay_in_neighbors(points: NDArray[np.float64], followers: NDArray[np.int
     return cand[np.arange(followers.size), best]
 
 
+def hop_depth(n_points: int, followers: NDArray[np.int64], in_nbrs: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(n_points,) fewest in-neighbour hops from each row to a leader (rows 0..2 are the leaders, depth 0)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    # Edges in-neighbour -> follower, and an extra source row -> each leader; hops from it, minus that first one.
+    src = np.concatenate([np.full(3, n_points), in_nbrs.ravel()])
+    dst = np.concatenate([np.arange(3), np.repeat(followers, in_nbrs.shape[1])])
+    graph = coo_matrix((np.ones(src.size), (src, dst)), shape=(n_points + 1, n_points + 1)).tocsr()
+    hops = shortest_path(graph, directed=True, unweighted=True, indices=n_points)[:n_points] - 1.0
+    return np.where(np.isfinite(hops), hops, -1).astype(np.int64)
+
+
 def localization(
-    points: NDArray[np.float64], followers: NDArray[np.int64], options: GenerateOptions
-) -> list[list[int]]:
-    """Rows each follower measures: all within ``sensing_range``, or the ``measure_nearest`` nearest (default 3)."""
+    points: NDArray[np.float64], followers: NDArray[np.int64], in_nbrs: NDArray[np.int64], options: GenerateOptions
+) -> tuple[list[list[int]], int]:
+    """Rows each follower measures: all within ``sensing_range``, or the ``measure_nearest`` nearest (default
+    3), plus the in-neighbour nearer the leaders where none of them is (module docstring); and how many of
+    those were added."""
     tree = cKDTree(points)
     if options.sensing_range is not None:
         found = tree.query_ball_point(points[followers], options.sensing_range)
@@ -194,10 +218,21 @@ def localization(
         if any(not r for r in rows):
             raise ScenarioError(f"--sensing-range {options.sensing_range:g}: a follower would measure nobody "
                                 "(raise the range above the spacing)")  # fmt: skip
-        return rows
-    k = options.measure_nearest or 3
-    _, idx = tree.query(points[followers], k=k + 1)
-    return [sorted(int(j) for j in row if j != f)[:k] for f, row in zip(followers, np.atleast_2d(idx), strict=True)]
+    else:
+        k = options.measure_nearest or 3
+        _, idx = tree.query(points[followers], k=k + 1)
+        rows = [sorted(int(j) for j in row if j != f)[:k] for f, row in zip(followers, np.atleast_2d(idx), strict=True)]
+    depth = hop_depth(points.shape[0], followers, in_nbrs)
+    # The in-neighbour fewest hops from the leaders, the nearest among equals (a lexicographic argmin).
+    nd = depth[in_nbrs]
+    dist = np.linalg.norm(points[in_nbrs] - points[followers][:, None], axis=-1)
+    toward = in_nbrs[np.arange(followers.size), np.lexsort((dist.T, nd.T), axis=0)[0]]
+    added = 0
+    for c, f in enumerate(followers):
+        if not any(depth[j] < depth[f] for j in rows[c]):
+            rows[c] = sorted([*rows[c], int(toward[c])])
+            added += 1
+    return rows, added
 
 
 # --- the file ------------------------------------------------------------------------------------------------
@@ -213,7 +248,7 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
     ids = np.arange(1, n_agents + 1)
     rows_f = np.arange(3, n_agents)
     in_nbrs = delaunay_in_neighbors(points, rows_f)
-    measures = localization(points, rows_f, options)
+    measures, added = localization(points, rows_f, in_nbrs, options)
 
     side = float(triangle[1, 0])
     theta = math.radians(options.rotation)
@@ -229,8 +264,9 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
         f"Generated by cdcl generate: {options.followers} followers on a {options.layout} of spacing "
         f"{options.spacing:g} m (seed {options.seed}) in an equilateral leading triangle of side {side:.3f} m; "
         f"in-neighbours from the Delaunay link; each follower measures "
-        + (f"every agent within {options.sensing_range:g} m." if options.sensing_range is not None
-           else f"its {options.measure_nearest or 3} nearest agents.")
+        + (f"every agent within {options.sensing_range:g} m" if options.sensing_range is not None
+           else f"its {options.measure_nearest or 3} nearest agents")
+        + f", plus {added} measurement(s) that complete a chain to the leaders."
     )  # fmt: skip
     time = dict(template["time"])
     if options.travel_time is not None:

@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 
 from sim.scenario.config import (
     ARENAS,
+    BOTH_WAY_KINDS,
     COORDINATE_LIMIT,
     ESTIMATORS,
     MIN_AGENTS,
@@ -677,6 +678,50 @@ def _check_filter_noise(data: Mapping[str, Any], sections: Mapping[str, Any], so
             )
 
 
+def localizable(agents: tuple[AgentSpec, ...], kind: str) -> NDArray[np.bool_]:
+    """(N,) bool in ``agents`` order: the ``kind`` filter can localise the agent from the leaders' GPS.
+
+    A leader always can. A follower can when a chain of ``measures`` leads from it to a leader; for the kinds
+    of ``BOTH_WAY_KINDS``, whose update also corrects the target, a chain in either direction will do.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order
+
+    row = {a.id: k for k, a in enumerate(agents)}
+    n = len(agents)
+    observer = np.array([row[a.id] for a in agents for _ in a.measures], dtype=np.int64)
+    target = np.array([row[j] for a in agents for j in a.measures], dtype=np.int64)
+    leaders = np.array([row[a.id] for a in agents if a.role == "leader"], dtype=np.int64)
+    # Search from one extra node joined to the leaders, along target -> observer (information flows that way).
+    src = np.concatenate([np.full(leaders.size, n), target])
+    dst = np.concatenate([leaders, observer])
+    if kind in BOTH_WAY_KINDS:
+        src, dst = np.concatenate([src, observer]), np.concatenate([dst, target])
+    graph = coo_matrix((np.ones(src.size), (src, dst)), shape=(n + 1, n + 1)).tocsr()
+    seen = np.zeros(n + 1, dtype=bool)
+    seen[breadth_first_order(graph, n, directed=True, return_predecessors=False)] = True
+    return seen[:n]
+
+
+def _check_localization(agents: tuple[AgentSpec, ...], sections: Mapping[str, Any], source: str) -> None:
+    """Every follower's position must be observable by the filter: a chain of measurements to a leader."""
+    kind = sections["estimator"].kind
+    if kind == "truth":
+        return
+    lost = [a for a, ok in zip(agents, localizable(agents, kind), strict=True) if not ok]
+    if not lost:
+        return
+    shown = ", ".join(str(a.id) for a in lost[:8]) + (f" and {len(lost) - 8} more" if len(lost) > 8 else "")
+    way = "either way " if kind in BOTH_WAY_KINDS else ""
+    raise ScenarioError.at(
+        source,
+        f"{lost[0].key}.measures",
+        f"the {kind} filter cannot localise follower(s) {shown}: no chain of measurements links them {way}to a "
+        "leader, so their estimates would drift without bound; expected each follower to measure a leader or a "
+        'follower that does (or estimator.kind = "truth")',
+    )
+
+
 # Rules that involve more than one section; a later section adds its own here.
 _CROSS_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, Any], str], None], ...] = (
     _check_measurement_period,
@@ -699,6 +744,7 @@ def _parse(data: Any, source: str, path: Path | None, label: str = "<scenario>")
     agents = _read_agents(data["agents"], source)
     for check in _CROSS_CHECKS:
         check(data, sections, source)
+    _check_localization(agents, sections, source)
     return Scenario(
         path=path,
         name=top["name"],
