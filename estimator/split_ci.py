@@ -159,35 +159,53 @@ def _mixed_2x2(X: NDArray[np.float64], Y: NDArray[np.float64]) -> NDArray[np.flo
     return diagonal - X[..., 0, 1] * Y[..., 1, 0] - X[..., 1, 0] * Y[..., 0, 1]
 
 
+def _det(A: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Determinants of 3x3 or 4x4 matrices stored entries first, (n, n, ...), in closed form (LAPACK's
+    per-matrix call costs several times more on thousands of small matrices); 4x4 by Laplace expansion along
+    the first two rows."""
+    n = A.shape[0]
+    if n == 3:
+        return (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
+                - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
+                + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]))  # fmt: skip
+    if n != 4:
+        return np.linalg.det(np.moveaxis(A, (0, 1), (-2, -1)))
+
+    def minor(r, j, k):
+        return A[r, j] * A[r + 1, k] - A[r, k] * A[r + 1, j]
+
+    top = minor(0, 0, 1) * minor(2, 2, 3) - minor(0, 0, 2) * minor(2, 1, 3) + minor(0, 0, 3) * minor(2, 1, 2)
+    return top + minor(0, 1, 2) * minor(2, 0, 3) - minor(0, 1, 3) * minor(2, 0, 2) + minor(0, 2, 3) * minor(2, 0, 1)
+
+
+def _det_pencil(P_i: NDArray[np.float64], P_d: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(G, M) ``det(P_i + P_d / ω)`` on the grid, for M pairs (M, n, n).
+
+    The determinant is a polynomial of degree n in u = 1/ω with coefficients >= 0 (for positive semidefinite
+    parts). Its leading coefficient is det P_d; the others come from its values at u = 0, 1, ..., n - 1
+    (a Vandermonde solve with a fixed matrix). Then one (G, n + 1) @ (n + 1, M) product gives every grid point.
+    """
+    n = P_i.shape[-1]
+    u = np.arange(n, dtype=np.float64)
+    Pi, Pd = np.moveaxis(P_i, 0, -1), np.moveaxis(P_d, 0, -1)  # (n, n, M) views
+    lead = _det(Pd)  # (M,)
+    values = _det(Pi[:, :, None, :] + u[:, None] * Pd[:, :, None, :])  # (n, M): at u = 0 .. n - 1
+    low = np.linalg.solve(np.vander(u, n, increasing=True), values - np.outer(u**n, lead))  # (n, M)
+    powers = _U[:, None] ** np.arange(n + 1)[None]  # (G, n + 1)
+    return powers @ np.vstack([low, lead])
+
+
 def _best_omega(P_i, P_d, H, R_i, R_d) -> NDArray[np.int64]:
     """Index in :data:`OMEGAS` of the ω minimising det P⁺ for each of M fusions, in closed form per ω.
 
     The posterior of the optimal gain has ``det P⁺ = det P1 det R1 / det S`` (the matrix determinant lemma on
-    ``P⁺⁻¹ = P1⁻¹ + Hᵀ R1⁻¹ H``). With ``P_i = L Lᵀ`` and λ the eigenvalues of ``L⁻¹ P_d L⁻ᵀ``,
-    ``det P1 = det P_i Π (1 + λ / ω)`` (plain CI, ``P_i = 0``: ``det P1 = det P_d ω⁻ⁿ``), and the factor
-    ``det P_i`` (``det P_d``) does not depend on ω. S and R1 are 2x2 sums of fixed matrices scaled by 1/ω and
-    1/(1 - ω), whose determinants are quadratic in 1/ω and 1/(1 - ω) (:func:`_mixed_2x2`). So one
-    eigen-decomposition per fusion and one small product with the grid serve every ω. A grid point whose S
-    or R1 is not positive definite is never chosen.
+    ``P⁺⁻¹ = P1⁻¹ + Hᵀ R1⁻¹ H``). ``det P1 = det(P_i + P_d / ω)`` is a polynomial in 1/ω
+    (:func:`_det_pencil`; plain CI, ``P_i = 0``: ``det P_d ω⁻ⁿ``). S and R1 are 2x2 sums of fixed matrices
+    scaled by 1/ω and 1/(1 - ω), whose determinants are quadratic in 1/ω and 1/(1 - ω) (:func:`_mixed_2x2`).
+    So a few closed-form determinants per fusion and small products with the grid serve every ω. A grid
+    point whose S or R1 is not positive definite is never chosen.
     """
-    M, n = P_i.shape[:2]
-    ci = ~P_i.reshape(M, -1).any(axis=1)
-
-    def split_factor(P_i, P_d):  # Π (1 + λ / ω) on the grid, (G, M')
-        L = np.linalg.cholesky(P_i)
-        Linv = np.linalg.inv(L)
-        lam = np.linalg.eigvalsh(Linv @ P_d @ np.swapaxes(Linv, -1, -2))  # (M', n), from the lower triangle
-        lam = np.ascontiguousarray(np.maximum(lam, 0.0).T)  # (n, M'): the product runs over the outer axis, fast
-        return np.prod(1.0 + lam[:, None, :] * _U[None, :, None], axis=0)
-
-    if not ci.any():  # split CI (the same arithmetic as the masked case, without the copies)
-        factor = split_factor(P_i, P_d)
-    elif ci.all():  # plain CI
-        factor = _U[:, None] ** n
-    else:
-        factor = np.empty((OMEGAS.size, M))
-        factor[:, ci] = _U[:, None] ** n
-        factor[:, ~ci] = split_factor(P_i[~ci], P_d[~ci])
+    factor = _det_pencil(P_i, P_d)  # (G, M)
     Ht = np.swapaxes(H, -1, -2)
     HPH = H[:, None] @ np.stack([P_d, P_i], axis=1) @ Ht[:, None]  # (M, 2, 2, 2)
     mats = np.stack([HPH[:, 0], R_d, HPH[:, 1] + R_i, R_i])  # (4, M, 2, 2): A, R_d, C, R_i

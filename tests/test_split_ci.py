@@ -217,3 +217,20 @@ def test_a_batch_of_mixed_fusions_equals_each_fusion_alone_written_out():
         assert_allclose(xs[m], x[m] + K @ y[m], rtol=1e-10, atol=1e-12)
         assert_allclose(Pi_post[m], Pi, rtol=1e-9, atol=1e-12)
         assert_allclose(Pd_post[m], P - Pi, rtol=1e-9, atol=1e-11)
+
+
+@pytest.mark.parametrize("n", [3, 4])
+def test_closed_form_determinants_and_the_pencil_match_lapack(n):
+    """_det (entries first) and _det_pencil's polynomial against np.linalg.det at every grid point; the
+    tolerance is 5x what the interpolation leaves (measured 2e-10 relative, at omega = 1/80), far below
+    what one grid step changes."""
+    from estimator.split_ci import _U, _det, _det_pencil
+
+    rng = np.random.default_rng(n)
+    A = rng.standard_normal((200, n, n))
+    np.testing.assert_allclose(_det(np.moveaxis(A, 0, -1)), np.linalg.det(A), rtol=1e-12, atol=1e-12)
+    X, Y = rng.standard_normal((2, 200, n, n))
+    P_i, P_d = X @ np.swapaxes(X, -1, -2) * 0.01, Y @ np.swapaxes(Y, -1, -2) * 0.02  # positive semidefinite
+    P_i[:50] = 0.0  # plain CI: det(P_d / ω) = det P_d ω^-n
+    direct = np.linalg.det(P_i[None] + _U[:, None, None, None] * P_d[None])  # (G, M)
+    np.testing.assert_allclose(_det_pencil(P_i, P_d), direct, rtol=1e-9)
