@@ -39,8 +39,10 @@ bench: $(STAMP)
 # Refresh the pinned outputs of tests/test_golden.py (only for a change meant to move results: say why in the commit).
 golden: $(STAMP)
 	@for s in paper10 paper10_mujoco; do \
-	  $(VENV)/bin/cdcl run scenarios/$$s.toml --seed 0 --out tests/golden/$${s}_seed0 --no-rrd --no-figures || exit 1; \
+	  $(VENV)/bin/cdcl run scenarios/$$s.toml --seed 0 --out tests/golden/$${s}_seed0 --force --no-rrd --no-figures || exit 1; \
 	done
+	$(VENV)/bin/python -c "import json; from tests.test_golden import library_versions; \
+	  open('tests/golden/versions.json', 'w').write(json.dumps(library_versions(), indent=1) + '\n')"
 
 # The README's pictures: a still of paper10 on MuJoCo mid-manoeuvre (t = 15 s of its 30-s travel time), and
 # the recordings of paper10 and MRCLAM in the Rerun web viewer (the browser test's screenshots; needs chromium).

@@ -15,11 +15,13 @@ from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy import sparse
 
 from control.geometry import DEGENERACY, HomogeneousTransform, barycentric, degeneracy
 
 # A weight (barycentric coordinate) at or below this is "on the edge", not strictly inside.
 INSIDE_TOL = 1e-9
+DENSE_BELOW = 256  # agents: below, Formation.consensus multiplies by the dense W; at and above, by the sparse one
 
 
 class FormationError(ValueError):
@@ -65,7 +67,7 @@ class Formation:
     leader_index: NDArray[np.int64] = field(init=False, repr=False)
     follower_index: NDArray[np.int64] = field(init=False, repr=False)
     weights: Mapping[int, NDArray[np.float64]] = field(init=False, repr=False)
-    W: NDArray[np.float64] = field(init=False, repr=False)
+    W_sparse: sparse.csr_array = field(init=False, repr=False)
     transform: HomogeneousTransform = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -130,16 +132,20 @@ class Formation:
             )
 
         weights: dict[int, NDArray[np.float64]] = {}
-        W = np.zeros((follower_index.size, ids.size))
+        cols = np.empty((follower_index.size, 4), dtype=np.int64)  # three in-neighbours and the follower itself
+        vals = np.empty((follower_index.size, 4))
         for r, k in enumerate(follower_index):
             i = int(ids[k])
             nbrs = neighbors[i]
             weights[i] = self._follower_weights(i, nbrs, row, ref)
-            W[r, [row[j] for j in nbrs]] = weights[i]
-            W[r, k] = -1.0
+            cols[r] = [*(row[j] for j in nbrs), k]
+            vals[r] = [*weights[i], -1.0]
+        W = sparse.csr_array(
+            (vals.ravel(), (np.repeat(np.arange(follower_index.size), 4), cols.ravel())),
+            shape=(follower_index.size, ids.size),
+        )
 
         ref.setflags(write=False)
-        W.setflags(write=False)
         for name, value in [
             ("ids", ids),
             ("reference", ref),
@@ -148,7 +154,7 @@ class Formation:
             ("leader_index", leader_index),
             ("follower_index", follower_index),
             ("weights", weights),
-            ("W", W),
+            ("W_sparse", W),
             ("transform", transform),
         ]:
             object.__setattr__(self, name, value)
@@ -209,6 +215,24 @@ class Formation:
             )
 
     # --- the paper's matrices -------------------------------------------------------------------------
+    @cached_property
+    def W(self) -> NDArray[np.float64]:
+        """(N-3, N) float: ``W = [B A]`` as a dense array (built on first use: O(N²) memory, for analysis;
+        the loop uses :meth:`consensus`)."""
+        W = self.W_sparse.toarray()
+        W.setflags(write=False)
+        return W
+
+    def consensus(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``W @ x`` for (N, d) rows in id order: (N-3, d) in follower order.
+
+        Dense below :data:`DENSE_BELOW` agents, where it is as fast and keeps the summation order of the
+        pinned golden runs (``tests/test_golden.py``); sparse above (four entries per row, O(N)).
+        """
+        if self.n_agents < DENSE_BELOW:
+            return self.W @ x
+        return self.W_sparse @ x
+
     @property
     def n_agents(self) -> int:
         return int(self.ids.size)

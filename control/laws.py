@@ -62,7 +62,7 @@ def follower_control(
     (N-3, 2) float, [m/s^2]
         Rows in follower order (``formation.follower_index``).
     """
-    return formation.W @ (g1 * v_hat + g2 * r_hat)
+    return formation.consensus(g1 * v_hat + g2 * r_hat)
 
 
 def loop_matrix(eigenvalue: complex | NDArray, g1: float, g2: float, dt: float) -> NDArray:

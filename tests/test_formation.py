@@ -119,3 +119,37 @@ def test_follower_outside_leading_triangle_is_rejected():
     nbrs = {**PAPER10_IN_NEIGHBORS, 11: (1, 2, 4)}
     with pytest.raises(FormationError, match="follower 11 is not strictly inside the leading triangle"):
         Formation(ids, ref, (1, 2, 3), nbrs)
+
+
+def test_consensus_is_W_times_x_on_both_paths_and_the_loop_never_builds_the_dense_W(tmp_path):
+    """Below DENSE_BELOW agents the dense product (bit-identical to the golden runs), above it the sparse
+    one: both equal a product written out here from the weights, to rounding (measured 4e-16 relative);
+    a 2,000-agent formation's loop path allocates no (N-3) x N array."""
+    import tracemalloc
+
+    from control import formation as fm
+    from sim.scenario import load_scenario
+    from sim.scenario.build import build_formation
+    from sim.scenario.generate import GenerateOptions, write_generated
+
+    rng = np.random.default_rng(7)
+    for followers in (20, 400):
+        path = tmp_path / f"g{followers}.toml"
+        write_generated(path, GenerateOptions(followers=followers, seed=1))
+        f = build_formation(load_scenario(path))
+        assert (f.n_agents < fm.DENSE_BELOW) == (followers == 20)
+        x = rng.standard_normal((f.n_agents, 2)) * 50.0
+        row = {int(i): k for k, i in enumerate(f.ids)}
+        expected = np.array([f.weights[int(i)] @ x[[row[j] for j in f.in_neighbors[int(i)]]] - x[k]
+                             for k, i in zip(f.follower_index, f.follower_ids, strict=True)])  # fmt: skip
+        np.testing.assert_allclose(f.consensus(x), expected, rtol=1e-12, atol=1e-12)
+    path = tmp_path / "g2000.toml"
+    write_generated(path, GenerateOptions(followers=1997, seed=1))
+    scenario = load_scenario(path)
+    tracemalloc.start()
+    f = build_formation(scenario)
+    f.consensus(np.ones((f.n_agents, 2)))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert "W" not in f.__dict__  # the dense W was never built
+    assert peak < 0.25 * 8 * (f.n_agents - 3) * f.n_agents, peak  # a dense W alone would be 32 MB
