@@ -58,6 +58,8 @@ OMEGAS = (np.arange(40) + 0.5) / 40  # the grid ω is chosen on, in (0, 1)
 _PAIRS = np.array([(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2), (3, 3), (1, 3)])  # of (A, R_d, C, R_i)
 _U, _V = 1.0 / OMEGAS, 1.0 / (1.0 - OMEGAS)
 _ZERO, _HALF = np.zeros_like(_U), np.full_like(_U, 0.5)
+# inverses of the Vandermonde matrices at u = 0 .. n-1 (increasing powers), for the compiled kernel
+_VANDERMONDE_INV = {n: np.linalg.inv(np.vander(np.arange(n, dtype=np.float64), n, increasing=True)) for n in (3, 4)}
 _DET_S = np.stack([_U**2 / 2, _V**2 / 2, _HALF, _U * _V, _U, _V, _ZERO, _ZERO], axis=1)  # (G, 8)
 _DET_R1 = np.stack([_ZERO, _V**2 / 2, _ZERO, _ZERO, _ZERO, _ZERO, _HALF, _V], axis=1)
 
@@ -261,6 +263,9 @@ class SplitCIFollowers:
     n_agents, leader_index, follower_index, dt, process_accel_std, range_std, azimuth_std, gps_std,
     compass_std, initial_position_std, initial_velocity_std, gate_probability
         As :class:`estimator.double_integrator.CooperativeEKF`.
+    compiled : bool
+        Fuse with the compiled kernel (``estimator/split_ci_kernel.py``, the default) or with the numpy
+        reference (:meth:`_fuse`); the two agree to rounding (``tests/test_split_ci.py``).
 
     Attributes
     ----------
@@ -289,10 +294,12 @@ class SplitCIFollowers:
         initial_position_std: float,
         initial_velocity_std: float,
         gate_probability: float | None,
+        compiled: bool = True,
     ) -> None:
         if kind not in KINDS:
             raise ValueError(f"unknown filter kind {kind!r}; valid kinds: {', '.join(KINDS)}")
         self.name = kind
+        self.compiled = bool(compiled)
         self.n_agents = int(n_agents)
         self.leader_index = np.asarray(leader_index, dtype=np.int64)
         self.follower_index = np.asarray(follower_index, dtype=np.int64)
@@ -381,10 +388,29 @@ class SplitCIFollowers:
         obs, tgt, z = obs[keep], tgt[keep], z[keep]
         if np.any(obs == tgt):
             raise ValueError("relative: an agent cannot measure itself (observer == target)")
+        fuse_group = self._fuse_compiled if self.compiled else self._fuse
         for wave in _waves(obs, tgt, self._row):
             p_b, Ci_b, Cd_b = self.broadcasts()  # the targets' current estimates
             for group in _rounds(obs[wave]):
-                self._fuse(obs[wave][group], tgt[wave][group], z[wave][group], p_b, Ci_b, Cd_b)
+                fuse_group(obs[wave][group], tgt[wave][group], z[wave][group], p_b, Ci_b, Cd_b)
+
+    def _fuse_compiled(self, obs, tgt, z, p_b, Ci_b, Cd_b) -> None:
+        """:meth:`_fuse` by the compiled kernel (``estimator/split_ci_kernel.py``), the same arithmetic."""
+        from estimator.split_ci_kernel import fuse_round
+
+        M = obs.size
+        omega, accept = np.empty(M), np.empty(M, dtype=np.bool_)
+        fuse_round(
+            self.x, self.P_i, self.P_d, self._row[obs], np.ascontiguousarray(p_b[tgt]),
+            np.ascontiguousarray(Ci_b[tgt]), np.ascontiguousarray(Cd_b[tgt]), self._row[tgt] >= 0,
+            np.ascontiguousarray(z), self.R, self._compass, self.name == "ci", self.gate_threshold, OMEGAS, _U, _V,
+            _VANDERMONDE_INV[self.x.shape[1]], _DET_S, _DET_R1, _PAIRS, omega, accept,
+        )  # fmt: skip
+        used = int(accept.sum())
+        self.used += used
+        self.gated += M - used
+        if used:
+            self.omega.append(omega[accept])
 
     def _fuse(self, obs, tgt, z, p_b, Ci_b, Cd_b) -> None:
         k = self._row[obs]
