@@ -50,16 +50,21 @@ def bare_mj_step(seconds: float) -> float:
 def main() -> None:
     setup = Setup.from_scenario(load_scenario(ROOT / "scenarios" / "paper10_mujoco.toml"))
     run_episode(setup, RunOptions(seed=9, estimator="joint", travel_time=30.0, duration=1.0))  # warm-up
-    walls = []
-    for seed in range(3):
+    # The machine is shared: loop and bare physics are timed in interleaved pairs, and the ratio of each
+    # pair (taken back to back) is what is reported, with the fastest loop.
+    walls, bares = [], []
+    for seed in range(5):
         result = run_episode(setup, RunOptions(seed=seed, estimator="joint", travel_time=30.0))
         walls.append(result.wall_time_s)
+        bares.append(bare_mj_step(float(result.t[-1])))
     simulated = float(result.t[-1])
-    loop = sorted(walls)[1]
-    bare = bare_mj_step(simulated)
+    ratios = sorted(w / b for w, b in zip(walls, bares, strict=True))
+    loop, bare = min(walls), min(bares)
     print(f"paper10 on MuJoCo, T = 30 s, {simulated:g} s simulated, joint filter, 360-ray lidar at 10 Hz, no logging")
-    print(f"  closed loop: median {loop:.2f} s of 3 -> real-time factor {simulated / loop:.1f}x (target >= 20x)")
-    print(f"  bare mj_step, same model and simulated time: {bare:.2f} s -> overhead ratio {loop / bare:.2f}x "
+    print(f"  closed loop: fastest {loop:.2f} s of 5 (median {sorted(walls)[2]:.2f} s) -> real-time factor "
+          f"{simulated / loop:.1f}x (target >= 20x)")  # fmt: skip
+    print(f"  bare mj_step, same model and simulated time: fastest {bare:.2f} s -> overhead ratio "
+          f"{loop / bare:.2f}x; per back-to-back pair median {ratios[2]:.2f}x [{ratios[0]:.2f}, {ratios[-1]:.2f}] "
           "(target <= 1.5x)")  # fmt: skip
 
     profile = cProfile.Profile()
@@ -73,7 +78,7 @@ def main() -> None:
         return sum(v[3] for k, v in stats.stats.items() if match(k[0], k[2]))
 
     parts = {
-        "physics (mj_step)": spent(lambda f, n: "mj_step" in n and f == "~"),
+        "physics (mj_step, mj_step1, mj_step2)": spent(lambda f, n: "mj_step" in n and f == "~"),
         "lidar (scan + circle fits)": spent(lambda f, n: n == "relative" and f.endswith("lidar.py")),
         "estimator (predict + update)": spent(
             lambda f, n: n in ("predict", "update") and f.endswith("double_integrator.py")
@@ -83,7 +88,7 @@ def main() -> None:
     parts["drive loop, bookkeeping"] = total - sum(parts.values())
     print(f"  where the loop's time goes (cProfile, cumulative; profiling inflates Python-heavy parts), {total:.2f} s:")
     for name, seconds in parts.items():
-        print(f"    {name:30s} {seconds:6.2f} s  ({seconds / total:.0%})")
+        print(f"    {name:38s} {seconds:6.2f} s  ({seconds / total:.0%})")
 
     summary = summarize(setup, result)
     print(f"  safe: {summary['safe']['all']}; max tracking error {summary['max_tracking_error_m']:.3f} m, "

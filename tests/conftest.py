@@ -13,6 +13,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
+import sim  # noqa: E402, F401  (sets MUJOCO_GL before any test module imports mujoco: it picks its GL backend then)
 from control.formation import Formation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

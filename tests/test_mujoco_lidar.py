@@ -1,6 +1,8 @@
 """The ray-cast lidar: robots at known places are measured to 2 cm / 0.01 rad before noise, hidden robots
-are not, wheels are never seen, and the vectorised scan and detector agree with a slow reference (one
-``mj_ray`` per ray in Python, one scipy least-squares fit per pair)."""
+are not, wheels are never seen, the vectorised scan and detector agree with a slow reference (one
+``mj_ray`` per ray in Python, one scipy least-squares fit per pair), and at scale the culled scan (k-d tree,
+nearby scenes) is the full ring's bit for bit on crowds, and the graph pairs' scan gives the full scan's
+hits, detections and measurements of those pairs."""
 
 from __future__ import annotations
 
@@ -228,3 +230,81 @@ def test_the_build_seam_reads_the_noise_and_plant_sections() -> None:
     assert_array_equal(np.argwhere(lidar._wanted.reshape(10, 10)), sorted(map(tuple, localization_pairs(setup))))
     quiet = make_sensors(setup, scenario, False, p, np.random.default_rng(0))
     assert_array_equal(quiet.relative.std, 0.0) and quiet.gps.gps_std == 0.0 and quiet.relative.compass_std == 0.0
+
+
+def crowded_plant(robot: str, arena: str, n: int = 120, seed: int = 3) -> MujocoPlant:
+    """``n`` robots on a jittered 1.6-m lattice (closer than any generated formation), random headings,
+    moved a few steps so they are not level and at rest."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+    grid = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n] * 1.6
+    r0 = grid + rng.uniform(-0.15, 0.15, grid.shape)
+    p = plant(r0, robot=robot, heading=rng.uniform(-np.pi, np.pi, n), arena=arena)
+    for _ in range(2):
+        p.step(rng.normal(0.0, 0.5, (n, 2)))
+    return p
+
+
+@pytest.mark.parametrize(("robot", "arena", "n"), [("diffdrive", "walled", 120), ("omni", "floor", 120),
+                                                   ("diffdrive", "walled", 40)])  # fmt: skip
+def test_kd_tree_culled_scan_equals_the_full_ring_bit_for_bit_in_a_crowd(robot: str, arena: str, n: int) -> None:
+    # 120 robots take the k-d tree, 40 the dense distances (DENSE_ROBOTS); rays into nearby scenes or the
+    # composed scene
+    p = crowded_plant(robot, arena, n)
+    for max_range in (20.0, 4.0):  # most robots in range, and a few
+        full = Lidar(p.physics, RAYS, max_range, cull=False).scan()
+        for nearby in (True, False):
+            culled = Lidar(p.physics, RAYS, max_range, nearby=nearby).scan()
+            assert_array_equal(culled.geom, full.geom)
+            assert_array_equal(culled.dist, full.dist)  # bit for bit: the same mj_multiRay arithmetic per ray
+        assert np.count_nonzero(full.geom >= 0) > 20 * p.n_robots
+        if arena == "walled" and max_range > 10:  # the walls (10 m away) are hit too, and are not robots
+            assert np.any((full.geom >= 0) & (p.physics.geom_robot[np.maximum(full.geom, 0)] < 0))
+
+
+def test_scan_of_graph_pairs_gives_their_hits_and_detections_exactly() -> None:
+    p = crowded_plant("diffdrive", "walled")
+    n, rng = p.n_robots, np.random.default_rng(5)
+    pairs = np.array(sorted({(int(i), int(j)) for i, j in rng.integers(0, n, (400, 2)) if i != j}))
+    full = Lidar(p.physics, RAYS, MAX_RANGE).scan()
+    partial = Lidar(p.physics, RAYS, MAX_RANGE).scan(pairs)
+    assert_array_equal(Lidar(p.physics, RAYS, MAX_RANGE, nearby=False).scan(pairs).dist, partial.dist)
+    wanted = np.zeros((n, n), dtype=bool)
+    wanted[pairs[:, 0], pairs[:, 1]] = True
+    target = np.append(p.physics.geom_robot, -1)[full.geom]  # -1: a miss or a wall
+    on_wanted = (target >= 0) & wanted[np.arange(n)[:, None], np.maximum(target, 0)]
+    assert np.count_nonzero(on_wanted) > 500
+    assert_array_equal(partial.geom[on_wanted], full.geom[on_wanted])
+    assert_array_equal(partial.dist[on_wanted], full.dist[on_wanted])
+    assert np.count_nonzero(partial.dist >= 0) < 0.5 * np.count_nonzero(full.dist >= 0)  # fewer rays cast
+    radius = p.physics.chassis_radius
+    a, b = (detect_robots(s, p.physics.geom_robot, radius) for s in (full, partial))
+    keep_a, keep_b = wanted[a.observer, a.target], wanted[b.observer, b.target]
+    for field in ("observer", "target", "centre", "hits"):
+        assert_array_equal(getattr(b, field)[keep_b], getattr(a, field)[keep_a])
+    # and the sensor's measurements are those of a sensor that casts the whole ring
+    partial_sensor, whole_sensor = sensor(p, pairs, std=(0.03, 0.01)), sensor(p, pairs, std=(0.03, 0.01))
+    whole_sensor.lidar.cull = False
+    za, zb = partial_sensor.relative(), whole_sensor.relative()
+    assert_array_equal(za.observer, zb.observer)
+    assert_array_equal(za.z, zb.z)
+    assert_array_equal(partial_sensor.world_hits(), whole_sensor.world_hits())  # the recording sees every ray
+
+
+def test_noise_above_64_robots_is_one_draw_per_graph_pair_with_the_stated_std() -> None:
+    p = crowded_plant("omni", "floor", n=100)
+    d = np.linalg.norm(p.r[:, None] - p.r[None], axis=-1)
+    pairs = np.argwhere((d > 0) & (d < 2.5))  # first-ring neighbours: all detected
+    noisy, exact = sensor(p, pairs, std=(0.03, 0.01), seed=4), sensor(p, pairs)
+    a, b = noisy.relative(), exact.relative()
+    assert_array_equal(a.observer, b.observer)
+    assert a.z.shape[0] > 300
+    residual = a.z - b.z
+    residual[:, 1] = wrap_angle(residual[:, 1])
+    # the sample std of M draws lies within 15% of sigma with probability > 0.99 for M > 300
+    assert_allclose(residual.std(axis=0), [0.03, 0.01], rtol=0.15)
+    # the stream holds one row per graph pair (not per ordered pair of robots): the next draw is aligned
+    rng = np.random.default_rng(4)
+    rng.normal(size=(len({tuple(q) for q in pairs.tolist()}), 2))
+    rng.normal(size=p.n_robots)  # the compass draw
+    assert noisy._rng.normal() == rng.normal()

@@ -6,6 +6,12 @@ its ``lidar`` site in one ``mujoco.mj_multiRay`` call: the robot's own base body
 casters (``WHEEL_GROUP``, which are child bodies that ``bodyexclude`` would not cover) and the floor are
 never hit. Occlusion emerges from the geometry: a ray stops at the first visible geom.
 
+At scale (:class:`Lidar`, ``cull``): only the rays that can reach a geom within range are cast (a k-d tree
+finds the robots near each sensor), each robot's against a :class:`NearbyScene` that holds only those robots
+and the arena's obstacles, since ``mj_multiRay`` tests every body of its model for every ray. The scan is the
+full ring's in the composed scene bit for bit; :class:`LidarSensor` casts only the rays that may hit its
+localization graph's targets, whose hits are again exactly the full scan's.
+
 Detection (:func:`detect_robots`): hits on another robot's chassis cylinder are grouped by (observer,
 target) and the centre of the circle of known radius through them is fitted by Gauss-Newton least squares
 (vectorised over all pairs at once), in the observer's sensor frame. With fewer than ``min_hits`` hits a
@@ -28,6 +34,7 @@ from typing import Any
 import mujoco
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 
 from estimator.measurements import RangeAzimuth
 from estimator.models import wrap_angle
@@ -35,6 +42,8 @@ from sim.plants.mujoco.physics import Physics
 from sim.plants.mujoco.scene import BODY_GROUP, OBSTACLE_GROUP
 
 FIT_ITERATIONS = 4  # Gauss-Newton steps: from the start below, exact hits are then fitted to < 1e-9 m
+DENSE_ROBOTS = 64  # up to this many robots, all sensor-chassis distances at once beat a k-d tree
+PAIR_NOISE_ROBOTS = 64  # up to this many robots, measurement noise is drawn for every ordered pair (see relative)
 FIT_DAMPING = 1e-12  # [m^2] Levenberg term for pairs whose hits barely span the circle
 
 
@@ -46,6 +55,10 @@ def visible_groups(*groups: int) -> NDArray[np.uint8]:
 
 
 LIDAR_GROUPS = visible_groups(OBSTACLE_GROUP, BODY_GROUP)
+# obstacle geom types the nearby scene can copy (no mesh, height field or SDF assets)
+PRIMITIVES = [
+    int(getattr(mujoco.mjtGeom, f"mjGEOM_{t}")) for t in ("SPHERE", "CAPSULE", "ELLIPSOID", "CYLINDER", "BOX")
+]
 FRAMES = ("world", "body")  # frames LidarSensor can report azimuths in
 
 
@@ -78,6 +91,105 @@ def ring_directions(rays: int, elevation: float = 0.0) -> NDArray[np.float64]:
     return np.column_stack([ce * np.cos(a), ce * np.sin(a), np.full(rays, np.sin(elevation))])
 
 
+def world_directions(
+    rot: NDArray[np.float64], directions: NDArray[np.float64], robot: NDArray[np.int64], ray: NDArray[np.int64]
+) -> NDArray[np.float64]:
+    """(R, 3) world-frame directions of rays ``ray`` of robots ``robot`` (``rot`` (N, 3, 3) sensor -> world,
+    ``directions`` (K, 3) sensor frame).
+
+    One expression for the culled and the full scan, so a ray's direction is the same bits whichever other
+    rays are computed with it (a culled scan casts exactly the full ring's rays).
+    """
+    return (rot[robot] @ directions[ray, :, None]).reshape(-1, 3)
+
+
+class NearbyScene:
+    """A ray-casting model that holds only what one robot's rays may hit: the arena's visible obstacles and
+    ``slots`` chassis cylinders, each moved onto a nearby robot's chassis before its scan.
+
+    ``mj_multiRay`` tests every body of its model for each ray (a bounding-sphere test, then the geoms'), so
+    in the composed scene of N robots a ray costs O(N) (``bench/README.md``). Here it costs O(slots). The
+    result is the composed scene's bit for bit: a slot's geom has the chassis's type, size, bounding box
+    and radius, its pose is copied from the scene (``geom_xpos``, ``geom_xmat``; the slot body's ``xipos``
+    at the geom's centre, so the body test is the slot's bounding sphere), and the ray-geom arithmetic is
+    MuJoCo's own; every geom that could be hit within the cutoff is a slot (:meth:`Lidar.scan`), and the
+    others only ever fail MuJoCo's culling tests. Slots left over are parked far below the floor, beyond
+    any cutoff. ``tests/test_mujoco_lidar.py`` compares the scans bit for bit on a crowd.
+
+    Parameters
+    ----------
+    model, data : the composed scene (current kinematics).
+    chassis_geom : int
+        A chassis geom id of the scene (all chassis are alike: ``Physics`` checks it).
+    fixed : (F,) int
+        Visible geoms of the world body (walls, pillars), copied as they are.
+    slots : int
+    """
+
+    PARK = -1e6  # [m] z of an unused slot
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, chassis_geom: int, fixed: NDArray[np.int64],
+                 slots: int) -> None:  # fmt: skip
+        spec = mujoco.MjSpec()
+        spec.modelname = "lidar nearby scene"
+        for g in fixed:
+            spec.worldbody.add_geom(
+                type=mujoco.mjtGeom(int(model.geom_type[g])), size=model.geom_size[g].tolist(),
+                pos=data.geom_xpos[g].tolist(), quat=self._quat(data.geom_xmat[g]), group=int(model.geom_group[g]),
+                rgba=[1.0, 1.0, 1.0, 1.0], contype=0, conaffinity=0,
+            )  # fmt: skip
+        for k in range(slots):
+            body = spec.worldbody.add_body(name=f"slot{k}", pos=[0.0, 0.0, self.PARK])
+            body.explicitinertial = True
+            body.mass, body.ipos, body.inertia = 1.0, [0.0, 0.0, 0.0], [1.0, 1.0, 1.0]
+            body.add_geom(type=mujoco.mjtGeom(int(model.geom_type[chassis_geom])),
+                          size=model.geom_size[chassis_geom].tolist(), group=int(model.geom_group[chassis_geom]),
+                          rgba=[1.0, 1.0, 1.0, 1.0], contype=0, conaffinity=0)  # fmt: skip
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        mujoco.mj_kinematics(self.model, self.data)
+        m = self.model
+        self.slots = int(slots)
+        self.fixed = np.asarray(fixed, dtype=np.int64)  # scene ids of this model's geoms 0..F-1
+        self.slot_geom = np.arange(self.fixed.size, self.fixed.size + slots)
+        self.slot_body = m.geom_bodyid[self.slot_geom].copy()
+        same = all(
+            np.array_equal(getattr(m, f)[self.slot_geom], np.repeat(getattr(model, f)[[chassis_geom]], slots, axis=0))
+            for f in ("geom_type", "geom_size", "geom_aabb", "geom_rbound")
+        ) and all(
+            np.array_equal(getattr(m, f)[: self.fixed.size], getattr(model, f)[self.fixed])
+            for f in ("geom_type", "geom_size", "geom_aabb", "geom_rbound", "geom_group")
+        )  # fmt: skip
+        if not same:
+            raise ValueError("the nearby scene's geoms differ from the scene's")
+        # what is held while a robot scans: the fixed geoms' poses, copied from the scene
+        self.data.geom_xpos[: self.fixed.size] = data.geom_xpos[self.fixed]
+        self.data.geom_xmat[: self.fixed.size] = data.geom_xmat[self.fixed]
+        if not (np.all(np.diff(self.slot_body) == 1) and self.slot_body[0] == 1):
+            raise ValueError("the nearby scene's slot bodies must follow the world body in order")
+        f = self.fixed.size
+        self._xpos, self._xmat = self.data.geom_xpos[f : f + slots], self.data.geom_xmat[f : f + slots]  # views
+        self._xipos = self.data.xipos[1 : 1 + slots]
+        self._xpos[:] = self._xipos[:] = [0.0, 0.0, self.PARK]
+        self._held = 0  # slots in use
+
+    @staticmethod
+    def _quat(xmat: NDArray[np.float64]) -> list[float]:
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, np.asarray(xmat, dtype=np.float64))
+        return q.tolist()
+
+    def hold(self, geom_xpos: NDArray[np.float64], geom_xmat: NDArray[np.float64]) -> None:
+        """Put slots 0..C-1 on chassis at ``geom_xpos`` (C, 3) with ``geom_xmat`` (C, 9), park the rest."""
+        c = geom_xpos.shape[0]
+        self._xpos[:c] = geom_xpos
+        self._xmat[:c] = geom_xmat
+        self._xipos[:c] = geom_xpos
+        if self._held > c:
+            self._xpos[c : self._held] = self._xipos[c : self._held] = [0.0, 0.0, self.PARK]
+        self._held = c
+
+
 class Lidar:
     """A ring of rays cast from every robot's lidar site, one ``mj_multiRay`` call per robot.
 
@@ -96,8 +208,13 @@ class Lidar:
         Visible geom groups; :data:`LIDAR_GROUPS` by default.
     cull : bool
         Cast only the rays that can reach the bounding sphere of a visible geom within ``max_range`` (the
-        others are misses by construction, so the scan is the same and cheaper: ``bench/README.md`` gives
-        the ratio on paper10). False casts the full ring.
+        others are misses by construction), each robot's against a :class:`NearbyScene` that holds only the
+        geoms it may hit: the scan is the full ring's bit for bit and far cheaper (``bench/README.md``).
+        False casts the full ring in the composed scene (the reference). Culling needs a planar ring,
+        bounded geoms and primitive obstacles on the world body; otherwise it is switched off.
+    nearby : bool or None
+        Cast the culled rays into nearby scenes (True) or the composed scene (False, cheaper for few robots);
+        None: nearby scenes above :data:`DENSE_ROBOTS` robots. The scans are the same.
     """
 
     def __init__(
@@ -108,6 +225,7 @@ class Lidar:
         elevation: float = 0.0,
         geomgroup: NDArray[np.uint8] = LIDAR_GROUPS,
         cull: bool = True,
+        nearby: bool | None = None,
     ) -> None:
         if rays < 1 or not max_range > 0:
             raise ValueError(f"rays must be >= 1 and max_range > 0, got {rays} and {max_range}")
@@ -119,66 +237,178 @@ class Lidar:
         self._bodies = [int(b) for b in physics.base_body]
         m = physics.model
         group = m.geom_group
-        seen = (group >= 0) & (group < 6) & (m.geom_rgba[:, 3] != 0)  # mj_ray skips transparent geoms too
+        material_alpha = m.mat_rgba[np.maximum(m.geom_matid, 0), 3] if m.nmat else 1.0
+        alpha = np.where(m.geom_matid >= 0, material_alpha, m.geom_rgba[:, 3])
+        seen = (group >= 0) & (group < 6) & (alpha != 0)  # mj_ray skips transparent geoms (and materials) too
         seen[seen] = self.geomgroup[group[seen]].astype(bool)
         # Culling reasons in the ring's plane, so it needs a planar ring and bounded geoms (a plane has
         # rbound 0: it is everywhere).
         self.cull = bool(cull) and elevation == 0.0 and bool(np.all(m.geom_rbound[seen] > 0))
         self._seen = np.flatnonzero(seen)  # (G,) geoms a ray may hit
-        self._own = m.geom_bodyid[self._seen][None, :] == physics.base_body[:, None]  # (N, G) excluded
+        chassis = np.isin(self._seen, physics.chassis_geom)
+        self._chassis, self._fixed = self._seen[chassis], self._seen[~chassis]  # k-d tree / paired with all
+        self._reach = float(m.geom_rbound[self._chassis].max(initial=0.0)) + 1e-9  # [m] see candidates()
+        self._geom_body = m.geom_bodyid.astype(np.int64)
+        self._robot_body = np.asarray(physics.base_body, dtype=np.int64)
+        self._scenes: dict[int, NearbyScene] = {}  # by slot count, powers of two
+        self.nearby = physics.n_robots > DENSE_ROBOTS if nearby is None else bool(nearby)
+        primitive = np.isin(m.geom_type[self._fixed], PRIMITIVES)
+        if self.cull and (np.any(self._geom_body[self._fixed] != 0) or not np.all(primitive)):
+            self.cull = False  # the nearby scene copies obstacles once: they must be the world's primitives
 
-    def needed_rays(self) -> NDArray[np.bool_]:
-        """(N, K) rays that may hit a visible geom within range: the others are misses by construction.
+    def candidates(self, pairs: NDArray[np.int64] | None = None) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """(robot row, geom id) pairs whose geom a ray of the robot may hit within range, sorted by robot.
 
-        A planar ring meets the bounding sphere (radius ``rb``, centre at horizontal distance ``h`` and
-        sensor-frame azimuth ``φ``) only within the azimuths ``φ ± asin(rb / h)``: each (robot, geom) adds
-        that interval of ray indices. Conservative by a margin of 1e-9 ray spacings.
+        A ray of length at most ``max_range`` that meets a geom's bounding sphere (centre ``c``, radius ``rb``)
+        starts within ``max_range + rb`` of ``c`` (triangle inequality), so a geom farther from the sensor
+        cannot be hit. Robots' chassis are found with a k-d tree over their centres (query radius ``max_range``
+        plus the largest chassis ``rb``, plus a 1e-9 m margin for rounding): O(N log N) time and O(N + pairs)
+        memory, never an N x G array (:meth:`_chassis_within`). Other visible geoms (the arena's obstacles,
+        few and possibly large) are paired with every robot. With ``pairs`` (``(M, 2)`` observer, target rows)
+        only those targets' chassis are returned (no obstacle): the rays that may hit them.
         """
+        d, p = self.physics.data, self.physics
+        if pairs is not None:
+            origin = d.site_xpos[p.lidar_site]  # (N, 3)
+            robot, geom = pairs[:, 0], p.chassis_geom[pairs[:, 1]]
+            far = np.linalg.norm(d.geom_xpos[geom] - origin[robot], axis=1) > self.max_range + self._reach
+            robot, geom = robot[~far], geom[~far]
+            keep = self._geom_body[geom] != self._robot_body[robot]  # bodyexclude: a robot never sees itself
+            order = np.lexsort((geom[keep], robot[keep]))
+            return robot[keep][order], geom[keep][order]
+        robot, geom = self._chassis_within(np.full(p.n_robots, self.max_range))
+        if self._fixed.size:
+            robot = np.concatenate([robot, np.repeat(np.arange(p.n_robots), self._fixed.size)])
+            geom = np.concatenate([geom, np.tile(self._fixed, p.n_robots)])
+            order = np.lexsort((geom, robot))
+            robot, geom = robot[order], geom[order]
+        return robot, geom
+
+    def _chassis_within(self, radius: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """(robot, chassis geom) pairs, sorted by robot then geom, of every other robot's chassis whose centre
+        lies within ``radius[i]`` plus the largest chassis ``rb`` (and 1e-9 m) of robot i's sensor: all that
+        its rays can hit nearer than ``radius[i]``. A k-d tree above :data:`DENSE_ROBOTS` robots."""
+        d, p = self.physics.data, self.physics
+        origin, centre = d.site_xpos[p.lidar_site], d.geom_xpos[self._chassis]
+        reach = radius + self._reach
+        if p.n_robots <= DENSE_ROBOTS:
+            robot, j = np.nonzero(np.linalg.norm(centre[None, :, :] - origin[:, None, :], axis=2) <= reach[:, None])
+        else:
+            near = cKDTree(centre).sparse_distance_matrix(cKDTree(origin), float(reach.max(initial=0.0)),
+                                                          output_type="ndarray")  # fmt: skip
+            robot, j = near["j"].astype(np.int64), near["i"].astype(np.int64)
+            keep = near["v"] <= reach[robot]
+            robot, j = robot[keep], j[keep]
+            order = np.lexsort((j, robot))  # self._chassis is sorted: j order is geom order
+            robot, j = robot[order], j[order]
+        geom = self._chassis[j]
+        keep = self._geom_body[geom] != self._robot_body[robot]  # bodyexclude: a robot never sees itself
+        return robot[keep], geom[keep]
+
+    def needed_rays(self, pairs: NDArray[np.int64] | None = None) -> NDArray[np.bool_]:
+        """(N, K) rays that may hit a visible geom within range (of ``pairs``' targets only, when given).
+
+        The others are misses by construction (:meth:`candidates`). A planar ring meets the bounding sphere
+        (radius ``rb``, centre at horizontal distance ``h`` and sensor-frame azimuth ``φ``) only within the
+        azimuths ``φ ± asin(rb / h)``: each candidate (robot, geom) adds that interval of ray indices.
+        Conservative by a margin of 1e-9 ray spacings.
+        """
+        return self._plan(pairs)[0]
+
+    def _plan(self, pairs: NDArray[np.int64] | None) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+        """:meth:`needed_rays` and, per robot, the farthest a needed ray must see [m]: ``max_range``, or with
+        ``pairs`` the largest ``|c - o| + rb`` over the robot's listed targets (no hit on them lies farther)."""
         d, m = self.physics.data, self.physics.model
         n, k = self.physics.n_robots, self.rays
+        robot, geom = self.candidates(pairs)
         origin = d.site_xpos[self.physics.lidar_site]  # (N, 3)
         rot = d.site_xmat[self.physics.lidar_site].reshape(-1, 3, 3)
-        local = (d.geom_xpos[self._seen][None, :, :] - origin[:, None, :]) @ rot  # (N, G, 3) sensor frame
-        h = np.hypot(local[..., 0], local[..., 1])
-        rb = m.geom_rbound[self._seen][None, :]
+        local = np.einsum("mi,mij->mj", d.geom_xpos[geom] - origin[robot], rot[robot])  # (M, 3) sensor frame
+        h = np.hypot(local[:, 0], local[:, 1])
+        rb = m.geom_rbound[geom]
         inside = h <= rb  # the sphere surrounds the sensor's axis: any ray may hit it
         half = np.arcsin(np.minimum(rb / np.maximum(h, 1e-12), 1.0))
-        phi = np.arctan2(local[..., 1], local[..., 0]) * (k / (2.0 * np.pi))  # in ray spacings
+        phi = np.arctan2(local[:, 1], local[:, 0]) * (k / (2.0 * np.pi))  # in ray spacings
         lo = np.ceil(phi - half * (k / (2.0 * np.pi)) - 1e-9).astype(np.int64)
         hi = np.floor(phi + half * (k / (2.0 * np.pi)) + 1e-9).astype(np.int64)
         count = np.where(inside, k, hi - lo + 1)
-        count[(h - rb > self.max_range) | self._own] = 0
+        count[h - rb > self.max_range] = 0
         lo = np.where(inside, 0, lo)
-        robot = np.repeat(np.arange(n)[:, None], count.shape[1], axis=1)[count > 0]
-        lo, count = lo[count > 0], count[count > 0]
+        some = count > 0
+        robot, lo, count = robot[some], lo[some], count[some]
         offset = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
         needed = np.zeros((n, k), dtype=bool)
         needed[np.repeat(robot, count), (np.repeat(lo, count) + offset) % k] = True
-        return needed
+        cutoff = np.full(n, self.max_range)
+        if pairs is not None:
+            cutoff[:] = 0.0
+            reach = np.linalg.norm(local[some], axis=1) + rb[some] + 1e-9  # rounding margin, as candidates'
+            np.maximum.at(cutoff, robot, np.minimum(reach, self.max_range))
+        return needed, cutoff
 
-    def scan(self) -> Scan:
-        """Cast every robot's ring at the current state (kinematics must be current)."""
+    def _scenes_for(self, slots: NDArray[np.int64]) -> list[NearbyScene]:
+        """For each robot, the nearby scene of the smallest power-of-two slot count (at least 8) that holds its
+        ``slots``: a ray costs O(bodies of its scene), so a robot with few neighbours does not pay for the
+        most crowded."""
+        size = np.maximum(8, 1 << np.ceil(np.log2(np.maximum(slots, 1))).astype(np.int64))
+        for s in np.unique(size).tolist():
+            if s not in self._scenes:
+                p = self.physics
+                self._scenes[s] = NearbyScene(p.model, p.data, int(p.chassis_geom[0]), self._fixed, s)
+        return [self._scenes[s] for s in size.tolist()]
+
+    def scan(self, pairs: NDArray[np.int64] | None = None) -> Scan:
+        """Cast every robot's ring at the current state (kinematics must be current).
+
+        With ``pairs`` (``(M, 2)`` observer, target rows; culling only) only the rays that may hit those
+        targets are cast, each robot's with ``mj_multiRay``'s cutoff at the farthest point of its listed
+        targets (:meth:`_plan`); the listed targets' hits are exactly the full scan's: every ray that hits one
+        in the full scan is cast, and a geom the cutoff drops has no hit nearer than that point, so it can be
+        neither the ray's first hit in the full scan nor hide a target. Other rays may read differently (a
+        miss, or a farther hit): what the localization graph needs, at a fraction of the cost.
+        """
         m, d, p = self.physics.model, self.physics.data, self.physics
         origin = d.site_xpos[p.lidar_site]  # (N, 3)
         rot = d.site_xmat[p.lidar_site].reshape(-1, 3, 3)  # sensor -> world
         n, k = p.n_robots, self.rays
         if self.cull:
             dist, geom = np.full((n, k), -1.0), np.full((n, k), -1, dtype=np.int32)
-            robot, ray = np.nonzero(self.needed_rays())  # sorted by robot
+            needed, cutoff = self._plan(pairs)
+            robot, ray = np.nonzero(needed)  # sorted by robot
             bounds = np.searchsorted(robot, np.arange(n + 1))
-            vec = (rot[robot] @ self.directions[ray, :, None]).reshape(-1, 3)  # (R, 3) world frame
+            vec = world_directions(rot, self.directions, robot, ray)  # (R, 3)
             dist_needed, geom_needed = np.empty(ray.size), np.empty(ray.size, dtype=np.int32)
-            for i, body in enumerate(self._bodies):
-                a, b = bounds[i], bounds[i + 1]
-                if b > a:
+            scanning = np.flatnonzero(np.diff(bounds))
+            if not self.nearby:  # few robots: the composed scene is small, and one fewer step per robot
+                for i in scanning.tolist():
+                    a, b = bounds[i], bounds[i + 1]
                     mujoco.mj_multiRay(
-                        m, d, origin[i], vec[a:b].reshape(-1), self.geomgroup, 1, body, geom_needed[a:b],
-                        dist_needed[a:b], None, int(b - a), self.max_range,
+                        m, d, origin[i], vec[a:b].reshape(-1), self.geomgroup, 1, self._bodies[i], geom_needed[a:b],
+                        dist_needed[a:b], None, int(b - a), cutoff[i],
                     )  # fmt: skip
+            else:
+                near_robot, near_geom = self._chassis_within(cutoff)  # what each robot's rays may hit, by robot
+                held = np.searchsorted(near_robot, np.arange(n + 1))
+                xpos, xmat = d.geom_xpos[near_geom], d.geom_xmat[near_geom]
+                for i, scene in zip(scanning.tolist(), self._scenes_for(np.diff(held)[scanning]), strict=True):
+                    a, b, c, e = bounds[i], bounds[i + 1], held[i], held[i + 1]
+                    scene.hold(xpos[c:e], xmat[c:e])
+                    mujoco.mj_multiRay(
+                        scene.model, scene.data, origin[i], vec[a:b].reshape(-1), self.geomgroup, 1, -1,
+                        geom_needed[a:b], dist_needed[a:b], None, int(b - a), cutoff[i],
+                    )  # fmt: skip
+                # the nearby scenes' geom ids back to the composed scene's: their fixed geoms first, then slots
+                nf = self._fixed.size
+                fixed, slot = (geom_needed >= 0) & (geom_needed < nf), geom_needed >= nf
+                geom_needed[fixed] = self._fixed[geom_needed[fixed]]
+                geom_needed[slot] = near_geom[np.repeat(held[:-1], np.diff(bounds))[slot] + geom_needed[slot] - nf]
             dist[robot, ray], geom[robot, ray] = dist_needed, geom_needed
         else:
+            if pairs is not None:
+                raise ValueError("scan(pairs) needs the culling lidar (cull=True)")
             dist, geom = np.empty((n, k)), np.empty((n, k), dtype=np.int32)
-            vec = self.directions @ rot.transpose(0, 2, 1)  # (N, K, 3) world frame, C-contiguous rows
+            vec = world_directions(rot, self.directions, np.repeat(np.arange(n), k), np.tile(np.arange(k), n))
+            vec = vec.reshape(n, k, 3)
             for i, body in enumerate(self._bodies):
                 mujoco.mj_multiRay(
                     m, d, origin[i], vec[i].reshape(-1), self.geomgroup, 1, body, geom[i], dist[i], None, k,
@@ -352,6 +582,9 @@ class LidarSensor:
         self._wanted = np.zeros(n * n, dtype=bool)
         self._wanted[pairs[:, 0] * n + pairs[:, 1]] = True
         self.n_pairs = int(self._wanted.sum())
+        self._keys = np.flatnonzero(self._wanted)  # (M,) observer * N + target, sorted
+        self._pairs = np.column_stack([self._keys // n, self._keys % n])  # (M, 2) distinct graph pairs
+        self._partial = False  # whether last_scan cast only the graph pairs' rays
         self.std = np.array([range_std, azimuth_std], dtype=np.float64)
         self.compass_std = float(compass_std)
         self.frame = frame
@@ -376,10 +609,16 @@ class LidarSensor:
         """
         p = self.physics
         n = p.n_robots
-        scan = self.lidar.scan()
+        # Only the graph's targets are reported: casting only the rays that may hit them gives their hits
+        # exactly (Lidar.scan), so the measurements are those of the full scan.
+        self._partial = self.lidar.cull and not self.all_detections
+        scan = self.lidar.scan(self._pairs if self._partial else None)
         found = detect_robots(scan, p.geom_robot, p.chassis_radius, self.min_hits)
-        # drawn for every ordered pair and robot, whatever was detected: the stream stays aligned
-        noise = self._rng.normal(size=(n * n, 2)) * self.std
+        # Drawn whatever was detected, so the stream stays aligned: one row per ordered pair of robots up to
+        # PAIR_NOISE_ROBOTS robots (and with all_detections), one per graph pair above (an N x N draw costs
+        # 0.2 s per scan at 1,000 robots; bench/README.md).
+        per_pair = self.all_detections or n <= PAIR_NOISE_ROBOTS
+        noise = self._rng.normal(size=(n * n if per_pair else self._keys.size, 2)) * self.std
         heading = p.headings() + self.compass_std * self._rng.normal(size=n)
         key = found.observer * n + found.target
         keep = np.ones(len(found), dtype=bool) if self.all_detections else self._wanted[key]
@@ -391,17 +630,21 @@ class LidarSensor:
         if self.frame == "world":
             bearing = bearing + heading[obs]
         z = np.column_stack([np.hypot(c[:, 0], c[:, 1]), bearing])
-        z += noise[key]
+        z += noise[key] if per_pair else noise[np.searchsorted(self._keys, key)]
         z[:, 1] = wrap_angle(z[:, 1])
         return RangeAzimuth(obs, tgt, z)
 
     def world_hits(self) -> NDArray[np.float32]:
         """(N, R, 2) world-frame points of the last scan's hits [m], NaN where a ray hit nothing.
 
-        Call it before the plant steps again: it rotates the sensor-frame rays by the current headings.
+        Call it before the plant steps again: it rotates the sensor-frame rays by the current headings, and
+        when the last scan cast only the graph pairs' rays it casts the whole (culled) ring now, at the same
+        state, so the hits are every ray's.
         """
         if self.last_scan is None:
             raise RuntimeError("no scan yet")
+        if self._partial:
+            self.last_scan, self._partial = self.lidar.scan(), False
         scan, yaw = self.last_scan, self.physics.headings()
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
         dx, dy = scan.directions[:, 0], scan.directions[:, 1]

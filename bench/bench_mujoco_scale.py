@@ -1,0 +1,128 @@
+"""MuJoCo at scale (issue 13): the lidar's cost per robot as N grows, and the closed loop on generated lattices.
+
+    .venv/bin/python bench/bench_mujoco_scale.py [--quick] [--skip-episodes] [--moonshot]
+
+Printed:
+
+- lidar per scan, per robot, on jittered 3-m lattices of N = 10, 100 and 1,000 ``omni`` robots (360 rays,
+  20 m): the culled scan against nearby scenes (``sim/sensors/lidar.py``), the culled scan of the graph's
+  pairs only (each robot measuring everything within 4.5 m, what ``LidarSensor`` casts) and, up to 100
+  robots, the full ring in the composed scene; each the best of a few repeats;
+- ``cdcl run`` of generated lattices (``cdcl generate --followers F --plant mujoco --sensing-range 4.5``,
+  diffdrive, ``decentralized`` split-CI, paper noise) of 30 and 100 followers at the template's 500 Hz
+  physics and at 250 Hz (``tests/test_mujoco_timestep.py`` bounds what that changes): the real-time factor
+  from wall time and from the process's CPU time (the machine is shared: CPU time is what the code costs),
+  and whether the run was safe;
+- with ``--moonshot``: 1,000 ``omni`` followers at 250 Hz, the same lidar and filter, the first 20 s of the
+  generated plan (211 s of travel; a short travel time would drive the robots past their force limits).
+
+Targets (issue 13): 100 robots >= 1x real time and safe, 30 robots >= 5x. Nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import sim  # noqa: E402,F401  (single-threaded BLAS before numpy)
+from sim.episode import run_episode  # noqa: E402
+from sim.plants.mujoco.plant import MujocoPlant  # noqa: E402
+from sim.runs.episode import summarize  # noqa: E402
+from sim.scenario import PlantConfig, load_scenario  # noqa: E402
+from sim.scenario.build import RunOptions, Setup, make_components  # noqa: E402
+from sim.scenario.generate import GenerateOptions, write_generated  # noqa: E402
+from sim.sensors.lidar import Lidar  # noqa: E402
+
+RAYS, MAX_RANGE = PlantConfig().lidar_rays, PlantConfig().lidar_max_range
+SENSING_RANGE = 4.5  # [m] 1.5 lattice spacings: every first-ring neighbour
+MOONSHOT_SECONDS = 20.0  # [s] simulated
+
+
+def lattice(n: int, spacing: float = 3.0, seed: int = 0) -> np.ndarray:
+    """(n, 2) jittered square-lattice positions [m]."""
+    side = int(np.ceil(np.sqrt(n)))
+    grid = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n] * spacing
+    return grid + np.random.default_rng(seed).uniform(-0.15 * spacing, 0.15 * spacing, grid.shape)
+
+
+def best(f, repeats: int) -> float:
+    f()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        f()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def lidar_scaling(sizes: tuple[int, ...]) -> None:
+    print("lidar per scan, omni robots on a jittered 3-m lattice, 360 rays, 20 m (best of repeats), per robot:")
+    print(f"  {'N':>5}  {'culled, every ray':>18}  {'culled, graph pairs':>20}  {'full ring, composed scene':>26}")
+    for n in sizes:
+        r0 = lattice(n)
+        plant = MujocoPlant(r0, np.zeros_like(r0), 0.1, 0.0, np.random.default_rng(0),
+                            PlantConfig(kind="mujoco", robot="omni"))  # fmt: skip
+        d = np.linalg.norm(r0[:, None] - r0[None], axis=-1)
+        pairs = np.argwhere((d > 0) & (d <= SENSING_RANGE))
+        culled = Lidar(plant.physics, RAYS, MAX_RANGE)
+        repeats = 5 if n <= 100 else 2
+        every = best(culled.scan, repeats) / n
+        graph = best(partial(culled.scan, pairs), repeats) / n
+        full = best(Lidar(plant.physics, RAYS, MAX_RANGE, cull=False).scan, 2) / n if n <= 100 else float("nan")
+        print(f"  {n:5d}  {1e6 * every:15.0f} us  {1e6 * graph:17.0f} us  {1e6 * full:23.0f} us")
+
+
+def episode(followers: int, physics_rate_hz: float, robot: str = "diffdrive", duration: float | None = None,
+            tmp: Path = Path(".")) -> None:  # fmt: skip
+    path = tmp / f"g{followers}_{robot}_{physics_rate_hz:g}.toml"
+    write_generated(path, GenerateOptions(followers=followers, plant="mujoco", sensing_range=SENSING_RANGE))
+    text = path.read_text().replace("physics_rate_hz = 500.0", f"physics_rate_hz = {physics_rate_hz:.1f}")
+    path.write_text(text.replace('robot = "diffdrive"', f'robot = "{robot}"'))
+    setup = Setup.from_scenario(load_scenario(path))
+    options = RunOptions(seed=0, duration=duration)
+    c0 = time.process_time()  # the CPU time of the set-up, measured alone, is taken off the run's
+    resolved = options.resolved(setup.scenario)
+    r0 = setup.formation.reference
+    make_components(setup, resolved, r0, 0 * r0, np.random.default_rng(0), np.random.default_rng(1))
+    setup_cpu = time.process_time() - c0
+    c0 = time.process_time()
+    result = run_episode(setup, options)
+    cpu = time.process_time() - c0 - setup_cpu
+    summary = summarize(setup, result)
+    simulated = float(result.t[-1])
+    n = setup.formation.n_agents
+    track, est = summary["max_tracking_error_m"], summary["max_estimation_error_m"]
+    print(f"  {n:5d} {robot:9s} {physics_rate_hz:5.0f} Hz  {simulated:6.1f} s simulated: real-time factor "
+          f"{summary['real_time_factor']:5.2f}x wall, {simulated / cpu:5.2f}x CPU; safe {summary['safe']['all']} "
+          f"(max tracking {track:.3f} m, estimation {est:.3f} m)")  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true", help="lidar scaling up to 100 robots only")
+    parser.add_argument("--skip-episodes", action="store_true")
+    parser.add_argument("--moonshot", action="store_true", help="also 1,000 omni followers, the first 20 s")
+    args = parser.parse_args()
+    lidar_scaling((10, 100) if args.quick else (10, 100, 1000))
+    if args.skip_episodes:
+        return
+    print("\ncdcl run of generated lattices (sensing range 4.5 m, decentralized, paper noise, seed 0):")
+    with tempfile.TemporaryDirectory() as tmp:
+        for followers in (30, 100):
+            for hz in (500.0, 250.0):
+                episode(followers, hz, tmp=Path(tmp))
+        if args.moonshot:
+            episode(1000, 250.0, robot="omni", duration=MOONSHOT_SECONDS, tmp=Path(tmp))
+
+
+if __name__ == "__main__":
+    main()
