@@ -7,7 +7,9 @@ loop over measurements with 2x2 and n x n algebra unrolled by numba: numpy spend
 matrix per operation on a stack of thousands, which made the fusion rounds 80% of a 1,000-follower step.
 ``tests/test_split_ci.py`` runs both paths on the same measurements; they agree to rounding.
 
-The kernel is compiled on first use (a few seconds) and cached next to this file (``cache=True``).
+The kernel is compiled on first use (a few seconds) and cached next to this file, or in the user's cache
+folder (``cache=True``); where neither can be written (a read-only install run by a user without a home),
+numba refuses to cache and each process compiles it again instead.
 """
 
 from __future__ import annotations
@@ -18,12 +20,20 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True, error_model="numpy")
+def _jit(function):
+    """``njit`` with the numpy error model (x / 0 is inf or NaN, as in the numpy path), cached if possible."""
+    try:
+        return njit(cache=True, error_model="numpy")(function)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return njit(error_model="numpy")(function)
+
+
+@_jit
 def _wrap(a):
     return np.mod(a + np.pi, 2.0 * np.pi) - np.pi
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _det(A, n):
     """Determinant of the leading n x n block of A by Gaussian elimination with partial pivoting."""
     M = A[:n, :n].copy()
@@ -47,12 +57,12 @@ def _det(A, n):
     return det
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _mixed(X, Y):
     return X[0, 0] * Y[1, 1] + X[1, 1] * Y[0, 0] - X[0, 1] * Y[1, 0] - X[1, 0] * Y[0, 1]
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _sandwich(Ha, C, out):
     """out = Ha C Haᵀ of 2x2 matrices (C may be the leading block of a larger one)."""
     for i in range(2):
@@ -64,7 +74,7 @@ def _sandwich(Ha, C, out):
             out[i, j] = s
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def _joseph(A, P, K, R, tmp, out, n):
     """out = sym(A P Aᵀ + K R Kᵀ) for n x n A and P, n x 2 K and 2 x 2 R."""
     for i in range(n):
@@ -89,7 +99,7 @@ def _joseph(A, P, K, R, tmp, out, n):
             out[j, i] = v
 
 
-@njit(cache=True, error_model="numpy")
+@_jit
 def fuse_round(
     x, P_i, P_d, rows, p_b, Ci_b, Cd_b, neighbour, z, R, compass, ci, gate, omegas, U, V, vinv, det_s, det_r1,
     pairs, omega_out, accept_out,
