@@ -153,6 +153,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--plant", default="point", help="point or mujoco (default point)")
     p.add_argument("--estimator", default="decentralized", help="estimator kind (default decentralized)")
+    p.add_argument("--delta", type=float, metavar="D", help="deviation bound δ [m] (default paper10's 0.5)")
+    p.add_argument("--epsilon", type=float, metavar="E", help="agent radius ε [m] (default paper10's 0.5)")
     p.add_argument("--force", action="store_true", help="overwrite OUT.toml if it exists")
 
     p = sub.add_parser("render", help="render a still of a scenario's MuJoCo scene at a time of its run (PNG)")
@@ -433,7 +435,7 @@ def cmd_generate(args: argparse.Namespace) -> int:
         followers=args.followers, layout=args.layout, spacing=args.spacing, seed=args.seed, rotation=args.rotation,
         stretch=args.stretch, shift=None if args.shift is None else tuple(args.shift), travel_time=args.travel_time,
         sensing_range=args.sensing_range, measure_nearest=args.measure_nearest, plant=args.plant,
-        estimator=args.estimator,
+        estimator=args.estimator, delta=args.delta, epsilon=args.epsilon,
     )  # fmt: skip
     _check_writable_file(args.out, "OUT")
     data = write_generated(args.out, options)

@@ -17,6 +17,7 @@ import pytest
 from scipy.spatial import Delaunay
 
 from sim.cli import main
+from sim.scenario import ScenarioError
 from sim.scenario.generate import JITTER, GenerateOptions, generate, write_generated
 from tests.conftest import ROOT
 
@@ -184,6 +185,17 @@ def test_the_followers_fill_the_triangle_up_to_its_corners(layout, followers):
     assert (nearest <= 2 * (margin + options.spacing)).all(), nearest
 
 
+def test_delta_and_epsilon_are_written_and_bounded():
+    data = generate(GenerateOptions(followers=8, delta=0.8, epsilon=0.4))
+    assert data["safety"] == {**generate(GenerateOptions(followers=8))["safety"], "delta": 0.8, "epsilon": 0.4}
+    closest = 3.0 * (1 - 2 * np.sqrt(2) * JITTER)  # the lattice's closest start gap at spacing 3 m
+    generate(GenerateOptions(followers=8, epsilon=0.49 * closest))
+    for bad, flag in [(dict(delta=0.0), "--delta"), (dict(delta=float("nan")), "--delta"),
+                      (dict(epsilon=0.51 * closest), "--epsilon"), (dict(epsilon=-1.0), "--epsilon")]:  # fmt: skip
+        with pytest.raises(ScenarioError, match=flag):
+            generate(GenerateOptions(followers=8, **bad))
+
+
 def test_plant_estimator_and_travel_time_are_written():
     data = generate(GenerateOptions(followers=8, plant="mujoco", estimator="ci", travel_time=44.0))
     assert data["plant"]["kind"] == "mujoco" and "robot" in data["plant"] and data["estimator"]["kind"] == "ci"
@@ -208,6 +220,8 @@ def test_the_cli_writes_a_file_check_accepts_and_refuses_bad_flags(tmp_path):
                         (["--followers", "5", "--spacing", "-1"], "--spacing"),
                         (["--followers", "5", "--sensing-range", "0.1"], "--sensing-range"),
                         (["--followers", "5", "--estimator", "magic"], "--estimator"),
+                        (["--followers", "5", "--delta", "-0.5"], "--delta"),
+                        (["--followers", "5", "--epsilon", "2"], "--epsilon"),
                         (["--followers", "5"], "exists")]:  # fmt: skip
         target = out if needle == "exists" else tmp_path / "bad.toml"
         done = subprocess.run([sys.executable, "-m", "sim.cli", "generate", str(target), *bad], cwd=ROOT,

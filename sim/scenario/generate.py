@@ -23,7 +23,9 @@ localization graph, written as an editable scenario TOML that ``cdcl check`` acc
   longer than ``sensing_range`` (a leader stands a few spacings from the nearest follower); ``cdcl
   generate`` says how many it added.
 
-Everything else (gains, safety margins, noise, plant keys) is copied from ``scenarios/paper10.toml`` or, for
+The safety margins δ and ε are paper10's unless ``delta``/``epsilon`` are given (δ = 0.5 m does not hold
+for deep formations with localization: README, "T* as the formation grows"). Everything else (gains,
+noise, plant keys) is copied from ``scenarios/paper10.toml`` or, for
 the MuJoCo plant, ``scenarios/paper10_mujoco.toml``. The same seed gives the same file.
 """
 
@@ -68,6 +70,8 @@ class GenerateOptions:
     measure_nearest: int | None = None
     plant: str = "point"
     estimator: str = "decentralized"
+    delta: float | None = None
+    epsilon: float | None = None
 
     def checked(self) -> GenerateOptions:
         def need(ok: bool, flag: str, expected: str, got: Any) -> None:
@@ -107,6 +111,15 @@ class GenerateOptions:
                  f"an integer in [1, {self.followers + 2}] (agents but itself)", self.measure_nearest)  # fmt: skip
         need(self.plant in PLANTS, "plant", " or ".join(PLANTS), self.plant)
         need(self.estimator in ESTIMATORS, "estimator", " or ".join(ESTIMATORS), self.estimator)
+        if self.delta is not None:
+            need(math.isfinite(self.delta) and 0 < self.delta <= 1e4, "delta", "a deviation bound in (0, 1e4] m",
+                 self.delta)  # fmt: skip
+        if self.epsilon is not None:
+            # agents start at least the closest gap of the layout apart, and must not start in collision (2ε)
+            closest = self.spacing * (1.0 - 2.0 * math.sqrt(2.0) * JITTER) if self.layout == "lattice" else self.spacing
+            need(math.isfinite(self.epsilon) and 0 < 2.0 * self.epsilon < closest, "epsilon",
+                 f"a radius in (0, {closest / 2:.4g}) m (half the closest start gap at spacing {self.spacing:g})",
+                 self.epsilon)  # fmt: skip
         return self
 
 
@@ -240,7 +253,12 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
     """The scenario as TOML data (a dict ready for ``tomli_w``), deterministic in ``options``."""
     options = options.checked()
     template = tomllib.loads((SCENARIOS / TEMPLATES[options.plant]).read_text(encoding="utf-8"))
-    eps = float(template["safety"]["epsilon"])
+    safety = {**template["safety"]}
+    if options.delta is not None:
+        safety["delta"] = float(options.delta)
+    if options.epsilon is not None:
+        safety["epsilon"] = float(options.epsilon)
+    eps = float(safety["epsilon"])
     margin = max(0.5 * options.spacing, 2.0 * eps)
     triangle, followers = place_followers(options, margin)
     points = np.vstack([triangle, followers])
@@ -274,6 +292,7 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
     else:
         time["travel_time"] = round(float(template["time"]["travel_time"]) * max(1.0, side / PAPER_SIDE), 3)
     scenario["time"] = time
+    scenario["safety"] = safety
     scenario["leaders"] = {**template["leaders"], "final_positions": np.round(final, 4).tolist()}
     scenario["estimator"] = {**template.get("estimator", {}), "kind": options.estimator}
     scenario["plant"] = {**template["plant"], "kind": options.plant}
