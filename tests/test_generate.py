@@ -175,8 +175,9 @@ def test_every_follower_has_a_measurement_chain_to_a_leader(option, followers):
 @pytest.mark.parametrize("layout", ["lattice", "poisson"])
 @pytest.mark.parametrize("followers", [30, 100, 1000])
 def test_the_followers_fill_the_triangle_up_to_its_corners(layout, followers):
-    """The deepest N candidates are chosen, so the shallowest follower is within about one spacing of the
-    margin and each leader has a follower within 2 (margin + spacing) (a corner of 60 degrees doubles depth)."""
+    """The deepest N candidates are chosen, so each leader has a follower within 2 (margin + spacing) (a point
+    at depth d in a 60-degree corner is 2 d from its vertex); the nearest-the-centroid rule this replaced
+    left 17-19 m at 1,000 followers."""
     options = GenerateOptions(followers=followers, layout=layout, seed=2)
     data = generate(options)
     _, pos = agents_of(data)

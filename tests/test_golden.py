@@ -70,7 +70,8 @@ def test_outputs_are_identical_to_the_pinned_ones(scenario, tmp_path):
             assert x.dtype == y.dtype and x.shape == y.shape, key
             if x.dtype.kind == "f":
                 slack = 0.0 if exact else CROSS_VERSION_RTOL * float(np.nanmax(np.abs(y), initial=0.0))
-                differ = ~((np.abs(x - y) <= slack) | (np.isnan(x) & np.isnan(y)))
+                with np.errstate(invalid="ignore"):  # inf - inf: equal infinities are caught by x == y
+                    differ = ~((x == y) | (np.abs(x - y) <= slack) | (np.isnan(x) & np.isnan(y)))
                 worst = float(np.nanmax(np.abs(x - y))) if differ.any() else 0.0
                 assert not differ.any(), f"{key}: {int(differ.sum())} values differ, by up to {worst:.3g}"
             else:

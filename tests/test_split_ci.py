@@ -241,8 +241,8 @@ def test_closed_form_determinants_and_the_pencil_match_lapack(n):
 def test_the_compiled_fusion_equals_the_numpy_reference(kind, compass_std):
     """estimator/split_ci_kernel.py against SplitCIFollowers' numpy path (a second implementation of the same
     arithmetic), step by step over 60 steps of paper10 with gross outliers that the gate rejects: the same
-    measurements used and gated, the same ω, states and covariances to rounding (measured 2.5e-14 m and
-    2e-15 of P's scale over a whole paper10 episode)."""
+    measurements used and gated, the same ω, states and covariances to rounding: measured here 9.7e-15 m on
+    x and 3.1e-15 of each part's largest entry on P_i and P_d; the bounds are ten times that."""
     steps = simulate(PAPER, 60, seed=5)
     a, b = followers(kind, compass_std=compass_std), followers(kind, compass_std=compass_std)
     b.compiled = False
@@ -258,8 +258,8 @@ def test_the_compiled_fusion_equals_the_numpy_reference(kind, compass_std):
         for f in (a, b):
             f.update(measured)
             f.predict(Motion(step.u, DT))
-        assert_allclose(a.x, b.x, rtol=0, atol=1e-11)
-        assert_allclose(a.P_i, b.P_i, rtol=0, atol=1e-13)
-        assert_allclose(a.P_d, b.P_d, rtol=0, atol=1e-13)
+        assert_allclose(a.x, b.x, rtol=0, atol=1e-13)
+        assert_allclose(a.P_i, b.P_i, rtol=0, atol=3e-14 * np.abs(b.P_i).max())
+        assert_allclose(a.P_d, b.P_d, rtol=0, atol=3e-14 * max(np.abs(b.P_d).max(), 1e-300))
     assert (a.used, a.gated) == (b.used, b.gated) and b.gated > 0
     assert_array_equal(np.concatenate(a.omega), np.concatenate(b.omega))

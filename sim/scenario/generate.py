@@ -118,8 +118,8 @@ class GenerateOptions:
             # agents start at least the closest gap of the layout apart, and must not start in collision (2ε)
             closest = self.spacing * (1.0 - 2.0 * math.sqrt(2.0) * JITTER) if self.layout == "lattice" else self.spacing
             need(math.isfinite(self.epsilon) and 0 < 2.0 * self.epsilon < closest, "epsilon",
-                 f"a radius in (0, {closest / 2:.4g}) m (half the closest start gap at spacing {self.spacing:g})",
-                 self.epsilon)  # fmt: skip
+                 f"a radius in (0, {closest / 2:.4g}) m (half a bound on the closest start gap, spacing "
+                 f"{self.spacing:g})", self.epsilon)  # fmt: skip
         return self
 
 

@@ -550,6 +550,8 @@ class LidarSensor:
     ----------
     lidar : Lidar
     last_scan : Scan or None
+        The last scan as cast: with a localization graph, only the rays that can reach a listed target, so
+        other rays read as misses; :meth:`world_hits` casts the full ring when a recording needs it.
     last_detections : Detections or None
     scans : int
     missed : int
