@@ -58,7 +58,7 @@ OMEGAS = (np.arange(40) + 0.5) / 40  # the grid ω is chosen on, in (0, 1)
 _PAIRS = np.array([(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2), (3, 3), (1, 3)])  # of (A, R_d, C, R_i)
 _U, _V = 1.0 / OMEGAS, 1.0 / (1.0 - OMEGAS)
 _ZERO, _HALF = np.zeros_like(_U), np.full_like(_U, 0.5)
-# inverses of the Vandermonde matrices at u = 0 .. n-1 (increasing powers), for the compiled kernel
+# inverses of the Vandermonde matrices at u = 0 .. n-1 (increasing powers): _det_pencil and the compiled kernel
 _VANDERMONDE_INV = {n: np.linalg.inv(np.vander(np.arange(n, dtype=np.float64), n, increasing=True)) for n in (3, 4)}
 _DET_S = np.stack([_U**2 / 2, _V**2 / 2, _HALF, _U * _V, _U, _V, _ZERO, _ZERO], axis=1)  # (G, 8)
 _DET_R1 = np.stack([_ZERO, _V**2 / 2, _ZERO, _ZERO, _ZERO, _ZERO, _HALF, _V], axis=1)
@@ -192,7 +192,10 @@ def _det_pencil(P_i: NDArray[np.float64], P_d: NDArray[np.float64]) -> NDArray[n
     Pi, Pd = np.moveaxis(P_i, 0, -1), np.moveaxis(P_d, 0, -1)  # (n, n, M) views
     lead = _det(Pd)  # (M,)
     values = _det(Pi[:, :, None, :] + u[:, None] * Pd[:, :, None, :])  # (n, M): at u = 0 .. n - 1
-    low = np.linalg.solve(np.vander(u, n, increasing=True), values - np.outer(u**n, lead))  # (n, M)
+    vinv = _VANDERMONDE_INV.get(n)
+    if vinv is None:
+        vinv = np.linalg.inv(np.vander(u, n, increasing=True))
+    low = vinv @ (values - np.outer(u**n, lead))  # (n, M)
     powers = _U[:, None] ** np.arange(n + 1)[None]  # (G, n + 1)
     return powers @ np.vstack([low, lead])
 

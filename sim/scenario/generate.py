@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 from scipy.spatial import Delaunay, cKDTree
 
 from sim.scenario.config import ESTIMATORS, PLANTS, ScenarioError
+from sim.scenario.schema import hops_from_leaders
 
 LAYOUTS = ("lattice", "poisson")
 TEMPLATES = {"point": "paper10.toml", "mujoco": "paper10_mujoco.toml"}
@@ -206,16 +207,11 @@ def delaunay_in_neighbors(points: NDArray[np.float64], followers: NDArray[np.int
 
 
 def hop_depth(n_points: int, followers: NDArray[np.int64], in_nbrs: NDArray[np.int64]) -> NDArray[np.int64]:
-    """(n_points,) fewest in-neighbour hops from each row to a leader (rows 0..2 are the leaders, depth 0)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import shortest_path
-
-    # Edges in-neighbour -> follower, and an extra source row -> each leader; hops from it, minus that first one.
-    src = np.concatenate([np.full(3, n_points), in_nbrs.ravel()])
-    dst = np.concatenate([np.arange(3), np.repeat(followers, in_nbrs.shape[1])])
-    graph = coo_matrix((np.ones(src.size), (src, dst)), shape=(n_points + 1, n_points + 1)).tocsr()
-    hops = shortest_path(graph, directed=True, unweighted=True, indices=n_points)[:n_points] - 1.0
-    return np.where(np.isfinite(hops), hops, -1).astype(np.int64)
+    """(n_points,) fewest in-neighbour hops from each row to a leader (rows 0..2 are the leaders, depth 0).
+    Every follower is reached: the formation's check has passed (``delaunay_in_neighbors`` builds it)."""
+    hops = hops_from_leaders(n_points, np.arange(3), in_nbrs.ravel(), np.repeat(followers, in_nbrs.shape[1]))
+    assert np.isfinite(hops).all(), "a follower no in-neighbour chain reaches from the leaders"
+    return hops.astype(np.int64)
 
 
 def localization(

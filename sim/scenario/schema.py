@@ -678,29 +678,33 @@ def _check_filter_noise(data: Mapping[str, Any], sections: Mapping[str, Any], so
             )
 
 
+def hops_from_leaders(n: int, leaders: NDArray[np.int64], src: NDArray[np.int64], dst: NDArray[np.int64]):
+    """(n,) float: fewest hops along the directed edges ``src[e] -> dst[e]`` from any of the ``leaders`` rows to
+    each of ``n`` rows (0 for a leader, inf where none leads). One extra row joined to the leaders is the
+    search's source (``cdcl generate`` measures in-neighbour depth with this, the schema localisability)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import shortest_path
+
+    src = np.concatenate([np.full(leaders.size, n), src])
+    dst = np.concatenate([leaders, dst])
+    graph = coo_matrix((np.ones(src.size), (src, dst)), shape=(n + 1, n + 1)).tocsr()
+    return shortest_path(graph, directed=True, unweighted=True, indices=n)[:n] - 1.0
+
+
 def localizable(agents: tuple[AgentSpec, ...], kind: str) -> NDArray[np.bool_]:
     """(N,) bool in ``agents`` order: the ``kind`` filter can localise the agent from the leaders' GPS.
 
     A leader always can. A follower can when a chain of ``measures`` leads from it to a leader; for the kinds
     of ``BOTH_WAY_KINDS``, whose update also corrects the target, a chain in either direction will do.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import breadth_first_order
-
     row = {a.id: k for k, a in enumerate(agents)}
-    n = len(agents)
     observer = np.array([row[a.id] for a in agents for _ in a.measures], dtype=np.int64)
     target = np.array([row[j] for a in agents for j in a.measures], dtype=np.int64)
     leaders = np.array([row[a.id] for a in agents if a.role == "leader"], dtype=np.int64)
-    # Search from one extra node joined to the leaders, along target -> observer (information flows that way).
-    src = np.concatenate([np.full(leaders.size, n), target])
-    dst = np.concatenate([leaders, observer])
+    src, dst = target, observer  # information flows from the measured agent to the observer
     if kind in BOTH_WAY_KINDS:
         src, dst = np.concatenate([src, observer]), np.concatenate([dst, target])
-    graph = coo_matrix((np.ones(src.size), (src, dst)), shape=(n + 1, n + 1)).tocsr()
-    seen = np.zeros(n + 1, dtype=bool)
-    seen[breadth_first_order(graph, n, directed=True, return_predecessors=False)] = True
-    return seen[:n]
+    return np.isfinite(hops_from_leaders(len(agents), leaders, src, dst))
 
 
 def _check_localization(agents: tuple[AgentSpec, ...], sections: Mapping[str, Any], source: str) -> None:
