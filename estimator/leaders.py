@@ -7,8 +7,9 @@ per axis, state ``[p, v]``:
     predict:  x⁻ = F x + G u,  P⁻ = F P Fᵀ + Q,   F = [[1, ΔT], [0, 1]],  G = [0, ΔT]ᵀ,  Q = σ_a² G Gᵀ
     update:   z = p + ν,  ν ~ N(0, σ_gps²):  S = P⁻_pp + σ_gps²,  K = P⁻[:, p] / S,  Joseph form.
 
-Every leader and axis has the same model and the same fix schedule, so one 2x2 covariance serves them all
-and the update is vectorised over leaders and axes. The leaders' control law and the followers' consensus
+Every axis of a leader has the same model, so one 2x2 covariance per leader serves both axes; the filter is
+vectorised over leaders and axes. A leader without a fix at a step (a NaN row: a GPS outage,
+``[faults] gps_outages``) only predicts, so its covariance grows until fixes return. The leaders' control law and the followers' consensus
 law use this estimate (``Estimate`` rows of the leaders); a follower's relative measurement of a leader is
 anchored on the raw fix (independent white noise, so its covariance ``σ_gps² I`` enters R consistently).
 
@@ -44,10 +45,12 @@ class LeaderTracker:
     ----------
     r, v : (L, 2) float, [m], [m/s]
         The estimates.
-    P : (2, 2) float
-        Covariance of ``[p, v]`` on each axis of every leader, [m², m²/s, m²/s²].
+    P : (L, 2, 2) float
+        Covariance of ``[p, v]`` on each axis of each leader, [m², m²/s, m²/s²].
     fixes : int
-        Fixes folded in since ``reset``.
+        Fixes folded in since ``reset`` (one per leader and step with a fix).
+    missed : int
+        Steps x leaders without a fix since ``reset`` (GPS outages).
     """
 
     def __init__(
@@ -73,7 +76,7 @@ class LeaderTracker:
         self.r: NDArray[np.float64] | None = None
         self.v: NDArray[np.float64] | None = None
         self.P: NDArray[np.float64] | None = None
-        self.fixes = 0
+        self.fixes = self.missed = 0
 
     def reset(self, r0: ArrayLike, v0: ArrayLike, rng: np.random.Generator) -> None:
         """Start from ``N((r0, v0), P0)`` around the surveyed start ``r0``, ``v0`` (L, 2) [m], [m/s]."""
@@ -82,8 +85,8 @@ class LeaderTracker:
             raise ValueError(f"r0, v0: expected ({self.n_leaders}, 2), got {r0.shape}, {v0.shape}")
         draw = rng.standard_normal((2, self.n_leaders, 2)) * np.sqrt(np.diag(self._P0))[:, None, None]
         self.r, self.v = r0 + draw[0], v0 + draw[1]
-        self.P = self._P0.copy()
-        self.fixes = 0
+        self.P = np.broadcast_to(self._P0, (self.n_leaders, 2, 2)).copy()
+        self.fixes = self.missed = 0
 
     def _check_ready(self) -> None:
         if self.P is None:
@@ -101,30 +104,41 @@ class LeaderTracker:
         F2, G2, Q2 = F[np.ix_([0, 2], [0, 2])], G[[0, 2], 0], Q[np.ix_([0, 2], [0, 2])]
         self.r, self.v = self.r + F2[0, 1] * self.v + G2[0] * u, self.v + G2[1] * u
         P = F2 @ self.P @ F2.T + Q2
-        self.P = 0.5 * (P + P.T)
+        self.P = 0.5 * (P + np.swapaxes(P, -1, -2))
 
     def update(self, fix: ArrayLike) -> None:
-        """Fold in one position fix of every leader, ``fix`` (L, 2) [m]."""
+        """Fold in one position fix of every leader, ``fix`` (L, 2) [m]; a NaN row: no fix for that leader."""
         self._check_ready()
         z = np.asarray(fix, dtype=np.float64)
         if z.shape != (self.n_leaders, 2):
             raise ValueError(f"fix: expected ({self.n_leaders}, 2), got {z.shape}")
-        R = self.gps_std**2
-        S = self.P[0, 0] + R
-        if not S > 0:  # exact fixes of an exactly known position: nothing to learn, nothing to divide by
-            self.r = z.copy()
-            self.fixes += 1
+        has = ~np.isnan(z).any(axis=1)
+        self.missed += int(self.n_leaders - has.sum())
+        if not has.any():
             return
-        K = self.P[:, 0] / S  # (2,): position and velocity gains
-        y = z - self.r
-        # exact fixes: K[0] = 1, and the position is the fix itself (not r + (z - r), which rounds)
-        self.r, self.v = (z.copy() if R == 0 else self.r + K[0] * y), self.v + K[1] * y
-        I_KH = np.eye(2) - np.outer(K, [1.0, 0.0])
-        P = I_KH @ self.P @ I_KH.T + R * np.outer(K, K)
-        self.P = 0.5 * (P + P.T)
-        self.fixes += 1
+        R = self.gps_std**2
+        P = self.P[has]
+        S = P[:, 0, 0] + R  # (l,)
+        r, v = self.r.copy(), self.v.copy()
+        if R == 0:
+            # exact fixes: the position is the fix itself (not r + (z - r), which rounds); an exactly known
+            # position (S = 0) has nothing to learn and nothing to divide by
+            known = S > 0
+            K = np.where(known[:, None], P[:, :, 0] / np.where(known, S, 1.0)[:, None], 0.0)
+            y = z[has] - self.r[has]
+            r[has] = z[has]
+            v[has] = self.v[has] + K[:, 1:2] * y
+        else:
+            K = P[:, :, 0] / S[:, None]  # (l, 2): position and velocity gains
+            y = z[has] - self.r[has]
+            r[has], v[has] = self.r[has] + K[:, 0:1] * y, self.v[has] + K[:, 1:2] * y
+        self.r, self.v = r, v
+        I_KH = np.eye(2) - K[:, :, None] * np.array([1.0, 0.0])  # (l, 2, 2)
+        P = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + R * (K[:, :, None] * K[:, None, :])
+        self.P[has] = 0.5 * (P + np.swapaxes(P, -1, -2))
+        self.fixes += int(has.sum())
 
     def position_covariances(self) -> NDArray[np.float64]:
         """(L, 2, 2) position covariance of each leader's estimate [m²]."""
         self._check_ready()
-        return np.broadcast_to(self.P[0, 0] * np.eye(2), (self.n_leaders, 2, 2)).copy()
+        return self.P[:, 0, 0, None, None] * np.eye(2)

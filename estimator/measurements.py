@@ -24,11 +24,20 @@ class RangeAzimuth:
         Row index of the measured agent.
     z : (M, 2) float, [m, rad]
         Range and azimuth, the azimuth wrapped to [-π, π).
+    taken : (M,) int or None
+        The control step at which each measurement was taken, when it arrives late (``[faults] latency_s``);
+        None: every measurement of the batch was taken at the step it is delivered.
+    copy_age : (M,) int or None
+        For the decentralized filters under ``[faults] broadcast_*``: how many steps old the newest copy of
+        the target's broadcast is that the observer holds when the measurement is fused (0: this step's, as
+        without faults; -1: the observer has never received one). None: every copy is current.
     """
 
     observer: NDArray[np.int64]
     target: NDArray[np.int64]
     z: NDArray[np.float64]
+    taken: NDArray[np.int64] | None = None
+    copy_age: NDArray[np.int64] | None = None
 
     def __post_init__(self) -> None:
         m = np.asarray(self.observer).shape
@@ -37,6 +46,10 @@ class RangeAzimuth:
                 f"observer (M,), target (M,), z (M, 2) expected, got {np.shape(self.observer)}, "
                 f"{np.shape(self.target)}, {np.shape(self.z)}"
             )
+        for name in ("taken", "copy_age"):
+            a = getattr(self, name)
+            if a is not None and np.shape(a) != m:
+                raise ValueError(f"{name}: (M,) = {m} expected, got {np.shape(a)}")
 
     def __len__(self) -> int:
         return int(np.asarray(self.observer).size)
@@ -50,13 +63,19 @@ class Measurements:
     ----------
     gps_r : (3, 2) float, [m]
         The leaders' GPS position fixes, in ``leader_ids`` order (GPS gives no velocity: each leader
-        estimates its own, ``estimator/leaders.py``).
+        estimates its own, ``estimator/leaders.py``). A row of NaN: that leader has no fix this step (a GPS
+        outage, ``[faults] gps_outages``); its filter only predicts, and no relative measurement is anchored
+        on it.
     relative : RangeAzimuth or None
-        The followers' lidar measurements of this step; None between measurement times.
+        The followers' lidar measurements delivered at this step; None between measurement times.
+    step : int or None
+        The control step of this delivery (the episode loop sets it; a filter that re-runs late measurements
+        from the step they were taken needs it). None outside the loop.
     """
 
     gps_r: NDArray[np.float64]
     relative: RangeAzimuth | None = None
+    step: int | None = None
 
 
 @dataclass(frozen=True)

@@ -98,7 +98,7 @@ def test_the_tracker_is_consistent_over_many_leaders():
             t.predict(us[k - 1], DT)
         t.update(fixes[k])
     e = np.stack([t.r - rs[-1], t.v - vs[-1]], axis=-1)  # (n, 2 axes, [p, v])
-    nees = np.einsum("nai,ij,naj->na", e, np.linalg.inv(t.P), e)
+    nees = np.einsum("nai,nij,naj->na", e, np.linalg.inv(t.P), e)  # one [p, v] covariance per leader
     low, high = chi2.ppf([0.0005, 0.9995], 2 * nees.size) / nees.size  # 99.9% interval of the mean
     assert low < nees.mean() < high, (nees.mean(), low, high)
 
