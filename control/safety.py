@@ -46,6 +46,11 @@ class SafetyReport:
     min_containment : (K,) float
         Smallest barycentric coordinate of any follower in the actual leading triangle.
     epsilon, delta : float, [m]
+    worst_deviation, worst_containment : (K,) int or None
+        Row of the agent with the largest deviation, of the follower with the smallest containment, at each
+        step (what ``first_violation`` names).
+    first_collision_pair : (int, int) or None
+        Rows of the closest pair at the first step with a collision (None without one).
     """
 
     min_separation: NDArray[np.float64]
@@ -53,6 +58,9 @@ class SafetyReport:
     min_containment: NDArray[np.float64]
     epsilon: float
     delta: float
+    worst_deviation: NDArray[np.int64] | None = None
+    worst_containment: NDArray[np.int64] | None = None
+    first_collision_pair: tuple[int, int] | None = None
 
     @property
     def collision(self) -> bool:
@@ -103,7 +111,18 @@ class SafetyReport:
         if not candidates:
             return None
         k, name, value, threshold = min(candidates)
-        return {"condition": name, "time_s": float(t[k]), "step": k, "value": value, "threshold": threshold}
+        out = {"condition": name, "time_s": float(t[k]), "step": k, "value": value, "threshold": threshold}
+        agents = self._agents(name, k)
+        if agents is not None:
+            out["agents"] = agents
+        return out
+
+    def _agents(self, condition: str, k: int) -> list[int] | None:
+        """Rows of the agents that violate ``condition`` first, at step ``k`` (None when not recorded)."""
+        if condition == "collision":
+            return None if self.first_collision_pair is None else list(self.first_collision_pair)
+        worst = self.worst_deviation if condition == "boundedness" else self.worst_containment
+        return None if worst is None else [int(worst[k])]
 
 
 DENSE_BUDGET = 1 << 22  # pair distances held at once by min_separation's dense path (32 MB of float64)
@@ -156,6 +175,7 @@ def monitor(
     r_ht: NDArray[np.float64],
     epsilon: float,
     delta: float,
+    exempt_from: NDArray[np.int64] | None = None,
 ) -> SafetyReport:
     """Evaluate the three safety conditions along a trajectory.
 
@@ -170,15 +190,45 @@ def monitor(
         Radius of the ball enclosing one agent [m].
     delta : float
         Allowed deviation from the desired position [m].
+    exempt_from : (N,) int, optional
+        Step from which each agent no longer counts for boundedness and containment (a failed agent the
+        formation was reconfigured around: it is an obstacle, and still counts for collisions); K or more:
+        never exempt.
     """
     if r.ndim != 3 or r.shape != r_ht.shape or r.shape[1:] != (formation.n_agents, 2):
         raise ValueError(f"r and r_ht: expected (K, {formation.n_agents}, 2), got {r.shape} and {r_ht.shape}")
+    K = r.shape[0]
+    deviation = np.linalg.norm(r - r_ht, axis=-1)  # (K, N)
+    containment = formation.containment(r)  # (K, F)
+    if exempt_from is not None:  # excluded failed agents: obstacles from then on, still in the collision check
+        after = np.arange(K)[:, None] >= np.asarray(exempt_from)[None, :]  # (K, N)
+        deviation = np.where(after, 0.0, deviation)
+        containment = np.where(after[:, formation.follower_index], np.inf, containment)
+    separation = min_separation(r)
+    pair = None
+    hits = np.flatnonzero(separation <= 2.0 * epsilon)
+    if hits.size:  # the closest pair at the first collision: one step's distances
+        d = np.linalg.norm(r[hits[0], :, None] - r[hits[0], None, :], axis=-1) if r.shape[1] < TREE_FROM else None
+        if d is None:
+            from scipy.spatial import cKDTree
+
+            dist, nearest = cKDTree(r[hits[0]]).query(r[hits[0]], k=2)
+            i = int(np.argmin(dist[:, 1]))
+            pair = (min(i, int(nearest[i, 1])), max(i, int(nearest[i, 1])))
+        else:
+            d[np.diag_indices_from(d)] = np.inf
+            i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+            pair = (int(min(i, j)), int(max(i, j)))
+    follower = formation.follower_index
     return SafetyReport(
-        min_separation=min_separation(r),
-        max_deviation=np.max(np.linalg.norm(r - r_ht, axis=-1), axis=-1),
-        min_containment=np.min(formation.containment(r), axis=-1),
+        min_separation=separation,
+        max_deviation=np.max(deviation, axis=-1),
+        min_containment=np.min(containment, axis=-1),
         epsilon=float(epsilon),
         delta=float(delta),
+        worst_deviation=np.argmax(deviation, axis=-1),
+        worst_containment=follower[np.argmin(containment, axis=-1)],
+        first_collision_pair=pair,
     )
 
 

@@ -58,6 +58,9 @@ class EpisodeResult:
         hit nothing or no scan was taken at that step).
     frames : sim.plants.mujoco.camera.Frames or None
         Camera views (JPEG) when ``options.render``; rendered after the loop, so not in ``wall_time_s``.
+    faults : dict
+        What ``[faults]`` did (``sim/faults/``): channel counters, failures, detections, reconfigurations,
+        GPS outages; empty without faults.
     """
 
     options: RunOptions
@@ -76,6 +79,7 @@ class EpisodeResult:
     plant_stats: dict[str, Any] = dataclasses.field(default_factory=dict)
     lidar_hits: NDArray[np.float32] | None = None
     frames: Any = None
+    faults: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 class LoopProgress:
@@ -199,18 +203,24 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
         hits = np.full((K, N, sensors.scan_rays, 2), np.nan, dtype=np.float32)
 
     estimator.reset(_survey(plant, sensors), rng_estimator)
+    failures = parts.failures  # [faults] failures: the schedule, its detection and reconfiguration
     start = time.perf_counter()
     film = parts.film
     progress = LoopProgress(K, options.progress, desc=f"{scenario.name} ({formation.n_agents} agents)")
     try:
         for k in range(K):
             progress.update(k)
+            if failures is not None:
+                failures.before_measure(k)
             r[k], v[k], measurements = _observe(plant, sensors, k)
             if film is not None:  # a copy of the physics state; rendered after the loop
                 film.capture(k, t[k])
             if hits is not None and measurements.relative is not None:
                 hits[k] = sensors.world_hits()
             estimator.update(measurements)
+            if failures is not None:
+                relative = getattr(measurements, "relative", None)
+                formation = failures.after_update(k, estimator, relative is not None and len(relative) > 0) or formation
             est: Estimate = estimator.estimate()
             r_hat[k], v_hat[k], P[k] = est.r, est.v, est.P
             # leaders track the plan on their own estimates (from their GPS fixes), as followers act on theirs
@@ -228,7 +238,42 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
         if film is not None:  # the GL context made before the loop
             film.close()
         raise
-    safety = monitor(formation, r, r_ht, scenario.safety.epsilon, scenario.safety.delta)
+    exempt = None if failures is None else failures.exempt_from(K)
+    safety = monitor(formation, r, r_ht, scenario.safety.epsilon, scenario.safety.delta, exempt)
     hardware = {**plant.stats(), **sensors.stats()}
     stats = estimator.stats()
-    return EpisodeResult(options, t, r, v, r_hat, v_hat, P, r_ht, v_ht, u, safety, wall, stats, hardware, hits, frames)
+    fault_stats = _fault_stats(scenario, sensors, failures, P, formation.leader_index, t)
+    return EpisodeResult(
+        options, t, r, v, r_hat, v_hat, P, r_ht, v_ht, u, safety, wall, stats, hardware, hits, frames, fault_stats
+    )
+
+
+def _fault_stats(scenario, sensors, failures, P, leader_index, t) -> dict[str, Any]:
+    """The summary's ``faults`` record: the channel's counters, failures and detections, and for each GPS
+    outage the leader's position standard deviation before, at the end of and after it."""
+    if not scenario.faults.active:
+        return {}
+    out: dict[str, Any] = {}
+    channel = getattr(sensors, "faults", None)
+    if channel is not None:
+        out["channel"] = channel.stats()
+    if failures is not None:
+        out.update(failures.stats())
+    outages = []
+    ids = [a.id for a in scenario.agents]
+    for o in scenario.faults.gps_outages:
+        row = ids.index(o.agent)
+        sigma = np.sqrt(np.maximum(P[:, row, 0, 0], 0.0))  # the leader's own filter, per axis
+        at = np.searchsorted(t, [o.start_s, o.end_s], side="left").clip(0, t.size - 1)
+        after = sigma[at[1]:]
+        outages.append({
+            "agent": o.agent, "start_s": o.start_s, "end_s": o.end_s,
+            "position_std_m": {
+                "before": float(sigma[max(at[0] - 1, 0)]), "at_end": float(sigma[max(at[1] - 1, 0)]),
+                "max": float(sigma.max()), "after_1s": float(after[min(int(round(1.0 / (t[1] - t[0]))), after.size - 1)])
+                if after.size and t.size > 1 else None,
+            },
+        })  # fmt: skip
+    if outages:
+        out["gps_outages"] = outages
+    return out

@@ -44,10 +44,19 @@ class PointPlant:
         self.dt = float(dt)
         self.process_accel_std = float(process_accel_std)
         self._rng = rng
+        self._halted = np.zeros(self.r.shape[0], dtype=bool)
+
+    def halt(self, rows: NDArray[np.int64]) -> None:
+        """A failure (``[faults] failures``, mode ``"stop"``): the agents of ``rows`` stop where they are and
+        stay there, whatever they are commanded (the disturbance no longer moves them either)."""
+        self._halted[np.asarray(rows, dtype=np.int64)] = True
+        self.v = np.where(self._halted[:, None], 0.0, self.v)
 
     def step(self, u: NDArray[np.float64]) -> None:
         """Advance one sample time with commanded accelerations ``u`` (N, 2) [m/s²]."""
         a = u if self.process_accel_std == 0.0 else u + self._rng.normal(0.0, self.process_accel_std, u.shape)
+        if self._halted.any():  # the draw above is made for every agent: the noise stream stays aligned
+            a = np.where(self._halted[:, None], 0.0, a)
         # forward Euler in the paper's order: the position uses the velocity before the update
         self.r = self.r + self.dt * self.v
         self.v = self.v + self.dt * a

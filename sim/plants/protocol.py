@@ -39,6 +39,9 @@ class Plant(Protocol):
     def step(self, u: NDArray[np.float64]) -> None:
         """Advance one sample time ``dt`` with commanded accelerations ``u`` (N, 2) [m/s²]."""
 
+    def halt(self, rows: NDArray[np.int64]) -> None:
+        """Fail the agents of ``rows`` (``[faults]`` mode ``"stop"``): they come to rest and stay there."""
+
     def stats(self) -> dict[str, Any]:
         """What the plant reports for the run's summary (``{}`` for none)."""
 

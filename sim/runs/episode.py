@@ -56,6 +56,13 @@ def consistency(result: EpisodeResult, follower_index: np.ndarray) -> dict[str, 
     }
 
 
+def _named(violation: dict[str, Any] | None, ids: np.ndarray) -> dict[str, Any] | None:
+    """A first violation with its agents named by id rather than row."""
+    if violation is not None and "agents" in violation:
+        violation = {**violation, "agents": [int(ids[a]) for a in violation["agents"]]}
+    return violation
+
+
 def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
     """The ``summary.json`` record of a run (contract keys of DESIGN.md section 6, then extras)."""
     scenario, formation, o = setup.scenario, setup.formation, result.options
@@ -99,7 +106,7 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
         # extras
         "settle_time": scenario.time.settle_time,
         "steps": int(result.t.size),
-        "first_violation": s.first_violation(result.t),
+        "first_violation": _named(s.first_violation(result.t), formation.ids),
         "max_deviation_m": float(s.max_deviation.max()),
         "thresholds": {"collision_m": 2 * s.epsilon, "delta_m": s.delta},
         "feedforward": o.feedforward,
@@ -110,6 +117,8 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
     summary.update(result.estimator_stats)
     if result.plant_stats:
         summary["plant_stats"] = result.plant_stats
+    if result.faults:
+        summary["faults"] = result.faults
     if result.frames is not None:  # camera views: their cost, kept apart from the loop's wall time
         summary["render"] = result.frames.stats()
     return summary

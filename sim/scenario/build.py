@@ -26,7 +26,7 @@ from estimator.split_ci import SplitCIFollowers
 from estimator.truth import TruthEstimator
 from sim.plants.point import PointPlant
 from sim.plants.protocol import Plant
-from sim.scenario.config import PERIOD_RTOL, RENDER_RATE_HZ, RENDER_SIZE, Scenario, ScenarioError
+from sim.scenario.config import BROADCAST_KINDS, PERIOD_RTOL, RENDER_RATE_HZ, RENDER_SIZE, Scenario, ScenarioError
 from sim.sensors.gps import LeaderGps
 from sim.sensors.range_azimuth import RangeAzimuthSensor
 from sim.sensors.suite import FullStateSensor, Sensors, SensorSuite
@@ -388,6 +388,7 @@ class Components:
     estimator: Estimator
     sensors: Sensors
     film: Any = None  # sim.plants.mujoco.camera.Film when the run renders
+    failures: Any = None  # sim.faults.schedule.FailureSchedule when [faults] fails an agent
 
 
 def make_film(setup: Setup, scenario: Scenario, options: RunOptions, plant: Plant) -> Any:
@@ -438,4 +439,41 @@ def make_components(
     plant = make_plant(scenario, setup.formation, options.noise, r0, v0, rng_plant)
     estimator = make_estimator(setup, scenario, plant)
     sensors = make_sensors(setup, scenario, options.noise, plant, rng_sensors)
-    return Components(scenario, plant, estimator, sensors, make_film(setup, scenario, options, plant))
+    failures = None
+    if scenario.faults.active:  # nothing below runs without [faults]: such runs keep their bits
+        estimator, failures = add_faults(setup, scenario, plant, estimator, sensors, rng_sensors)
+    film = make_film(setup, scenario, options, plant)
+    return Components(scenario, plant, estimator, sensors, film, failures)
+
+
+def add_faults(
+    setup: Setup, scenario: Scenario, plant: Plant, estimator: Estimator, sensors: Sensors, rng: np.random.Generator
+) -> tuple[Estimator, Any]:
+    """Put the ``[faults]`` channel between sensors and estimator, wrap the estimator to re-run late
+    measurements, and make the failure schedule (None without failures)."""
+    from sim.faults.channels import FaultChannel, steps_of
+    from sim.faults.schedule import FailureSchedule
+
+    faults, formation, dt = scenario.faults, setup.formation, scenario.time.dt
+    if isinstance(sensors, SensorSuite):
+        sensors.faults = FaultChannel(
+            faults, n_agents=formation.n_agents, leader_index=formation.leader_index, ids=formation.ids,
+            pairs=localization_pairs(setup), dt=dt, rng=rng.spawn(1)[0],
+            broadcasts=scenario.estimator.kind in BROADCAST_KINDS,
+        )  # fmt: skip
+        if faults.latency_s[1] > 0:
+            from estimator.replay import LateMeasurementBuffer
+
+            estimator = LateMeasurementBuffer(estimator, horizon_steps=steps_of(faults.latency_s[1], dt) + 1)
+    if not faults.failures:
+        return estimator, None
+    detector = None
+    if scenario.estimator.kind != "truth":
+        from estimator.fault_detection import NisDetector
+
+        detector = NisDetector(formation.n_agents, **detector_options(scenario))
+    schedule = FailureSchedule(
+        faults, agents=scenario.agents, formation=formation, kind=scenario.estimator.kind, dt=dt, plant=plant,
+        sensors=sensors, detector=detector,
+    )  # fmt: skip
+    return estimator, schedule

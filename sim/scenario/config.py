@@ -40,7 +40,12 @@ PLANTS = ("point", "mujoco")
 BOTH_WAY_KINDS = ("joint", "joint_sparse")
 ROBOTS = ("diffdrive", "omni")  # folders of models/ (sim/plants/mujoco/scene.py)
 ARENAS = ("floor", "walled")  # files of models/arenas/
-SECTIONS = ("time", "gains", "safety", "leaders", "noise", "estimator", "plant", "sensor")  # fields of Scenario
+SECTIONS = ("time", "gains", "safety", "leaders", "noise", "estimator", "plant", "sensor", "faults")  # of Scenario
+FAILURE_MODES = ("stop", "freeze_sensor")  # [faults] failures[k].mode
+# Filters that re-run late measurements from the step they were taken (estimator/replay.py): [faults] latency_s
+LATENCY_KINDS = FILTER_KINDS
+# Filters that fuse their neighbours' broadcasts, so that their loss and delay matter: [faults] broadcast_*
+BROADCAST_KINDS = SPLIT_CI_KINDS
 
 NUM_LEADERS = 3  # the leading triangle
 NUM_IN_NEIGHBORS = 3  # a follower's weights are barycentric coordinates in its in-neighbours' triangle
@@ -373,6 +378,72 @@ class PlantConfig:
 
 
 @dataclass(frozen=True)
+class GpsOutage:
+    """A leader without GPS fixes from ``start_s`` to ``end_s`` [s] (fixes at times t with start <= t < end missed)."""
+
+    agent: int
+    start_s: float
+    end_s: float
+
+
+@dataclass(frozen=True)
+class Failure:
+    """An agent that fails at ``time_s`` [s]: ``"stop"`` (it halts and stays put) or ``"freeze_sensor"`` (its
+    relative sensor, or a leader's GPS, keeps reporting what it reported last)."""
+
+    agent: int
+    time_s: float
+    mode: str
+
+
+@dataclass(frozen=True)
+class FaultsConfig:
+    """Faults injected into a run (``sim/faults/``); the defaults inject none.
+
+    Attributes
+    ----------
+    dropout_probability : float
+        Each relative measurement is lost with this probability, independently.
+    burst_enter_probability, burst_exit_probability : float
+        Bursts of loss (a Gilbert–Elliott channel per measured pair): at each measurement time a pair's link
+        goes bad with the first probability and recovers with the second; while bad, every measurement of
+        the pair is lost. 0 (the default of ``burst_enter_probability``): no bursts.
+    latency_s : (float, float)
+        Each measurement arrives this long after it was taken [s]: a number (fixed delay, the file's
+        ``latency_s = 0.2``) or uniform on ``[min, max]`` per measurement, so out of order. Rounded up to
+        whole control steps; the filter re-runs from the step it was taken (``estimator/replay.py``).
+    broadcast_loss_probability : float
+        For the decentralized filters: each broadcast of an agent's estimate is lost on its way to each
+        receiver with this probability.
+    broadcast_delay_s : float
+        Broadcasts reach their receivers this long after they are sent [s] (whole control steps).
+    communication_range_m : float or None
+        Broadcasts reach only receivers within this distance [m]; None (key absent): unlimited.
+    gps_outages : tuple of GpsOutage
+    failures : tuple of Failure
+    reconfigure : bool
+        When a failed agent is detected, exclude it: every follower that listened to it takes a new
+        in-neighbour triple from its Delaunay link, and measurements of or by it are no longer fused.
+    """
+
+    dropout_probability: float = 0.0
+    burst_enter_probability: float = 0.0
+    burst_exit_probability: float = 0.5
+    latency_s: tuple[float, float] = (0.0, 0.0)
+    broadcast_loss_probability: float = 0.0
+    broadcast_delay_s: float = 0.0
+    communication_range_m: float | None = None
+    gps_outages: tuple[GpsOutage, ...] = ()
+    failures: tuple[Failure, ...] = ()
+    reconfigure: bool = False
+
+    @property
+    def active(self) -> bool:
+        """Whether any fault is injected (a run without faults is bit for bit the run of no [faults] section)."""
+        return self != FaultsConfig()
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A validated scenario.
 
@@ -382,7 +453,7 @@ class Scenario:
         File it was loaded from, as given to :func:`load_scenario`; None when built from a dict.
     name, description : str
         Identification.
-    time, gains, safety, leaders, noise, estimator, plant
+    time, gains, safety, leaders, noise, estimator, plant, sensor, faults
         The sections of the file, with defaults filled in.
     agents : tuple of AgentSpec
         Sorted by id.
@@ -402,6 +473,7 @@ class Scenario:
     estimator: EstimatorConfig = EstimatorConfig()
     plant: PlantConfig = PlantConfig()
     sensor: SensorConfig = SensorConfig()
+    faults: FaultsConfig = FaultsConfig()
     label: str = field(default="<scenario>", kw_only=True, repr=False, compare=False)
 
     @property
@@ -474,5 +546,7 @@ def _plain(v: Any) -> Any:
     if isinstance(v, np.ndarray):
         return v.tolist()
     if isinstance(v, tuple):
-        return list(v)
+        return [_plain(x) for x in v]
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):  # an entry of [faults] gps_outages, failures
+        return {f.name: _plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
     return v

@@ -52,8 +52,14 @@ from sim.scenario.config import (
     SECTIONS,
     TRAJECTORIES,
     AgentSpec,
+    BROADCAST_KINDS,
+    FAILURE_MODES,
+    LATENCY_KINDS,
     EstimatorConfig,
+    Failure,
+    FaultsConfig,
     Gains,
+    GpsOutage,
     LeadersConfig,
     NoiseConfig,
     PlantConfig,
@@ -147,6 +153,7 @@ class _Number:
     at_least: float | None = None  # inclusive lower bound
     unit: str = ""
     below: float | None = None  # strict upper bound
+    at_most: float | None = None  # inclusive upper bound
     magnitude: float | None = None  # inclusive bound on the absolute value (its own message)
 
     @property
@@ -154,6 +161,7 @@ class _Number:
         bound = f" > {self.above:g}" if self.above is not None else ""
         bound += f" >= {self.at_least:g}" if self.at_least is not None else ""
         bound += f"{' and' if bound else ''} < {self.below:g}" if self.below is not None else ""
+        bound += f"{' and' if bound else ''} <= {self.at_most:g}" if self.at_most is not None else ""
         return f"a finite number{bound}{_unit(self.unit)}"
 
     def __call__(self, v: Any) -> float:
@@ -169,6 +177,7 @@ class _Number:
             (self.above is not None and not x > self.above)
             or (self.at_least is not None and x < self.at_least)
             or (self.below is not None and not x < self.below)
+            or (self.at_most is not None and x > self.at_most)
         ):
             raise _Invalid(f"expected {self.expects}, got {_render(v)}")
         if self.magnitude is not None and abs(x) > self.magnitude:
@@ -311,6 +320,74 @@ class _Points:
         return np.array(rows)
 
 
+@dataclass(frozen=True)
+class _Interval:
+    """A number ``x`` (read as ``[x, x]``) or an interval ``[min, max]`` of numbers with ``min <= max``."""
+
+    at_least: float = 0.0
+    unit: str = ""
+
+    @property
+    def expects(self) -> str:
+        return f"a number >= {self.at_least:g}{_unit(self.unit)} or [min, max] with {self.at_least:g} <= min <= max"
+
+    def __call__(self, v: Any) -> tuple[float, float]:
+        bound = _Number(at_least=self.at_least, unit=self.unit)
+        if _is_number(v):
+            try:
+                x = bound(v)
+            except _Invalid:
+                raise _Invalid(f"expected {self.expects}, got {_describe(v)}") from None
+            return (x, x)
+        if not _is_array(v) or len(v) != 2:
+            raise _Invalid(f"expected {self.expects}, got {_describe(v)}")
+        ends = []
+        for k, x in enumerate(v):
+            try:
+                ends.append(bound(x))
+            except _Invalid as e:
+                raise _Invalid(e.detail, at=f"[{k}]") from None
+        if ends[0] > ends[1]:
+            raise _Invalid(f"expected {self.expects}, got {_render(v)} (min > max)")
+        return (ends[0], ends[1])
+
+
+@dataclass(frozen=True)
+class _Records:
+    """An array of inline tables ``[{key = value, ...}, ...]``, each read by ``keys`` into ``build``."""
+
+    build: type
+    keys: Mapping[str, _Key]
+
+    @property
+    def expects(self) -> str:
+        return "an array of tables {" + ", ".join(self.keys) + "}"
+
+    def __call__(self, v: Any) -> tuple[Any, ...]:
+        if not _is_array(v):
+            raise _Invalid(f"expected {self.expects}, got {_describe(v)}")
+        out = []
+        for k, table in enumerate(v):
+            if not isinstance(table, Mapping):
+                raise _Invalid(f"expected a table {{{', '.join(self.keys)}}}, got {_describe(table)}", at=f"[{k}]")
+            for key in table:
+                if key not in self.keys:
+                    detail = f"unknown key {str(key)!r} (expected one of: {', '.join(self.keys)})"
+                    raise _Invalid(detail, at=f"[{k}].{key}")
+            values = {}
+            for key, row in self.keys.items():
+                if key not in table:
+                    if row.required:
+                        raise _Invalid(f"missing required key (expected {row.read.expects})", at=f"[{k}].{key}")
+                    continue
+                try:
+                    values[key] = row.read(table[key])
+                except _Invalid as e:
+                    raise _Invalid(e.detail, at=f"[{k}].{key}{e.at}") from None
+            out.append(self.build(**values))
+        return tuple(out)
+
+
 class _Reader(Protocol):
     """What a schema row needs of a reader: a description for "missing" messages, and the check."""
 
@@ -433,6 +510,40 @@ _SECTIONS: dict[str, _Section] = {
             "outlier_fraction": _Key(_Number(at_least=0.0, below=1.0)),
             "outlier_range_m": _Key(_Number(unit="m")),
             "outlier_start_s": _Key(_Number(at_least=0.0, unit="s")),
+        },
+        required=False,
+    ),
+    "faults": _Section(
+        FaultsConfig,
+        {
+            "dropout_probability": _Key(_Number(at_least=0.0, below=1.0)),
+            "burst_enter_probability": _Key(_Number(at_least=0.0, below=1.0)),
+            "burst_exit_probability": _Key(_Number(above=0.0, at_most=1.0)),
+            "latency_s": _Key(_Interval(unit="s")),
+            "broadcast_loss_probability": _Key(_Number(at_least=0.0, below=1.0)),
+            "broadcast_delay_s": _Key(_Number(at_least=0.0, unit="s")),
+            "communication_range_m": _Key(_Number(above=0.0, unit="m")),
+            "gps_outages": _Key(
+                _Records(
+                    GpsOutage,
+                    {
+                        "agent": _Key(_AgentId(), required=True),
+                        "start_s": _Key(_Number(at_least=0.0, unit="s"), required=True),
+                        "end_s": _Key(_Number(above=0.0, unit="s"), required=True),
+                    },
+                )
+            ),
+            "failures": _Key(
+                _Records(
+                    Failure,
+                    {
+                        "agent": _Key(_AgentId(), required=True),
+                        "time_s": _Key(_Number(at_least=0.0, unit="s"), required=True),
+                        "mode": _Key(_Text(FAILURE_MODES), required=True),
+                    },
+                )
+            ),
+            "reconfigure": _Key(_Bool()),
         },
         required=False,
     ),
@@ -735,6 +846,60 @@ _CROSS_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, Any], str], None]
 )
 
 
+def _check_faults(
+    data: Mapping[str, Any], agents: tuple[AgentSpec, ...], sections: Mapping[str, Any], source: str
+) -> None:
+    """[faults]: scheduled agents exist and have the right role, windows are ordered, each fault has a filter
+    it acts on (latency needs one that re-runs late measurements, broadcasts one that fuses them)."""
+    faults, kind = sections["faults"], sections["estimator"].kind
+    given = data.get("faults", {})
+    role = {a.id: a.role for a in agents}
+    if faults.burst_enter_probability > 0 and "burst_exit_probability" not in given:
+        raise ScenarioError.at(
+            source, "faults.burst_exit_probability",
+            "missing: bursts are on (burst_enter_probability > 0), so give the probability in (0, 1] that a "
+            "burst ends at each measurement time",
+        )  # fmt: skip
+    if faults.latency_s[1] > 0 and kind not in LATENCY_KINDS:
+        raise ScenarioError.at(
+            source, "faults.latency_s",
+            f"late measurements are re-run by the {', '.join(LATENCY_KINDS)} filters only; got estimator.kind = "
+            f'"{kind}"',
+        )  # fmt: skip
+    for key in ("broadcast_loss_probability", "broadcast_delay_s", "communication_range_m"):
+        if getattr(faults, key) and kind not in BROADCAST_KINDS:  # 0 and None inject nothing
+            raise ScenarioError.at(
+                source, f"faults.{key}",
+                f"broadcasts are fused by the {', '.join(BROADCAST_KINDS)} filters only; got estimator.kind = "
+                f'"{kind}"',
+            )  # fmt: skip
+    for k, outage in enumerate(faults.gps_outages):
+        at = f"faults.gps_outages[{k}]"
+        if role.get(outage.agent) != "leader":
+            found = "no such agent" if outage.agent not in role else "a follower"
+            raise ScenarioError.at(source, f"{at}.agent", f"expected a leader's id, got {outage.agent} ({found})")
+        if not outage.end_s > outage.start_s:
+            raise ScenarioError.at(
+                source, f"{at}.end_s", f"expected > start_s = {outage.start_s:g} [s], got {outage.end_s:g}"
+            )
+    failed: dict[int, int] = {}
+    for k, failure in enumerate(faults.failures):
+        at = f"faults.failures[{k}].agent"
+        if failure.agent not in role:
+            raise ScenarioError.at(source, at, f"expected an agent id, got {failure.agent} (no such agent)")
+        if failure.agent in failed:
+            raise ScenarioError.at(
+                source, at, f"agent {failure.agent} already fails in faults.failures[{failed[failure.agent]}]"
+            )
+        failed[failure.agent] = k
+        if faults.reconfigure and role[failure.agent] == "leader":
+            raise ScenarioError.at(
+                source, at,
+                f"reconfigure = true excludes failed followers only; agent {failure.agent} is a leader (the "
+                "leading triangle has no replacement)",
+            )  # fmt: skip
+
+
 def _parse(data: Any, source: str, path: Path | None, label: str = "<scenario>") -> Scenario:
     if not isinstance(data, Mapping):
         raise ScenarioError.at(source, "", f"expected a table at the top level, got {_describe(data)}")
@@ -749,6 +914,7 @@ def _parse(data: Any, source: str, path: Path | None, label: str = "<scenario>")
     for check in _CROSS_CHECKS:
         check(data, sections, source)
     _check_localization(agents, sections, source)
+    _check_faults(data, agents, sections, source)
     return Scenario(
         path=path,
         name=top["name"],

@@ -579,13 +579,7 @@ class LidarSensor:
             raise ValueError(f"min_hits must be >= 2, got {min_hits}")
         self.physics = physics
         self.lidar = Lidar(physics, rays, max_range)
-        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-        n = physics.n_robots
-        self._wanted = np.zeros(n * n, dtype=bool)
-        self._wanted[pairs[:, 0] * n + pairs[:, 1]] = True
-        self.n_pairs = int(self._wanted.sum())
-        self._keys = np.flatnonzero(self._wanted)  # (M,) observer * N + target, sorted
-        self._pairs = np.column_stack([self._keys // n, self._keys % n])  # (M, 2) distinct graph pairs
+        self.set_pairs(pairs)
         self._partial = False  # whether last_scan cast only the graph pairs' rays
         self.std = np.array([range_std, azimuth_std], dtype=np.float64)
         self.compass_std = float(compass_std)
@@ -653,6 +647,17 @@ class LidarSensor:
         points = scan.origin[:, None, :2] + scan.dist[..., None] * np.stack([c * dx - s * dy, s * dx + c * dy], -1)
         points[scan.dist < 0] = np.nan
         return points.astype(np.float32)
+
+    def set_pairs(self, pairs: NDArray[np.int64]) -> None:
+        """Measure the ``(observer, target)`` rows of ``pairs`` (M, 2) from the next scan on (the localization
+        graph, or a reconfigured one)."""
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        n = self.physics.n_robots
+        self._wanted = np.zeros(n * n, dtype=bool)
+        self._wanted[pairs[:, 0] * n + pairs[:, 1]] = True
+        self.n_pairs = int(self._wanted.sum())
+        self._keys = np.flatnonzero(self._wanted)  # (M,) observer * N + target, sorted
+        self._pairs = np.column_stack([self._keys // n, self._keys % n])  # (M, 2) distinct graph pairs
 
     def stats(self) -> dict[str, Any]:
         """Scans taken and localization-graph pairs missed (as a fraction of pair-scans)."""

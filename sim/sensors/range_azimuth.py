@@ -92,6 +92,12 @@ class RangeAzimuthSensor:
 
     rays = 0  # it computes from the true positions: no rays, no hit points
 
+    def set_pairs(self, pairs: NDArray[np.int64]) -> None:
+        """Measure the ``(observer, target)`` rows of ``pairs`` (M, 2) from now on (a reconfigured graph)."""
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        self.observer, self.target = pairs[:, 0].copy(), pairs[:, 1].copy()
+        self._others = None
+
     @property
     def n_pairs(self) -> int:
         """Pairs of the localization graph (0: the sensor never measures)."""

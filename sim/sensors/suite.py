@@ -79,21 +79,33 @@ class SensorSuite:
     period_steps : int
         Relative measurements at steps ``k`` with ``k % period_steps == 0`` (>= 1).
     encoders : Encoders or None
+    faults : sim.faults.channels.FaultChannel or None
+        What ``[faults]`` does to the measurements on their way to the filter (None: nothing).
     """
 
-    def __init__(self, gps: LeaderGps, relative: RelativeSensor, period_steps: int, encoders: Encoders | None) -> None:
+    def __init__(
+        self,
+        gps: LeaderGps,
+        relative: RelativeSensor,
+        period_steps: int,
+        encoders: Encoders | None,
+        faults: Any = None,
+    ) -> None:
         if period_steps < 1:
             raise ValueError(f"period_steps must be >= 1, got {period_steps}")
         self.gps = gps
         self.relative = relative
         self.period_steps = int(period_steps)
         self.encoders = encoders
+        self.faults = faults
         self.scan_rays = int(relative.rays)
 
     def measure(self, k: int, r: NDArray[np.float64], v: NDArray[np.float64]) -> Measurements:
         gps_r = self.gps.fix(r)
         relative = self.relative.relative(r, k) if k % self.period_steps == 0 else None
-        return Measurements(gps_r=gps_r, relative=relative)
+        if self.faults is not None:  # late measurements arrive between scans too
+            gps_r, relative = self.faults.gps(k, gps_r), self.faults.relative(k, relative, r)
+        return Measurements(gps_r=gps_r, relative=relative, step=k)
 
     def odometry(self) -> EncoderReading | None:
         return None if self.encoders is None else self.encoders.read()

@@ -156,6 +156,8 @@ class MujocoPlant:
         self.v = self.physics.control_point_velocities().copy()
         self.force_saturated_ticks = np.zeros(n, dtype=np.int64)
         self._ticks = 0
+        self._halted = np.zeros(n, dtype=bool)
+        self._tick_s = 1.0 / config.control_rate_hz
 
     def _start(self, v0: NDArray[np.float64], speed: NDArray[np.float64], heading: NDArray[np.float64]) -> None:
         p, m, d = self.physics, self.physics.model, self.physics.data
@@ -203,14 +205,21 @@ class MujocoPlant:
         if self.process_accel_std > 0:
             u = u + self._rng.normal(0.0, self.process_accel_std, u.shape)
         p, sub = self.physics, self.rates.physics_per_tick
+        halted = self._halted if self._halted.any() else None
         for _ in range(self.rates.ticks_per_step):
             if self.drive is not None:
-                p.set_controls(self.drive.tick(u, p.headings(), p.wheel_setpoints(), p.wheel_speeds()))
+                ctrl = self.drive.tick(u, p.headings(), p.wheel_setpoints(), p.wheel_speeds())
+                if halted is not None:  # a failed robot's wheels are locked: servos held at zero speed
+                    ctrl = np.where(halted[:, None], 0.0, ctrl)
+                    p.set_wheel_setpoints(np.where(halted[:, None], 0.0, p.wheel_setpoints()))
+                p.set_controls(ctrl)
                 # the drive pulls a setpoint back exactly when its servo would be at the torque limit
                 self.force_saturated_ticks += self.drive.last_torque_limited
             else:
-                # omni: F = m u plus what the planar joints' damping takes away, along the slide axes
-                force = p.planar_forces_to_joints(p.mass[:, None] * u + p.planar_damping * p.planar_velocities())
+                # omni: F = m u plus what the planar joints' damping takes away, along the slide axes; a
+                # failed base brakes (the force that stops it within a tick, within the push limits)
+                a = u if halted is None else np.where(halted[:, None], -p.planar_velocities() / self._tick_s, u)
+                force = p.planar_forces_to_joints(p.mass[:, None] * a + p.planar_damping * p.planar_velocities())
                 # beyond the push limits, scale the force (its direction is the command's)
                 over = np.max(np.abs(force) / p.ctrl_limit[:, :2], axis=1)
                 self.force_saturated_ticks += over > 1.0
@@ -223,6 +232,10 @@ class MujocoPlant:
             self.odometry.update(p.wheel_angles(), p.headings())
         self.r = p.control_points().copy()
         self.v = p.control_point_velocities().copy()
+
+    def halt(self, rows: NDArray[np.int64]) -> None:
+        """Fail the robots of ``rows`` (``[faults]`` mode ``"stop"``): diffdrive wheels lock, omni bases brake."""
+        self._halted[np.asarray(rows, dtype=np.int64)] = True
 
     def stats(self) -> dict[str, Any]:
         """Saturation per robot and MuJoCo warnings, for the run's summary.

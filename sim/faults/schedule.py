@@ -1,0 +1,149 @@
+"""Failed robots in the episode loop: when they fail, how the failure is detected, and the reconfiguration.
+
+:class:`FailureSchedule` is what the loop (``sim/episode.py``) calls around each step:
+
+- :meth:`~FailureSchedule.before_measure` fails the agents whose time has come: mode ``"stop"`` halts the
+  robot in the plant (``Plant.halt``: zero motion on the point plant, wheels locked or base braked on
+  MuJoCo); mode ``"freeze_sensor"`` is the fault channel's (``sim/faults/channels.py``).
+- :meth:`~FailureSchedule.after_update` feeds the filter's innovations of the step (``innovations()``:
+  observer, target and NIS of every relative measurement) to the NIS detector
+  (``estimator/fault_detection.py``). It sees only what the filter sees. With ``reconfigure = true`` a
+  detected follower is excluded: followers that listened to it take new in-neighbour triples from their
+  Delaunay link and, where their chain of measurements to a leader ran through it, new measurements
+  (``sim/faults/reconfigure.py``, checked by ``cdcl check``'s rules); the sensors stop delivering
+  measurements of or by it, and the loop's control laws use the new formation from the next step.
+- :meth:`~FailureSchedule.exempt_from` tells the safety monitors from which step an excluded agent is an
+  obstacle only (it still counts for collisions, no longer for boundedness and containment).
+
+The summary (:meth:`~FailureSchedule.stats`) lists every failure, detection (with its delay from the
+failure, or marked a false alarm) and reconfiguration (the new triples).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.formation import Formation
+from sim.scenario.config import AgentSpec, FaultsConfig
+
+
+@dataclass
+class Event:
+    """One thing that happened to the formation: a failure, a detection or a reconfiguration."""
+
+    kind: str  # "failure", "detection" or "reconfiguration"
+    step: int
+    time_s: float
+    agent: int  # id
+    detail: dict[str, Any] = field(default_factory=dict)
+
+    def record(self) -> dict[str, Any]:
+        return {"kind": self.kind, "time_s": self.time_s, "step": self.step, "agent": self.agent, **self.detail}
+
+
+class FailureSchedule:
+    """Failures, their detection and the reconfiguration of one run (module docstring).
+
+    Parameters
+    ----------
+    faults : FaultsConfig
+    agents : tuple of AgentSpec
+        The scenario's agents (their graphs are what reconfiguration changes).
+    formation : Formation
+    kind : str
+        The estimator kind (which measurement chains localise, ``sim.scenario.schema.localizable``).
+    dt : float
+        Control step [s].
+    plant, sensors
+        The run's plant (``halt``) and sensor suite (its relative sensor's ``set_pairs`` and fault channel).
+    detector : object or None
+        ``observe(observer, target, nis, time_s) -> rows`` of newly detected agents; None: no detection.
+    """
+
+    def __init__(
+        self,
+        faults: FaultsConfig,
+        *,
+        agents: tuple[AgentSpec, ...],
+        formation: Formation,
+        kind: str,
+        dt: float,
+        plant: Any,
+        sensors: Any,
+        detector: Any,
+    ) -> None:
+        self.faults, self.agents, self.formation, self.kind = faults, agents, formation, kind
+        self.dt, self.plant, self.sensors, self.detector = float(dt), plant, sensors, detector
+        self.ids = np.asarray(formation.ids, dtype=np.int64)
+        self._row = {int(i): k for k, i in enumerate(self.ids)}
+        eps = 1e-9
+        self._due = sorted(
+            (int(np.ceil(f.time_s / self.dt - eps)), self._row[f.agent], f.mode) for f in faults.failures
+        )
+        self.failed_at: dict[int, int] = {}  # row -> step it failed
+        self.excluded_at: dict[int, int] = {}  # row -> step it was excluded
+        self.events: list[Event] = []
+
+    def before_measure(self, k: int) -> None:
+        """Fail the agents due at step ``k``."""
+        while self._due and self._due[0][0] <= k:
+            _, row, mode = self._due.pop(0)
+            if mode == "stop":
+                self.plant.halt(np.array([row]))
+            self.failed_at[row] = k
+            self.events.append(Event("failure", k, k * self.dt, int(self.ids[row]), {"mode": mode}))
+
+    def after_update(self, k: int, estimator: Any, measured: bool) -> Formation | None:
+        """Detection on the innovations of step ``k`` (``measured``: the step had relative measurements);
+        the new formation when a detected follower was excluded, else None."""
+        if self.detector is None or not measured or not hasattr(estimator, "innovations"):
+            return None
+        observer, target, nis = estimator.innovations()
+        detected = self.detector.observe(observer, target, nis, k * self.dt)
+        changed = None
+        for row in np.asarray(detected, dtype=np.int64).tolist():
+            failed = self.failed_at.get(row)
+            detail: dict[str, Any] = {"false_alarm": failed is None}
+            if failed is not None:
+                detail["delay_s"] = (k - failed) * self.dt
+            self.events.append(Event("detection", k, k * self.dt, int(self.ids[row]), detail))
+            if self.faults.reconfigure and row not in self.excluded_at and row in self.formation.follower_index:
+                changed = self._exclude(k, row)
+        return changed
+
+    def _exclude(self, k: int, row: int) -> Formation:
+        from sim.faults.reconfigure import reconfigure
+
+        excluded = [int(self.ids[r]) for r in (*self.excluded_at, row)]
+        agents, formation, changes = reconfigure(self.agents, excluded, self.kind)
+        self.agents, self.formation = agents, formation
+        self.excluded_at[row] = k + 1  # the new graph acts from the next step's control
+        channel = getattr(self.sensors, "faults", None)
+        if channel is not None:
+            channel.exclude(np.array([row]))
+        relative = getattr(self.sensors, "relative", None)
+        if relative is not None and hasattr(relative, "set_pairs"):
+            pairs = [(self._row[a.id], self._row[j]) for a in agents for j in a.measures]
+            relative.set_pairs(np.array(pairs, dtype=np.int64).reshape(-1, 2))
+        self.events.append(Event("reconfiguration", k, k * self.dt, int(self.ids[row]), changes))
+        return formation
+
+    def exempt_from(self, n_steps: int) -> NDArray[np.int64] | None:
+        """(N,) step from which each agent is an obstacle only (``n_steps``: never); None when none is."""
+        if not self.excluded_at:
+            return None
+        out = np.full(self.ids.size, n_steps, dtype=np.int64)
+        for row, k in self.excluded_at.items():
+            out[row] = k
+        return out
+
+    def stats(self) -> dict[str, Any]:
+        """The summary's record: events in time order, and the detector's own counters."""
+        out: dict[str, Any] = {"events": [e.record() for e in self.events]}
+        if self.detector is not None and hasattr(self.detector, "stats"):
+            out["detector"] = self.detector.stats()
+        return out
