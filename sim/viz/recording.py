@@ -791,6 +791,60 @@ def log_cameras(rec: rr.RecordingStream, ctx: Context) -> None:
         rec.send_columns(f"cameras/{name}", indexes=ctx.columns(steps), columns=columns)
 
 
+FAULT_COLOR = (214, 39, 40)  # a failed agent's mark on the map
+
+
+def log_faults(rec: rr.RecordingStream, ctx: Context) -> None:
+    """What ``[faults]`` did: ``run/faults`` (a log of failures, detections, reconfigurations and GPS outages
+    at their times), ``world/faults/failed`` (a ring around each failed agent from its failure on) and, with
+    GPS outages, ``plots/faults/leader_position_std`` (each leader's own position standard deviation)."""
+    faults, res = ctx.summary.get("faults"), ctx.result
+    if not faults:
+        return
+    scenario, ids = ctx.setup.scenario, ctx.ids
+    row = {int(i): k for k, i in enumerate(ids)}
+    dt = scenario.time.dt
+    lines: list[tuple[float, str, str]] = []
+    for o in scenario.faults.gps_outages:
+        lines.append((o.start_s, "WARN", f"GPS outage of leader {o.agent} begins (until {o.end_s:g} s)"))
+        lines.append((o.end_s, "INFO", f"GPS outage of leader {o.agent} ends"))
+    failed_from: dict[int, int] = {}
+    for e in faults.get("events", []):
+        if e["kind"] == "failure":
+            failed_from[e["agent"]] = e["step"]
+            lines.append((e["time_s"], "ERROR", f"agent {e['agent']} fails ({e['mode']})"))
+        elif e["kind"] == "detection":
+            what = "false alarm" if e.get("false_alarm") else f"{e['delay_s']:.2f} s after its failure"
+            lines.append((e["time_s"], "WARN", f"agent {e['agent']} detected as failed ({what})"))
+        else:
+            new = ", ".join(f"{k} -> {v}" for k, v in e.get("in_neighbors", {}).items())
+            lines.append((e["time_s"], "INFO", f"agent {e['agent']} excluded; new in-neighbours: {new}"))
+    for time_s, level, text in sorted(lines):
+        k = min(int(round(time_s / dt)), res.t.size - 1)
+        rec.set_time("sim_time", duration=float(res.t[k]))
+        rec.set_time("step", sequence=k)
+        rec.log("run/faults", rr.TextLog(text, level=level))
+    rec.reset_time()
+    for agent, k0 in failed_from.items():  # the ring follows the agent (a frozen sensor's robot still moves)
+        steps = ctx.sampling.map_steps[ctx.sampling.map_steps >= k0]
+        if not steps.size:
+            continue
+        rec.send_columns(
+            f"world/faults/failed/{agent}", ctx.columns(steps),
+            rr.Points2D.columns(positions=res.r[steps, row[agent]], radii=[scenario.safety.epsilon] * steps.size),
+        )  # fmt: skip
+        rec.log(
+            f"world/faults/failed/{agent}",
+            rr.Points2D.from_fields(colors=[FAULT_COLOR], labels=[f"{agent} failed"], show_labels=True),
+            static=True,
+        )  # fmt: skip
+    if scenario.faults.gps_outages:
+        L = ctx.setup.formation.leader_index
+        sigma = np.sqrt(np.maximum(res.P[:, L, 0, 0], 0.0))
+        style = rr.SeriesLines(names=[f"leader {int(i)} σ [m]" for i in ids[L]], colors=ctx.colors[L])
+        _series(rec, ctx.index, "plots/faults/leader_position_std", sigma, style)
+
+
 STREAMS: tuple[Callable[[rr.RecordingStream, Context], None], ...] = (
     log_world_frame,
     log_documents,
@@ -804,6 +858,7 @@ STREAMS: tuple[Callable[[rr.RecordingStream, Context], None], ...] = (
     log_nees,
     log_safety,
     log_cameras,
+    log_faults,
 )
 
 
@@ -828,14 +883,17 @@ def safety_axes(result: EpisodeResult) -> dict[str, tuple[float, float]]:
     return ranges
 
 
-def default_blueprint(cameras: bool = False, safety: Mapping[str, tuple[float, float]] | None = None) -> rrb.Blueprint:
+def default_blueprint(
+    cameras: bool = False, safety: Mapping[str, tuple[float, float]] | None = None, faults: bool = False
+) -> rrb.Blueprint:
     """A map of the world, x right and y up (:data:`WORLD_UP`; paths drawn as trails), beside tabs of time
     series and the run's documents; ``sim_time`` is the timeline shown.
 
     The per-agent error plots have no legend (ten names would cover the curves): each series is named
     ``agent <id>`` (on hover) and drawn in the agent's colour, as on the map. The safety margins are three
     plots whose names say what their thin threshold line is (``safety``: their y ranges, from
-    :func:`safety_axes`, from 0). With ``cameras``, a tab of the MuJoCo camera views joins the time series.
+    :func:`safety_axes`, from 0). With ``cameras``, a tab of the MuJoCo camera views joins the time series;
+    with ``faults``, a tab of the fault log and the leaders' position uncertainty (:func:`log_faults`).
     """
     trail = _trail("sim_time", "step")
     world = rrb.Spatial2DView(
@@ -870,6 +928,17 @@ def default_blueprint(cameras: bool = False, safety: Mapping[str, tuple[float, f
                     )
                 ]
                 if cameras
+                else []
+            ),  # fmt: skip
+            *(
+                [
+                    rrb.Vertical(
+                        rrb.TextLogView(name="fault log", origin="run/faults"),
+                        rrb.TimeSeriesView(name="leaders' position σ [m]", origin="plots/faults"),
+                        name="faults",
+                    )
+                ]
+                if faults
                 else []
             ),  # fmt: skip
         ),
@@ -953,7 +1022,9 @@ def record_episode(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     ctx = _context(setup, result, summary, measured, lidar, ellipse_scale)
-    blueprint = default_blueprint(cameras=result.frames is not None, safety=safety_axes(result))
+    blueprint = default_blueprint(
+        cameras=result.frames is not None, safety=safety_axes(result), faults=bool(result.faults)
+    )
     with atomic_path(path) as tmp:
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
         rec.save(str(tmp), default_blueprint=blueprint)
@@ -1288,7 +1359,9 @@ def spawn_episode(
     ctx = _context(setup, result, summary, measured, lidar)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
     try:
-        blueprint = default_blueprint(cameras=result.frames is not None, safety=safety_axes(result))
+        blueprint = default_blueprint(
+        cameras=result.frames is not None, safety=safety_axes(result), faults=bool(result.faults)
+    )
         rr.spawn(port=VIEWER_PORT, executable_path=viewer_executable(), default_blueprint=blueprint, recording=rec)
     except Exception as err:  # the bindings raise assorted errors with paragraphs of advice; keep the first line
         first = " ".join(str(err).split()).split(". ")[0].rstrip(".")
