@@ -72,6 +72,13 @@ every azimuth an observer takes in one scan shares that heading's error: with ``
 stacked R of a batch holds ``compass_std²`` on every azimuth and between the azimuths of measurements with
 the same observer (the ``batch`` method only; ``sequential`` updates cannot represent the correlation).
 
+A leader without a fix at a step (a NaN row of ``gps_r``: a GPS outage) cannot anchor anything: the relative
+measurements of that step in which it is observer or target are left out of the update and counted
+(``unanchored``); the others are folded in as usual. The filter takes every batch as taken at the step it
+is delivered; late measurements (``RangeAzimuth.taken`` other than ``Measurements.step``) are refused with a
+``ValueError``: wrap the filter in :class:`estimator.replay.LateMeasurementBuffer`, which re-runs it from
+the step they were taken with :meth:`CooperativeEKF.checkpoint` and :meth:`CooperativeEKF.rewind`.
+
 Each measurement is gated on its own normalized innovation squared ``NIS = yᵀ S⁻¹ y`` (2-D, computed with
 the prior P of the update): it is rejected when NIS exceeds the chi-square(2) quantile of
 ``gate_probability``.
@@ -97,6 +104,7 @@ update of the same nine measurements (the ratio is in ``bench/README.md``).
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -193,12 +201,15 @@ class CooperativeEKF:
         Measurements rejected because their innovation covariance S was not positive definite (the NIS is
         then meaningless). Never happens with ``joint``, ``naive`` or the conservative ``joint_sparse``; it
         does with ``truncation="plain"`` once zeroing blocks has made P indefinite. ``used + gated +
-        indefinite`` counts every measurement that involves a follower.
+        indefinite + unanchored`` counts every measurement that involves a follower.
+    unanchored : int
+        Measurements left out because a leader they involve had no GPS fix at their step (module docstring).
     nis : (M,) float
-        NIS of each measurement of the last update with relative measurements (NaN for a measurement that
-        involves no follower); ``nis_history`` is the list of them, one per such update.
+        NIS of each anchored measurement of the last update with relative measurements (NaN for a
+        measurement that involves no follower; :meth:`innovations` names their observers and targets);
+        ``nis_history`` is the list of them, one per update that folded anchored measurements in.
     accepted : (M,) bool
-        Which measurements of the last update passed the gate.
+        Which of them passed the gate.
     sigma_max_obs : float
         The paper's observer check ``σ_max(A_OBS)``, ``A_OBS = F - K_CL C_CL`` over the stacked follower
         state for the measurements folded in at the last update (``K_CL C_CL = I - Π (I - K_m H_m)`` for
@@ -294,6 +305,7 @@ class CooperativeEKF:
         self._ekf = ExtendedKalmanFilter(dim_x=self.n, dim_z=2) if update_method == "sequential" else None
         self.x: NDArray[np.float64] | None = None
         self.P: NDArray[np.float64] | None = None
+        self._episode = 0  # counts resets, so that a checkpoint of an earlier episode is refused
 
     # ------------------------------------------------------------------------------------------------------
     # set-up
@@ -356,11 +368,14 @@ class CooperativeEKF:
         self.P = np.diag(self._P0_diag)
         self.leaders.reset(r0[self.leader_index], v0[self.leader_index], rng)
         self._gps_r = self.leaders.r.copy()  # the anchor of relative measurements until the first fix
+        self._episode += 1
         self.used = 0
         self.gated = 0
         self.indefinite = 0
+        self.unanchored = 0
         self.nis = np.empty(0)
         self.accepted = np.empty(0, dtype=bool)
+        self._innovation_rows = (np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64))
         self.nis_history: list[NDArray[np.float64]] = []
         self.sigma_max_obs = np.nan
         self.sigma_max_obs_history: list[float] = []
@@ -395,7 +410,15 @@ class CooperativeEKF:
         Parameters
         ----------
         measurements : Measurements
-            ``gps_r`` : (L, 2) in ``leader_index`` order; ``relative``: a RangeAzimuth batch or None.
+            ``gps_r`` : (L, 2) [m] in ``leader_index`` order, a NaN row for a leader without a fix;
+            ``relative``: a RangeAzimuth batch taken at this step, or None. Measurements anchored on a
+            leader without a fix are left out and counted in ``unanchored``.
+
+        Raises
+        ------
+        ValueError
+            On a wrong shape, an observer or target row out of range, an agent measuring itself, or a late
+            measurement (``relative.taken`` other than ``measurements.step``: see :mod:`estimator.replay`).
         """
         self._check_ready()
         if not isinstance(measurements, Measurements):
@@ -416,6 +439,23 @@ class CooperativeEKF:
             raise ValueError(f"relative: observer/target rows must be in [0, {self.n_agents})")
         if np.any(obs == tgt):
             raise ValueError("relative: an agent cannot measure itself (observer == target)")
+        if rel.taken is not None and measurements.step is not None and np.any(rel.taken != measurements.step):
+            raise ValueError(
+                f"relative: measurements taken at other steps than step {measurements.step} (late): this filter "
+                "folds a batch in at the step it is delivered; wrap it in estimator.replay.LateMeasurementBuffer"
+            )
+        no_fix = np.isnan(gps_r).any(axis=1)
+        if no_fix.any():  # a GPS outage: nothing can be anchored on that leader at this step
+            unfixed = np.zeros(self.n_agents, dtype=bool)
+            unfixed[self.leader_index[no_fix]] = True
+            anchored = ~(unfixed[obs] | unfixed[tgt])
+            self.unanchored += int(obs.size - anchored.sum())
+            obs, tgt, z = obs[anchored], tgt[anchored], z[anchored]
+            if obs.size == 0:  # nothing left to fold in: no NIS, no observer check for this step
+                self.nis, self.accepted = np.empty(0), np.empty(0, dtype=bool)
+                self._innovation_rows = (obs, tgt)
+                return
+        self._innovation_rows = (obs, tgt)
         if self.update_method == "batch":
             KH = self._update_batch(obs, tgt, z)
         else:
@@ -446,15 +486,101 @@ class CooperativeEKF:
         return Estimate(r, v, P)
 
     def stats(self) -> dict[str, Any]:
-        """Measurements used, gated and rejected as indefinite, and the paper's observer check over updates."""
+        """Measurements used, gated, rejected as indefinite and unanchored; the paper's observer check.
+
+        ``measurements.unanchored`` is present only when a GPS outage left measurements out, so that the
+        summary of a run without outages keeps its keys (``tests/golden/``).
+        """
         history = np.asarray(self.sigma_max_obs_history, dtype=np.float64)
+        counts = {"used": int(self.used), "gated": int(self.gated), "indefinite": int(self.indefinite)}
+        if self.unanchored:
+            counts["unanchored"] = int(self.unanchored)
         return {
-            "measurements": {"used": int(self.used), "gated": int(self.gated), "indefinite": int(self.indefinite)},
+            "measurements": counts,
             "sigma_max_obs": {
                 "mean": float(history.mean()) if history.size else None,
                 "max": float(history.max()) if history.size else None,
             },
         }
+
+    def innovations(self) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+        """The anchored measurements of the last update with relative measurements and their NIS.
+
+        Returns
+        -------
+        observer, target : (M,) int
+            Rows (id order) of each measurement's observer and target; measurements left out for want of a
+            GPS fix are absent (all of them, M = 0, when none could be anchored).
+        nis : (M,) float
+            Its normalized innovation squared with the prior P of the update (``nis``); NaN for a
+            measurement that involves no follower. Empty before the first relative measurement.
+        """
+        self._check_ready()
+        observer, target = self._innovation_rows
+        return observer.copy(), target.copy(), self.nis.copy()
+
+    def checkpoint(self) -> EKFCheckpoint:
+        """A copy of everything :meth:`update` and :meth:`predict` change, for :meth:`rewind`.
+
+        Copies x, P, the leaders' filters, the last fixes, the counters, the last update's NIS and the
+        lengths of the history lists (their entries are never changed once appended); caches are not
+        copied (they depend on the configuration only). Costs one copy of P.
+
+        Returns
+        -------
+        EKFCheckpoint
+            Opaque; valid for this filter until its next :meth:`reset`.
+        """
+        self._check_ready()
+        lead = self.leaders
+        return EKFCheckpoint(
+            owner=self,
+            episode=self._episode,
+            x=self.x.copy(),
+            P=self.P.copy(),
+            leader_r=lead.r.copy(),
+            leader_v=lead.v.copy(),
+            leader_P=lead.P.copy(),
+            leader_counts=(lead.fixes, lead.missed),
+            gps_r=self._gps_r.copy(),
+            F_last=self._F_last,  # a cached model, never written in place
+            counts=(self.used, self.gated, self.indefinite, self.unanchored),
+            nis=self.nis.copy(),
+            accepted=self.accepted.copy(),
+            innovation_rows=(self._innovation_rows[0].copy(), self._innovation_rows[1].copy()),
+            sigma_max_obs=self.sigma_max_obs,
+            history_lengths=(len(self.nis_history), len(self.sigma_max_obs_history)),
+        )
+
+    def rewind(self, checkpoint: EKFCheckpoint) -> None:
+        """Restore the state saved by :meth:`checkpoint` exactly; the history lists are cut back to it.
+
+        The checkpoint stays valid: it can be rewound to again (its arrays are copied, not taken over).
+
+        Raises
+        ------
+        ValueError
+            When the checkpoint is another filter's, or of an episode before the last :meth:`reset`.
+        """
+        self._check_ready()
+        if not isinstance(checkpoint, EKFCheckpoint) or checkpoint.owner is not self:
+            raise ValueError("rewind: not a checkpoint of this filter")
+        if checkpoint.episode != self._episode:
+            raise ValueError("rewind: the checkpoint is of an earlier episode (taken before the last reset)")
+        cp, lead = checkpoint, self.leaders
+        self.x, self.P = cp.x.copy(), cp.P.copy()
+        lead.r, lead.v, lead.P = cp.leader_r.copy(), cp.leader_v.copy(), cp.leader_P.copy()
+        lead.fixes, lead.missed = cp.leader_counts
+        self._gps_r = cp.gps_r.copy()
+        self._F_last = cp.F_last
+        self.used, self.gated, self.indefinite, self.unanchored = cp.counts
+        self.nis, self.accepted = cp.nis.copy(), cp.accepted.copy()
+        self._innovation_rows = (cp.innovation_rows[0].copy(), cp.innovation_rows[1].copy())
+        self.sigma_max_obs = cp.sigma_max_obs
+        n_nis, n_sigma = cp.history_lengths
+        if len(self.nis_history) < n_nis or len(self.sigma_max_obs_history) < n_sigma:
+            raise ValueError("rewind: the filter's history is shorter than the checkpoint's (rewound past it)")
+        del self.nis_history[n_nis:], self.sigma_max_obs_history[n_sigma:]
 
     # ------------------------------------------------------------------------------------------------------
     # helpers shared by both update methods
@@ -616,6 +742,31 @@ class CooperativeEKF:
         self.x, self.P = ekf.x.copy(), ekf.P.copy()
         self.nis, self.accepted = nis, accepted
         return self._I - product
+
+
+@dataclass(frozen=True, eq=False)
+class EKFCheckpoint:
+    """The mutable state of a :class:`CooperativeEKF` at one time (:meth:`CooperativeEKF.checkpoint`).
+
+    Opaque: only :meth:`CooperativeEKF.rewind` of the same filter, in the same episode, reads it.
+    """
+
+    owner: CooperativeEKF
+    episode: int
+    x: NDArray[np.float64]
+    P: NDArray[np.float64]
+    leader_r: NDArray[np.float64]
+    leader_v: NDArray[np.float64]
+    leader_P: NDArray[np.float64]
+    leader_counts: tuple[int, int]  # fixes, missed
+    gps_r: NDArray[np.float64]
+    F_last: NDArray[np.float64]
+    counts: tuple[int, int, int, int]  # used, gated, indefinite, unanchored
+    nis: NDArray[np.float64]
+    accepted: NDArray[np.bool_]
+    innovation_rows: tuple[NDArray[np.int64], NDArray[np.int64]]
+    sigma_max_obs: float
+    history_lengths: tuple[int, int]  # nis_history, sigma_max_obs_history
 
 
 def _positive_definite_2d(S: NDArray[np.float64]) -> NDArray[np.bool_]:

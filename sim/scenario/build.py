@@ -451,7 +451,7 @@ def add_faults(
 ) -> tuple[Estimator, Any]:
     """Put the ``[faults]`` channel between sensors and estimator, wrap the estimator to re-run late
     measurements, and make the failure schedule (None without failures)."""
-    from sim.faults.channels import FaultChannel, steps_of
+    from sim.faults.channels import FaultChannel
     from sim.faults.schedule import FailureSchedule
 
     faults, formation, dt = scenario.faults, setup.formation, scenario.time.dt
@@ -462,9 +462,9 @@ def add_faults(
             broadcasts=scenario.estimator.kind in BROADCAST_KINDS,
         )  # fmt: skip
         if faults.latency_s[1] > 0:
-            from estimator.replay import LateMeasurementBuffer
+            from estimator.replay import LateMeasurementBuffer, horizon_for_latency
 
-            estimator = LateMeasurementBuffer(estimator, horizon_steps=steps_of(faults.latency_s[1], dt) + 1)
+            estimator = LateMeasurementBuffer(estimator, horizon_for_latency(faults.latency_s[1], dt))
     if not faults.failures:
         return estimator, None
     detector = None
