@@ -32,7 +32,44 @@ update (``ω`` plays no role). In ``ci`` a measurement of an anchor is fused exa
 error is independent of the observer's (as CoLo's LS-CI does).
 
 Gating: a measurement is rejected when its NIS ``yᵀ S⁻¹ y``, with ``S = H (P_i + P_d) Hᵀ + R_i + R_d``,
-exceeds the chi-square(2) gate.
+exceeds the chi-square(2) gate (:meth:`SplitCIFollowers.innovations`: the NIS of the last update's measurements).
+
+**Imperfect communication** (:class:`SplitCIFollowers` with ``broadcast_horizon_steps`` > 0). Broadcasts
+may be lost or late: a measurement then comes with the age ``a`` in steps of the newest copy of its target's
+broadcast that the observer holds (``RangeAzimuth.copy_age``, filled by the channel). ``a = 0`` is this
+step's broadcast, fused in waves as above. A copy of age ``a >= 1`` was broadcast at step ``k - a`` once its
+sender had fused that step's measurements, together with the command ``u`` the sender computed from that
+estimate and applied next; every filter keeps the last ``broadcast_horizon_steps`` broadcasts of every agent
+(a follower's ``[x, y, vx, vy]`` and ``P_i + P_d``, a leader's GPS-filter ``[r, v]`` and covariance; memory
+O(agents x horizon)). The receiver fuses the newest copy it has, its age accounted for by prediction with the
+double integrator, the command held (:meth:`SplitCIFollowers.predicted_copies`)::
+
+    x_a = F^a x + Σ_{i<a} F^i G u,    P_a = F^a P F^aᵀ + Σ_{i<a} F^i Q F^iᵀ + U_a.
+
+``U_a`` covers the sender's later commands, which the receiver does not know: holding ``u(k - a)`` adds the
+error ``Σ_{j=1}^{a-1} F^{a-1-j} G δ_j``, ``δ_j = u(k - a + j) - u(k - a)``. Take each one-step change of a
+command to have covariance at most ``σ_Δu² I`` (``broadcast_input_change_std``), correlated across steps in
+any way. A sum of m vectors correlated in any way has covariance at most m times the sum of their
+covariances (``(Σ X_j)(Σ X_j)ᵀ <= m Σ X_j X_jᵀ``, Cauchy-Schwarz), so ``cov δ_j <= j² σ_Δu² I`` and::
+
+    U_a = (a - 1) σ_Δu² Σ_{j=1}^{a-1} j² F^{a-1-j} G Gᵀ F^{a-1-j}ᵀ      (U_1 = 0: the copy carries its command).
+
+The command change is counted as uncorrelated with the copy's own error and the process noise: a model
+assumption (the commands react to the estimates), whose outcome ``tests/test_broadcast_faults.py`` checks
+by Monte Carlo.
+
+A predicted copy's whole error counts as possibly correlated with the receiver's (it enters R_d, as a
+neighbour's error does). This holds for a leader's copy too, for two reasons. Predicted, it is the leader's
+GPS-filter estimate, which carries the errors of earlier fixes (and the process noise since) that the
+receiver may already have fused, through earlier copies or through its neighbours. And while no newer copy
+arrives the receiver fuses the same copy again at every step, one step older each time: no part of it is
+new to the receiver the second time, so none may count as independent (CI stays consistent when the same
+estimate is fused twice; a Kalman update would not). Only this step's raw fix, fused once, is an
+independent anchor. A measurement whose observer holds no copy (``copy_age = -1``) or only one older than
+the horizon is not fused, and is counted (:meth:`SplitCIFollowers.stats`, ``broadcast``). A leader without
+a fix this step (a NaN row of ``gps_r``) broadcasts its GPS filter's prediction, all of it dependent; a
+measurement of it that would use this step's copy has no fix to be anchored on and is left out (counted,
+``measurements.unanchored``).
 """
 
 from __future__ import annotations
@@ -46,7 +83,7 @@ from estimator import models
 from estimator.base import Estimate, InitialState, Motion
 from estimator.covariance import gate_threshold, nis_2d
 from estimator.leaders import LeaderTracker
-from estimator.measurements import Measurements
+from estimator.measurements import Measurements, RangeAzimuth
 from estimator.unicycle import check_fixes, check_landmarks, check_relative, check_start, compound, compound_jacobians
 
 KINDS = ("decentralized", "ci")
@@ -222,11 +259,17 @@ def _best_omega(P_i, P_d, H, R_i, R_d) -> NDArray[np.int64]:
     return np.argmin(np.where(valid, ratio, np.inf), axis=0)
 
 
-def _waves(observer: NDArray[np.int64], target: NDArray[np.int64], row: NDArray[np.int64]) -> list[NDArray[np.int64]]:
+def _waves(
+    observer: NDArray[np.int64],
+    target: NDArray[np.int64],
+    row: NDArray[np.int64],
+    fixed: NDArray[np.bool_] | None = None,
+) -> list[NDArray[np.int64]]:
     """Measurement indices in waves: a measurement waits until its target has fused its own measurements.
 
-    First the measurements of anchors (leaders: ``row < 0``), then, wave after wave, those whose target has
-    nothing left to fuse, so that each observer fuses its targets' estimates of this time, as each target
+    First the measurements of anchors (leaders: ``row < 0``) and those marked ``fixed`` (fused with an older
+    copy of the target, which this step's fusions do not change), then, wave after wave, those whose target
+    has nothing left to fuse, so that each observer fuses its targets' estimates of this time, as each target
     broadcasts once it is done. Agents that measure each other in a cycle are fused together in the last wave
     with what they had.
     """
@@ -235,7 +278,7 @@ def _waves(observer: NDArray[np.int64], target: NDArray[np.int64], row: NDArray[
     while pending.any():
         busy = np.zeros(row.size, dtype=bool)
         busy[observer[pending]] = True  # agents that still have measurements to fuse
-        ready = pending & ~busy[target]
+        ready = pending & ~busy[target] if fixed is None else pending & (~busy[target] | fixed)
         if not ready.any():  # a cycle: fuse what is left with the current broadcasts
             ready = pending.copy()
         waves.append(np.flatnonzero(ready))
@@ -253,12 +296,42 @@ def _rounds(observer: NDArray[np.int64]) -> list[NDArray[np.int64]]:
     return [np.flatnonzero(rank == k) for k in range(int(rank.max(initial=-1)) + 1)]
 
 
+def _copy_prediction(
+    dt: float, horizon: int, process_accel_std: float, input_change_std: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """What predicting a broadcast copy by ``a = 0 .. horizon`` steps takes (module docstring).
+
+    Returns
+    -------
+    Phi : (horizon + 1, 4, 4) float
+        ``F^a``.
+    Gamma : (horizon + 1, 4, 2) float, [s², s]
+        ``Σ_{i<a} F^i G``: the response to the held command.
+    Q : (horizon + 1, 4, 4) float, [m², m²/s, m²/s²]
+        ``Σ_{i<a} F^i Q F^iᵀ + U_a``: the process noise and the unknown command changes.
+    """
+    F, G = models.double_integrator(dt)
+    Q = models.double_integrator_Q(dt, process_accel_std)
+    GG = G @ G.T
+    Phi, Gamma = np.empty((horizon + 1, 4, 4)), np.zeros((horizon + 1, 4, 2))
+    noise, W = np.zeros((horizon + 1, 4, 4)), np.zeros((horizon + 1, 4, 4))
+    Phi[0] = np.eye(4)
+    for a in range(1, horizon + 1):  # recursions of the sums (one pass over the ages, in the constructor)
+        Phi[a] = F @ Phi[a - 1]
+        Gamma[a] = F @ Gamma[a - 1] + G
+        noise[a] = F @ noise[a - 1] @ F.T + Q
+        W[a] = F @ W[a - 1] @ F.T + (a - 1) ** 2 * GG  # Σ_{j=1}^{a-1} j² F^{a-1-j} G Gᵀ F^{a-1-j}ᵀ
+    terms = np.maximum(np.arange(horizon + 1) - 1, 0)[:, None, None]  # a - 1 correlated terms
+    return Phi, Gamma, _sym(noise + terms * input_change_std**2 * W)
+
+
 class SplitCIFollowers:
     """Per-follower double-integrator filters fused by split CI (``decentralized``) or CI (``ci``).
 
     The :class:`estimator.base.Estimator` of the episode loop. Leaders localise with their own GPS filters
     (:class:`estimator.leaders.LeaderTracker`) and broadcast their latest fix, an anchor whose noise
-    ``gps_std² I`` is independent of everything.
+    ``gps_std² I`` is independent of everything. Broadcasts that arrive late or not at all
+    (``RangeAzimuth.copy_age``) are fused as predicted copies (module docstring, "Imperfect communication").
 
     Parameters
     ----------
@@ -269,6 +342,14 @@ class SplitCIFollowers:
     compiled : bool
         Fuse with the compiled kernel (``estimator/split_ci_kernel.py``, the default) or with the numpy
         reference (:meth:`_fuse`); the two agree to rounding (``tests/test_split_ci.py``).
+    broadcast_horizon_steps : int
+        How many past broadcasts of every agent are kept (>= 0): the oldest copy that can still be fused, in
+        steps. 0 (the default): only this step's broadcasts are, and nothing is kept; a measurement with an
+        older copy is counted and left out.
+    broadcast_input_change_std : float or None
+        σ_Δu [m/s²] (>= 0): a bound on the standard deviation, per axis, of the change of an agent's command
+        over one step, which sizes the inflation ``U_a`` of a predicted copy (module docstring). Needed when
+        ``broadcast_horizon_steps`` > 0.
 
     Attributes
     ----------
@@ -277,6 +358,10 @@ class SplitCIFollowers:
     P_i, P_d : (n_f, 4, 4) float
         The independent and dependent parts of each follower's covariance.
     used, gated : int
+        Measurements fused, and rejected by the gate.
+    unanchored, no_copy, expired, stale_fused : int
+        Measurements left out: of a leader without a fix this step; without a copy of the target's broadcast;
+        with only a copy older than the horizon. Measurements fused with a predicted (older) copy.
     omega : list of (M,) float arrays
         The ω of every fused measurement, one array per fusion round.
     """
@@ -298,6 +383,8 @@ class SplitCIFollowers:
         initial_velocity_std: float,
         gate_probability: float | None,
         compiled: bool = True,
+        broadcast_horizon_steps: int = 0,
+        broadcast_input_change_std: float | None = None,
     ) -> None:
         if kind not in KINDS:
             raise ValueError(f"unknown filter kind {kind!r}; valid kinds: {', '.join(KINDS)}")
@@ -325,6 +412,17 @@ class SplitCIFollowers:
             self.leader_index.size, process_accel_std=self._sigma_accel, gps_std=self.gps_std,
             initial_position_std=sp, initial_velocity_std=sv,
         )  # fmt: skip
+        horizon = broadcast_horizon_steps
+        if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 0:
+            raise ValueError(f"broadcast_horizon_steps must be an integer >= 0, got {horizon!r}")
+        self.broadcast_horizon_steps = int(horizon)
+        if self.broadcast_horizon_steps and broadcast_input_change_std is None:
+            raise ValueError("broadcast_input_change_std is needed when broadcast_horizon_steps > 0")
+        change = 0.0 if broadcast_input_change_std is None else broadcast_input_change_std
+        self.broadcast_input_change_std = models.positive(change, "broadcast_input_change_std", allow_zero=True)
+        self._copy_Phi, self._copy_Gamma, self._copy_Q = _copy_prediction(
+            self._dt, self.broadcast_horizon_steps, self._sigma_accel, self.broadcast_input_change_std
+        )
         self.x: NDArray[np.float64] | None = None
 
     # ------------------------------------------------------------------------------------------------------
@@ -343,14 +441,25 @@ class SplitCIFollowers:
         self.leaders.reset(r0[self.leader_index], v0[self.leader_index], rng)
         self._fix = self.leaders.r.copy()
         self.used = self.gated = 0
+        self.unanchored = self.no_copy = self.expired = self.stale_fused = 0
+        self._age_sum = self._age_count = self._age_max = 0
         self.omega: list[NDArray[np.float64]] = []
+        # the broadcasts of the last ``broadcast_horizon_steps`` steps, a ring indexed by step % horizon
+        H, N = self.broadcast_horizon_steps, self.n_agents
+        self._sent_x, self._sent_P, self._sent_u = np.zeros((H, N, 4)), np.zeros((H, N, 4, 4)), np.zeros((H, N, 2))
+        self._step = 0  # updates since reset: the step of the next update
+        empty = np.empty(0, dtype=np.int64)
+        self._innovations = (empty, empty, np.empty(0))
 
     def _check_ready(self) -> None:
         if self.x is None:
             raise RuntimeError("reset() the filter before using it")
 
     def predict(self, motion: Motion) -> None:
-        """Each follower with its own input: ``x⁻ = F x + G u``; ``P_i⁻ = F P_i Fᵀ + Q``, ``P_d⁻ = F P_d Fᵀ``."""
+        """Each follower with its own input: ``x⁻ = F x + G u``; ``P_i⁻ = F P_i Fᵀ + Q``, ``P_d⁻ = F P_d Fᵀ``.
+
+        The inputs join the last broadcasts (each agent's command goes out with the estimate it came from).
+        """
         self._check_ready()
         u = np.asarray(motion.u, dtype=np.float64)
         if u.shape != (self.n_agents, 2):
@@ -361,17 +470,84 @@ class SplitCIFollowers:
         # process noise is each agent's own: independent (for CI, counted as dependent like everything)
         self.P_i, self.P_d = _propagate(self.P_i, self.P_d, F, Q, self.name == "decentralized")
         self.leaders.predict(u[self.leader_index], motion.dt)
+        if self.broadcast_horizon_steps and self._step:
+            self._sent_u[(self._step - 1) % self.broadcast_horizon_steps] = u
 
     def broadcasts(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """What every agent broadcasts now: position (N, 2) [m] and its covariance split (N, 2, 2) [m²].
 
-        Followers: their estimate; leaders: their latest GPS fix, with independent noise ``gps_std² I``.
+        Followers: their estimate; leaders: their latest GPS fix, with independent noise ``gps_std² I``, or,
+        without a fix this step, their GPS filter's position and its covariance, all of it dependent.
         """
         N, F, L = self.n_agents, self.follower_index, self.leader_index
         p, C_i, C_d = np.empty((N, 2)), np.zeros((N, 2, 2)), np.zeros((N, 2, 2))
         p[F], C_i[F], C_d[F] = self.x[:, :2], self.P_i[:, :2, :2], self.P_d[:, :2, :2]
         p[L], C_i[L] = self._fix, self.gps_std**2 * np.eye(2)
+        lost = np.isnan(self._fix).any(axis=1)
+        if lost.any():
+            p[L[lost]], C_i[L[lost]] = self.leaders.r[lost], 0.0
+            C_d[L[lost]] = self.leaders.position_covariances()[lost]
         return p, C_i, C_d
+
+    def predicted_copies(self, target: ArrayLike, age: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Older broadcasts of agents, predicted to the step of the next update (module docstring).
+
+        Within :meth:`update`, to the step being updated.
+
+        Parameters
+        ----------
+        target : (M,) int
+            Agent rows (id order).
+        age : (M,) int
+            How many steps before that step each copy was broadcast, in ``1 .. broadcast_horizon_steps`` and
+            at most the number of updates since ``reset``.
+
+        Returns
+        -------
+        x : (M, 4) float, [m, m, m/s, m/s]
+            ``F^a x + Σ_{i<a} F^i G u`` of the copy's state and command.
+        P : (M, 4, 4) float
+            ``F^a P F^aᵀ + Σ_{i<a} F^i Q F^iᵀ + U_a``: all of it possibly correlated with the receiver.
+        """
+        self._check_ready()
+        t, a = np.asarray(target, dtype=np.int64), np.asarray(age, dtype=np.int64)
+        if t.ndim != 1 or a.shape != t.shape:
+            raise ValueError(f"target (M,) and age (M,) expected, got {t.shape} and {a.shape}")
+        if np.any((t < 0) | (t >= self.n_agents)):
+            raise ValueError(f"target: agent rows in 0..{self.n_agents - 1} expected")
+        held = min(self.broadcast_horizon_steps, self._step)
+        if np.any((a < 1) | (a > held)):
+            raise ValueError(f"age: 1..{held} expected (the broadcasts kept), got {a.min()}..{a.max()}")
+        slot = (self._step - a) % self.broadcast_horizon_steps
+        Phi = self._copy_Phi[a]
+        x = np.einsum("mij,mj->mi", Phi, self._sent_x[slot, t]) + np.einsum(
+            "mij,mj->mi", self._copy_Gamma[a], self._sent_u[slot, t]
+        )
+        P = _sym(Phi @ self._sent_P[slot, t] @ np.swapaxes(Phi, -1, -2) + self._copy_Q[a])
+        return x, P
+
+    def _record_broadcasts(self) -> None:
+        """Keep what every agent broadcast after this update (its command joins in :meth:`predict`)."""
+        H = self.broadcast_horizon_steps
+        if H:
+            slot, F, L = self._step % H, self.follower_index, self.leader_index
+            self._sent_x[slot, F], self._sent_P[slot, F] = self.x, self.P_i + self.P_d
+            self._sent_x[slot, L] = np.concatenate([self.leaders.r, self.leaders.v], axis=1)
+            self._sent_P[slot, L] = np.kron(self.leaders.P, np.eye(2))  # [p, v] per axis -> [x, y, vx, vy]
+            self._sent_u[slot] = 0.0
+        self._step += 1
+
+    def _copy_ages(self, rel: RangeAzimuth) -> NDArray[np.int64]:
+        M = len(rel)
+        if rel.copy_age is None:
+            return np.zeros(M, dtype=np.int64)
+        age = np.asarray(rel.copy_age)
+        if age.dtype.kind not in "iu":
+            raise ValueError(f"copy_age: integers expected, got dtype {age.dtype}")
+        age = age.astype(np.int64)
+        if np.any(age < -1):
+            raise ValueError(f"copy_age: >= -1 expected (-1: no copy), got {int(age.min())}")
+        return age
 
     def update(self, measurements: Measurements) -> None:
         """Leaders' fixes into their own filters; each follower fuses its own measurements (module docstring)."""
@@ -380,54 +556,126 @@ class SplitCIFollowers:
         fix = np.asarray(measurements.gps_r, dtype=np.float64)
         if fix.shape != (L, 2):
             raise ValueError(f"gps_r: expected ({L}, 2), got {fix.shape}")
+        rel = measurements.relative
+        age_all = None if rel is None else self._copy_ages(rel)
         self._fix = fix.copy()
         self.leaders.update(fix)
-        rel = measurements.relative
         if rel is None or len(rel) == 0:
+            empty = np.empty(0, dtype=np.int64)
+            self._innovations = (empty, empty, np.empty(0))
+            self._record_broadcasts()
             return
-        obs, tgt = np.asarray(rel.observer, dtype=np.int64), np.asarray(rel.target, dtype=np.int64)
-        z = np.asarray(rel.z, dtype=np.float64)
-        keep = self._row[obs] >= 0  # leaders localise by GPS: what their lidars see enters no filter here
-        obs, tgt, z = obs[keep], tgt[keep], z[keep]
+        obs_all, tgt_all = np.asarray(rel.observer, dtype=np.int64), np.asarray(rel.target, dtype=np.int64)
+        nis_all = np.full(obs_all.size, np.nan)
+        self._innovations = (obs_all.copy(), tgt_all.copy(), nis_all)
+        keep = np.flatnonzero(self._row[obs_all] >= 0)  # leaders localise by GPS: their lidars enter no filter
+        obs, tgt = obs_all[keep], tgt_all[keep]
+        z, age = np.asarray(rel.z, dtype=np.float64)[keep], age_all[keep]
         if np.any(obs == tgt):
             raise ValueError("relative: an agent cannot measure itself (observer == target)")
+        no_fix = np.zeros(self.n_agents, dtype=bool)  # leaders without a fix this step
+        no_fix[self.leader_index] = np.isnan(self._fix).any(axis=1)
+        left_out = [age < 0, age > min(self.broadcast_horizon_steps, self._step), (age == 0) & no_fix[tgt]]
+        self.no_copy += int(left_out[0].sum())
+        self.expired += int((left_out[1] & ~left_out[0]).sum())
+        self.unanchored += int(left_out[2].sum())
+        fusable = ~(left_out[0] | left_out[1] | left_out[2])
+        if not fusable.all():
+            keep, obs, tgt, z, age = keep[fusable], obs[fusable], tgt[fusable], z[fusable], age[fusable]
+        self._age_sum += int(age.sum())
+        self._age_count += age.size
+        self._age_max = max(self._age_max, int(age.max(initial=0)))
+        aged = age > 0
+        if aged.any():  # the older copies, predicted to now: fixed for this step, every error dependent
+            copy_x, copy_P = self.predicted_copies(tgt[aged], age[aged])
+            copy_p, copy_C = np.zeros((age.size, 2)), np.zeros((age.size, 2, 2))
+            copy_p[aged], copy_C[aged] = copy_x[:, :2], copy_P[:, :2, :2]
         fuse_group = self._fuse_compiled if self.compiled else self._fuse
-        for wave in _waves(obs, tgt, self._row):
+        for wave in _waves(obs, tgt, self._row, aged if aged.any() else None):
             p_b, Ci_b, Cd_b = self.broadcasts()  # the targets' current estimates
+            t = tgt[wave]
+            p, Ci, Cd = p_b[t], Ci_b[t], Cd_b[t]
+            # a leader's fix is an anchor, independent of the observer; a neighbour's estimate and any
+            # predicted copy are not (module docstring)
+            neighbour = self._row[t] >= 0
+            old = aged[wave]
+            if old.any():
+                p = np.where(old[:, None], copy_p[wave], p)
+                Ci = np.where(old[:, None, None], 0.0, Ci)
+                Cd = np.where(old[:, None, None], copy_C[wave], Cd)
+                neighbour = neighbour | old
             for group in _rounds(obs[wave]):
-                fuse_group(obs[wave][group], tgt[wave][group], z[wave][group], p_b, Ci_b, Cd_b)
+                g = wave[group]
+                nis_all[keep[g]] = fuse_group(obs[g], z[g], p[group], Ci[group], Cd[group], neighbour[group])
+        if aged.any():
+            with np.errstate(invalid="ignore"):
+                self.stale_fused += int((nis_all[keep[aged]] <= self.gate_threshold).sum())
+        self._record_broadcasts()
 
-    def _fuse_compiled(self, obs, tgt, z, p_b, Ci_b, Cd_b) -> None:
+    def innovations(self) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
+        """The NIS of the last update's relative measurements, in the order they were given.
+
+        Returns
+        -------
+        observer, target : (M,) int
+            Agent rows, as in ``Measurements.relative``.
+        nis : (M,) float
+            ``yᵀ S⁻¹ y`` (chi-square(2) for a consistent filter; computed before the gate, so a rejected
+            measurement has one too); NaN where nothing was computed: a leader's observation (no filter
+            here), no copy or an expired one, a leader without a fix.
+        """
+        self._check_ready()
+        observer, target, nis = self._innovations
+        return observer.copy(), target.copy(), nis.copy()
+
+    def _fuse_compiled(self, obs, z, p, Ci, Cd, neighbour) -> NDArray[np.float64]:
         """:meth:`_fuse` by the compiled kernel (``estimator/split_ci_kernel.py``), the same arithmetic."""
         from estimator.split_ci_kernel import fuse_round
 
         M = obs.size
-        omega, accept = np.empty(M), np.empty(M, dtype=np.bool_)
+        omega, accept, nis = np.empty(M), np.empty(M, dtype=np.bool_), np.empty(M)
         fuse_round(
-            self.x, self.P_i, self.P_d, self._row[obs], np.ascontiguousarray(p_b[tgt]),
-            np.ascontiguousarray(Ci_b[tgt]), np.ascontiguousarray(Cd_b[tgt]), self._row[tgt] >= 0,
-            np.ascontiguousarray(z), self.R, self._compass, self.name == "ci", self.gate_threshold, OMEGAS, _U, _V,
-            _VANDERMONDE_INV[self.x.shape[1]], _DET_S, _DET_R1, _PAIRS, omega, accept,
+            self.x, self.P_i, self.P_d, self._row[obs], np.ascontiguousarray(p), np.ascontiguousarray(Ci),
+            np.ascontiguousarray(Cd), np.ascontiguousarray(neighbour), np.ascontiguousarray(z), self.R,
+            self._compass, self.name == "ci", self.gate_threshold, OMEGAS, _U, _V, _VANDERMONDE_INV[self.x.shape[1]],
+            _DET_S, _DET_R1, _PAIRS, omega, accept, nis,
         )  # fmt: skip
         used = int(accept.sum())
         self.used += used
         self.gated += M - used
         if used:
             self.omega.append(omega[accept])
+        return nis
 
-    def _fuse(self, obs, tgt, z, p_b, Ci_b, Cd_b) -> None:
+    def _fuse(self, obs, z, p, Ci, Cd, neighbour) -> NDArray[np.float64]:
+        """Fuse a round of M measurements (no observer twice) of targets whose copies are given.
+
+        Parameters
+        ----------
+        obs : (M,) int
+            Observer rows.
+        z : (M, 2) float, [m, rad]
+        p : (M, 2) float, [m]; Ci, Cd : (M, 2, 2) float, [m²]
+            The copy of each target's broadcast: position and covariance split.
+        neighbour : (M,) bool
+            The copy's error may be correlated with the observer's (False: an anchor, this step's fix).
+
+        Returns
+        -------
+        (M,) float
+            The NIS of each measurement.
+        """
         k = self._row[obs]
         M = k.size
-        h, H_a, H_b = models.range_azimuth_linearized(self.x[k, :2], p_b[tgt])
+        h, H_a, H_b = models.range_azimuth_linearized(self.x[k, :2], p)
         y = models.range_azimuth_residual(z, h)
         H = np.zeros((M, 2, 4))
         H[:, :, :2] = H_a
         # the sensor's noise is independent of everything; a neighbour's whole error may be correlated with
         # the observer's prior (the observer fused its earlier broadcasts, and errors persist in time), while
         # an anchor's (a leader's fix) is independent of it
-        neighbour = self._row[tgt] >= 0
         Hb = H_b[:, None]
-        spread = Hb @ np.stack([Ci_b[tgt], Cd_b[tgt]], axis=1) @ np.swapaxes(Hb, -1, -2)
+        spread = Hb @ np.stack([Ci, Cd], axis=1) @ np.swapaxes(Hb, -1, -2)
         spread_i, spread_d = spread[:, 0], spread[:, 1]
         R_i = self.R + np.where(neighbour[:, None, None], 0.0, spread_i)
         R_d = self._compass + spread_d + np.where(neighbour[:, None, None], spread_i, 0.0)
@@ -439,17 +687,19 @@ class SplitCIFollowers:
             R_fresh = np.zeros((M, 2, 2))
         S = H @ (P_i + P_d) @ np.swapaxes(H, -1, -2) + R_i + R_d
         with np.errstate(invalid="ignore"):
-            accept = nis_2d(S, y) <= self.gate_threshold
+            nis = nis_2d(S, y)
+            accept = nis <= self.gate_threshold
         self.used += int(accept.sum())
         self.gated += int(M - accept.sum())
         if not accept.any():
-            return
+            return nis
         if not accept.all():
             a = np.flatnonzero(accept)
             k, P_i, P_d, H, y, R_i, R_d, R_fresh = k[a], P_i[a], P_d[a], H[a], y[a], R_i[a], R_d[a], R_fresh[a]
         x, P_i_post, P_d_post, omega = fuse(self.x[k], P_i, P_d, H, y, R_i, R_d, R_fresh)
         self.x[k], self.P_i[k], self.P_d[k] = x, P_i_post, P_d_post
         self.omega.append(omega)
+        return nis
 
     def estimate(self) -> Estimate:
         """Every follower's own estimate and position covariance; the leaders' from their GPS filters."""
@@ -461,16 +711,33 @@ class SplitCIFollowers:
         return Estimate(r, v, P)
 
     def stats(self) -> dict[str, Any]:
-        """Measurements used and gated, and the ω chosen (the observer check of the joint filter is not kept)."""
+        """Measurements used, gated and left out, the copies of broadcasts they used, and the ω chosen.
+
+        ``measurements``: ``used``, ``gated``, ``unanchored`` (of a leader without a fix this step),
+        ``indefinite`` (0: the observer check of the joint filter is not kept); ``broadcast``: ``no_copy``
+        and ``expired`` (left out: no copy of the target's broadcast, or only one older than the horizon),
+        ``stale_fused`` (fused with a predicted older copy), ``mean_age`` and ``max_age`` [steps] of the
+        copies of the measurements offered to the gate (None before any). Every follower's measurement is in
+        exactly one of used, gated, unanchored, no_copy and expired.
+        """
         omega = np.concatenate(self.omega) if self.omega else np.empty(0)
         return {
-            "measurements": {"used": int(self.used), "gated": int(self.gated), "indefinite": 0},
+            "measurements": {
+                "used": int(self.used), "gated": int(self.gated), "indefinite": 0, "unanchored": int(self.unanchored),
+            },
+            "broadcast": {
+                "no_copy": int(self.no_copy),
+                "expired": int(self.expired),
+                "stale_fused": int(self.stale_fused),
+                "mean_age": self._age_sum / self._age_count if self._age_count else None,
+                "max_age": int(self._age_max) if self._age_count else None,
+            },
             "sigma_max_obs": {"mean": None, "max": None},
             "omega": {
                 "mean": float(omega.mean()) if omega.size else None,
                 "exact_fraction": float(np.mean((omega == 0.0) | (omega == 1.0))) if omega.size else None,
             },
-        }
+        }  # fmt: skip
 
 
 class SplitCIUnicycle:

@@ -102,7 +102,7 @@ def _joseph(A, P, K, R, tmp, out, n):
 @_jit
 def fuse_round(
     x, P_i, P_d, rows, p_b, Ci_b, Cd_b, neighbour, z, R, compass, ci, gate, omegas, U, V, vinv, det_s, det_r1,
-    pairs, omega_out, accept_out,
+    pairs, omega_out, accept_out, nis_out,
 ):  # fmt: skip
     """Fuse M measurements (observers all distinct) into ``x``, ``P_i``, ``P_d`` in place.
 
@@ -113,9 +113,11 @@ def fuse_round(
     rows : (M,) int
         Follower position of each measurement's observer.
     p_b : (M, 2) float; Ci_b, Cd_b : (M, 2, 2) float
-        The target's broadcast position and its independent and dependent covariance parts.
+        The copy of the target's broadcast each measurement is fused with: position and its independent and
+        dependent covariance parts.
     neighbour : (M,) bool
-        The target is a follower (False: an anchor, a leader's fix).
+        The copy's error may be correlated with the observer's (a follower's estimate, or any predicted older
+        copy); False: an anchor, a leader's fix of this step.
     z : (M, 2) float
         Range [m] and world-frame azimuth [rad].
     R, compass : (2, 2) float
@@ -130,8 +132,9 @@ def fuse_round(
         Inverse of the Vandermonde matrix at u = 0 .. n-1 (increasing powers).
     det_s, det_r1 : (G, 8) float; pairs : (8, 2) int
         As ``estimator.split_ci._DET_S``, ``_DET_R1`` and ``_PAIRS``.
-    omega_out : (M,) float; accept_out : (M,) bool
-        Written: the ω chosen, and whether the gate let the measurement in.
+    omega_out : (M,) float; accept_out : (M,) bool; nis_out : (M,) float
+        Written: the ω chosen, whether the gate let the measurement in, and its NIS ``yᵀ S⁻¹ y`` (computed
+        before the gate, so a rejected measurement has one too).
     """
     n = x.shape[1]
     G = omegas.size
@@ -185,6 +188,7 @@ def fuse_round(
         S10 = A[1, 0] + C[1, 0] + Ri[1, 0] + Rd[1, 0]
         S11 = A[1, 1] + C[1, 1] + Ri[1, 1] + Rd[1, 1]
         nis = (S11 * y0 * y0 - (S01 + S10) * y0 * y1 + S00 * y1 * y1) / (S00 * S11 - S01 * S10)
+        nis_out[m] = nis
         if not nis <= gate:  # NaN fails too
             accept_out[m] = False
             omega_out[m] = np.nan

@@ -349,7 +349,7 @@ def make_estimator(setup: Setup, scenario: Scenario, plant: Plant) -> Estimator:
             follower_index=formation.follower_index, dt=scenario.time.dt, process_accel_std=noise.process_accel_std,
             range_std=noise.range_std, azimuth_std=noise.azimuth_std, gps_std=noise.gps_std, compass_std=compass,
             initial_position_std=est.initial_position_std, initial_velocity_std=est.initial_velocity_std,
-            gate_probability=gate,
+            gate_probability=gate, **broadcast_options(scenario),
         )  # fmt: skip
     return CooperativeEKF(
         est.kind,
@@ -368,6 +368,28 @@ def make_estimator(setup: Setup, scenario: Scenario, plant: Plant) -> Estimator:
         gate_probability=gate,
         measures=measures,
     )
+
+
+# A copy of a broadcast older than this many steps beyond the delay is discarded (counted, ``broadcast.expired``)
+# only after that many losses in a row, which happens with probability below this:
+BROADCAST_EXPIRY_PROBABILITY = 1e-6
+
+
+def broadcast_options(scenario: Scenario) -> dict[str, Any]:
+    """``SplitCIFollowers``' arguments for ``[faults] broadcast_*``: how many past broadcasts to keep (the
+    delay, plus the losses in a row that are more likely than :data:`BROADCAST_EXPIRY_PROBABILITY`) and the
+    bound on command changes; ``{}`` without broadcast faults (today's filter, bit for bit)."""
+    f, dt = scenario.faults, scenario.time.dt
+    if not (f.broadcast_loss_probability or f.broadcast_delay_s or f.communication_range_m):
+        return {}
+    from sim.faults.channels import steps_of
+
+    p = f.broadcast_loss_probability
+    losses = int(np.ceil(np.log(BROADCAST_EXPIRY_PROBABILITY) / np.log(p))) if p > 0 else 0
+    return {
+        "broadcast_horizon_steps": steps_of(f.broadcast_delay_s, dt) + losses + 1,
+        "broadcast_input_change_std": f.broadcast_input_change_std,
+    }
 
 
 @dataclass(frozen=True)
@@ -471,9 +493,9 @@ def add_faults(
     if scenario.estimator.kind != "truth":
         from estimator.fault_detection import NisDetector
 
-        detector = NisDetector(formation.n_agents, **detector_options(scenario))
+        detector = NisDetector(formation.n_agents, exempt=formation.leader_index)  # leaders: GPS anchors
     schedule = FailureSchedule(
         faults, agents=scenario.agents, formation=formation, kind=scenario.estimator.kind, dt=dt, plant=plant,
-        sensors=sensors, detector=detector,
+        sensors=sensors, detector=detector, source=scenario.source,
     )  # fmt: skip
     return estimator, schedule

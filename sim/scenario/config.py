@@ -419,6 +419,10 @@ class FaultsConfig:
         Broadcasts reach their receivers this long after they are sent [s] (whole control steps).
     communication_range_m : float or None
         Broadcasts reach only receivers within this distance [m]; None (key absent): unlimited.
+    broadcast_input_change_std : float
+        What a receiver assumes of a sender's commands since a copy it predicts forward [m/s² per step, per
+        axis]: a bound on how much a command changes in one step (``estimator/split_ci.py``). The default is
+        above what paper10's closed loop does (0.68-0.80 m/s² rms per step, with or without faults).
     gps_outages : tuple of GpsOutage
     failures : tuple of Failure
     reconfigure : bool
@@ -433,6 +437,7 @@ class FaultsConfig:
     broadcast_loss_probability: float = 0.0
     broadcast_delay_s: float = 0.0
     communication_range_m: float | None = None
+    broadcast_input_change_std: float = 1.0
     gps_outages: tuple[GpsOutage, ...] = ()
     failures: tuple[Failure, ...] = ()
     reconfigure: bool = False

@@ -523,6 +523,7 @@ _SECTIONS: dict[str, _Section] = {
             "broadcast_loss_probability": _Key(_Number(at_least=0.0, below=1.0)),
             "broadcast_delay_s": _Key(_Number(at_least=0.0, unit="s")),
             "communication_range_m": _Key(_Number(above=0.0, unit="m")),
+            "broadcast_input_change_std": _Key(_Number(at_least=0.0, unit="m/s^2")),
             "gps_outages": _Key(
                 _Records(
                     GpsOutage,
