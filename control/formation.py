@@ -5,17 +5,28 @@ coordinates of its reference position with respect to theirs (DESIGN.md section 
 paper omits), so they are positive and sum to one. Stacking them gives ``W = [B A]`` with ``-1`` on each
 follower's own column; ``-A`` is a nonsingular M-matrix exactly when every follower is reached from a
 leader, and then ``-A⁻¹ B = α``, the followers' barycentric coordinates in the leading triangle.
+
+A failed agent can be *excluded* (:meth:`Formation.without`): it keeps its row (it is still a body in the
+plane, an obstacle), but nobody listens to it any more. Every follower that listened to it takes a new
+triple from its Delaunay link (:func:`delaunay_in_neighbors`) in the triangulation of the agents that are
+not excluded; an excluded follower is *inactive*: its own row of ``W`` listens to the three leaders with
+weights ``α_i`` (its barycentric coordinates in the leading triangle), so it depends on no other follower
+and, since no row lists it, influences none. ``A`` is then block-triangular with ``-1`` alone on an
+inactive row, so ``eig(A)`` is ``eig(A_active) ∪ {-1, ...}``, ``-A⁻¹ B = α`` and the desired positions
+``r_HT`` are unchanged.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+import itertools
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy import sparse
+from scipy.spatial import Delaunay
 
 from control.geometry import DEGENERACY, HomogeneousTransform, barycentric, degeneracy
 
@@ -57,12 +68,16 @@ class Formation:
         The leaders, vertices of the leading triangle, in the order of their plan's rows.
     in_neighbors : mapping follower id -> sequence of 3 int
         Communication graph: the agents follower ``i`` receives from.
+    inactive : iterable of int, optional
+        Ids of excluded followers (failed robots, :meth:`without`): they keep their rows, but no follower may
+        list one as an in-neighbour. Empty by default.
     """
 
     ids: NDArray[np.int64]
     reference: NDArray[np.float64]
     leader_ids: tuple[int, int, int]
     in_neighbors: Mapping[int, tuple[int, int, int]]
+    inactive: frozenset[int] = frozenset()
     # derived, filled in __post_init__
     leader_index: NDArray[np.int64] = field(init=False, repr=False)
     follower_index: NDArray[np.int64] = field(init=False, repr=False)
@@ -109,6 +124,23 @@ class Formation:
                 raise FormationError(
                     f"agent {i} has in-neighbours but is not a follower", agent_id=i, field="in_neighbors"
                 )
+        inactive = frozenset(int(a) for a in self.inactive)
+        for a in sorted(inactive):
+            if a in leaders:
+                raise FormationError(
+                    f"leader {a} cannot be excluded: the leaders' triangle defines the deformation", a, "role"
+                )
+            if a not in row:
+                raise FormationError(f"excluded agent {a} is not an agent", agent_id=a)
+        for i, nbrs in neighbors.items():
+            listened = sorted(inactive.intersection(nbrs))
+            if listened:
+                raise FormationError(
+                    f"follower {i} listens to excluded agent {listened[0]} (in-neighbours {list(nbrs)}); "
+                    "nobody may listen to an excluded agent",
+                    agent_id=i,
+                    field="in_neighbors",
+                )
         # graph first (counts, existence, reachability), geometry after: a wrong graph is the likelier
         # mistake and its message is the more useful one
         for k in follower_index:
@@ -151,6 +183,7 @@ class Formation:
             ("reference", ref),
             ("leader_ids", leaders),
             ("in_neighbors", neighbors),
+            ("inactive", inactive),
             ("leader_index", leader_index),
             ("follower_index", follower_index),
             ("weights", weights),
@@ -304,3 +337,182 @@ class Formation:
         """
         r = np.asarray(r, dtype=np.float64)
         return np.min(barycentric(r[..., self.leader_index, :], r[..., self.follower_index, :]), axis=-1)
+
+    # --- excluded agents ------------------------------------------------------------------------------
+    @property
+    def active_follower_index(self) -> NDArray[np.int64]:
+        """(F_a,) int: rows of the followers that are not excluded (``inactive``), ascending."""
+        return self.follower_index[~np.isin(self.ids[self.follower_index], list(self.inactive))]
+
+    @property
+    def inactive_index(self) -> NDArray[np.int64]:
+        """(F - F_a,) int: rows of the excluded followers, ascending."""
+        return self.follower_index[np.isin(self.ids[self.follower_index], list(self.inactive))]
+
+    @property
+    def A_active(self) -> NDArray[np.float64]:
+        """(F_a, F_a) float: ``A`` restricted to the active followers. No active row has a weight on an
+        inactive column, so the active followers' loop is this block alone; its spectral radius is what must
+        stay below one after a reconfiguration (the inactive rows add the leader-like mode ``λ = -1``)."""
+        k = np.searchsorted(self.follower_index, self.active_follower_index)
+        return self.A[np.ix_(k, k)]
+
+    def without(self, excluded: Iterable[int]) -> tuple[Formation, dict[int, tuple[tuple[int, ...], tuple[int, ...]]]]:
+        """The formation with the agents of rows ``excluded`` excluded, and which triples changed.
+
+        Every active follower that listened to an excluded agent takes the triple of
+        :func:`delaunay_in_neighbors` in the triangulation of the reference positions of the agents not
+        excluded (the largest smallest weight of the link triangles that hold it strictly); the others keep
+        theirs. An excluded follower becomes inactive and listens to the three leaders with weights ``α``
+        (module docstring). Exclusions accumulate: the agents already inactive stay excluded.
+
+        Parameters
+        ----------
+        excluded : iterable of int
+            Rows (id order) of the agents to exclude; followers only. Rows already inactive may be repeated.
+
+        Returns
+        -------
+        formation : Formation
+            The new formation; its ``inactive`` holds every follower excluded so far.
+        changes : dict follower id -> (old triple, new triple)
+            Every follower whose in-neighbours changed (the newly excluded ones, whose new triple is
+            ``leader_ids``, included), triples as ids.
+
+        Raises
+        ------
+        FormationError
+            A row that is no agent or a leader's; an affected follower that no triangle of its new Delaunay
+            link holds strictly (no valid reconfiguration; the message names it and the excluded agents);
+            a new graph that leaves a follower unreached from the leaders.
+        """
+        rows = np.unique(np.fromiter((int(k) for k in excluded), dtype=np.int64))
+        if rows.size and (rows.min() < 0 or rows.max() >= self.n_agents):
+            raise FormationError(f"excluded rows {rows.tolist()} are not all in [0, {self.n_agents})")
+        leaders = rows[np.isin(rows, self.leader_index)]
+        if leaders.size:
+            a = int(self.ids[leaders[0]])
+            raise FormationError(
+                f"leader {a} cannot be excluded: the leaders' triangle defines the deformation", a, "role"
+            )
+        gone = self.inactive | {int(a) for a in self.ids[rows]}
+        gone_rows = np.flatnonzero(np.isin(self.ids, list(gone)))
+        followers = self.follower_ids
+        triples = self._neighbor_rows  # (F, 3)
+        affected = np.isin(triples, gone_rows).any(axis=1) & ~np.isin(self.follower_index, gone_rows)
+        chosen, smallest = best_link_triples(self.reference, self.follower_index[affected], gone_rows)
+        bad = np.flatnonzero(~(smallest > INSIDE_TOL))
+        if bad.size:
+            i = int(followers[affected][bad[0]])
+            raise FormationError(
+                f"excluding agent(s) {sorted(gone)}: follower {i} is in no triangle of three of its Delaunay "
+                "neighbours (agents not excluded) that holds it strictly, so it has no valid in-neighbour triple",
+                agent_id=i,
+                field="in_neighbors",
+            )
+        neighbors = dict(self.in_neighbors)
+        changes: dict[int, tuple[tuple[int, ...], tuple[int, ...]]] = {}
+        for i, new in zip(followers[affected].tolist(), np.sort(self.ids[chosen], axis=1).tolist(), strict=True):
+            changes[i] = (neighbors[i], tuple(new))
+            neighbors[i] = tuple(new)
+        for i in sorted(gone - self.inactive):
+            changes[i] = (neighbors[i], self.leader_ids)
+            neighbors[i] = self.leader_ids
+        formation = Formation(self.ids, self.reference, self.leader_ids, neighbors, inactive=frozenset(gone))
+        return formation, changes
+
+    @cached_property
+    def _neighbor_rows(self) -> NDArray[np.int64]:
+        """(F, 3) int: rows of each follower's in-neighbours, in follower order."""
+        row = {int(a): k for k, a in enumerate(self.ids)}
+        return np.array([[row[j] for j in self.in_neighbors[int(i)]] for i in self.follower_ids], dtype=np.int64)
+
+
+# --- in-neighbours from the Delaunay link ---------------------------------------------------------------------
+def best_link_triples(
+    points: NDArray[np.float64], followers: NDArray[np.int64], excluded: ArrayLike = ()
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Each follower's best triangle of three vertices of its Delaunay link, and its smallest weight.
+
+    The triangulation is of the ``points`` not in ``excluded``; a follower's link is the agents it shares a
+    Delaunay edge with. Of the link triangles (non-degenerate: ``|det| > 1e-12``), the one whose smallest
+    barycentric coordinate of the follower is largest; that coordinate is positive exactly when a link
+    triangle holds the follower strictly.
+
+    Parameters
+    ----------
+    points : (N, 2) float, [m]
+        Reference positions of all agents, rows in id order.
+    followers : (F,) int
+        Rows to choose for; none may be in ``excluded``.
+    excluded : (E,) int, optional
+        Rows left out of the triangulation (they are nobody's in-neighbour).
+
+    Returns
+    -------
+    triples : (F, 3) int
+        Rows of ``points`` (never an excluded one).
+    smallest : (F,) float
+        The smallest barycentric coordinate of each follower in its triangle; ``-inf`` where no link
+        triangle exists.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    followers = np.asarray(followers, dtype=np.int64)
+    excluded = np.unique(np.asarray(excluded, dtype=np.int64))
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise ValueError(f"points: expected (N, 2), got {points.shape}")
+    if followers.size == 0:
+        return np.empty((0, 3), dtype=np.int64), np.empty(0)
+    if np.isin(followers, excluded).any():
+        raise ValueError("a follower to choose for is excluded")
+    if excluded.size:  # triangulate the others; `keep` maps their rows back
+        keep = np.setdiff1d(np.arange(points.shape[0]), excluded)
+        local = best_link_triples(points[keep], np.searchsorted(keep, followers))
+        return keep[local[0]], local[1]
+    tri = Delaunay(points)
+    indptr, indices = tri.vertex_neighbor_vertices
+    degree = np.diff(indptr)[followers]
+    D = int(degree.max())
+    if D < 3:  # coincident points: qhull leaves a vertex out
+        return np.zeros((followers.size, 3), dtype=np.int64), np.full(followers.size, -np.inf)
+    link = np.full((followers.size, D), -1, dtype=np.int64)  # padded adjacency of each follower
+    offsets = np.arange(D)[None] + indptr[followers][:, None]
+    valid = np.arange(D)[None] < degree[:, None]
+    link[valid] = indices[offsets[valid]]
+    combos = np.array(list(itertools.combinations(range(D), 3)), dtype=np.int64)  # (C, 3): triples of slots
+    cand = link[:, combos]  # (F, C, 3)
+    ok = (cand >= 0).all(axis=-1)
+    a, b, c = (points[np.where(ok, cand[..., k], 0)] for k in range(3))  # (F, C, 2)
+    p = points[followers][:, None]
+    det = (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (c[..., 0] - a[..., 0]) * (b[..., 1] - a[..., 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        wb = (
+            (p[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (c[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1])
+        ) / det
+        wc = (
+            (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (p[..., 0] - a[..., 0]) * (b[..., 1] - a[..., 1])
+        ) / det
+    smallest = np.where(ok & (np.abs(det) > 1e-12), np.minimum(np.minimum(1.0 - wb - wc, wb), wc), -np.inf)
+    best = np.argmax(smallest, axis=1)
+    at = np.arange(followers.size)
+    return cand[at, best], smallest[at, best]
+
+
+def delaunay_in_neighbors(
+    points: NDArray[np.float64], followers: NDArray[np.int64], excluded: ArrayLike = ()
+) -> NDArray[np.int64]:
+    """(F, 3) rows of each follower's in-neighbours: three vertices of its Delaunay link (in the
+    triangulation of the ``points`` not ``excluded``) whose triangle holds it with the largest smallest
+    barycentric weight (:func:`best_link_triples`). ``cdcl generate`` uses it with nothing excluded,
+    :meth:`Formation.without` with the failed agents excluded.
+
+    Raises
+    ------
+    FormationError
+        When a follower is in no link triangle strictly (smallest weight at or below :data:`INSIDE_TOL`).
+    """
+    triples, smallest = best_link_triples(points, followers, excluded)
+    bad = np.asarray(followers)[~(smallest > INSIDE_TOL)]
+    if bad.size:
+        raise FormationError(f"followers at rows {bad.tolist()[:5]} are in no triangle of their Delaunay link")
+    return triples

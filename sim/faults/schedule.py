@@ -11,8 +11,9 @@
   detected follower is excluded: followers that listened to it take new in-neighbour triples from their
   Delaunay link and, where their chain of measurements to a leader ran through it, new measurements
   (``sim/faults/reconfigure.py``, checked by ``cdcl check``'s rules); the sensors stop delivering
-  measurements of or by it, and the loop's control laws use the new formation from the next step.
-- :meth:`~FailureSchedule.exempt_from` tells the safety monitors from which step an excluded agent is an
+  measurements of or by it, the loop's control laws use the new formation from the next step, and the
+  excluded robot is told to stop where it is (``Plant.halt``), so that it stays put as an obstacle.
+- :meth:`~FailureSchedule.exempt_from` tells the safety monitors from which step a failed agent is an
   obstacle only (it still counts for collisions, no longer for boundedness and containment).
 
 The summary (:meth:`~FailureSchedule.stats`) lists every failure, detection (with its delay from the
@@ -61,7 +62,10 @@ class FailureSchedule:
     plant, sensors
         The run's plant (``halt``) and sensor suite (its relative sensor's ``set_pairs`` and fault channel).
     detector : object or None
-        ``observe(observer, target, nis, time_s) -> rows`` of newly detected agents; None: no detection.
+        ``observe(observer, target, nis, time_s) -> rows`` of newly detected agents and ``exclude(rows)``
+        (``estimator.fault_detection.NisDetector``); None: no detection.
+    source : str
+        What a reconfiguration error starts with (the scenario file's name).
     """
 
     def __init__(
@@ -75,8 +79,10 @@ class FailureSchedule:
         plant: Any,
         sensors: Any,
         detector: Any,
+        source: str = "reconfiguration",
     ) -> None:
         self.faults, self.agents, self.formation, self.kind = faults, agents, formation, kind
+        self.source = source
         self.dt, self.plant, self.sensors, self.detector = float(dt), plant, sensors, detector
         self.ids = np.asarray(formation.ids, dtype=np.int64)
         self._row = {int(i): k for k, i in enumerate(self.ids)}
@@ -119,9 +125,11 @@ class FailureSchedule:
         from sim.faults.reconfigure import reconfigure
 
         excluded = [int(self.ids[r]) for r in (*self.excluded_at, row)]
-        agents, formation, changes = reconfigure(self.agents, excluded, self.kind)
+        agents, formation, changes = reconfigure(self.agents, excluded, self.kind, self.source)
         self.agents, self.formation = agents, formation
         self.excluded_at[row] = k + 1  # the new graph acts from the next step's control
+        self.detector.exclude(np.array([row]))
+        self.plant.halt(np.array([row]))  # told to stop where it is: an obstacle (a frozen sensor's robot moved on)
         channel = getattr(self.sensors, "faults", None)
         if channel is not None:
             channel.exclude(np.array([row]))
@@ -133,11 +141,16 @@ class FailureSchedule:
         return formation
 
     def exempt_from(self, n_steps: int) -> NDArray[np.int64] | None:
-        """(N,) step from which each agent is an obstacle only (``n_steps``: never); None when none is."""
-        if not self.excluded_at:
+        """(N,) step from which each agent counts for collisions only (``n_steps``: never); None when none does.
+
+        A failed agent, from the step it failed: it can no longer act, so its own deviation and containment
+        are not the formation's violations; it stays a body the others must not hit. What it does to the
+        healthy agents (through their consensus and their filter) still counts, before and after detection.
+        """
+        if not self.failed_at:
             return None
         out = np.full(self.ids.size, n_steps, dtype=np.int64)
-        for row, k in self.excluded_at.items():
+        for row, k in self.failed_at.items():
             out[row] = k
         return out
 

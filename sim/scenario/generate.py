@@ -31,7 +31,6 @@ the MuJoCo plant, ``scenarios/paper10_mujoco.toml``. The same seed gives the sam
 
 from __future__ import annotations
 
-import itertools
 import math
 import tomllib
 from dataclasses import dataclass
@@ -40,8 +39,9 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.spatial import Delaunay, cKDTree
+from scipy.spatial import cKDTree
 
+from control.formation import FormationError, delaunay_in_neighbors
 from sim.scenario.config import ESTIMATORS, PLANTS, ScenarioError
 from sim.scenario.schema import hops_from_leaders
 
@@ -174,41 +174,10 @@ def place_followers(options: GenerateOptions, margin: float) -> tuple[NDArray[np
     raise ScenarioError(f"--followers {n}: no layout found with spacing {s:g} m (raise the spacing or lower N)")
 
 
-def delaunay_in_neighbors(points: NDArray[np.float64], followers: NDArray[np.int64]) -> NDArray[np.int64]:
-    """(F, 3) rows of each follower's in-neighbours: three vertices of its Delaunay link whose triangle holds
-    it with the largest smallest barycentric weight (module docstring)."""
-    tri = Delaunay(points)
-    indptr, indices = tri.vertex_neighbor_vertices
-    degree = np.diff(indptr)[followers]
-    D = int(degree.max())
-    link = np.full((followers.size, D), -1, dtype=np.int64)  # padded adjacency of each follower
-    offsets = np.arange(D)[None] + indptr[followers][:, None]
-    valid = np.arange(D)[None] < degree[:, None]
-    link[valid] = indices[offsets[valid]]
-    combos = np.array(list(itertools.combinations(range(D), 3)), dtype=np.int64)  # (C, 3): triples of slots
-    cand = link[:, combos]  # (F, C, 3)
-    ok = (cand >= 0).all(axis=-1)
-    a, b, c = (points[np.where(ok, cand[..., k], 0)] for k in range(3))  # (F, C, 2)
-    p = points[followers][:, None]
-    det = (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (c[..., 0] - a[..., 0]) * (b[..., 1] - a[..., 1])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        wb = (
-            (p[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (c[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1])
-        ) / det
-        wc = (
-            (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (p[..., 0] - a[..., 0]) * (b[..., 1] - a[..., 1])
-        ) / det
-    smallest = np.where(ok & (np.abs(det) > 1e-12), np.minimum(np.minimum(1.0 - wb - wc, wb), wc), -np.inf)
-    best = np.argmax(smallest, axis=1)
-    if not (smallest[np.arange(followers.size), best] > 0).all():
-        bad = followers[~(smallest[np.arange(followers.size), best] > 0)]
-        raise ScenarioError(f"generate: followers at rows {bad.tolist()[:5]} are in no triangle of their Delaunay link")
-    return cand[np.arange(followers.size), best]
-
-
 def hop_depth(n_points: int, followers: NDArray[np.int64], in_nbrs: NDArray[np.int64]) -> NDArray[np.int64]:
     """(n_points,) fewest in-neighbour hops from each row to a leader (rows 0..2 are the leaders, depth 0).
-    Every follower is reached: the formation's check has passed (``delaunay_in_neighbors`` builds it)."""
+    Every follower is reached: the formation's check has passed (``control.formation.delaunay_in_neighbors``
+    builds it)."""
     hops = hops_from_leaders(n_points, np.arange(3), in_nbrs.ravel(), np.repeat(followers, in_nbrs.shape[1]))
     assert np.isfinite(hops).all(), "a follower no in-neighbour chain reaches from the leaders"
     return hops.astype(np.int64)
@@ -261,7 +230,10 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
     n_agents = points.shape[0]
     ids = np.arange(1, n_agents + 1)
     rows_f = np.arange(3, n_agents)
-    in_nbrs = delaunay_in_neighbors(points, rows_f)
+    try:
+        in_nbrs = delaunay_in_neighbors(points, rows_f)  # control/formation.py, as reconfiguration uses it
+    except FormationError as err:
+        raise ScenarioError(f"generate: {err}") from None
     measures, added = localization(points, rows_f, in_nbrs, options)
 
     side = float(triangle[1, 0])

@@ -817,7 +817,7 @@ def log_faults(rec: rr.RecordingStream, ctx: Context) -> None:
             what = "false alarm" if e.get("false_alarm") else f"{e['delay_s']:.2f} s after its failure"
             lines.append((e["time_s"], "WARN", f"agent {e['agent']} detected as failed ({what})"))
         else:
-            new = ", ".join(f"{k} -> {v}" for k, v in e.get("in_neighbors", {}).items())
+            new = "; ".join(f"{k} listens to {v['new']}" for k, v in e.get("in_neighbors", {}).items())
             lines.append((e["time_s"], "INFO", f"agent {e['agent']} excluded; new in-neighbours: {new}"))
     for time_s, level, text in sorted(lines):
         k = min(int(round(time_s / dt)), res.t.size - 1)
