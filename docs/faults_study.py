@@ -12,7 +12,7 @@ Four experiments, each on ``scenarios/paper10.toml`` with one ``[faults]`` entry
 
 Results go to ``docs/faults.json`` and the figure to ``docs/faults.png``.
 
-    .venv/bin/python docs/faults_study.py [--runs 50]
+    .venv/bin/python docs/faults_study.py [--runs 50] [--parts consistency gps_outage failure]
 """
 
 from __future__ import annotations
@@ -116,6 +116,10 @@ def failure() -> dict:
                 "detection_delay_s": None if detection is None else detection.get("delay_s"),
                 "events": events,
                 "min_separation_per_step": result.safety.min_separation.tolist(),
+                # the healthy agents' largest deviation: what the failure does to the others
+                "max_healthy_deviation_per_step": np.delete(
+                    np.linalg.norm(result.r - result.r_ht, axis=-1), FAIL_AGENT - 1, axis=1
+                ).max(axis=1).tolist(),
                 "t": result.t.tolist(),
             }
             print(f"failure of {FAIL_AGENT} at {FAIL_TIME} s, T = {T:g} s, {label} reconfiguration: "
@@ -158,21 +162,44 @@ def figure(results: dict, path: Path) -> None:
     T = f["smallest_safe_T_with_reconfiguration"] or TRAVEL_TIMES[-1]
     for label, color in (("without", "tab:gray"), ("with", "tab:green")):
         rec = f[label][str(T)]
-        ax.plot(rec["t"], rec["min_separation_per_step"], color=color, label=f"{label} reconfiguration")
-    ax.axhline(1.0, color="k", lw=0.8, ls="--", label="2ε")
+        ax.plot(rec["t"], rec["max_healthy_deviation_per_step"], color=color, label=f"{label} reconfiguration")
+    ax.axhline(0.5, color="k", lw=0.8, ls="--", label="δ")
     ax.axvline(f["time_s"], color="tab:red", lw=0.8, label=f"agent {f['agent']} stops")
-    ax.set(xlabel="t [s]", ylabel="min separation [m]", title=f"a follower fails mid-course (T = {T:g} s)")
+    ax.set(xlabel="t [s]", ylabel="largest deviation of the other agents [m]",
+           title=f"follower {f['agent']} stops mid-course (T = {T:g} s)")  # fmt: skip
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
 
+def _rounded(x):
+    """Floats to 5 significant digits (the per-step series), for a small file."""
+    if isinstance(x, float):
+        return float(f"{x:.5g}")
+    if isinstance(x, list):
+        return [_rounded(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _rounded(v) for k, v in x.items()}
+    return x
+
+
+PARTS = {"consistency": consistency, "gps_outage": gps_outage, "failure": failure}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=50)
+    parser.add_argument("--parts", nargs="+", default=list(PARTS), choices=list(PARTS),
+                        help="parts to run again; the others are read from docs/faults.json")  # fmt: skip
     args = parser.parse_args()
-    results = {"consistency": consistency(args.runs), "gps_outage": gps_outage(), "failure": failure()}
-    (HERE / "faults.json").write_text(json.dumps(results) + "\n", encoding="utf-8")
+    old = HERE / "faults.json"
+    results = json.loads(old.read_text(encoding="utf-8")) if old.exists() else {}
+    for part in args.parts:
+        results[part] = consistency(args.runs) if part == "consistency" else PARTS[part]()
+    missing = [p for p in PARTS if p not in results]
+    if missing:
+        parser.error(f"--parts: docs/faults.json has no {', '.join(missing)}; run them too")
+    (HERE / "faults.json").write_text(json.dumps(_rounded(results)) + "\n", encoding="utf-8")
     figure(results, HERE / "faults.png")
     print(f"wrote {HERE / 'faults.json'} and {HERE / 'faults.png'}")
 
