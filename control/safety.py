@@ -90,13 +90,16 @@ class SafetyReport:
             "all": self.safe,
         }
 
-    def first_violation(self, t: NDArray[np.float64]) -> dict | None:
-        """The earliest violated condition, ``{"condition", "time_s", "step", "value", "threshold"}``.
+    def first_violation(self, t: NDArray[np.float64], ids: NDArray[np.int64] | None = None) -> dict | None:
+        """The earliest violated condition, ``{"condition", "time_s", "step", "value", "threshold"}``, and
+        ``"agents"``: the agent (boundedness, containment) or pair (collision) that violates it first.
 
         Parameters
         ----------
         t : (K,) float, [s]
             Times of the steps.
+        ids : (N,) int, optional
+            Agent ids in row order: ``agents`` names them by id (by row without).
         """
         candidates = []
         for name, bad, values, threshold in [
@@ -114,7 +117,7 @@ class SafetyReport:
         out = {"condition": name, "time_s": float(t[k]), "step": k, "value": value, "threshold": threshold}
         agents = self._agents(name, k)
         if agents is not None:
-            out["agents"] = agents
+            out["agents"] = agents if ids is None else [int(ids[a]) for a in agents]
         return out
 
     def _agents(self, condition: str, k: int) -> list[int] | None:
@@ -191,9 +194,8 @@ def monitor(
     delta : float
         Allowed deviation from the desired position [m].
     exempt_from : (N,) int, optional
-        Step from which each agent no longer counts for boundedness and containment (a failed agent the
-        formation was reconfigured around: it is an obstacle, and still counts for collisions); K or more:
-        never exempt.
+        Step from which each agent no longer counts for boundedness and containment (a failed robot that
+        has halted: it is an obstacle, and still counts for collisions); K or more: never exempt.
     """
     if r.ndim != 3 or r.shape != r_ht.shape or r.shape[1:] != (formation.n_agents, 2):
         raise ValueError(f"r and r_ht: expected (K, {formation.n_agents}, 2), got {r.shape} and {r_ht.shape}")

@@ -87,6 +87,11 @@ def horizon_for_latency(max_latency: float, dt: float) -> int:
     return max(int(math.ceil(max_latency / dt - 1e-9)), 0) + 1
 
 
+def _pair_keys(observer: NDArray[np.int64], target: NDArray[np.int64]) -> NDArray[np.int64]:
+    """One integer per (observer, target) pair (a pair is measured at most once per step)."""
+    return np.asarray(observer, dtype=np.int64) * (1 << 32) + np.asarray(target, dtype=np.int64)
+
+
 def copy_motion(motion: Motion) -> Motion:
     """``motion`` with its own copies of the arrays it holds."""
     enc = motion.encoders
@@ -189,6 +194,7 @@ class LateMeasurementBuffer:
         """Reset the inner estimator (which draws with ``rng``) and forget every stored step."""
         self.inner.reset(initial, rng)
         self._steps = []
+        self._delivered: list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]] = []
         self._next_step = 0
         self._updated = False
         self._reset_counters()
@@ -219,6 +225,7 @@ class LateMeasurementBuffer:
         if k < self._next_step:
             raise ValueError(f"step {k} after step {self._next_step - 1}: steps must increase")
         current = measurements
+        self._delivered = []  # innovations of the measurements delivered now (innovations())
         rel = measurements.relative
         if rel is not None and rel.taken is not None and len(rel):
             taken = np.asarray(rel.taken, dtype=np.int64)
@@ -231,6 +238,8 @@ class LateMeasurementBuffer:
                 current = Measurements(measurements.gps_r, on_time, step=k)
         checkpoint = self.inner.checkpoint() if self.horizon_steps > 0 else None
         self.inner.update(current)
+        if current.relative is not None and len(current.relative):
+            self._delivered.append(self.inner.innovations())
         self._updated = True
         self._steps.append(_Step(k, checkpoint, current))
         # a delivery at step k + 1 folds in measurements taken at steps >= k + 1 - horizon_steps
@@ -261,10 +270,15 @@ class LateMeasurementBuffer:
             )
         first = int(at.min())
         self.inner.rewind(self._steps[first].checkpoint)
+        arrived = _pair_keys(rel.observer, rel.target)
         for i, entry in enumerate(self._steps[first:], start=first):
             if i > first:  # the state before this step's update has changed
                 entry.checkpoint = self.inner.checkpoint()
             self.inner.update(entry.measurements)
+            if i in at:  # the NIS of the measurements that arrived now, from the update of their own step
+                observer, target, nis = self.inner.innovations()
+                mine = np.isin(_pair_keys(observer, target), arrived[late & (taken == entry.step)])
+                self._delivered.append((observer[mine], target[mine], nis[mine]))
             self.inner.predict(entry.motion)
         self.replays += 1
         self.replayed_steps += len(self._steps) - first
@@ -304,9 +318,10 @@ class LateMeasurementBuffer:
         }
 
     def innovations(self) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
-        """The inner filter's :meth:`~estimator.double_integrator.CooperativeEKF.innovations`.
-
-        Those of the current step's update: the NIS of late measurements belong to the re-run steps they
-        were taken at and are not repeated here.
-        """
-        return self.inner.innovations()
+        """``(observer, target, nis)`` of every measurement delivered at this step, each once: a late one's
+        NIS from the re-run update of the step it was taken at (its prior there), then this step's own.
+        Empty when nothing was delivered."""
+        if not self._delivered:
+            e = np.empty(0, dtype=np.int64)
+            return e, e, np.empty(0)
+        return tuple(np.concatenate(parts) for parts in zip(*self._delivered, strict=True))  # type: ignore[return-value]

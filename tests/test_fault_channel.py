@@ -133,7 +133,7 @@ def test_broadcast_copies_age_by_the_delay_plus_a_geometric_run_of_losses():
     # successive ages of one pair are correlated (an age run grows by one a step): a bound from the number of
     # independent runs, about n (1 - p), with the geometric variance p / (1 - p)^2
     sd = math.sqrt(p / (1 - p) ** 2 / (a.size * (1 - p)))
-    assert abs(a.mean() - mean) < 2 * Z * sd, (a.mean(), mean)  # measured 1.1 sd at this seed
+    assert abs(a.mean() - mean) < 1.5 * Z * sd, (a.mean(), mean)  # measured 1.1 sd at this seed
 
 
 def test_without_broadcast_faults_every_copy_is_current():
@@ -193,6 +193,14 @@ def paper10(**faults):
             "faults.failures[0].agent: reconfigure = true excludes failed followers only",
         ),
         ({"failures": 3}, "faults.failures: expected an array of tables"),
+        ({"latency_s": 27.0}, "faults.latency_s: expected less than the run's length"),
+        ({"latency_s": [0, 1e300]}, "faults.latency_s: expected less than the run's length"),
+        ({"gps_outages": [{"agent": 2, "start_s": 500, "end_s": 510}]}, "faults.gps_outages[0].start_s: expected a time within the run"),
+        (
+            {"gps_outages": [{"agent": 2, "start_s": 1, "end_s": 5}, {"agent": 2, "start_s": 4, "end_s": 6}]},
+            "faults.gps_outages[1].start_s: overlaps faults.gps_outages[0]",
+        ),
+        ({"failures": [{"agent": 9, "time_s": 99, "mode": "stop"}]}, "faults.failures[0].time_s: expected a time within"),
         ({"reconfigure": 1}, "faults.reconfigure: expected true or false"),
     ],
 )
@@ -200,6 +208,33 @@ def test_bad_faults_are_one_line_naming_the_key(faults, message):
     with pytest.raises(ScenarioError) as err:
         parse_scenario(paper10(**faults), "paper10.toml")
     assert message in str(err.value) and "\n" not in str(err.value), str(err.value)
+
+
+@pytest.mark.parametrize(
+    "kind, faults, message",
+    [
+        ("ci", {"broadcast_delay_s": 30.0}, "faults.broadcast_delay_s: expected less than the run's length"),
+        ("truth", {"failures": [{"agent": 5, "time_s": 6, "mode": "stop"}], "reconfigure": True},
+         'faults.reconfigure: detection reads a filter\'s innovations, and estimator.kind = "truth" reports none'),
+        ("decentralized", {"latency_s": 0.2}, "faults.latency_s: late measurements are re-run by the joint"),
+    ],
+)  # fmt: skip
+def test_faults_need_a_filter_that_acts_on_them(kind, faults, message):
+    data = paper10(**faults)
+    data["estimator"]["kind"] = kind
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(data, "paper10.toml")
+    assert message in str(err.value), str(err.value)
+
+
+def test_the_unicycle_filters_refuse_latency_and_broadcast_faults():
+    s = load_scenario(ROOT / "scenarios" / "paper10_mujoco.toml").to_dict()
+    s["estimator"].update(kind="decentralized", motion_model="unicycle")
+    for faults in ({"broadcast_loss_probability": 0.1}, {"latency_s": 0.1}):
+        s["estimator"]["kind"] = "decentralized" if "broadcast_loss_probability" in faults else "joint"
+        s["faults"] = faults
+        with pytest.raises(ScenarioError, match='not modelled by the unicycle filters'):
+            parse_scenario(s, "paper10_mujoco.toml")
 
 
 def test_a_faults_section_round_trips_and_an_empty_one_is_no_fault():
@@ -213,3 +248,16 @@ def test_a_faults_section_round_trips_and_an_empty_one_is_no_fault():
     assert again.faults == s.faults
     assert not parse_scenario(paper10(), "x.toml").faults.active
     assert dataclasses.replace(s.faults, dropout_probability=0.0) != FaultsConfig()
+
+
+def test_a_pair_first_seen_with_broadcast_faults_has_no_copy_yet_and_grows_the_table():
+    """A pair outside the graph (all_detections, a reconfigured graph) appears mid-run: it has received no
+    broadcast yet (-1); copies sent after it appeared reach it (regression: an IndexError)."""
+    c = channel(broadcasts=True, broadcast_loss_probability=0.2, broadcast_delay_s=0.1)
+    for k in range(3):
+        c.relative(k, batch(k), R)
+    extra = RangeAzimuth(np.array([3, 9]), np.array([5, 1]), np.zeros((2, 2)))  # (3, 5) and (9, 1): new pairs
+    out = c.relative(3, extra, R)
+    assert out.copy_age.tolist() == [-1, -1]
+    ages = [c.relative(k, extra, R).copy_age for k in range(4, 40)]
+    assert max(a.max() for a in ages[5:]) >= 1 and all(np.all(a >= -1) for a in ages)

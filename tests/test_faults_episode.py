@@ -183,3 +183,18 @@ def test_the_decentralized_filters_are_never_overconfident_with_lost_and_late_br
     avg, _ = faulty_runs(setup, travel_time=25.0)  # safety is not asked of them here: 5 (decentralized) and
     above = np.mean(avg > high, axis=0)  # 27 (ci) of the 50 runs leave delta at T = 25 s (README, faults)
     assert np.all(above <= 0.05), above
+
+
+def test_a_frozen_sensor_repeats_its_readings_and_a_healthy_agent_named_is_reported_a_false_alarm():
+    """Follower 10's sensor freezes at 6 s. Its robot keeps moving (it counts in full: it is not halted), its
+    readings repeat (counted), and the joint filter spreads them over every estimate, so the detector may
+    name a healthy agent: reported as a false alarm, never as the failure (README, Faults: not done)."""
+    setup = paper10(failures=[{"agent": 10, "time_s": 6.0, "mode": "freeze_sensor"}])
+    result = run_episode(setup, RunOptions(seed=0, travel_time=12.0))
+    assert np.any(np.diff(result.r[61:, 9], axis=0) != 0)  # the robot still moves
+    summary = summarize(setup, result)
+    assert summary["faults"]["channel"]["frozen"] > 0
+    events = summary["faults"]["events"]
+    assert events[0] == {"kind": "failure", "time_s": 6.0, "step": 60, "agent": 10, "mode": "freeze_sensor"}
+    for e in events[1:]:
+        assert e["kind"] == "detection" and e["false_alarm"] == (e["agent"] != 10)

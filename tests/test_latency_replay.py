@@ -452,3 +452,50 @@ def test_the_buffer_needs_update_and_predict_in_turn_and_increasing_steps(record
         LateMeasurementBuffer(object(), horizon_steps=2)
     with pytest.raises(ValueError, match="horizon_steps"):
         LateMeasurementBuffer(new_filter(recording, "joint"), horizon_steps=-1)
+
+
+def test_innovations_hand_over_every_delivered_measurement_once(recording):
+    """The detector reads innovations() once a step: each measurement delivered at that step is in it exactly
+    once (random delays, out of order; a pair may arrive twice at once, taken at two steps)."""
+    deliveries, _ = late_deliveries(recording.measurements, seed=3, max_delay=MAX_DELAY, shuffle=False)
+    buffered = LateMeasurementBuffer(new_filter(recording, "joint"), horizon_steps=MAX_DELAY)
+    buffered.reset(recording.initial, np.random.default_rng(5))
+    handed = 0
+    for k, m in enumerate(deliveries):
+        buffered.update(m)
+        observer, target, nis = buffered.innovations()
+        rel = m.relative
+        assert sorted(zip(observer.tolist(), target.tolist(), strict=True)) == sorted(
+            zip(rel.observer.tolist(), rel.target.tolist(), strict=True)
+        )
+        assert np.all(np.isfinite(nis))
+        handed += nis.size
+        if k + 1 < len(deliveries):
+            buffered.predict(recording.motions[k])
+    assert handed == sum(len(m.relative) for m in deliveries) > 500
+
+
+def test_a_late_measurements_nis_is_the_one_of_its_own_step_once_all_before_it_arrived(recording):
+    """Every measurement exactly MAX_DELAY steps late: when one arrives, all earlier ones have, so its NIS (with
+    the prior of the step it was taken at) equals the on-time filter's, bit for bit."""
+    deliveries = []
+    for s, m in enumerate(recording.measurements):
+        rel = recording.measurements[s - MAX_DELAY].relative if s >= MAX_DELAY else None
+        late = None if rel is None else dataclasses.replace(rel, taken=np.full(len(rel), s - MAX_DELAY))
+        deliveries.append(Measurements(m.gps_r, late, step=s))
+    buffered = LateMeasurementBuffer(new_filter(recording, "joint"), horizon_steps=MAX_DELAY)
+    buffered.reset(recording.initial, np.random.default_rng(5))
+    on_time = new_filter(recording, "joint")
+    on_time.reset(recording.initial, np.random.default_rng(5))
+    expected = []
+    for k, m in enumerate(recording.measurements):
+        on_time.update(m)
+        expected.append(on_time.innovations())
+        on_time.predict(recording.motions[k])
+    for k, m in enumerate(deliveries):
+        buffered.update(m)
+        if k >= MAX_DELAY:
+            for a, b in zip(buffered.innovations(), expected[k - MAX_DELAY], strict=True):
+                assert np.array_equal(a, b)
+        if k + 1 < len(deliveries):
+            buffered.predict(recording.motions[k])

@@ -23,6 +23,7 @@ import pytest
 import sim.scenario.build as build
 from sim.episode import run_episode
 from sim.scenario import load_scenario
+import sim.scenario.config as config
 from sim.scenario.build import RunOptions, Setup
 from tests.conftest import PAPER10, ROOT, SCENARIOS
 
@@ -211,3 +212,27 @@ def test_gps_noise_reaches_the_leaders_and_no_velocity_is_exact():
     v_error = np.linalg.norm(exact.v_hat[2:, L] - exact.v[2:, L], axis=-1)
     np.testing.assert_array_equal(exact.r_hat[:, L], exact.r[:, L])
     assert np.sqrt(np.mean(v_error**2)) == pytest.approx(np.sqrt(2) * 0.1 * 0.5, rel=0.2)
+
+
+@pytest.mark.parametrize(
+    "estimator, faults",
+    [
+        ("joint", {"dropout_probability": 0.2, "latency_s": (0.0, 0.3),
+                   "gps_outages": (config.GpsOutage(agent=2, start_s=1.0, end_s=2.0),)}),
+        ("joint", {"failures": (config.Failure(agent=5, time_s=1.0, mode="stop"),), "reconfigure": True}),
+        ("decentralized", {"broadcast_loss_probability": 0.3, "broadcast_delay_s": 0.2, "communication_range_m": 15.0}),
+    ],
+)  # fmt: skip
+def test_faulty_episodes_read_the_truth_only_through_sensors(guarded, estimator, faults):
+    """The fault channel, the replay, the detector and the reconfiguration add no reader of the true state
+    (the channel sees true positions only inside the sensor suite, for the broadcast range)."""
+    scenario = load_scenario(PAPER10)
+    scenario = dataclasses.replace(
+        scenario, estimator=dataclasses.replace(scenario.estimator, kind=estimator),
+        faults=dataclasses.replace(scenario.faults, **faults),
+    )  # fmt: skip
+    result = run_episode(Setup.from_scenario(scenario), RunOptions(seed=1, duration=3.0))
+    assert np.isfinite(result.r_hat).all() and len(guarded) == 1 and result.faults
+    # the guard raises TruthLeak at any read outside the sensors, the plant and the loop's _observe/_survey
+    readers = {(f, fn) for f, fn, _ in guarded[0].reads}
+    assert ("episode.py", "_observe") in readers

@@ -193,7 +193,8 @@ class FaultChannel:
         self.counts["late_delivered"] += int(late.sum())
         age = None
         if self.broadcasts:
-            newest = self.links.columns["newest"][self.links.index(obs, tgt)]
+            rows = self.links.index(obs, tgt)  # first: it may grow the table (a pair not seen before)
+            newest = self.links.columns["newest"][rows]
             age = np.where(newest >= 0, k - newest, -1)
             self._copy_ages.append(age)
         return RangeAzimuth(obs, tgt, z, taken=taken if late.any() else None, copy_age=age)

@@ -11,10 +11,11 @@
   detected follower is excluded: followers that listened to it take new in-neighbour triples from their
   Delaunay link and, where their chain of measurements to a leader ran through it, new measurements
   (``sim/faults/reconfigure.py``, checked by ``cdcl check``'s rules); the sensors stop delivering
-  measurements of or by it, the loop's control laws use the new formation from the next step, and the
+  measurements of or by it, the loop's control laws use the new formation from this step on, and the
   excluded robot is told to stop where it is (``Plant.halt``), so that it stays put as an obstacle.
-- :meth:`~FailureSchedule.exempt_from` tells the safety monitors from which step a failed agent is an
-  obstacle only (it still counts for collisions, no longer for boundedness and containment).
+- :meth:`~FailureSchedule.exempt_from` tells the safety monitors from which step a halted agent (stopped,
+  or excluded) is an obstacle only (it still counts for collisions, no longer for boundedness and
+  containment).
 
 The summary (:meth:`~FailureSchedule.stats`) lists every failure, detection (with its delay from the
 failure, or marked a false alarm) and reconfiguration (the new triples).
@@ -90,7 +91,7 @@ class FailureSchedule:
         self._due = sorted(
             (int(np.ceil(f.time_s / self.dt - eps)), self._row[f.agent], f.mode) for f in faults.failures
         )
-        self.failed_at: dict[int, int] = {}  # row -> step it failed
+        self.failed_at: dict[int, tuple[int, str]] = {}  # row -> (step it failed, mode)
         self.excluded_at: dict[int, int] = {}  # row -> step it was excluded
         self.events: list[Event] = []
 
@@ -100,7 +101,7 @@ class FailureSchedule:
             _, row, mode = self._due.pop(0)
             if mode == "stop":
                 self.plant.halt(np.array([row]))
-            self.failed_at[row] = k
+            self.failed_at[row] = (k, mode)
             self.events.append(Event("failure", k, k * self.dt, int(self.ids[row]), {"mode": mode}))
 
     def after_update(self, k: int, estimator: Any, measured: bool) -> Formation | None:
@@ -115,7 +116,7 @@ class FailureSchedule:
             failed = self.failed_at.get(row)
             detail: dict[str, Any] = {"false_alarm": failed is None}
             if failed is not None:
-                detail["delay_s"] = (k - failed) * self.dt
+                detail["delay_s"] = (k - failed[0]) * self.dt
             self.events.append(Event("detection", k, k * self.dt, int(self.ids[row]), detail))
             if self.faults.reconfigure and row not in self.excluded_at and row in self.formation.follower_index:
                 changed = self._exclude(k, row)
@@ -127,7 +128,7 @@ class FailureSchedule:
         excluded = [int(self.ids[r]) for r in (*self.excluded_at, row)]
         agents, formation, changes = reconfigure(self.agents, excluded, self.kind, self.source)
         self.agents, self.formation = agents, formation
-        self.excluded_at[row] = k + 1  # the new graph acts from the next step's control
+        self.excluded_at[row] = k  # the loop uses the new formation for this step's control already
         self.detector.exclude(np.array([row]))
         self.plant.halt(np.array([row]))  # told to stop where it is: an obstacle (a frozen sensor's robot moved on)
         channel = getattr(self.sensors, "faults", None)
@@ -143,15 +144,19 @@ class FailureSchedule:
     def exempt_from(self, n_steps: int) -> NDArray[np.int64] | None:
         """(N,) step from which each agent counts for collisions only (``n_steps``: never); None when none does.
 
-        A failed agent, from the step it failed: it can no longer act, so its own deviation and containment
-        are not the formation's violations; it stays a body the others must not hit. What it does to the
-        healthy agents (through their consensus and their filter) still counts, before and after detection.
+        A halted agent, from the step it halted: a robot that failed with mode ``"stop"`` from its failure,
+        any excluded one from its exclusion (it is then told to stop). It can no longer act, so its own
+        deviation and containment are not the formation's violations; it stays a body the others must not
+        hit. A robot whose sensor froze keeps moving and counts in full until it is excluded. What a failure
+        does to the healthy agents (through their consensus and their filter) counts, before and after.
         """
-        if not self.failed_at:
+        halted = dict(self.excluded_at)
+        halted.update({row: k for row, (k, mode) in self.failed_at.items() if mode == "stop"})
+        if not halted:
             return None
         out = np.full(self.ids.size, n_steps, dtype=np.int64)
-        for row, k in self.failed_at.items():
-            out[row] = k
+        for row, k in halted.items():
+            out[row] = min(k, out[row])
         return out
 
     def stats(self) -> dict[str, Any]:
@@ -159,4 +164,6 @@ class FailureSchedule:
         out: dict[str, Any] = {"events": [e.record() for e in self.events]}
         if self.detector is not None and hasattr(self.detector, "stats"):
             out["detector"] = self.detector.stats()
+        else:  # said, not left to guess: nothing could have been detected
+            out["detector"] = "none: the estimator reports no innovations (truth, unicycle filters)"
         return out

@@ -56,13 +56,6 @@ def consistency(result: EpisodeResult, follower_index: np.ndarray) -> dict[str, 
     }
 
 
-def _named(violation: dict[str, Any] | None, ids: np.ndarray) -> dict[str, Any] | None:
-    """A first violation with its agents named by id rather than row."""
-    if violation is not None and "agents" in violation:
-        violation = {**violation, "agents": [int(ids[a]) for a in violation["agents"]]}
-    return violation
-
-
 def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
     """The ``summary.json`` record of a run (contract keys of DESIGN.md section 6, then extras)."""
     scenario, formation, o = setup.scenario, setup.formation, result.options
@@ -106,7 +99,7 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
         # extras
         "settle_time": scenario.time.settle_time,
         "steps": int(result.t.size),
-        "first_violation": _named(s.first_violation(result.t), formation.ids),
+        "first_violation": s.first_violation(result.t, formation.ids),
         "max_deviation_m": float(s.max_deviation.max()),
         "thresholds": {"collision_m": 2 * s.epsilon, "delta_m": s.delta},
         "feedforward": o.feedforward,

@@ -386,8 +386,9 @@ def broadcast_options(scenario: Scenario) -> dict[str, Any]:
 
     p = f.broadcast_loss_probability
     losses = int(np.ceil(np.log(BROADCAST_EXPIRY_PROBABILITY) / np.log(p))) if p > 0 else 0
-    return {
-        "broadcast_horizon_steps": steps_of(f.broadcast_delay_s, dt) + losses + 1,
+    run_steps = int(round((scenario.time.travel_time + scenario.time.settle_time) / dt)) + 1
+    return {  # no copy can be older than the run
+        "broadcast_horizon_steps": min(steps_of(f.broadcast_delay_s, dt) + losses + 1, run_steps),
         "broadcast_input_change_std": f.broadcast_input_change_std,
     }
 
@@ -490,7 +491,7 @@ def add_faults(
     if not faults.failures:
         return estimator, None
     detector = None
-    if scenario.estimator.kind != "truth":
+    if hasattr(estimator, "innovations"):  # the double-integrator filters; truth and the unicycle ones have none
         from estimator.fault_detection import NisDetector
 
         detector = NisDetector(formation.n_agents, exempt=formation.leader_index)  # leaders: GPS anchors

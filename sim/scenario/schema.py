@@ -855,6 +855,28 @@ def _check_faults(
     faults, kind = sections["faults"], sections["estimator"].kind
     given = data.get("faults", {})
     role = {a.id: a.role for a in agents}
+    timing = sections["time"]
+    length = timing.travel_time + timing.settle_time  # the run's length [s]
+    run = f"time.travel_time + time.settle_time = {length:g} [s]"
+    unicycle = sections["estimator"].motion_model == "unicycle"
+    for key, value in (("latency_s", faults.latency_s[1]), ("broadcast_delay_s", faults.broadcast_delay_s)):
+        if value >= length:
+            raise ScenarioError.at(source, f"faults.{key}", f"expected less than the run's length {run}, got {value:g}")
+    broadcasting = bool(faults.broadcast_loss_probability or faults.broadcast_delay_s or faults.communication_range_m)
+    if unicycle and (faults.latency_s[1] > 0 or broadcasting):
+        key = "latency_s" if faults.latency_s[1] > 0 else "broadcast_*"
+        raise ScenarioError.at(
+            source, f"faults.{key}",
+            'not modelled by the unicycle filters (estimator.motion_model = "unicycle"); expected the '
+            '"double_integrator" model',
+        )  # fmt: skip
+    if faults.failures and faults.reconfigure and (kind == "truth" or unicycle):
+        what = 'estimator.kind = "truth"' if kind == "truth" else 'estimator.motion_model = "unicycle"'
+        raise ScenarioError.at(
+            source, "faults.reconfigure",
+            f"detection reads a filter's innovations, and {what} reports none: nothing would be detected or "
+            "reconfigured; expected a double-integrator filter, or reconfigure = false",
+        )  # fmt: skip
     if faults.burst_enter_probability > 0 and "burst_exit_probability" not in given:
         raise ScenarioError.at(
             source, "faults.burst_exit_probability",
@@ -883,6 +905,17 @@ def _check_faults(
             raise ScenarioError.at(
                 source, f"{at}.end_s", f"expected > start_s = {outage.start_s:g} [s], got {outage.end_s:g}"
             )
+        if outage.start_s >= length:
+            raise ScenarioError.at(
+                source, f"{at}.start_s", f"expected a time within the run, before {run}, got {outage.start_s:g}"
+            )
+        for j, other in enumerate(faults.gps_outages[:k]):
+            if other.agent == outage.agent and outage.start_s < other.end_s and other.start_s < outage.end_s:
+                raise ScenarioError.at(
+                    source, f"{at}.start_s",
+                    f"overlaps faults.gps_outages[{j}] of the same leader {outage.agent} "
+                    f"([{other.start_s:g}, {other.end_s:g}) s): merge them into one window",
+                )  # fmt: skip
     failed: dict[int, int] = {}
     for k, failure in enumerate(faults.failures):
         at = f"faults.failures[{k}].agent"
@@ -893,6 +926,11 @@ def _check_faults(
                 source, at, f"agent {failure.agent} already fails in faults.failures[{failed[failure.agent]}]"
             )
         failed[failure.agent] = k
+        if failure.time_s >= length:
+            raise ScenarioError.at(
+                source, f"faults.failures[{k}].time_s",
+                f"expected a time within the run, before {run}, got {failure.time_s:g}",
+            )  # fmt: skip
         if faults.reconfigure and role[failure.agent] == "leader":
             raise ScenarioError.at(
                 source, at,

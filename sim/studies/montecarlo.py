@@ -123,7 +123,7 @@ def _run_one(job: Job, travel_time: float, m: int) -> dict[str, Any]:
         "m": m,
         "travel_time": travel_time,
         "safe": s.verdict(),
-        "first_violation": s.first_violation(result.t),
+        "first_violation": s.first_violation(result.t, setup.formation.ids),
         "max_tracking_error_m": float(tracking.max()),
         "max_estimation_error_m": float(estimation.max()),
         "min_separation_m": float(s.min_separation.min()),
