@@ -234,3 +234,81 @@ class NisDetector:
         self._ignored[named] = True
         self.detections.extend((int(k), time_s, float(weakest[k])) for k in named)
         return named
+
+
+REPEATS = 2  # consecutive scans an observer's every reading must repeat bit for bit to be named
+
+
+class RepeatDetector:
+    """Naming an agent whose relative sensor froze: its readings repeat bit for bit (``freeze_sensor``).
+
+    The NIS test cannot name a frozen sensor under a filter that spreads each reading over every estimate
+    (the joint filter moves the neighbours' estimates to fit it). A noisy sensor, though, never gives the same
+    floating-point reading twice: the probability is zero for a continuous noise. So an observer is named when,
+    for ``repeats`` consecutive scans, every pair it measured repeats its previous reading exactly (range and
+    azimuth). Only meaningful when the sensors are noisy: exact sensors (``--noise off``) legitimately repeat
+    readings of pairs that do not move relative to each other, so the caller switches it off then.
+
+    Parameters
+    ----------
+    n_agents : int
+    repeats : int
+        Consecutive scans with every reading repeated, >= 1.
+
+    Attributes
+    ----------
+    detections : list of (int, float)
+        ``(row, time_s)`` of each named agent.
+    """
+
+    def __init__(self, n_agents: int, repeats: int = REPEATS) -> None:
+        if int(repeats) < 1:
+            raise ValueError(f"repeats must be >= 1, got {repeats}")
+        self.n_agents, self.repeats = int(n_agents), int(repeats)
+        self._keys = np.empty(0, dtype=np.int64)  # sorted pair keys observer * n + target
+        self._last = np.empty((0, 2))  # last reading of each pair
+        self._streak = np.zeros(self.n_agents, dtype=np.int64)  # scans in a row with all readings repeated
+        self._ignored = np.zeros(self.n_agents, dtype=bool)
+        self.scans = 0
+        self.detections: list[tuple[int, float]] = []
+
+    def observe(self, observer: ArrayLike, target: ArrayLike, z: ArrayLike, time_s: float) -> NDArray[np.int64]:
+        """Take one delivery's readings ``z`` (M, 2) of pairs ``observer``, ``target`` (M,); the rows named."""
+        o = np.asarray(observer, dtype=np.int64).ravel()
+        t = np.asarray(target, dtype=np.int64).ravel()
+        z = np.asarray(z, dtype=np.float64).reshape(-1, 2)
+        if not (o.size == t.size == z.shape[0]):
+            raise ValueError(f"observer, target, z: expected the same length, got {o.size}, {t.size}, {z.shape[0]}")
+        self.scans += 1
+        if not o.size:
+            return np.empty(0, dtype=np.int64)
+        key = o * self.n_agents + t
+        at = np.minimum(np.searchsorted(self._keys, key), max(self._keys.size - 1, 0))
+        known = (self._keys[at] == key) if self._keys.size else np.zeros(key.size, dtype=bool)
+        same = known & np.all(self._last[at] == z, axis=1) if self._keys.size else known
+        # an observer's streak grows when every reading it delivered now repeats, and ends otherwise
+        seen = np.bincount(o, minlength=self.n_agents) > 0
+        fresh = np.bincount(o[~same], minlength=self.n_agents) > 0
+        self._streak = np.where(seen, np.where(fresh, 0, self._streak + 1), self._streak)
+        # remember the readings (a pair delivered twice at once keeps its last)
+        keys = np.concatenate([self._keys, key])
+        values = np.concatenate([self._last, z])
+        order = np.argsort(keys, kind="stable")
+        keys, values = keys[order], values[order]
+        last = np.r_[keys[1:] != keys[:-1], True]
+        self._keys, self._last = keys[last], values[last]
+        named = np.flatnonzero((self._streak >= self.repeats) & ~self._ignored)
+        self._ignored[named] = True
+        self.detections.extend((int(k), float(time_s)) for k in named)
+        return named
+
+    def exclude(self, rows: ArrayLike) -> None:
+        """Stop testing the agents of ``rows``."""
+        self._ignored[np.asarray(rows, dtype=np.int64).ravel()] = True
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "repeats": self.repeats,
+            "scans": self.scans,
+            "detections": [{"row": r, "time_s": t} for r, t in self.detections],
+        }

@@ -219,13 +219,14 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
                 hits[k] = sensors.world_hits()
             estimator.update(measurements)
             if failures is not None:
-                relative = getattr(measurements, "relative", None)
-                formation = failures.after_update(k, estimator, relative is not None and len(relative) > 0) or formation
+                formation = failures.after_update(k, estimator, measurements) or formation
             est: Estimate = estimator.estimate()
             r_hat[k], v_hat[k], P[k] = est.r, est.v, est.P
             # leaders track the plan on their own estimates (from their GPS fixes), as followers act on theirs
             uk[L] = leader_control(est.r[L], est.v[L], rL_ht[k], vL_ht[k], g1, g2, None if aL_ht is None else aL_ht[k])
             uk[F] = follower_control(formation, est.r, est.v, g1, g2)
+            if failures is not None:  # a robot excluded after its failure is told to stop
+                failures.hold(uk)
             u[k] = uk
             if k + 1 < K:
                 plant.step(uk)

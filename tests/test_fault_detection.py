@@ -243,3 +243,50 @@ def test_excluding_stopped_follower_5_keeps_the_healthy_followers_within_delta(p
     assert nominal < delta and stopped > 2 * delta and excluded < delta
     assert excluded - nominal < 0.1
     assert min(gap_stopped, gap_excluded) > 2 * paper10_setup.scenario.safety.epsilon
+
+
+# ----------------------------------------------------------------------------------------------------------
+# RepeatDetector: a frozen sensor repeats its readings bit for bit
+
+
+def test_noisy_readings_never_look_frozen():
+    from estimator.fault_detection import RepeatDetector
+
+    rng = np.random.default_rng(0)
+    d = RepeatDetector(10)
+    o, t = np.array([3, 4, 9, 9]), np.array([0, 1, 6, 7])
+    for k in range(2000):
+        assert d.observe(o, t, rng.normal(size=(4, 2)) * [0.03, 0.01] + 5.0, 0.1 * k).size == 0
+
+
+def test_an_observer_whose_every_reading_repeats_is_named_after_the_repeats():
+    from estimator.fault_detection import RepeatDetector
+
+    rng = np.random.default_rng(1)
+    d = RepeatDetector(10, repeats=2)
+    o, t = np.array([3, 9, 9]), np.array([0, 6, 7])
+    z = rng.normal(size=(3, 2))
+    named = []
+    for k in range(6):
+        if k < 3:
+            z = rng.normal(size=(3, 2))  # fresh readings
+        else:  # from scan 3 on, observer 9's readings freeze; observer 3's stay fresh
+            z = np.vstack([rng.normal(size=(1, 2)), z[1:]])
+        named.append(d.observe(o, t, z, 0.1 * k).tolist())
+    assert named == [[], [], [], [], [9], []]  # scan 3 repeats scan 2's (a streak of 1), scan 4 makes it 2
+    assert d.detections == [(9, pytest.approx(0.4))]
+
+
+def test_one_fresh_reading_clears_the_streak():
+    from estimator.fault_detection import RepeatDetector
+
+    d = RepeatDetector(10, repeats=2)
+    o, t = np.array([9, 9]), np.array([6, 7])
+    z = np.array([[1.0, 0.1], [2.0, 0.2]])
+    d.observe(o, t, z, 0.0)
+    d.observe(o, t, z, 0.1)  # both repeat: streak 1
+    half = z.copy()
+    half[1, 0] += 1e-9  # one pair fresh
+    assert d.observe(o, t, half, 0.2).size == 0
+    assert d.observe(o, t, half, 0.3).size == 0  # streak 1 again
+    assert d.observe(o, t, half, 0.4).tolist() == [9]

@@ -186,9 +186,9 @@ def test_the_decentralized_filters_are_never_overconfident_with_lost_and_late_br
 
 
 def test_a_frozen_sensor_repeats_its_readings_and_a_healthy_agent_named_is_reported_a_false_alarm():
-    """Follower 10's sensor freezes at 6 s. Its robot keeps moving (it counts in full: it is not halted), its
-    readings repeat (counted), and the joint filter spreads them over every estimate, so the detector may
-    name a healthy agent: reported as a false alarm, never as the failure (README, Faults: not done)."""
+    """Follower 10's sensor freezes at 6 s. Its robot keeps moving (it counts in full: it is not halted) and its
+    readings repeat (counted). The joint filter spreads them over every estimate, so the NIS test may later
+    name a healthy agent too: reported as a false alarm, never as the failure."""
     setup = paper10(failures=[{"agent": 10, "time_s": 6.0, "mode": "freeze_sensor"}])
     result = run_episode(setup, RunOptions(seed=0, travel_time=12.0))
     assert np.any(np.diff(result.r[61:, 9], axis=0) != 0)  # the robot still moves
@@ -196,5 +196,20 @@ def test_a_frozen_sensor_repeats_its_readings_and_a_healthy_agent_named_is_repor
     assert summary["faults"]["channel"]["frozen"] > 0
     events = summary["faults"]["events"]
     assert events[0] == {"kind": "failure", "time_s": 6.0, "step": 60, "agent": 10, "mode": "freeze_sensor"}
+    # named by its repeated readings at the second frozen scan (the NIS test could not: see the docstring)
+    assert (events[1]["agent"], events[1]["by"], events[1]["delay_s"]) == (10, "repeated readings", pytest.approx(0.1))
     for e in events[1:]:
         assert e["kind"] == "detection" and e["false_alarm"] == (e["agent"] != 10)
+
+
+def test_a_frozen_sensor_reconfigured_around_leaves_the_formation_safe_and_exact_sensors_switch_it_off():
+    setup = paper10(failures=[{"agent": 10, "time_s": 6.0, "mode": "freeze_sensor"}], reconfigure=True)
+    result = run_episode(setup, RunOptions(seed=0))
+    summary = summarize(setup, result)
+    kinds = [(e["kind"], e["agent"]) for e in summary["faults"]["events"]]
+    assert kinds == [("failure", 10), ("detection", 10), ("reconfiguration", 10)]
+    assert summary["safe"]["all"], summary["first_violation"]
+    assert np.all(np.diff(result.r[63:, 9], axis=0) == 0)  # excluded, it was told to stop
+    assert summary["max_estimation_error_m"] < 0.5  # an excluded robot's estimate no longer counts
+    exact = summarize(setup, run_episode(setup, RunOptions(seed=0, noise=False)))
+    assert exact["faults"]["repeat_detector"].startswith("off")

@@ -6,8 +6,9 @@
   robot in the plant (``Plant.halt``: zero motion on the point plant, wheels locked or base braked on
   MuJoCo); mode ``"freeze_sensor"`` is the fault channel's (``sim/faults/channels.py``).
 - :meth:`~FailureSchedule.after_update` feeds the filter's innovations of the step (``innovations()``:
-  observer, target and NIS of every relative measurement) to the NIS detector
-  (``estimator/fault_detection.py``). It sees only what the filter sees. With ``reconfigure = true`` a
+  observer, target and NIS of every relative measurement) to the NIS detector, and the readings themselves
+  to the repeat detector, which names a frozen sensor (``estimator/fault_detection.py``). They see only
+  what the filter sees. With ``reconfigure = true`` a
   detected follower is excluded: followers that listened to it take new in-neighbour triples from their
   Delaunay link and, where their chain of measurements to a leader ran through it, new measurements
   (``sim/faults/reconfigure.py``, checked by ``cdcl check``'s rules); the sensors stop delivering
@@ -64,7 +65,10 @@ class FailureSchedule:
         The run's plant (``halt``) and sensor suite (its relative sensor's ``set_pairs`` and fault channel).
     detector : object or None
         ``observe(observer, target, nis, time_s) -> rows`` of newly detected agents and ``exclude(rows)``
-        (``estimator.fault_detection.NisDetector``); None: no detection.
+        (``estimator.fault_detection.NisDetector``); None: no NIS detection.
+    repeats : object or None
+        ``observe(observer, target, z, time_s) -> rows`` of observers whose readings repeat bit for bit
+        (``estimator.fault_detection.RepeatDetector``: frozen sensors); None: off (exact sensors).
     source : str
         What a reconfiguration error starts with (the scenario file's name).
     """
@@ -80,11 +84,13 @@ class FailureSchedule:
         plant: Any,
         sensors: Any,
         detector: Any,
+        repeats: Any = None,
         source: str = "reconfiguration",
     ) -> None:
         self.faults, self.agents, self.formation, self.kind = faults, agents, formation, kind
         self.source = source
         self.dt, self.plant, self.sensors, self.detector = float(dt), plant, sensors, detector
+        self.repeats = repeats
         self.ids = np.asarray(formation.ids, dtype=np.int64)
         self._row = {int(i): k for k, i in enumerate(self.ids)}
         eps = 1e-9
@@ -104,20 +110,30 @@ class FailureSchedule:
             self.failed_at[row] = (k, mode)
             self.events.append(Event("failure", k, k * self.dt, int(self.ids[row]), {"mode": mode}))
 
-    def after_update(self, k: int, estimator: Any, measured: bool) -> Formation | None:
-        """Detection on the innovations of step ``k`` (``measured``: the step had relative measurements);
-        the new formation when a detected follower was excluded, else None."""
-        if self.detector is None or not measured or not hasattr(estimator, "innovations"):
+    def after_update(self, k: int, estimator: Any, measurements: Any) -> Formation | None:
+        """Detection on what step ``k`` delivered (``measurements``) and the filter made of it; the new
+        formation when a detected follower was excluded, else None."""
+        relative = getattr(measurements, "relative", None)
+        if relative is None or not len(relative):
             return None
-        observer, target, nis = estimator.innovations()
-        detected = self.detector.observe(observer, target, nis, k * self.dt)
+        named: dict[int, str] = {}
+        if self.detector is not None and hasattr(estimator, "innovations"):
+            observer, target, nis = estimator.innovations()
+            for row in self.detector.observe(observer, target, nis, k * self.dt).tolist():
+                named.setdefault(row, "nis")
+        if self.repeats is not None:
+            for row in self.repeats.observe(relative.observer, relative.target, relative.z, k * self.dt).tolist():
+                named.setdefault(row, "repeated readings")
         changed = None
-        for row in np.asarray(detected, dtype=np.int64).tolist():
+        for row, by in sorted(named.items()):
             failed = self.failed_at.get(row)
-            detail: dict[str, Any] = {"false_alarm": failed is None}
+            detail: dict[str, Any] = {"by": by, "false_alarm": failed is None}
             if failed is not None:
                 detail["delay_s"] = (k - failed[0]) * self.dt
             self.events.append(Event("detection", k, k * self.dt, int(self.ids[row]), detail))
+            for other in (self.detector, self.repeats):  # named once, by the first test that did
+                if other is not None:
+                    other.exclude(np.array([row]))
             if self.faults.reconfigure and row not in self.excluded_at and row in self.formation.follower_index:
                 changed = self._exclude(k, row)
         return changed
@@ -129,7 +145,6 @@ class FailureSchedule:
         agents, formation, changes = reconfigure(self.agents, excluded, self.kind, self.source)
         self.agents, self.formation = agents, formation
         self.excluded_at[row] = k  # the loop uses the new formation for this step's control already
-        self.detector.exclude(np.array([row]))
         self.plant.halt(np.array([row]))  # told to stop where it is: an obstacle (a frozen sensor's robot moved on)
         channel = getattr(self.sensors, "faults", None)
         if channel is not None:
@@ -140,6 +155,12 @@ class FailureSchedule:
             relative.set_pairs(np.array(pairs, dtype=np.int64).reshape(-1, 2))
         self.events.append(Event("reconfiguration", k, k * self.dt, int(self.ids[row]), changes))
         return formation
+
+    def hold(self, u: NDArray[np.float64]) -> None:
+        """Zero the commands of the excluded robots in ``u`` (N, 2), in place: they were told to stop, and the
+        filter, which predicts with the commands, then keeps their estimates where they stopped."""
+        if self.excluded_at:
+            u[list(self.excluded_at)] = 0.0
 
     def exempt_from(self, n_steps: int) -> NDArray[np.int64] | None:
         """(N,) step from which each agent counts for collisions only (``n_steps``: never); None when none does.
@@ -164,6 +185,9 @@ class FailureSchedule:
         out: dict[str, Any] = {"events": [e.record() for e in self.events]}
         if self.detector is not None and hasattr(self.detector, "stats"):
             out["detector"] = self.detector.stats()
-        else:  # said, not left to guess: nothing could have been detected
+        else:  # said, not left to guess: nothing could have been detected from the innovations
             out["detector"] = "none: the estimator reports no innovations (truth, unicycle filters)"
+        out["repeat_detector"] = (
+            self.repeats.stats() if self.repeats is not None else "off: exact sensors repeat readings (--noise off)"
+        )
         return out

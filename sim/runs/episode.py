@@ -63,6 +63,13 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
     F = formation.follower_index
     estimation = np.zeros_like(tracking)
     estimation[:, F] = np.linalg.norm(result.r_hat[:, F] - result.r[:, F], axis=-1)
+    row = {int(i): k for k, i in enumerate(formation.ids)}
+    excluded = set()
+    for e in result.faults.get("events", []):  # an excluded robot is no longer localised: not an error
+        if e["kind"] == "reconfiguration":
+            estimation[e["step"] + 1 :, row[e["agent"]]] = 0.0
+            excluded.add(row[e["agent"]])
+    localised = np.setdiff1d(F, sorted(excluded))  # the consistency figures are of these followers
     lengths = path_lengths(result.r_ht)
 
     def fraction_of_distance(error: np.ndarray, rows: np.ndarray) -> float:
@@ -106,7 +113,7 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
         "leader_trajectory": setup.plan.kind,
         "path_length_m": {int(i): float(x) for i, x in zip(formation.ids, lengths, strict=True)},
     }
-    summary.update(consistency(result, F))
+    summary.update(consistency(result, localised))
     summary.update(result.estimator_stats)
     if result.plant_stats:
         summary["plant_stats"] = result.plant_stats

@@ -464,16 +464,23 @@ def make_components(
     sensors = make_sensors(setup, scenario, options.noise, plant, rng_sensors)
     failures = None
     if scenario.faults.active:  # nothing below runs without [faults]: such runs keep their bits
-        estimator, failures = add_faults(setup, scenario, plant, estimator, sensors, rng_sensors)
+        estimator, failures = add_faults(setup, scenario, plant, estimator, sensors, rng_sensors, options.noise)
     film = make_film(setup, scenario, options, plant)
     return Components(scenario, plant, estimator, sensors, film, failures)
 
 
 def add_faults(
-    setup: Setup, scenario: Scenario, plant: Plant, estimator: Estimator, sensors: Sensors, rng: np.random.Generator
+    setup: Setup,
+    scenario: Scenario,
+    plant: Plant,
+    estimator: Estimator,
+    sensors: Sensors,
+    rng: np.random.Generator,
+    noise_on: bool,
 ) -> tuple[Estimator, Any]:
     """Put the ``[faults]`` channel between sensors and estimator, wrap the estimator to re-run late
-    measurements, and make the failure schedule (None without failures)."""
+    measurements, and make the failure schedule (None without failures); ``noise_on``: whether the sensors
+    are noisy (a frozen sensor is named by its repeated readings only then)."""
     from sim.faults.channels import FaultChannel
     from sim.faults.schedule import FailureSchedule
 
@@ -495,8 +502,13 @@ def add_faults(
         from estimator.fault_detection import NisDetector
 
         detector = NisDetector(formation.n_agents, exempt=formation.leader_index)  # leaders: GPS anchors
+    repeats = None
+    if noise_on and isinstance(sensors, SensorSuite):
+        from estimator.fault_detection import RepeatDetector
+
+        repeats = RepeatDetector(formation.n_agents)
     schedule = FailureSchedule(
         faults, agents=scenario.agents, formation=formation, kind=scenario.estimator.kind, dt=dt, plant=plant,
-        sensors=sensors, detector=detector, source=scenario.source,
+        sensors=sensors, detector=detector, repeats=repeats, source=scenario.source,
     )  # fmt: skip
     return estimator, schedule

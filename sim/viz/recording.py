@@ -815,7 +815,8 @@ def log_faults(rec: rr.RecordingStream, ctx: Context) -> None:
             lines.append((e["time_s"], "ERROR", f"agent {e['agent']} fails ({e['mode']})"))
         elif e["kind"] == "detection":
             what = "false alarm" if e.get("false_alarm") else f"{e['delay_s']:.2f} s after its failure"
-            lines.append((e["time_s"], "WARN", f"agent {e['agent']} detected as failed ({what})"))
+            by = f" by {e['by']}" if "by" in e else ""
+            lines.append((e["time_s"], "WARN", f"agent {e['agent']} detected as failed{by} ({what})"))
         else:
             new = "; ".join(f"{k} listens to {v['new']}" for k, v in e.get("in_neighbors", {}).items())
             lines.append((e["time_s"], "INFO", f"agent {e['agent']} excluded; new in-neighbours: {new}"))
