@@ -590,6 +590,7 @@ class LidarSensor:
         self.last_scan: Scan | None = None
         self.last_detections: Detections | None = None
         self.scans = 0
+        self.pair_scans = 0
         self.missed = 0
 
     @property
@@ -619,6 +620,7 @@ class LidarSensor:
         key = found.observer * n + found.target
         keep = np.ones(len(found), dtype=bool) if self.all_detections else self._wanted[key]
         self.scans += 1
+        self.pair_scans += self.n_pairs  # the graph may change (set_pairs): the fraction is of pair-scans taken
         self.missed += self.n_pairs - int(np.count_nonzero(self._wanted[key]))
         self.last_scan, self.last_detections = scan, found
         obs, tgt, c, key = found.observer[keep], found.target[keep], found.centre[keep], key[keep]
@@ -661,7 +663,7 @@ class LidarSensor:
 
     def stats(self) -> dict[str, Any]:
         """Scans taken and localization-graph pairs missed (as a fraction of pair-scans)."""
-        total = max(self.scans * self.n_pairs, 1)
+        total = max(self.pair_scans, 1)
         return {
             "lidar_scans": self.scans,
             "lidar_missed_pairs": self.missed,
