@@ -145,6 +145,17 @@ def _unit(unit: str) -> str:
     return f" [{unit}]" if unit else ""
 
 
+def _each(read: Callable[[Any], Any], v: Any) -> list[Any]:
+    """``read`` every element of the array ``v``; an element's error names its index (``[k]``)."""
+    out = []
+    for k, x in enumerate(v):
+        try:
+            out.append(read(x))
+        except _Invalid as e:
+            raise _Invalid(e.detail, at=f"[{k}]{e.at}") from None
+    return out
+
+
 @dataclass(frozen=True)
 class _Number:
     """A finite number (an integer is accepted), optionally bounded."""
@@ -270,13 +281,7 @@ class _IdList:
     def __call__(self, v: Any) -> tuple[int, ...]:
         if not _is_array(v):
             raise _Invalid(f"expected {self.expects}, got {_describe(v)}")
-        out = []
-        for k, x in enumerate(v):
-            try:
-                out.append(_AgentId()(x))
-            except _Invalid as e:
-                raise _Invalid(e.detail, at=f"[{k}]") from None
-        return tuple(out)
+        return tuple(_each(_AgentId(), v))
 
 
 @dataclass(frozen=True)
@@ -295,14 +300,7 @@ class _Points:
     def _pair(self, v: Any) -> list[float]:
         if not _is_array(v) or len(v) != 2:
             raise _Invalid(f"expected [x, y], two finite numbers{_unit(self.unit)}, got {_describe(v)}")
-        coordinate = _Number(unit=self.unit, magnitude=COORDINATE_LIMIT)
-        out = []
-        for k, x in enumerate(v):
-            try:
-                out.append(coordinate(x))
-            except _Invalid as e:
-                raise _Invalid(e.detail, at=f"[{k}]") from None
-        return out
+        return _each(_Number(unit=self.unit, magnitude=COORDINATE_LIMIT), v)
 
     def __call__(self, v: Any) -> NDArray[np.float64]:
         if self.count is None:
@@ -311,13 +309,7 @@ class _Points:
             raise _Invalid(f"expected {self.expects}, got {_describe(v)}")
         if len(v) != self.count:
             raise _Invalid(f"expected {self.expects}, got {len(v)}")
-        rows = []
-        for k, x in enumerate(v):
-            try:
-                rows.append(self._pair(x))
-            except _Invalid as e:
-                raise _Invalid(e.detail, at=f"[{k}]{e.at}") from None
-        return np.array(rows)
+        return np.array(_each(self._pair, v))
 
 
 @dataclass(frozen=True)
@@ -341,12 +333,7 @@ class _Interval:
             return (x, x)
         if not _is_array(v) or len(v) != 2:
             raise _Invalid(f"expected {self.expects}, got {_describe(v)}")
-        ends = []
-        for k, x in enumerate(v):
-            try:
-                ends.append(bound(x))
-            except _Invalid as e:
-                raise _Invalid(e.detail, at=f"[{k}]") from None
+        ends = _each(bound, v)
         if ends[0] > ends[1]:
             raise _Invalid(f"expected {self.expects}, got {_render(v)} (min > max)")
         return (ends[0], ends[1])

@@ -915,33 +915,25 @@ def default_blueprint(
         margins.append(
             rrb.TimeSeriesView(name=title, origin=f"plots/safety/{name}", axis_y=axis, plot_legend=no_legend)
         )
+    optional = []  # tabs only some runs have
+    if cameras:
+        optional.append(rrb.Vertical(
+            rrb.Spatial2DView(name="camera: top", origin="cameras/top"),
+            rrb.Spatial2DView(name="camera: chase", origin="cameras/chase"),
+            name="cameras",
+        ))  # fmt: skip
+    if faults:
+        optional.append(rrb.Vertical(
+            rrb.TextLogView(name="fault log", origin="run/faults"),
+            rrb.TimeSeriesView(name="leaders' position σ [m]", origin="plots/faults"),
+            name="faults",
+        ))  # fmt: skip
     plots = rrb.Vertical(
         rrb.Tabs(
             rrb.TimeSeriesView(name="tracking error", origin="plots/tracking_error", plot_legend=no_legend),
             rrb.TimeSeriesView(name="estimation error", origin="plots/estimation_error", plot_legend=no_legend),
             rrb.TimeSeriesView(name="NEES", origin="plots/nees", plot_legend=rrb.PlotLegend(rrb.Corner2D.RightTop)),
-            *(
-                [
-                    rrb.Vertical(
-                        rrb.Spatial2DView(name="camera: top", origin="cameras/top"),
-                        rrb.Spatial2DView(name="camera: chase", origin="cameras/chase"),
-                        name="cameras",
-                    )
-                ]
-                if cameras
-                else []
-            ),  # fmt: skip
-            *(
-                [
-                    rrb.Vertical(
-                        rrb.TextLogView(name="fault log", origin="run/faults"),
-                        rrb.TimeSeriesView(name="leaders' position σ [m]", origin="plots/faults"),
-                        name="faults",
-                    )
-                ]
-                if faults
-                else []
-            ),  # fmt: skip
+            *optional,
         ),
         rrb.Tabs(
             rrb.Vertical(*margins, name="safety margins"),
