@@ -192,3 +192,50 @@ class HomogeneousTransform:
         Q, d = self.solve(leaders)
         r0 = _as_points(reference_points, "reference_points")
         return np.einsum("...ij,mj->...mi", Q, r0) + d[..., None, :]
+
+
+def sight_clearance(points: ArrayLike, observers: ArrayLike, targets: ArrayLike, reach: float) -> NDArray[np.float64]:
+    """Distance from each line of sight to the nearest third point, where it is below ``reach``.
+
+    Parameters
+    ----------
+    points : (N, 2) float, [m]
+    observers, targets : (P,) int
+        Rows of ``points``; the line of sight of pair p is the segment from ``points[observers[p]]`` to
+        ``points[targets[p]]``.
+    reach : float, [m]
+        Only points closer than this to a segment are looked for (a k-d tree finds them).
+
+    Returns
+    -------
+    (P,) float, [m]
+        The smallest distance from the segment to any point other than its two ends; ``inf`` where none is
+        within ``reach``.
+    """
+    from itertools import chain
+
+    from scipy.spatial import cKDTree
+
+    x = _as_points(points, "points")
+    i, j = np.asarray(observers, dtype=np.int64), np.asarray(targets, dtype=np.int64)
+    out = np.full(i.shape, np.inf)
+    if i.size == 0:
+        return out
+    a, b = x[i], x[j]
+    ab = b - a
+    # every point within `reach` of a segment lies within half its length plus `reach` of its midpoint
+    near = cKDTree(x).query_ball_point(0.5 * (a + b), 0.5 * np.hypot(ab[:, 0], ab[:, 1]) + reach)
+    counts = np.fromiter(map(len, near), dtype=np.int64, count=len(near))
+    if counts.sum() == 0:
+        return out
+    k = np.fromiter(chain.from_iterable(near), dtype=np.int64, count=int(counts.sum()))
+    p = np.repeat(np.arange(i.size), counts)
+    third = (k != i[p]) & (k != j[p])
+    k, p = k[third], p[third]
+    ap = x[k] - a[p]
+    length2 = np.einsum("pk,pk->p", ab, ab)[p]
+    s = np.clip(np.einsum("pk,pk->p", ap, ab[p]) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+    gap = ap - s[:, None] * ab[p]
+    d = np.hypot(gap[:, 0], gap[:, 1])
+    np.minimum.at(out, p, np.where(d < reach, d, np.inf))
+    return out

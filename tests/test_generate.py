@@ -138,7 +138,55 @@ def expected_measures(data, proximity):
             best = min(agent["in_neighbors"], key=lambda j: (depth[j], np.linalg.norm(where[j] - where[me])))
             near = near | {best}
         out[me] = near
-    return out
+    return with_clear_sight(data, out)
+
+
+def segment_distance(p, a, b):
+    """Distance from point p to the segment a-b (plain formula, one point at a time)."""
+    ab, ap = b - a, p - a
+    s = min(max(float(ap @ ab) / float(ab @ ab), 0.0), 1.0)
+    return float(np.linalg.norm(ap - s * ab))
+
+
+def with_clear_sight(data, measures):
+    """``measures`` plus the clear-sight rule of sim/scenario/generate.py's docstring, by brute force (a second
+    implementation): round by round, each follower without a chain of clear pairs to a leader also measures the
+    nearest of its 12 nearest agents that has one and whose line of sight no third agent comes within the sight
+    margin of."""
+    from control.planning import make_plan
+    from sim.scenario.generate import plan_shrink
+
+    ids, pos = agents_of(data)
+    where = {int(i): pos[k] for k, i in enumerate(ids)}
+    plan = make_plan(data["leaders"]["trajectory"], pos[:3], np.array(data["leaders"]["final_positions"]),
+                     data["time"]["travel_time"])  # fmt: skip
+    sight = (data["safety"]["epsilon"] + 2 * data["safety"]["delta"]) * plan_shrink(plan)
+
+    def clear(i, j):
+        return all(segment_distance(where[k], where[i], where[j]) >= sight for k in where if k not in (i, j))
+
+    out = {me: set(m) for me, m in measures.items()}
+    leaders = {int(i) for i in ids[:3]}
+    while True:
+        anchored = set(leaders)
+        grew = True
+        while grew:
+            new = {me for me, m in out.items() if me not in anchored and any(j in anchored and clear(me, j) for j in m)}
+            anchored |= new
+            grew = bool(new)
+        adds = {}
+        for me in out:
+            if me in anchored:
+                continue
+            d = {int(j): float(np.linalg.norm(where[int(j)] - where[me])) for j in ids if int(j) != me}
+            for j in sorted(d, key=d.get)[:12]:
+                if j in anchored and clear(me, j):
+                    adds[me] = j
+                    break
+        if not adds:
+            return out
+        for me, j in adds.items():
+            out[me].add(j)
 
 
 def test_sensing_range_and_nearest_k_make_the_localization_graph():

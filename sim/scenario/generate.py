@@ -22,6 +22,17 @@ localization graph, written as an editable scenario TOML that ``cdcl check`` acc
   agent one hop nearer the leaders, and by induction a chain to a leader. Such an added measurement may be
   longer than ``sensing_range`` (a leader stands a few spacings from the nearest follower); ``cdcl
   generate`` says how many it added.
+- **Clear lines of sight:** a measurement is lost while a third robot stands in its line of sight (the lidar
+  on MuJoCo, ``[sensor] occlusion`` on the point plant), and a follower whose every chain to a leader runs
+  through such a pair dead-reckons for as long, with everyone who measures it (one measured neighbour per
+  follower diverged this way on MuJoCo: README, "Traps"). A pair's sight is *clear* when, in the reference
+  layout, no third agent comes within ``(ε + 2δ) · s`` of the segment between them, ``s`` the largest
+  ``1/σ_min(Q(t))`` over the leader plan. While the run is safe every agent is within δ of its desired
+  position, and ``Q(t)`` shrinks no distance by more than ``1/s``, so no third agent's ε-disk ever meets a
+  clear line of sight. Every follower gets a chain of clear pairs to a leader: one that has none also
+  measures its nearest agent (of its ``CLEAR_CANDIDATES`` nearest) that has one, with a clear line of
+  sight to it, round by round outward from the leaders. ``cdcl generate`` says how many it added, and which
+  followers, in a layout too dense for ε and δ, have no such chain.
 
 The safety margins δ and ε are paper10's unless ``delta``/``epsilon`` are given (δ = 0.5 m does not hold
 for deep formations with localization: README, "T* as the formation grows"). Everything else (gains,
@@ -42,6 +53,8 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from control.formation import FormationError, delaunay_in_neighbors
+from control.geometry import HomogeneousTransform, sight_clearance
+from control.planning import LeaderPlan, make_plan
 from sim.scenario.config import ESTIMATORS, PLANTS, ScenarioError
 from sim.scenario.schema import hops_from_leaders
 
@@ -53,6 +66,8 @@ PAPER_SHIFT = (19.2, 14.4)  # [m]
 PAPER_TRAVEL_TIME = 12.0  # [s] for paper10's 20-m triangle (point plant); MuJoCo's template uses its own 30 s
 JITTER = 0.15  # lattice jitter, a fraction of the spacing, uniform in each axis
 MAX_FOLLOWERS = 100_000
+CLEAR_CANDIDATES = 12  # nearest agents looked at for a follower's clear line of sight to a localised one
+PLAN_SAMPLES = 2001  # times at which the leader plan's Q(t) is evaluated for the sight margin
 
 
 @dataclass(frozen=True)
@@ -213,6 +228,71 @@ def localization(
     return rows, added
 
 
+def _ids(rows: NDArray[np.int64]) -> str:
+    shown = ", ".join(str(int(r) + 1) for r in rows[:10])
+    return shown + (f" and {rows.size - 10} more" if rows.size > 10 else "")
+
+
+def plan_shrink(plan: LeaderPlan) -> float:
+    """``max_t 1/σ_min(Q(t))`` over the plan (at ``PLAN_SAMPLES`` times and its nodes), Q mapping the leaders'
+    start onto their plan: no distance of the reference layout shrinks by more than this factor."""
+    t = np.linspace(0.0, plan.travel_time, PLAN_SAMPLES)
+    leaders = np.concatenate([plan.state(t)[0], plan.nodes])
+    Q, _ = HomogeneousTransform(plan.start).solve(leaders)
+    return float(1.0 / np.linalg.svd(Q, compute_uv=False)[:, -1].min())
+
+
+def clear_chains(
+    n: int,
+    leaders: NDArray[np.int64],
+    observers: NDArray[np.int64],
+    targets: NDArray[np.int64],
+    both_ways: bool = False,
+) -> NDArray[np.bool_]:
+    """(n,) bool: rows with a chain of the given (clear) pairs to a leader; information flows from the measured
+    agent to the observer, and also back for the joint kinds (``both_ways``)."""
+    src, dst = targets, observers
+    if both_ways:
+        src, dst = np.concatenate([src, observers]), np.concatenate([dst, targets])
+    return np.isfinite(hops_from_leaders(n, leaders, src, dst))
+
+
+def clear_sight_chains(
+    points: NDArray[np.float64], followers: NDArray[np.int64], rows: list[list[int]], sight: float
+) -> tuple[list[list[int]], int, NDArray[np.int64]]:
+    """``rows`` with measurements added until every follower that can have one has a chain of clear pairs (no
+    third point within ``sight`` of the segment) to a leader (module docstring); how many were added; and the
+    rows of the followers left without such a chain (no clear line of sight to a localised agent among their
+    ``CLEAR_CANDIDATES`` nearest: a layout too dense for ε and δ)."""
+    n = points.shape[0]
+    rows = [list(r) for r in rows]
+    observers = np.repeat(followers, [len(r) for r in rows])
+    targets = np.fromiter((j for r in rows for j in r), dtype=np.int64, count=observers.size)
+    clear = sight_clearance(points, observers, targets, sight) >= sight
+    k = min(CLEAR_CANDIDATES, n - 1)
+    _, nearest = cKDTree(points).query(points[followers], k=k + 1)  # by distance; the first is the follower
+    nearest = np.atleast_2d(nearest)[:, 1:]
+    added = 0
+    while True:
+        anchored = clear_chains(n, np.arange(3), observers[clear], targets[clear])
+        missing = np.flatnonzero(~anchored[followers])
+        c = np.repeat(missing, k)
+        j = nearest[missing].ravel()
+        ok = anchored[j]
+        c, j = c[ok], j[ok]
+        ok = sight_clearance(points, followers[c], j, sight) >= sight
+        c, j = c[ok], j[ok]
+        if c.size == 0:
+            return [sorted(r) for r in rows], added, followers[missing]
+        first = np.unique(c, return_index=True)[1]  # the nearest clear candidate of each follower
+        c, j = c[first], j[first]
+        for cc, jj in zip(c.tolist(), j.tolist(), strict=True):
+            rows[cc].append(jj)
+        observers, targets = np.concatenate([observers, followers[c]]), np.concatenate([targets, j])
+        clear = np.concatenate([clear, np.ones(c.size, dtype=bool)])
+        added += c.size
+
+
 # --- the file ------------------------------------------------------------------------------------------------
 def generate(options: GenerateOptions) -> dict[str, Any]:
     """The scenario as TOML data (a dict ready for ``tomli_w``), deterministic in ``options``."""
@@ -243,6 +323,14 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
     centre = triangle.mean(axis=0)
     shift = np.asarray(options.shift if options.shift is not None else np.multiply(PAPER_SHIFT, side / PAPER_SIDE))
     final = centre + shift + (triangle - centre) @ Q.T
+    time = dict(template["time"])
+    if options.travel_time is not None:
+        time["travel_time"] = float(options.travel_time)
+    else:
+        time["travel_time"] = round(float(template["time"]["travel_time"]) * max(1.0, side / PAPER_SIDE), 3)
+    plan = make_plan(template["leaders"]["trajectory"], triangle, final, time["travel_time"])
+    sight = (eps + 2.0 * float(safety["delta"])) * plan_shrink(plan)
+    measures, clear_added, unclear = clear_sight_chains(points, rows_f, measures, sight)
 
     scenario = {k: v for k, v in template.items() if k not in ("agents",)}
     scenario["name"] = f"generated_{options.layout}_{options.followers}f_seed{options.seed}"
@@ -252,13 +340,11 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
         f"in-neighbours from the Delaunay link; each follower measures "
         + (f"every agent within {options.sensing_range:g} m" if options.sensing_range is not None
            else f"its {options.measure_nearest or 3} nearest agents")
-        + f", plus {added} measurement(s) that complete a chain to the leaders."
+        + f", plus {added} measurement(s) that complete a chain to the leaders"
+        + f", and {clear_added} that give a chain of clear lines of sight (no third agent within {sight:.3g} m)"
+        + (f"; {unclear.size} follower(s) have no such chain ({_ids(unclear)}: the layout is too dense for ε "
+           "and δ, and the lidar can lose every chain of theirs)." if unclear.size else ".")
     )  # fmt: skip
-    time = dict(template["time"])
-    if options.travel_time is not None:
-        time["travel_time"] = float(options.travel_time)
-    else:
-        time["travel_time"] = round(float(template["time"]["travel_time"]) * max(1.0, side / PAPER_SIDE), 3)
     scenario["time"] = time
     scenario["safety"] = safety
     scenario["leaders"] = {**template["leaders"], "final_positions": np.round(final, 4).tolist()}

@@ -11,9 +11,12 @@ from typing import Any
 
 import numpy as np
 
+from control.geometry import sight_clearance
 from control.laws import spectral_radius
 from control.safety import SIDES, certificate
-from sim.scenario.build import Setup
+from sim.scenario.build import Setup, localization_pairs
+from sim.scenario.config import BOTH_WAY_KINDS
+from sim.scenario.generate import clear_chains
 
 PLAN_SAMPLES = 1001  # times over [0, T] at which Q(t) and the certificate are evaluated
 
@@ -29,6 +32,13 @@ def check_report(setup: Setup) -> dict[str, Any]:
     row, side, k = cert.worst
     a, b = SIDES[side]
     leaders = [int(i) for i in f.leader_ids]
+    # lines of sight (sim/scenario/generate.py, "Clear lines of sight"): while every agent stays within δ, no
+    # third agent's ε-disk meets a pair whose reference segment keeps (ε + 2δ) / λ_min from every third agent
+    sight = (s.safety.epsilon + 2.0 * s.safety.delta) / cert.lambda_min
+    pairs = localization_pairs(setup)
+    clear = sight_clearance(f.reference, pairs[:, 0], pairs[:, 1], sight) >= sight
+    lead_rows = np.flatnonzero(np.isin(f.ids, f.leader_ids))
+    anchored = clear_chains(f.n_agents, lead_rows, pairs[clear, 0], pairs[clear, 1], s.estimator.kind in BOTH_WAY_KINDS)
     return {
         "scenario": s.name,
         "agents": f.n_agents,
@@ -52,6 +62,11 @@ def check_report(setup: Setup) -> dict[str, Any]:
         "delta_m": cert.delta,
         "epsilon_m": cert.epsilon,
         "leader_trajectory": plan.kind,
+        "sight_margin_m": sight,
+        "clear_pairs": int(clear.sum()),
+        "localization_pairs": int(pairs.shape[0]),
+        # followers whose every measurement chain to a leader has a pair a third agent may block
+        "without_clear_chain": [int(i) for i in f.ids[~anchored] if i not in set(leaders)],
     }
 
 
@@ -70,5 +85,17 @@ def describe_check(report: dict[str, Any]) -> str:
             f"    containment {'holds' if c['containment'] else 'not shown'}: every follower stays at least "
             f"{report['containment_distance_bound_m']:.3f} m inside the actual leading triangle (needs > 0; "
             f"closest: follower {w['follower']} to side {w['side'][0]}-{w['side'][1]} at t = {w['time_s']:.2f} s)",
+            f"  lines of sight: {report['clear_pairs']} of {report['localization_pairs']} localization pairs keep "
+            f"{report['sight_margin_m']:.3g} m from every third agent (clear while every agent stays within delta); "
+            + (
+                f"followers without a chain of clear pairs to a leader (a lidar or occlusion may cut them all): "
+                f"{_list(report['without_clear_chain'])}"
+                if report["without_clear_chain"]
+                else "every follower has a chain of clear pairs to a leader"
+            ),
         ]
     )
+
+
+def _list(ids: list[int]) -> str:
+    return ", ".join(map(str, ids[:12])) + (f" and {len(ids) - 12} more" if len(ids) > 12 else "")

@@ -1,0 +1,112 @@
+"""Clear lines of sight in generated localization graphs (sim/scenario/generate.py, ``clear_sight_chains``).
+
+With one measured neighbour per follower, a chain to the leaders hangs on single pairs; a third robot in
+such a pair's line of sight blocks it for seconds and the follower, with everyone who measures it, dead-
+reckons (on MuJoCo's lidar and on the point plant with ``[sensor] occlusion``: 95-191 m of estimation
+error on the graph below before the rule). These tests check the geometry against brute force, the plan's
+shrink factor against closed forms, and that the rule's chains are never blocked in a run.
+"""
+
+from __future__ import annotations
+
+import tomllib
+
+import numpy as np
+import pytest
+
+from control.geometry import sight_clearance
+from control.planning import make_plan
+from sim.episode import RunOptions, run_episode
+from sim.scenario import load_scenario
+from sim.scenario.build import Setup, localization_pairs
+from sim.scenario.generate import GenerateOptions, generate, leading_triangle, plan_shrink, write_generated
+from sim.viz.recording import measurement_mask
+from tests.test_generate import agents_of, segment_distance
+
+
+def test_sight_clearance_is_the_distance_to_the_nearest_third_point():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0, 40, (60, 2))
+    i = rng.integers(0, 60, 200)
+    j = (i + rng.integers(1, 60, 200)) % 60
+    reach = 1.0
+    got = sight_clearance(pts, i, j, reach)
+    for p in range(200):
+        d = min(segment_distance(pts[k], pts[i[p]], pts[j[p]]) for k in range(60) if k not in (i[p], j[p]))
+        assert got[p] == (pytest.approx(d, abs=1e-12) if d < reach else np.inf)
+    assert np.isfinite(got).any() and np.isinf(got).any()  # both cases occur
+    assert sight_clearance(pts, [], [], reach).shape == (0,)
+
+
+@pytest.mark.parametrize("scale, shrink", [(0.5, 2.0), (2.0, 1.0), (1.0, 1.0)])
+def test_plan_shrink_of_a_pure_scaling_is_its_closed_form(scale, shrink):
+    """The cubic plan scales the triangle about its centroid monotonically, Q(t) = (1 + (scale - 1) s(t)) I:
+    the largest 1/σ_min over the plan is max(1, 1/scale)."""
+    tri = leading_triangle(20.0)
+    c = tri.mean(axis=0)
+    plan = make_plan("cubic", tri, c + scale * (tri - c), 10.0)
+    assert plan_shrink(plan) == pytest.approx(shrink, rel=1e-9)
+
+
+def test_plan_shrink_of_paper10s_map_is_at_least_its_final_stretch():
+    """A constant-area plan ends at Q = R diag(S, 1/S): 1/σ_min there is S = 1.25."""
+    data = generate(GenerateOptions(followers=10))
+    _, pos = agents_of(data)
+    plan = make_plan(data["leaders"]["trajectory"], pos[:3], np.array(data["leaders"]["final_positions"]), 12.0)
+    assert 1.25 - 1e-3 <= plan_shrink(plan) <= 1.4
+
+
+def test_a_dense_layout_says_which_followers_have_no_clear_chain():
+    data = generate(GenerateOptions(followers=60, spacing=2.2, seed=1, measure_nearest=1))
+    assert "have no such chain" in data["description"]
+    loose = generate(GenerateOptions(followers=60, spacing=3.0, seed=1, measure_nearest=1))
+    assert "have no such chain" not in loose["description"]
+
+
+OCCLUDED_30 = GenerateOptions(followers=30, measure_nearest=1, travel_time=60.0, seed=0)
+
+
+def occluding_run(tmp_path, monkeypatch, with_rule: bool):
+    if not with_rule:
+        monkeypatch.setattr("sim.scenario.generate.clear_sight_chains", lambda p, f, rows, s: (rows, 0, f[:0]))
+    path = tmp_path / f"g30_{with_rule}.toml"
+    write_generated(path, OCCLUDED_30)
+    path.write_text(path.read_text() + "\n[sensor]\nocclusion = true\n")
+    setup = Setup.from_scenario(load_scenario(path))
+    result = run_episode(setup, RunOptions(seed=1))
+    return setup, result, tomllib.loads(path.read_text())
+
+
+def test_chains_of_clear_sight_keep_one_measured_neighbour_per_follower_localised(tmp_path, monkeypatch):
+    """With the rule the run is safe, and no pair of the clear chains is ever blocked (as the docstring's
+    argument says while every agent stays within δ); without it, blocked single links let estimates run away
+    (measured: 0.24-0.29 m against 95-191 m over seeds 0-2)."""
+    setup, result, data = occluding_run(tmp_path, monkeypatch, with_rule=True)
+    err = np.linalg.norm(result.r_hat - result.r, axis=-1).max()
+    assert result.safety.safe and err < 0.4, err
+    # the clear pairs by brute force over the reference layout, and their deliveries in the run
+    ids, pos = agents_of(data)
+    plan = make_plan(data["leaders"]["trajectory"], pos[:3], np.array(data["leaders"]["final_positions"]), 60.0)
+    sight = (data["safety"]["epsilon"] + 2 * data["safety"]["delta"]) * plan_shrink(plan)
+    pairs = localization_pairs(setup)
+    clear = np.array([
+        all(segment_distance(pos[k], pos[a], pos[b]) >= sight for k in range(len(ids)) if k not in (a, b))
+        for a, b in pairs
+    ])  # fmt: skip
+    mask = measurement_mask(setup, result)
+    taken = mask.any(axis=1)
+    assert clear.sum() >= 30 and mask[taken][:, clear].all()
+    assert not mask[taken][:, ~clear].all()  # other pairs are blocked at times: the run does occlude
+
+    _, bad, _ = occluding_run(tmp_path, monkeypatch, with_rule=False)
+    assert np.linalg.norm(bad.r_hat - bad.r, axis=-1).max() > 10.0 and not bad.safety.safe
+
+
+def test_the_rule_only_adds_measurements_and_says_how_many(monkeypatch):
+    data = generate(OCCLUDED_30)
+    monkeypatch.setattr("sim.scenario.generate.clear_sight_chains", lambda p, f, rows, s: (rows, 0, f[:0]))
+    plain = generate(OCCLUDED_30)
+    pairs = [(a["id"], j) for a in data["agents"][3:] for j in a["measures"]]
+    plain_pairs = [(a["id"], j) for a in plain["agents"][3:] for j in a["measures"]]
+    assert set(plain_pairs) < set(pairs) and len(set(pairs)) == len(pairs)
+    assert f"and {len(pairs) - len(plain_pairs)} that give a chain of clear lines of sight" in data["description"]
