@@ -110,3 +110,60 @@ def test_the_rule_only_adds_measurements_and_says_how_many(monkeypatch):
     plain_pairs = [(a["id"], j) for a in plain["agents"][3:] for j in a["measures"]]
     assert set(plain_pairs) < set(pairs) and len(set(pairs)) == len(pairs)
     assert f"and {len(pairs) - len(plain_pairs)} that give a chain of clear lines of sight" in data["description"]
+
+
+def brute_anchored(data, sight):
+    """Ids with a chain of clear pairs (observer -> measured) to a leader, by brute force."""
+    ids, pos = agents_of(data)
+    where = {int(i): pos[k] for k, i in enumerate(ids)}
+
+    def clear(i, j):
+        return all(segment_distance(where[k], where[i], where[j]) >= sight for k in where if k not in (i, j))
+
+    anchored = {a["id"] for a in data["agents"] if a["role"] == "leader"}
+    while True:
+        pending = [a for a in data["agents"][3:] if a["id"] not in anchored]
+        new = {a["id"] for a in pending if any(j in anchored and clear(a["id"], j) for j in a["measures"])}
+        if not new:
+            return anchored
+        anchored |= new
+
+
+def test_check_names_the_followers_without_a_chain_of_clear_pairs(tmp_path, capsys):
+    """The issue's hand-made graph (each follower measures its in-neighbour fewest hops from the leaders) has
+    such followers; what generate writes has none; a file without localization pairs has no chain to cut."""
+    import json
+
+    import tomli_w
+
+    from sim.cli import main
+
+    data = generate(OCCLUDED_30)
+    depth = {a["id"]: 0 for a in data["agents"][:3]}
+    while len(depth) < len(data["agents"]):
+        for a in data["agents"][3:]:
+            if a["id"] not in depth and any(j in depth for j in a["in_neighbors"]):
+                depth[a["id"]] = 1 + min(depth[j] for j in a["in_neighbors"] if j in depth)
+    hand = json.loads(json.dumps(data))
+    for a in hand["agents"][3:]:
+        a["measures"] = [min(a["in_neighbors"], key=lambda j: depth.get(j, 1e9))]
+    reports = {}
+    for name, d in (("generated", data), ("hand", hand)):
+        path = tmp_path / f"{name}.toml"
+        path.write_text(tomli_w.dumps(d))
+        assert main(["check", str(path), "--json"]) == 0
+        reports[name] = json.loads(capsys.readouterr().out)
+    sight = reports["hand"]["sight_margin_m"]
+    ids = [a["id"] for a in hand["agents"][3:]]
+    expected = sorted(set(ids) - brute_anchored(hand, sight))
+    assert reports["hand"]["without_clear_chain"] == expected and len(expected) >= 5
+    assert reports["generated"]["without_clear_chain"] == []
+    assert reports["generated"]["clear_pairs"] < reports["generated"]["localization_pairs"]
+    bare = json.loads(json.dumps(data))
+    for a in bare["agents"][3:]:
+        a.pop("measures")
+    bare["estimator"]["kind"] = "truth"
+    path = tmp_path / "bare.toml"
+    path.write_text(tomli_w.dumps(bare))
+    assert main(["check", str(path)]) == 0
+    assert "lines of sight: no localization pairs" in capsys.readouterr().out

@@ -66,7 +66,8 @@ def check_report(setup: Setup) -> dict[str, Any]:
         "clear_pairs": int(clear.sum()),
         "localization_pairs": int(pairs.shape[0]),
         # followers whose every measurement chain to a leader has a pair a third agent may block
-        "without_clear_chain": [int(i) for i in f.ids[~anchored] if i not in set(leaders)],
+        # (none when there are no pairs: then there is no chain to block)
+        "without_clear_chain": [int(i) for i in f.ids[~anchored] if i not in set(leaders)] if pairs.size else [],
     }
 
 
@@ -85,15 +86,23 @@ def describe_check(report: dict[str, Any]) -> str:
             f"    containment {'holds' if c['containment'] else 'not shown'}: every follower stays at least "
             f"{report['containment_distance_bound_m']:.3f} m inside the actual leading triangle (needs > 0; "
             f"closest: follower {w['follower']} to side {w['side'][0]}-{w['side'][1]} at t = {w['time_s']:.2f} s)",
-            f"  lines of sight: {report['clear_pairs']} of {report['localization_pairs']} localization pairs keep "
-            f"{report['sight_margin_m']:.3g} m from every third agent (clear while every agent stays within delta); "
-            + (
-                f"followers without a chain of clear pairs to a leader (a lidar or occlusion may cut them all): "
-                f"{_list(report['without_clear_chain'])}"
-                if report["without_clear_chain"]
-                else "every follower has a chain of clear pairs to a leader"
-            ),
+            _sight_line(report),
         ]
+    )
+
+
+def _sight_line(report: dict[str, Any]) -> str:
+    if not report["localization_pairs"]:
+        return "  lines of sight: no localization pairs"
+    line = (
+        f"  lines of sight: {report['clear_pairs']} of {report['localization_pairs']} localization pairs keep "
+        f"{report['sight_margin_m']:.3g} m from every third agent (clear while every agent stays within delta); "
+    )
+    if not report["without_clear_chain"]:
+        return line + "every follower has a chain of clear pairs to a leader"
+    return line + (
+        "followers without a chain of clear pairs to a leader (a lidar or occlusion may cut them all): "
+        + _list(report["without_clear_chain"])
     )
 
 
