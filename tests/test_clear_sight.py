@@ -48,12 +48,52 @@ def test_plan_shrink_of_a_pure_scaling_is_its_closed_form(scale, shrink):
     assert plan_shrink(plan) == pytest.approx(shrink, rel=1e-9)
 
 
-def test_plan_shrink_of_paper10s_map_is_at_least_its_final_stretch():
-    """A constant-area plan ends at Q = R diag(S, 1/S): 1/σ_min there is S = 1.25."""
+@pytest.mark.parametrize("degrees", [90.0, 120.0])
+def test_plan_shrink_of_a_cubic_turn_is_its_closed_form(degrees):
+    """The cubic plan turns through Q(t) = (1 - s) I + s R(θ), whose σ_min is |1 - s + s e^{iθ}|, least at
+    s = 1/2 (mid-plan): the largest 1/σ_min is 1/cos(θ/2), reached inside the plan, not at its ends."""
+    tri = leading_triangle(20.0)
+    c = tri.mean(axis=0)
+    th = np.radians(degrees)
+    R = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    plan = make_plan("cubic", tri, c + (tri - c) @ R.T, 10.0)
+    assert plan_shrink(plan) == pytest.approx(1.0 / np.cos(th / 2), rel=1e-9)
+
+
+def test_plan_shrink_of_paper10s_map_is_its_final_stretch():
+    """paper10's constant-area plan ends at Q = R diag(S, 1/S), S = 1.25, and stretches no more on the way
+    (measured: 1.2500 to 1e-5, the file's 4-decimal positions)."""
     data = generate(GenerateOptions(followers=10))
     _, pos = agents_of(data)
     plan = make_plan(data["leaders"]["trajectory"], pos[:3], np.array(data["leaders"]["final_positions"]), 12.0)
-    assert 1.25 - 1e-3 <= plan_shrink(plan) <= 1.4
+    assert plan_shrink(plan) == pytest.approx(1.25, abs=1e-4)
+
+
+def test_check_sight_margin_and_a_collapsing_plan(tmp_path, capsys):
+    """check's margin is (ε + 2δ) / λ_min (paper10: 1.5 m x 1.25); a plan through Q = 0 (a cubic half turn
+    about the centroid) shows no pair clear instead of dividing by zero."""
+    import json
+
+    from sim.cli import main
+    from tests.conftest import ROOT
+
+    paper10 = ROOT / "scenarios" / "paper10.toml"
+    assert main(["check", str(paper10), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["sight_margin_m"] == pytest.approx(1.875, rel=1e-5)
+    data = tomllib.loads(paper10.read_text())
+    start = np.array([a["position"] for a in data["agents"][:3]], dtype=float)
+    data["leaders"]["trajectory"] = "cubic"
+    data["leaders"]["final_positions"] = (2 * start.mean(axis=0) - start).tolist()
+    import tomli_w
+
+    path = tmp_path / "half_turn.toml"
+    path.write_text(tomli_w.dumps(data))
+    assert main(["check", str(path)]) == 0
+    assert "the plan collapses the formation (lambda_min = 0), so none is shown clear" in capsys.readouterr().out
+    assert main(["check", str(path), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["sight_margin_m"] is None and report["clear_pairs"] == 0
+    assert report["without_clear_chain"] == [4, 5, 6, 7, 8, 9, 10]
 
 
 def test_a_dense_layout_says_which_followers_have_no_clear_chain():
@@ -68,7 +108,9 @@ OCCLUDED_30 = GenerateOptions(followers=30, measure_nearest=1, travel_time=60.0,
 
 def occluding_run(tmp_path, monkeypatch, with_rule: bool):
     if not with_rule:
-        monkeypatch.setattr("sim.scenario.generate.clear_sight_chains", lambda p, f, rows, s: (rows, 0, f[:0]))
+        monkeypatch.setattr(
+            "sim.scenario.generate.clear_sight_chains", lambda p, f, rows, s, both=False: (rows, 0, f[:0])
+        )
     path = tmp_path / f"g30_{with_rule}.toml"
     write_generated(path, OCCLUDED_30)
     path.write_text(path.read_text() + "\n[sensor]\nocclusion = true\n")
@@ -104,7 +146,7 @@ def test_chains_of_clear_sight_keep_one_measured_neighbour_per_follower_localise
 
 def test_the_rule_only_adds_measurements_and_says_how_many(monkeypatch):
     data = generate(OCCLUDED_30)
-    monkeypatch.setattr("sim.scenario.generate.clear_sight_chains", lambda p, f, rows, s: (rows, 0, f[:0]))
+    monkeypatch.setattr("sim.scenario.generate.clear_sight_chains", lambda p, f, rows, s, both=False: (rows, 0, f[:0]))
     plain = generate(OCCLUDED_30)
     pairs = [(a["id"], j) for a in data["agents"][3:] for j in a["measures"]]
     plain_pairs = [(a["id"], j) for a in plain["agents"][3:] for j in a["measures"]]
@@ -167,3 +209,29 @@ def test_check_names_the_followers_without_a_chain_of_clear_pairs(tmp_path, caps
     path.write_text(tomli_w.dumps(bare))
     assert main(["check", str(path)]) == 0
     assert "lines of sight: no localization pairs" in capsys.readouterr().out
+
+
+def test_check_counts_reverse_chains_for_the_joint_kinds(tmp_path, capsys):
+    """paper10 with follower 4 measuring nobody: the joint filter still localises it through 7 -> 4 (its update
+    corrects the target too), so check lists nobody; counted one way only, 4 would have no chain."""
+    import json
+
+    import tomli_w
+
+    from sim.cli import main
+    from sim.scenario.generate import clear_chains
+    from tests.conftest import ROOT
+
+    data = tomllib.loads((ROOT / "scenarios" / "paper10.toml").read_text())
+    assert data["estimator"]["kind"] == "joint"
+    four = next(a for a in data["agents"] if a["id"] == 4)
+    four.pop("measures")
+    path = tmp_path / "reverse.toml"
+    path.write_text(tomli_w.dumps(data))
+    assert main(["check", str(path), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["clear_pairs"] == report["localization_pairs"] == 8 and report["without_clear_chain"] == []
+    setup = Setup.from_scenario(load_scenario(path))
+    pairs = localization_pairs(setup)
+    one_way = clear_chains(setup.formation.n_agents, np.arange(3), pairs[:, 0], pairs[:, 1])
+    assert not one_way[list(setup.formation.ids).index(4)] and one_way.sum() == setup.formation.n_agents - 2

@@ -154,13 +154,13 @@ def with_clear_sight(data, measures):
     nearest of its 12 nearest agents that has one and whose line of sight no third agent comes within the sight
     margin of."""
     from control.planning import make_plan
-    from sim.scenario.generate import plan_shrink
+    from sim.scenario.generate import SIGHT_SLACK, plan_shrink
 
     ids, pos = agents_of(data)
     where = {int(i): pos[k] for k, i in enumerate(ids)}
     plan = make_plan(data["leaders"]["trajectory"], pos[:3], np.array(data["leaders"]["final_positions"]),
                      data["time"]["travel_time"])  # fmt: skip
-    sight = (data["safety"]["epsilon"] + 2 * data["safety"]["delta"]) * plan_shrink(plan)
+    sight = (data["safety"]["epsilon"] + 2 * data["safety"]["delta"]) * plan_shrink(plan) + SIGHT_SLACK
 
     def clear(i, j):
         return all(segment_distance(where[k], where[i], where[j]) >= sight for k in where if k not in (i, j))

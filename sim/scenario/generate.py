@@ -26,13 +26,19 @@ localization graph, written as an editable scenario TOML that ``cdcl check`` acc
   on MuJoCo, ``[sensor] occlusion`` on the point plant), and a follower whose every chain to a leader runs
   through such a pair dead-reckons for as long, with everyone who measures it (one measured neighbour per
   follower diverged this way on MuJoCo: README, "Traps"). A pair's sight is *clear* when, in the reference
-  layout, no third agent comes within ``(ε + 2δ) · s`` of the segment between them, ``s`` the largest
-  ``1/σ_min(Q(t))`` over the leader plan. While the run is safe every agent is within δ of its desired
-  position, and ``Q(t)`` shrinks no distance by more than ``1/s``, so no third agent's ε-disk ever meets a
-  clear line of sight. Every follower gets a chain of clear pairs to a leader: one that has none also
-  measures its nearest agent (of its ``CLEAR_CANDIDATES`` nearest) that has one, with a clear line of
-  sight to it, round by round outward from the leaders. ``cdcl generate`` says how many it added, and which
-  followers, in a layout too dense for ε and δ, have no such chain.
+  layout (the file's positions, where the plan starts), no third agent comes within ``(ε + 2δ) · s`` of the
+  segment between them, ``s`` the largest ``1/σ_min(Q(t))`` over the leader plan (at ``PLAN_SAMPLES`` times
+  and its nodes). While the run is safe every agent is within δ of its desired position, so every point of
+  the actual segment is within δ of the desired one, and ``Q(t)`` scales no distance by less than ``1/s``:
+  no third agent's centre comes within ε of a clear line of sight, which is ``[sensor] occlusion``'s test.
+  For MuJoCo's lidar this is a margin, not a proof: a detection needs ``lidar_min_hits`` rays on the
+  target's unshadowed part, which a long pair may not get. Every follower gets a chain of clear pairs to a
+  leader (both ways for the joint kinds, as ``cdcl check`` counts them): one that has none also measures,
+  of its ``CLEAR_CANDIDATES`` nearest agents, the nearest that has such a chain and is in clear sight,
+  round by round outward from the leaders. Such a pair, too, may be longer than ``sensing_range``.
+  ``cdcl generate`` says how many it added, and names the followers for which none of those candidates
+  qualifies. The margin carries ``SIGHT_SLACK`` so that ``cdcl check``, which reads the file's rounded
+  positions and samples the plan at other times, finds the same pairs clear.
 
 The safety margins δ and ε are paper10's unless ``delta``/``epsilon`` are given (δ = 0.5 m does not hold
 for deep formations with localization: README, "T* as the formation grows"). Everything else (gains,
@@ -55,7 +61,7 @@ from scipy.spatial import cKDTree
 from control.formation import FormationError, delaunay_in_neighbors
 from control.geometry import HomogeneousTransform, sight_clearance
 from control.planning import LeaderPlan, make_plan
-from sim.scenario.config import ESTIMATORS, PLANTS, ScenarioError
+from sim.scenario.config import BOTH_WAY_KINDS, ESTIMATORS, PLANTS, ScenarioError
 from sim.scenario.schema import hops_from_leaders
 
 LAYOUTS = ("lattice", "poisson")
@@ -68,6 +74,7 @@ JITTER = 0.15  # lattice jitter, a fraction of the spacing, uniform in each axis
 MAX_FOLLOWERS = 100_000
 CLEAR_CANDIDATES = 12  # nearest agents looked at for a follower's clear line of sight to a localised one
 PLAN_SAMPLES = 2001  # times at which the leader plan's Q(t) is evaluated for the sight margin
+SIGHT_SLACK = 1e-3  # [m] added to the sight margin (module docstring)
 
 
 @dataclass(frozen=True)
@@ -258,12 +265,16 @@ def clear_chains(
 
 
 def clear_sight_chains(
-    points: NDArray[np.float64], followers: NDArray[np.int64], rows: list[list[int]], sight: float
+    points: NDArray[np.float64],
+    followers: NDArray[np.int64],
+    rows: list[list[int]],
+    sight: float,
+    both_ways: bool = False,
 ) -> tuple[list[list[int]], int, NDArray[np.int64]]:
     """``rows`` with measurements added until every follower that can have one has a chain of clear pairs (no
     third point within ``sight`` of the segment) to a leader (module docstring); how many were added; and the
     rows of the followers left without such a chain (no clear line of sight to a localised agent among their
-    ``CLEAR_CANDIDATES`` nearest: a layout too dense for ε and δ)."""
+    ``CLEAR_CANDIDATES`` nearest qualifies); ``both_ways`` as :func:`clear_chains`."""
     n = points.shape[0]
     rows = [list(r) for r in rows]
     observers = np.repeat(followers, [len(r) for r in rows])
@@ -274,7 +285,7 @@ def clear_sight_chains(
     nearest = np.atleast_2d(nearest)[:, 1:]
     added = 0
     while True:
-        anchored = clear_chains(n, np.arange(3), observers[clear], targets[clear])
+        anchored = clear_chains(n, np.arange(3), observers[clear], targets[clear], both_ways)
         missing = np.flatnonzero(~anchored[followers])
         c = np.repeat(missing, k)
         j = nearest[missing].ravel()
@@ -329,8 +340,9 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
     else:
         time["travel_time"] = round(float(template["time"]["travel_time"]) * max(1.0, side / PAPER_SIDE), 3)
     plan = make_plan(template["leaders"]["trajectory"], triangle, final, time["travel_time"])
-    sight = (eps + 2.0 * float(safety["delta"])) * plan_shrink(plan)
-    measures, clear_added, unclear = clear_sight_chains(points, rows_f, measures, sight)
+    sight = (eps + 2.0 * float(safety["delta"])) * plan_shrink(plan) + SIGHT_SLACK
+    both_ways = options.estimator in BOTH_WAY_KINDS
+    measures, clear_added, unclear = clear_sight_chains(points, rows_f, measures, sight, both_ways)
 
     scenario = {k: v for k, v in template.items() if k not in ("agents",)}
     scenario["name"] = f"generated_{options.layout}_{options.followers}f_seed{options.seed}"
@@ -342,8 +354,9 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
            else f"its {options.measure_nearest or 3} nearest agents")
         + f", plus {added} measurement(s) that complete a chain to the leaders"
         + f", and {clear_added} that give a chain of clear lines of sight (no third agent within {sight:.3g} m)"
-        + (f"; {unclear.size} follower(s) have no such chain ({_ids(unclear)}: the layout is too dense for ε "
-           "and δ, and the lidar can lose every chain of theirs)." if unclear.size else ".")
+        + (f"; {unclear.size} follower(s) have no such chain ({_ids(unclear)}: none of their "
+           f"{CLEAR_CANDIDATES} nearest agents with one is in clear sight; occlusion may cut all their chains)."
+           if unclear.size else ".")
     )  # fmt: skip
     scenario["time"] = time
     scenario["safety"] = safety

@@ -34,9 +34,12 @@ def check_report(setup: Setup) -> dict[str, Any]:
     leaders = [int(i) for i in f.leader_ids]
     # lines of sight (sim/scenario/generate.py, "Clear lines of sight"): while every agent stays within δ, no
     # third agent's ε-disk meets a pair whose reference segment keeps (ε + 2δ) / λ_min from every third agent
-    sight = (s.safety.epsilon + 2.0 * s.safety.delta) / cert.lambda_min
     pairs = localization_pairs(setup)
-    clear = sight_clearance(f.reference, pairs[:, 0], pairs[:, 1], sight) >= sight
+    if cert.lambda_min > 0:
+        sight = (s.safety.epsilon + 2.0 * s.safety.delta) / cert.lambda_min
+        clear = sight_clearance(f.reference, pairs[:, 0], pairs[:, 1], sight) >= sight
+    else:  # the plan collapses the formation at some time: no line of sight can be shown clear
+        sight, clear = None, np.zeros(pairs.shape[0], dtype=bool)
     lead_rows = np.flatnonzero(np.isin(f.ids, f.leader_ids))
     anchored = clear_chains(f.n_agents, lead_rows, pairs[clear, 0], pairs[clear, 1], s.estimator.kind in BOTH_WAY_KINDS)
     return {
@@ -94,10 +97,13 @@ def describe_check(report: dict[str, Any]) -> str:
 def _sight_line(report: dict[str, Any]) -> str:
     if not report["localization_pairs"]:
         return "  lines of sight: no localization pairs"
-    line = (
-        f"  lines of sight: {report['clear_pairs']} of {report['localization_pairs']} localization pairs keep "
-        f"{report['sight_margin_m']:.3g} m from every third agent (clear while every agent stays within delta); "
-    )
+    if report["sight_margin_m"] is None:
+        line = "  lines of sight: the plan collapses the formation (lambda_min = 0), so none is shown clear; "
+    else:
+        line = (
+            f"  lines of sight: {report['clear_pairs']} of {report['localization_pairs']} localization pairs keep "
+            f"{report['sight_margin_m']:.3g} m from every third agent (clear while every agent stays within delta); "
+        )
     if not report["without_clear_chain"]:
         return line + "every follower has a chain of clear pairs to a leader"
     return line + (
