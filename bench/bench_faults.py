@@ -30,7 +30,11 @@ from sim.scenario.build import RunOptions, Setup  # noqa: E402
 from sim.scenario.schema import parse_scenario  # noqa: E402
 
 PAPER10 = {
-    "30% dropouts, bursts": {"dropout_probability": 0.3, "burst_enter_probability": 0.05, "burst_exit_probability": 0.5},
+    "30% dropouts, bursts": {
+        "dropout_probability": 0.3,
+        "burst_enter_probability": 0.05,
+        "burst_exit_probability": 0.5,
+    },
     "latency 0-0.3 s": {"latency_s": [0.0, 0.3]},
     "GPS outage 4-14 s": {"gps_outages": [{"agent": 2, "start_s": 4.0, "end_s": 14.0}]},
     "5 stops, reconfigure": {"failures": [{"agent": 5, "time_s": 6.0, "mode": "stop"}], "reconfigure": True},

@@ -9,9 +9,10 @@ per axis, state ``[p, v]``:
 
 Every axis of a leader has the same model, so one 2x2 covariance per leader serves both axes; the filter is
 vectorised over leaders and axes. A leader without a fix at a step (a NaN row: a GPS outage,
-``[faults] gps_outages``) only predicts, so its covariance grows until fixes return. The leaders' control law and the followers' consensus
-law use this estimate (``Estimate`` rows of the leaders); a follower's relative measurement of a leader is
-anchored on the raw fix (independent white noise, so its covariance ``σ_gps² I`` enters R consistently).
+``[faults] gps_outages``) only predicts, so its covariance grows until fixes return. The leaders' control law
+and the followers' consensus law use this estimate (``Estimate`` rows of the leaders); a follower's
+relative measurement of a leader is anchored on the raw fix (independent white noise, so its covariance
+``σ_gps² I`` enters R consistently).
 
 With exact fixes (``σ_gps = 0``) the position estimate is the fix and the velocity is known one step late:
 ``v(k) = (p(k+1) - p(k)) / ΔT`` exactly, but the disturbance of the last step is not yet seen, so the

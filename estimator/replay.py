@@ -39,7 +39,6 @@ delays that occur: a delivery whose oldest late measurement is d steps old re-ru
 from __future__ import annotations
 
 import dataclasses
-
 import math
 from dataclasses import dataclass
 from typing import Any, Protocol

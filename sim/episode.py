@@ -271,7 +271,8 @@ def _fault_stats(scenario, sensors, failures, P, leader_index, t) -> dict[str, A
             "agent": o.agent, "start_s": o.start_s, "end_s": o.end_s,
             "position_std_m": {
                 "before": float(sigma[max(at[0] - 1, 0)]), "at_end": float(sigma[max(at[1] - 1, 0)]),
-                "max": float(sigma.max()), "after_1s": float(after[min(int(round(1.0 / (t[1] - t[0]))), after.size - 1)])
+                "max": float(sigma.max()),
+                "after_1s": float(after[min(int(round(1.0 / (t[1] - t[0]))), after.size - 1)])
                 if after.size and t.size > 1 else None,
             },
         })  # fmt: skip

@@ -73,7 +73,8 @@ def test_bursts_follow_the_gilbert_elliott_chain():
     sd = math.sqrt(pi * (1 - pi) * (1 + lam) / (1 - lam) / n)
     assert abs(lost.mean() - pi) < Z * sd, (lost.mean(), pi, sd)
     # burst lengths: runs of losses per pair
-    edges = np.diff(np.vstack([np.zeros((1, len(PAIRS)), bool), lost, np.zeros((1, len(PAIRS)), bool)]).astype(int), axis=0)
+    pad = np.zeros((1, len(PAIRS)), bool)
+    edges = np.diff(np.vstack([pad, lost, pad]).astype(int), axis=0)
     runs = (np.flatnonzero(edges.T.ravel() == -1) - np.flatnonzero(edges.T.ravel() == 1)).astype(float)
     mean, sd_len = 1.0 / leave, math.sqrt((1 - leave) / leave**2 / runs.size)
     assert abs(runs.mean() - mean) < Z * sd_len, (runs.mean(), mean)
@@ -195,12 +196,18 @@ def paper10(**faults):
         ({"failures": 3}, "faults.failures: expected an array of tables"),
         ({"latency_s": 27.0}, "faults.latency_s: expected less than the run's length"),
         ({"latency_s": [0, 1e300]}, "faults.latency_s: expected less than the run's length"),
-        ({"gps_outages": [{"agent": 2, "start_s": 500, "end_s": 510}]}, "faults.gps_outages[0].start_s: expected a time within the run"),
+        (
+            {"gps_outages": [{"agent": 2, "start_s": 500, "end_s": 510}]},
+            "faults.gps_outages[0].start_s: expected a time within the run",
+        ),
         (
             {"gps_outages": [{"agent": 2, "start_s": 1, "end_s": 5}, {"agent": 2, "start_s": 4, "end_s": 6}]},
             "faults.gps_outages[1].start_s: overlaps faults.gps_outages[0]",
         ),
-        ({"failures": [{"agent": 9, "time_s": 99, "mode": "stop"}]}, "faults.failures[0].time_s: expected a time within"),
+        (
+            {"failures": [{"agent": 9, "time_s": 99, "mode": "stop"}]},
+            "faults.failures[0].time_s: expected a time within",
+        ),
         ({"reconfigure": 1}, "faults.reconfigure: expected true or false"),
     ],
 )

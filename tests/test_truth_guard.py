@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 
 import sim.scenario.build as build
+import sim.scenario.config as config
 from sim.episode import run_episode
 from sim.scenario import load_scenario
-import sim.scenario.config as config
 from sim.scenario.build import RunOptions, Setup
 from tests.conftest import PAPER10, ROOT, SCENARIOS
 
