@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from estimator.measurements import RangeAzimuth
-from sim.faults.channels import FaultChannel, steps_of
+from sim.faults.channels import FaultChannel, steps_of, whole_steps
 from sim.scenario import load_scenario
 from sim.scenario.config import FaultsConfig, GpsOutage, ScenarioError
 from sim.scenario.schema import parse_scenario
@@ -45,6 +45,9 @@ R = np.zeros((N, 2))
 def test_steps_of_rounds_up_to_whole_steps_without_float_noise():
     assert steps_of(0.3, 0.1) == 3 and steps_of(0.31, 0.1) == 4 and steps_of(0.0, 0.1) == 0
     assert steps_of(0.05, 0.1) == 1
+    # the array form used for per-measurement latencies rounds each time the same way
+    times = np.array([-0.1, 0.0, 0.05, 0.1, 0.3, 0.31, 2.9])
+    assert whole_steps(times, 0.1).tolist() == [0, 0, 1, 1, 3, 4, 29]
 
 
 def test_independent_dropouts_lose_their_probability():

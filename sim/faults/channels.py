@@ -40,9 +40,15 @@ from sim.scenario.config import FaultsConfig
 _STEP_RTOL = 1e-9
 
 
+def whole_steps(seconds: NDArray[np.float64] | float, dt: float) -> NDArray[np.int64]:
+    """Whole control steps of each of ``seconds`` [s], rounded up (0.3 s at dt = 0.1 s is 3 steps, not 4);
+    0 for times <= 0. Every seconds-to-steps conversion of ``[faults]`` goes through here."""
+    return np.ceil(np.asarray(seconds, dtype=np.float64) / dt - _STEP_RTOL).clip(0).astype(np.int64)
+
+
 def steps_of(seconds: float, dt: float) -> int:
-    """Whole control steps of ``seconds`` [s], rounded up (0.3 s at dt = 0.1 s is 3 steps, not 4)."""
-    return int(np.ceil(seconds / dt - _STEP_RTOL)) if seconds > 0 else 0
+    """:func:`whole_steps` of one time."""
+    return int(whole_steps(seconds, dt))
 
 
 class _PairTable:
@@ -245,7 +251,7 @@ class FaultChannel:
             if hi > 0:
                 lat = self.faults.latency_s
                 seconds = lat[0] + (lat[1] - lat[0]) * self._rng_delay.random(obs.size)
-                d = np.ceil(seconds / self.dt - _STEP_RTOL).astype(np.int64).clip(0)
+                d = whole_steps(seconds, self.dt)
                 self.max_delay_steps = max(self.max_delay_steps, int(d.max(initial=0)))
                 self.counts["delayed"] += int((d > 0).sum())
                 self._held.append((k + d, np.full(obs.size, k, np.int64), obs, tgt))

@@ -31,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from control.formation import Formation
+from sim.faults.channels import steps_of
 from sim.scenario.config import AgentSpec, FaultsConfig
 
 
@@ -93,10 +94,7 @@ class FailureSchedule:
         self.repeats = repeats
         self.ids = np.asarray(formation.ids, dtype=np.int64)
         self._row = {int(i): k for k, i in enumerate(self.ids)}
-        eps = 1e-9
-        self._due = sorted(
-            (int(np.ceil(f.time_s / self.dt - eps)), self._row[f.agent], f.mode) for f in faults.failures
-        )
+        self._due = sorted((steps_of(f.time_s, self.dt), self._row[f.agent], f.mode) for f in faults.failures)
         self.failed_at: dict[int, tuple[int, str]] = {}  # row -> (step it failed, mode)
         self.excluded_at: dict[int, int] = {}  # row -> step it was excluded
         self.events: list[Event] = []
