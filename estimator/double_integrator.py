@@ -462,7 +462,7 @@ class CooperativeEKF:
             KH = self._update_sequential(obs, tgt, z)
         self.nis_history.append(self.nis)
         # The paper's observer check, with P = I in its Lyapunov equation: sigma_max(A_CL - K_CL C_CL).
-        self.sigma_max_obs = float(np.linalg.norm(self._F_last - KH, 2))
+        self.sigma_max_obs = float(np.linalg.svd(self._F_last - KH, compute_uv=False)[0])  # = norm(., 2), less overhead
         self.sigma_max_obs_history.append(self.sigma_max_obs)
 
     def estimate(self) -> Estimate:

@@ -27,6 +27,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from estimator import models
 
+_I2 = np.eye(2)
+_H = np.array([1.0, 0.0])  # a fix measures the position of [p, v]
+
 
 class LeaderTracker:
     """Position/velocity Kalman filters of the leaders (module docstring).
@@ -78,6 +81,7 @@ class LeaderTracker:
         self.v: NDArray[np.float64] | None = None
         self.P: NDArray[np.float64] | None = None
         self.fixes = self.missed = 0
+        self._axis_dt: float | None = None
 
     def reset(self, r0: ArrayLike, v0: ArrayLike, rng: np.random.Generator) -> None:
         """Start from ``N((r0, v0), P0)`` around the surveyed start ``r0``, ``v0`` (L, 2) [m], [m/s]."""
@@ -99,13 +103,21 @@ class LeaderTracker:
         u = np.asarray(u, dtype=np.float64)
         if u.shape != (self.n_leaders, 2):
             raise ValueError(f"u: expected ({self.n_leaders}, 2), got {u.shape}")
-        F, G = models.double_integrator(dt)
-        Q = models.double_integrator_Q(dt, self.process_accel_std)
-        # F and G act on [x, y, vx, vy]; each axis is the same 2x2 system [[1, dt], [0, 1]], input [0, dt]
-        F2, G2, Q2 = F[np.ix_([0, 2], [0, 2])], G[[0, 2], 0], Q[np.ix_([0, 2], [0, 2])]
+        F2, G2, Q2 = self._axis_model(dt)
         self.r, self.v = self.r + F2[0, 1] * self.v + G2[0] * u, self.v + G2[1] * u
         P = F2 @ self.P @ F2.T + Q2
         self.P = 0.5 * (P + np.swapaxes(P, -1, -2))
+
+    def _axis_model(self, dt: float) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """F, G, Q of one axis, ``[[1, dt], [0, 1]]``, ``[0, dt]``, ``σ_a² G Gᵀ``, kept for the last ``dt``
+        (the same every step; building them each time cost about as much as the rest of a predict)."""
+        if self._axis_dt != dt:
+            F, G = models.double_integrator(dt)
+            Q = models.double_integrator_Q(dt, self.process_accel_std)
+            # F and G act on [x, y, vx, vy]; each axis is the same 2x2 system [[1, dt], [0, 1]], input [0, dt]
+            self._axis = F[np.ix_([0, 2], [0, 2])], G[[0, 2], 0], Q[np.ix_([0, 2], [0, 2])]
+            self._axis_dt = dt
+        return self._axis
 
     def update(self, fix: ArrayLike) -> None:
         """Fold in one position fix of every leader, ``fix`` (L, 2) [m]; a NaN row: no fix for that leader."""
@@ -114,30 +126,32 @@ class LeaderTracker:
         if z.shape != (self.n_leaders, 2):
             raise ValueError(f"fix: expected ({self.n_leaders}, 2), got {z.shape}")
         has = ~np.isnan(z).any(axis=1)
-        self.missed += int(self.n_leaders - has.sum())
-        if not has.any():
+        fixed = int(np.count_nonzero(has))
+        self.missed += self.n_leaders - fixed
+        if fixed == 0:
             return
+        # rows with a fix: all of them but during an outage (a slice then, not a mask: no gathers, same values)
+        rows = slice(None) if fixed == self.n_leaders else has
         R = self.gps_std**2
-        P = self.P[has]
+        P = self.P[rows]
         S = P[:, 0, 0] + R  # (l,)
         r, v = self.r.copy(), self.v.copy()
+        y = z[rows] - self.r[rows]
         if R == 0:
             # exact fixes: the position is the fix itself (not r + (z - r), which rounds); an exactly known
             # position (S = 0) has nothing to learn and nothing to divide by
             known = S > 0
             K = np.where(known[:, None], P[:, :, 0] / np.where(known, S, 1.0)[:, None], 0.0)
-            y = z[has] - self.r[has]
-            r[has] = z[has]
-            v[has] = self.v[has] + K[:, 1:2] * y
+            r[rows] = z[rows]
+            v[rows] = self.v[rows] + K[:, 1:2] * y
         else:
             K = P[:, :, 0] / S[:, None]  # (l, 2): position and velocity gains
-            y = z[has] - self.r[has]
-            r[has], v[has] = self.r[has] + K[:, 0:1] * y, self.v[has] + K[:, 1:2] * y
+            r[rows], v[rows] = self.r[rows] + K[:, 0:1] * y, self.v[rows] + K[:, 1:2] * y
         self.r, self.v = r, v
-        I_KH = np.eye(2) - K[:, :, None] * np.array([1.0, 0.0])  # (l, 2, 2)
+        I_KH = _I2 - K[:, :, None] * _H  # (l, 2, 2)
         P = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + R * (K[:, :, None] * K[:, None, :])
-        self.P[has] = 0.5 * (P + np.swapaxes(P, -1, -2))
-        self.fixes += int(has.sum())
+        self.P[rows] = 0.5 * (P + np.swapaxes(P, -1, -2))
+        self.fixes += fixed
 
     def position_covariances(self) -> NDArray[np.float64]:
         """(L, 2, 2) position covariance of each leader's estimate [m²]."""

@@ -77,6 +77,38 @@ def test_the_tracker_is_the_textbook_kalman_filter(gps_std):
     assert_allclose(post, ref, rtol=0, atol=1e-12)
 
 
+def test_changing_steps_and_outages_follow_the_textbook_filter():
+    """The tracker keeps its per-axis model for the last dt: a new dt must rebuild it, and rows without a fix
+    (a NaN row, one leader at a time or all) only predict. Against the scalar KF with each step's own dt."""
+    n, steps, gps_std = 3, 40, 0.2
+    rs, vs, us, fixes, _ = simulate(n, steps, gps_std, seed=4)
+    dts = np.array([0.1, 0.05, 0.2, 0.2, 0.1])[np.arange(steps) % 5]
+    fixes = fixes.copy()
+    fixes[5:9, 1] = np.nan  # leader 1 without a fix
+    fixes[12] = np.nan  # nobody has one
+    t = tracker(n, gps_std)
+    t.reset(rs[0], vs[0], np.random.default_rng(3))
+    p, vel = t.r.copy(), t.v.copy()
+    ppp, ppv, pvv = (np.full((n, 2), t._P0[i, j]) for i, j in ((0, 0), (0, 1), (1, 1)))
+    for k in range(steps):
+        t.update(fixes[k])
+        has = ~np.isnan(fixes[k, :, 0])[:, None] & np.ones((1, 2), dtype=bool)
+        s = ppp + gps_std**2
+        kp, kv = np.where(has, ppp / s, 0.0), np.where(has, ppv / s, 0.0)
+        innovation = np.where(has, fixes[k] - p, 0.0)
+        p, vel = p + kp * innovation, vel + kv * innovation
+        ppp, ppv, pvv = (1 - kp) * ppp, (1 - kp) * ppv, pvv - kv * ppv
+        assert_allclose(np.stack([t.r, t.v]), np.stack([p, vel]), rtol=0, atol=1e-12)
+        assert_allclose(t.P[:, 0, 0, None] * np.ones(2), ppp, rtol=1e-12)
+        dt = dts[k]
+        t.predict(us[k], dt)
+        p, vel = p + dt * vel, vel + dt * us[k]
+        ppp, ppv, pvv = ppp + 2 * dt * ppv + dt**2 * pvv, ppv + dt * pvv, pvv + (dt * SIGMA_A) ** 2
+    assert t.missed == 4 + n and t.fixes == n * steps - (4 + n)
+    with pytest.raises(ValueError, match="dt"):
+        t.predict(us[0], -0.1)  # a new dt is still checked
+
+
 def test_exact_fixes_give_the_position_and_the_velocity_one_disturbance_late():
     """σ_gps = 0: p̂ = p, and v̂(k) - v(k) = -ΔT η(k-1) once the initial velocity error is gone (k >= 2)."""
     rs, vs, us, fixes, etas = simulate(3, 40, 0.0, seed=2)
