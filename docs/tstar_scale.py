@@ -12,7 +12,10 @@ cases:
 CL cases take ``--runs`` seeded runs per candidate, all of which must be safe. Every command is printed as it
 runs; results go to ``docs/tstar_scale.json`` and the figure to ``docs/tstar_scale.png``.
 
-    .venv/bin/python docs/tstar_scale.py [--runs 5] [--sizes 10 30 100 300] [--workers 2]
+    .venv/bin/python docs/tstar_scale.py [--runs 5] [--sizes 10 30 100 300] [--cases CASE ...] [--workers 2]
+
+``--sizes`` and ``--cases`` run part of the study: its rows replace those of the JSON, the rest are kept
+(with the same ``--runs``).
 """
 
 from __future__ import annotations
@@ -42,11 +45,12 @@ def _run(command: list[str]) -> str:
     return done.stdout
 
 
-def study(sizes: list[int], runs: int, workers: int) -> list[dict]:
+def study(sizes: list[int], runs: int, workers: int, cases: list[str]) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
-            for case, (graph, estimator) in CASES.items():
+            for case in cases:
+                graph, estimator = CASES[case]
                 path = Path(tmp) / f"g{n}_{len(rows)}.toml"
                 _run([*CDCL, "generate", str(path), "--followers", str(n), *graph])
                 check = json.loads(_run([*CDCL, "check", str(path), "--json"]))
@@ -106,13 +110,24 @@ def main() -> int:
     parser.add_argument("--runs", type=int, default=5, help="seeded runs per candidate for the CL cases")
     parser.add_argument("--sizes", type=int, nargs="+", default=[10, 30, 100, 300])
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--cases", nargs="+", choices=list(CASES), default=list(CASES), metavar="CASE",
+                        help=f"cases to run (default all: {', '.join(map(repr, CASES))})")  # fmt: skip
     parser.add_argument("--redraw", action="store_true", help="only redraw the figure from the JSON")
     args = parser.parse_args()
     table = HERE / "tstar_scale.json"
+    old = json.loads(table.read_text()) if table.exists() else {"runs": args.runs, "rows": []}
     if args.redraw:
-        rows = json.loads(table.read_text())["rows"]
+        rows = old["rows"]
     else:
-        rows = study(args.sizes, args.runs, args.workers)
+        partial = set(args.sizes) != {r["followers"] for r in old["rows"]} or args.cases != list(CASES)
+        if partial and old["rows"] and old["runs"] != args.runs:
+            parser.error(f"--runs {args.runs}: {table.name} was made with --runs {old['runs']}; a partial study "
+                         f"(--sizes, --cases) must use the same, or run every row")  # fmt: skip
+        new = study(args.sizes, args.runs, args.workers, args.cases)
+        # a partial study replaces its own rows and keeps the others, in (size, case) order
+        fresh = {(r["followers"], r["case"]) for r in new}
+        rows = [r for r in old["rows"] if (r["followers"], r["case"]) not in fresh] if partial else []
+        rows = sorted(rows + new, key=lambda r: (r["followers"], list(CASES).index(r["case"])))
         table.write_text(json.dumps({"runs": args.runs, "rows": rows}, indent=1) + "\n")
     draw(rows, HERE / "tstar_scale.png")
     for r in rows:
