@@ -1,6 +1,9 @@
 """The full closed loop on the MuJoCo plant (issue 4 targets), measured in one run.
 
-    .venv/bin/python bench/bench_mujoco_episode.py
+    .venv/bin/python bench/bench_mujoco_episode.py [--numpy]
+
+``--numpy`` runs the hot paths in numpy rather than the compiled kernels (``sim/plants/mujoco/compiled.py``:
+the same bits, without numba's memory).
 
 A full paper10 episode (10 diffdrive robots, 360-ray lidar at 10 Hz, joint filter, no logging) at
 T = 30 s: real-time factor (target >= 20x on one core), where the loop's time goes, its overhead over bare
@@ -48,6 +51,10 @@ def bare_mj_step(seconds: float) -> float:
 
 
 def main() -> None:
+    if "--numpy" in sys.argv[1:]:
+        from sim.plants.mujoco import compiled
+
+        compiled.ENABLED = False
     setup = Setup.from_scenario(load_scenario(ROOT / "scenarios" / "paper10_mujoco.toml"))
     run_episode(setup, RunOptions(seed=9, estimator="joint", travel_time=30.0, duration=1.0))  # warm-up
     # The machine is shared: loop and bare physics are timed in interleaved pairs, and the ratio of each

@@ -38,6 +38,7 @@ from scipy.spatial import cKDTree
 
 from estimator.measurements import RangeAzimuth
 from estimator.models import wrap_angle
+from sim.plants.mujoco import compiled
 from sim.plants.mujoco.physics import Physics
 from sim.plants.mujoco.scene import BODY_GROUP, OBSTACLE_GROUP
 
@@ -255,6 +256,15 @@ class Lidar:
         primitive = np.isin(m.geom_type[self._fixed], PRIMITIVES)
         if self.cull and (np.any(self._geom_body[self._fixed] != 0) or not np.all(primitive)):
             self.cull = False  # the nearby scene copies obstacles once: they must be the world's primitives
+        # MjData's arrays never move and the model's do not change: views and copies kept, since every
+        # attribute access builds a new wrapper (a scan runs 10 times per simulated second)
+        d = physics.data
+        self._site_xpos, self._site_xmat, self._geom_xpos = d.site_xpos, d.site_xmat, d.geom_xpos
+        self._rbound = m.geom_rbound.copy()
+        self._row_bounds = np.arange(physics.n_robots + 1)
+        self._pair_cache: tuple[Any, NDArray[np.int64], NDArray[np.int64]] | None = None
+        self.last_cast: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.int32]] | None
+        self.last_cast = None  # (robot, ray, dist, geom) of the rays the last culled scan cast
 
     def candidates(self, pairs: NDArray[np.int64] | None = None) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         """(robot row, geom id) pairs whose geom a ray of the robot may hit within range, sorted by robot.
@@ -318,32 +328,56 @@ class Lidar:
     def _plan(self, pairs: NDArray[np.int64] | None) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
         """:meth:`needed_rays` and, per robot, the farthest a needed ray must see [m]: ``max_range``, or with
         ``pairs`` the largest ``|c - o| + rb`` over the robot's listed targets (no hit on them lies farther)."""
-        d, m = self.physics.data, self.physics.model
+        return self._plan_at(pairs, self._site_xpos[self.physics.lidar_site],
+                             self._site_xmat[self.physics.lidar_site].reshape(-1, 3, 3))  # fmt: skip
+
+    def _pair_candidates(
+        self, pairs: NDArray[np.int64], origin: NDArray[np.float64]
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """:meth:`candidates` of ``pairs`` (the same arrays): the order and the ``bodyexclude`` filter depend
+        on ``pairs`` alone, so they are worked out once per ``pairs`` array and only the range test is left."""
+        cache = self._pair_cache
+        if cache is None or cache[0] is not pairs:
+            robot, geom = pairs[:, 0], self.physics.chassis_geom[pairs[:, 1]]
+            keep = self._geom_body[geom] != self._robot_body[robot]  # bodyexclude: a robot never sees itself
+            order = np.lexsort((geom[keep], robot[keep]))
+            cache = self._pair_cache = (pairs, robot[keep][order], geom[keep][order])
+        robot, geom = cache[1], cache[2]
+        gap = self._geom_xpos[geom] - origin[robot]
+        far = np.sqrt(np.add.reduce(gap * gap, axis=1)) > self.max_range + self._reach  # np.linalg.norm's
+        return robot[~far], geom[~far]
+
+    def _plan_at(
+        self, pairs: NDArray[np.int64] | None, origin: NDArray[np.float64], rot: NDArray[np.float64]
+    ) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+        """:meth:`_plan` with the sensors' positions ``origin`` (N, 3) and rotations ``rot`` (N, 3, 3)."""
         n, k = self.physics.n_robots, self.rays
-        robot, geom = self.candidates(pairs)
-        origin = d.site_xpos[self.physics.lidar_site]  # (N, 3)
-        rot = d.site_xmat[self.physics.lidar_site].reshape(-1, 3, 3)
-        local = np.einsum("mi,mij->mj", d.geom_xpos[geom] - origin[robot], rot[robot])  # (M, 3) sensor frame
-        h = np.hypot(local[:, 0], local[:, 1])
-        rb = m.geom_rbound[geom]
+        robot, geom = self.candidates() if pairs is None else self._pair_candidates(pairs, origin)
+        local = np.einsum("mi,mij->mj", self._geom_xpos[geom] - origin[robot], rot[robot])  # (M, 3) sensor frame
+        x, y = local[:, 0], local[:, 1]
+        h = np.hypot(x, y)
+        rb = self._rbound[geom]
         inside = h <= rb  # the sphere surrounds the sensor's axis: any ray may hit it
-        half = np.arcsin(np.minimum(rb / np.maximum(h, 1e-12), 1.0))
-        phi = np.arctan2(local[:, 1], local[:, 0]) * (k / (2.0 * np.pi))  # in ray spacings
-        lo = np.ceil(phi - half * (k / (2.0 * np.pi)) - 1e-9).astype(np.int64)
-        hi = np.floor(phi + half * (k / (2.0 * np.pi)) + 1e-9).astype(np.int64)
+        spacing = k / (2.0 * np.pi)
+        half = np.arcsin(np.minimum(rb / np.maximum(h, 1e-12), 1.0)) * spacing
+        phi = np.arctan2(y, x) * spacing  # in ray spacings
+        lo = np.ceil(phi - half - 1e-9).astype(np.int64)
+        hi = np.floor(phi + half + 1e-9).astype(np.int64)
         count = np.where(inside, k, hi - lo + 1)
         count[h - rb > self.max_range] = 0
-        lo = np.where(inside, 0, lo)
+        lo[inside] = 0
         some = count > 0
         robot, lo, count = robot[some], lo[some], count[some]
-        offset = np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+        ends = np.cumsum(count)
+        first = np.repeat(lo - (ends - count), count)  # ray index of each needed ray, less its position
         needed = np.zeros((n, k), dtype=bool)
-        needed[np.repeat(robot, count), (np.repeat(lo, count) + offset) % k] = True
-        cutoff = np.full(n, self.max_range)
-        if pairs is not None:
-            cutoff[:] = 0.0
-            reach = np.linalg.norm(local[some], axis=1) + rb[some] + 1e-9  # rounding margin, as candidates'
-            np.maximum.at(cutoff, robot, np.minimum(reach, self.max_range))
+        needed[np.repeat(robot, count), (first + np.arange(ends[-1] if ends.size else 0)) % k] = True
+        if pairs is None:
+            return needed, np.full(n, self.max_range)
+        cutoff = np.zeros(n)
+        far = local[some]
+        reach = np.sqrt(np.add.reduce(far * far, axis=1)) + rb[some] + 1e-9  # |local|; rounding margin
+        np.maximum.at(cutoff, robot, np.minimum(reach, self.max_range))
         return needed, cutoff
 
     def _scenes_for(self, slots: NDArray[np.int64]) -> list[NearbyScene]:
@@ -368,23 +402,25 @@ class Lidar:
         miss, or a farther hit): what the localization graph needs, at a fraction of the cost.
         """
         m, d, p = self.physics.model, self.physics.data, self.physics
-        origin = d.site_xpos[p.lidar_site]  # (N, 3)
-        rot = d.site_xmat[p.lidar_site].reshape(-1, 3, 3)  # sensor -> world
+        origin = self._site_xpos[p.lidar_site]  # (N, 3)
+        rot = self._site_xmat[p.lidar_site].reshape(-1, 3, 3)  # sensor -> world
         n, k = p.n_robots, self.rays
+        self.last_cast = None
         if self.cull:
             dist, geom = np.full((n, k), -1.0), np.full((n, k), -1, dtype=np.int32)
-            needed, cutoff = self._plan(pairs)
+            needed, cutoff = self._plan_at(pairs, origin, rot)
             robot, ray = np.nonzero(needed)  # sorted by robot
-            bounds = np.searchsorted(robot, np.arange(n + 1))
+            bounds = np.searchsorted(robot, self._row_bounds)
             vec = world_directions(rot, self.directions, robot, ray)  # (R, 3)
             dist_needed, geom_needed = np.empty(ray.size), np.empty(ray.size, dtype=np.int32)
-            scanning = np.flatnonzero(np.diff(bounds))
+            scanning = np.flatnonzero(bounds[1:] != bounds[:-1])
             if not self.nearby:  # few robots: the composed scene is small, and one fewer step per robot
+                starts, cutoffs, flat = bounds.tolist(), cutoff.tolist(), vec.reshape(-1)
                 for i in scanning.tolist():
-                    a, b = bounds[i], bounds[i + 1]
+                    a, b = starts[i], starts[i + 1]
                     mujoco.mj_multiRay(
-                        m, d, origin[i], vec[a:b].reshape(-1), self.geomgroup, 1, self._bodies[i], geom_needed[a:b],
-                        dist_needed[a:b], None, int(b - a), cutoff[i],
+                        m, d, origin[i], flat[3 * a : 3 * b], self.geomgroup, 1, self._bodies[i], geom_needed[a:b],
+                        dist_needed[a:b], None, b - a, cutoffs[i],
                     )  # fmt: skip
             else:
                 near_robot, near_geom = self._chassis_within(cutoff)  # what each robot's rays may hit, by robot
@@ -402,7 +438,12 @@ class Lidar:
                 fixed, slot = (geom_needed >= 0) & (geom_needed < nf), geom_needed >= nf
                 geom_needed[fixed] = self._fixed[geom_needed[fixed]]
                 geom_needed[slot] = near_geom[np.repeat(held[:-1], np.diff(bounds))[slot] + geom_needed[slot] - nf]
+            far = dist_needed > self.max_range  # (the rays not cast are misses already)
+            if np.count_nonzero(far):
+                dist_needed[far], geom_needed[far] = -1.0, -1
             dist[robot, ray], geom[robot, ray] = dist_needed, geom_needed
+            self.last_cast = (robot, ray, dist_needed, geom_needed)
+            return Scan(dist, geom, self.directions, origin)  # fancy indexing: origin is a new array
         else:
             if pairs is not None:
                 raise ValueError("scan(pairs) needs the culling lidar (cull=True)")
@@ -465,17 +506,80 @@ def fit_circle_centres(
     -------
     (P, 2) float, [m]
     """
-    starts = np.cumsum(counts) - counts
+    return _fit_circles(points, counts, np.cumsum(counts) - counts, radius, iterations)
+
+
+FIT_DAMPING_ROW = np.array([FIT_DAMPING, FIT_DAMPING, 0.0, 0.0, 0.0])  # added to the sums (a, c, b, gx, gy)
+
+
+def _fit_circles(
+    points: NDArray[np.float64], counts: NDArray[np.int64], starts: NDArray[np.int64], radius: float,
+    iterations: int,
+) -> NDArray[np.float64]:  # fmt: skip
+    """:func:`fit_circle_centres` with the groups' first rows ``starts`` given: compiled
+    (``sim/sensors/lidar_kernel.py``, the same bits) when ``sim.plants.mujoco.compiled.ENABLED``."""
+    if compiled.ENABLED and points.dtype == np.float64 and counts.dtype == np.int64 and starts.dtype == np.int64:
+        from sim.sensors import lidar_kernel
+
+        centre, scratch = np.empty((counts.size, 2)), np.empty((points.shape[0], 5))
+        if lidar_kernel.fit_circles(points, counts, starts, float(radius), int(iterations), FIT_DAMPING, centre,
+                                    scratch):  # fmt: skip
+            return centre
     mean = np.add.reduceat(points, starts, axis=0) / counts[:, None]
     centre = mean * (1.0 + radius / np.hypot(mean[:, 0], mean[:, 1]))[:, None]
+    group = np.repeat(np.arange(counts.size), counts)  # circle of each point
+    # the normal equations' terms per point, columns: jx², jy², jx jy, jx r, jy r (r the residual)
+    terms = np.empty((points.shape[0], 5))
+    squares, cross, gradient = terms[:, :2], terms[:, 2:3], terms[:, 3:]
+    step = np.empty((counts.size, 2))
+    step_x, step_y = step[:, 0], step[:, 1]
     for _ in range(iterations):
-        d = points - np.repeat(centre, counts, axis=0)  # (H, 2)
+        d = points - centre[group]  # (H, 2)
         rho = np.hypot(d[:, 0], d[:, 1])
         jac = d / -rho[:, None]  # ∂|p - c| / ∂c, (H, 2)
-        terms = np.concatenate([jac * jac, jac[:, :1] * jac[:, 1:], jac * (rho - radius)[:, None]], axis=1)
-        a, c, b, gx, gy = (np.add.reduceat(terms, starts, axis=0) + [FIT_DAMPING, FIT_DAMPING, 0, 0, 0]).T
-        centre = centre - np.column_stack([c * gx - b * gy, a * gy - b * gx]) / (a * c - b * b)[:, None]
+        np.multiply(jac, jac, out=squares)
+        np.multiply(jac[:, :1], jac[:, 1:], out=cross)
+        np.multiply(jac, (rho - radius)[:, None], out=gradient)
+        a, c, b, gx, gy = (np.add.reduceat(terms, starts, axis=0) + FIT_DAMPING_ROW).T
+        np.subtract(c * gx, b * gy, out=step_x)
+        np.subtract(a * gy, b * gx, out=step_y)
+        centre = centre - step / (a * c - b * b)[:, None]
     return centre
+
+
+EMPTY_ROWS = np.empty(0, dtype=np.int64)
+
+
+def _detections(
+    obs: NDArray[np.int64], ray: NDArray[np.int64], target: NDArray[np.int64], dist: NDArray[np.float64],
+    n: int, directions: NDArray[np.float64], radius: float, min_hits: int,
+) -> tuple[Detections, NDArray[np.int64]]:  # fmt: skip
+    """:func:`detect_robots` of the hits ``(obs, ray)`` (in scan order: by observer, then ray) on robot rows
+    ``target`` at distances ``dist``, and the detections' keys ``observer * n + target``."""
+    key = obs * n + target
+    order = np.argsort(key, kind="stable")
+    key, ray, dist = key[order], ray[order], dist[order]
+    hits = key.size
+    if hits == 0:
+        return Detections(EMPTY_ROWS, EMPTY_ROWS, np.empty((0, 2)), EMPTY_ROWS), EMPTY_ROWS
+    first = np.empty(hits, dtype=bool)  # first hit of each (observer, target)
+    first[0] = True
+    np.not_equal(key[1:], key[:-1], out=first[1:])
+    starts = np.flatnonzero(first)
+    counts = np.empty(starts.size, dtype=np.int64)
+    counts[:-1] = starts[1:] - starts[:-1]
+    counts[-1] = hits - starts[-1]
+    pairs = key[starts]
+    if np.count_nonzero(counts < min_hits):
+        keep = counts >= min_hits
+        hit_kept = np.repeat(keep, counts)
+        ray, dist, pairs, counts = ray[hit_kept], dist[hit_kept], pairs[keep], counts[keep]
+        if pairs.size == 0:
+            return Detections(EMPTY_ROWS, EMPTY_ROWS, np.empty((0, 2)), EMPTY_ROWS), EMPTY_ROWS
+        starts = np.cumsum(counts) - counts
+    points = dist[:, None] * directions[ray, :2]  # sensor frame, (H, 2)
+    centre = _fit_circles(points, counts, starts, radius, FIT_ITERATIONS)
+    return Detections(pairs // n, pairs % n, centre, counts), pairs
 
 
 def detect_robots(scan: Scan, geom_robot: NDArray[np.int64], radius: float, min_hits: int = 2) -> Detections:
@@ -496,21 +600,7 @@ def detect_robots(scan: Scan, geom_robot: NDArray[np.int64], radius: float, min_
     n = scan.dist.shape[0]
     target = np.append(geom_robot, -1)[scan.geom]  # a miss (geom -1) reads the appended -1
     obs, ray = np.nonzero(target >= 0)
-    key = obs * n + target[obs, ray]
-    order = np.argsort(key, kind="stable")
-    key, obs, ray = key[order], obs[order], ray[order]
-    starts = np.flatnonzero(np.diff(key, prepend=-1))  # first hit of each (observer, target)
-    pairs, counts = key[starts], np.diff(starts, append=key.size)
-    keep = counts >= min_hits
-    if not np.all(keep):
-        hit_kept = np.repeat(keep, counts)
-        obs, ray, pairs, counts = obs[hit_kept], ray[hit_kept], pairs[keep], counts[keep]
-    if pairs.size == 0:
-        empty = np.empty(0, dtype=np.int64)
-        return Detections(empty, empty, np.empty((0, 2)), empty)
-    points = scan.dist[obs, ray, None] * scan.directions[ray, :2]  # sensor frame, (H, 2)
-    centre = fit_circle_centres(points, counts, radius)
-    return Detections(pairs // n, pairs % n, centre, counts.astype(np.int64))
+    return _detections(obs, ray, target[obs, ray], scan.dist[obs, ray], n, scan.directions, radius, min_hits)[0]
 
 
 class LidarSensor:
@@ -579,6 +669,13 @@ class LidarSensor:
             raise ValueError(f"min_hits must be >= 2, got {min_hits}")
         self.physics = physics
         self.lidar = Lidar(physics, rays, max_range)
+        if compiled.ENABLED:  # compile (or load from the cache) the circle fits now rather than in the first scan
+            from sim.sensors import lidar_kernel
+
+            two = np.array([2], dtype=np.int64)
+            lidar_kernel.fit_circles(np.array([[1.0, 0.0], [1.0, 0.1]]), two, two - 2, 0.1, 1, FIT_DAMPING,
+                                     np.empty((1, 2)), np.empty((2, 5)))  # fmt: skip
+        self._geom_target = np.append(physics.geom_robot, -1)  # robot row of a geom id (-1: a miss), as detect_robots
         self.set_pairs(pairs)
         self._partial = False  # whether last_scan cast only the graph pairs' rays
         self.std = np.array([range_std, azimuth_std], dtype=np.float64)
@@ -610,24 +707,34 @@ class LidarSensor:
         # exactly (Lidar.scan), so the measurements are those of the full scan.
         self._partial = self.lidar.cull and not self.all_detections
         scan = self.lidar.scan(self._pairs if self._partial else None)
-        found = detect_robots(scan, p.geom_robot, p.chassis_radius, self.min_hits)
+        cast = self.lidar.last_cast
+        if cast is None:
+            found = detect_robots(scan, p.geom_robot, p.chassis_radius, self.min_hits)
+            key = found.observer * n + found.target
+        else:  # a culled scan: only the rays it cast can have hit anything (detect_robots of the cast rays)
+            robot, ray, dist, geom = cast
+            target = self._geom_target[geom]
+            hit = target >= 0
+            found, key = _detections(robot[hit], ray[hit], target[hit], dist[hit], n, scan.directions,
+                                     p.chassis_radius, self.min_hits)  # fmt: skip
         # Drawn whatever was detected, so the stream stays aligned: one row per ordered pair of robots up to
         # PAIR_NOISE_ROBOTS robots (and with all_detections), one per graph pair above (an N x N draw costs
         # 0.2 s per scan at 1,000 robots; bench/README.md).
         per_pair = self.all_detections or n <= PAIR_NOISE_ROBOTS
         noise = self._rng.normal(size=(n * n if per_pair else self._keys.size, 2)) * self.std
         heading = p.headings() + self.compass_std * self._rng.normal(size=n)
-        key = found.observer * n + found.target
-        keep = np.ones(len(found), dtype=bool) if self.all_detections else self._wanted[key]
+        wanted = self._wanted[key]
+        keep = np.ones(len(found), dtype=bool) if self.all_detections else wanted
         self.scans += 1
         self.pair_scans += self.n_pairs  # the graph may change (set_pairs): the fraction is of pair-scans taken
-        self.missed += self.n_pairs - int(np.count_nonzero(self._wanted[key]))
+        self.missed += self.n_pairs - int(np.count_nonzero(wanted))
         self.last_scan, self.last_detections = scan, found
         obs, tgt, c, key = found.observer[keep], found.target[keep], found.centre[keep], key[keep]
         bearing = np.arctan2(c[:, 1], c[:, 0])
         if self.frame == "world":
             bearing = bearing + heading[obs]
-        z = np.column_stack([np.hypot(c[:, 0], c[:, 1]), bearing])
+        z = np.empty((bearing.size, 2))
+        z[:, 0], z[:, 1] = np.hypot(c[:, 0], c[:, 1]), bearing
         z += noise[key] if per_pair else noise[np.searchsorted(self._keys, key)]
         z[:, 1] = wrap_angle(z[:, 1])
         return RangeAzimuth(obs, tgt, z)

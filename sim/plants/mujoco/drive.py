@@ -31,8 +31,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from estimator.diffdrive import DiffDriveGeometry, body_rates, lookahead_velocity, to_body, wheel_speeds
+from estimator.diffdrive import SIDES, DiffDriveGeometry, body_rates, to_body, wheel_speeds
 from estimator.models import wrap_angle
+from sim.plants.mujoco import compiled as compiled_kernels
 
 
 def lookahead_rates(
@@ -141,6 +142,9 @@ class DiffDriveDrive:
     torque_band : float or (N, 2) float, [rad/s]
         How far a wheel speed setpoint may lead the wheel before its servo is at the torque limit
         (``torque limit / k_v``); a setpoint beyond is pulled back (anti-windup).
+    compiled : bool, optional
+        Tick with the compiled kernel (``drive_kernel.py``, the same bits) rather than numpy; by default when
+        ``compiled.ENABLED``.
 
     Attributes
     ----------
@@ -149,7 +153,8 @@ class DiffDriveDrive:
     speed_saturated_ticks, torque_saturated_ticks : (N,) int
         Ticks at which a robot's wheel speed limit, or a wheel's torque limit, cut the desired motion.
     last_torque_limited : (N,) bool
-        Which robots the torque limit cut at the last tick.
+        Which robots the torque limit cut at the last tick; the read-only ``no_cut`` (all False) itself
+        when none.
     """
 
     def __init__(
@@ -158,6 +163,7 @@ class DiffDriveDrive:
         control_dt: float,
         pdot0: NDArray[np.float64],
         torque_band: float | NDArray[np.float64] = np.inf,
+        compiled: bool | None = None,
     ) -> None:
         if control_dt <= 0:
             raise ValueError(f"control_dt must be > 0, got {control_dt}")
@@ -168,7 +174,24 @@ class DiffDriveDrive:
         self.torque_band = torque_band
         self.speed_saturated_ticks = np.zeros(n, dtype=np.int64)
         self.torque_saturated_ticks = np.zeros(n, dtype=np.int64)
-        self.last_torque_limited = np.zeros(n, dtype=bool)
+        self.no_cut = np.zeros(n, dtype=bool)
+        self.no_cut.flags.writeable = False
+        self.last_torque_limited = self.no_cut
+        self._x = np.empty((n, 4))
+        self._restart = np.empty((n, 2))
+        # the constants of wheel_speeds and body_rates, evaluated as they do
+        self._rw = geometry.wheel_radius
+        self._half_track = 0.5 * geometry.track / geometry.wheel_radius
+        self._half_rw = 0.5 * geometry.wheel_radius
+        self.compiled = compiled_kernels.ENABLED if compiled is None else bool(compiled)
+        self._band = np.ascontiguousarray(np.broadcast_to(np.asarray(torque_band, dtype=np.float64), (n, 2)))
+        if self.compiled:  # compile (or load from the cache) now rather than in the loop's first tick
+            from sim.plants.mujoco import drive_kernel
+
+            self._kernel = drive_kernel.tick
+            one = np.zeros((1, 2))
+            drive_kernel.tick(one.copy(), one, np.ones(1), np.zeros(1), one, one, one, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0,
+                              1.0, np.empty((1, 2)), np.empty(1, dtype=bool), np.zeros(1, dtype=np.int64))  # fmt: skip
 
     def tick(
         self,
@@ -190,27 +213,66 @@ class DiffDriveDrive:
         wheel_speeds_now : (N, 2) float, [rad/s]
             From the wheel encoders.
         """
-        g, h, b = self.geometry, self.control_dt, self.geometry.lookahead
-        c, s = np.cos(heading), np.sin(heading)
-        v, side = to_body(self.pdot_des, c, s)  # side = b ω
-        target = wheel_speeds(v, side / b, g)
-        peak = np.abs(target).max(axis=1)
-        over = peak > g.max_wheel_speed
-        if over.any():  # keep the direction of motion, scale its speed
-            target = target * np.where(over, g.max_wheel_speed / np.maximum(peak, 1e-300), 1.0)[:, None]
+        if self.compiled:  # the same bits as _tick_numpy (sim/plants/mujoco/drive_kernel.py)
+            accel, torque = np.empty(self._x.shape[:1] + (2,)), np.empty(self._x.shape[0], dtype=bool)
+            g = self.geometry
+            cut = self._kernel(
+                self.pdot_des, np.asarray(a, dtype=np.float64), np.cos(heading), np.sin(heading),
+                np.asarray(setpoints, dtype=np.float64), np.asarray(wheel_speeds_now, dtype=np.float64),
+                self._band, self._rw, self._half_track, self._half_rw, g.track, g.lookahead, self.control_dt,
+                g.max_wheel_speed, accel, torque, self.torque_saturated_ticks,
+            )  # fmt: skip
+            if cut >= 0:
+                self.last_torque_limited = torque if cut else self.no_cut
+                return accel
+        return self._tick_numpy(a, heading, setpoints, wheel_speeds_now)
+
+    def _tick_numpy(
+        self,
+        a: NDArray[np.float64],
+        heading: NDArray[np.float64],
+        setpoints: NDArray[np.float64],
+        wheel_speeds_now: NDArray[np.float64],
+    ) -> NDArray[np.float64]:
+        """:meth:`tick` in numpy: the reference of the compiled path, and the tick at the wheel speed limit."""
+        # The arithmetic of to_body, wheel_speeds and body_rates element by element (the same bits), in few
+        # numpy calls: a tick runs 50 times per simulated second, and small-array calls cost ~1 us each.
+        g, h, b, rw, k = self.geometry, self.control_dt, self.geometry.lookahead, self._rw, self._half_track
+        c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+        x = self._x  # (N, 4): desired point velocity | commanded acceleration, world frame
+        x[:, :2] = self.pdot_des
+        x[:, 2:] = a
+        xc, xs = x * c, x * s
+        along = xc[:, 0::2] + xs[:, 1::2]  # (N, 2): v | a·e1 (to_body)
+        across = xc[:, 1::2] - xs[:, 0::2]  # (N, 2): side = b ω | a·e2
+        target = (along[:, 0] / rw)[:, None] + (k * (across[:, 0] / b))[:, None] * SIDES  # wheel_speeds
+        vmax = g.max_wheel_speed
+        over = None
+        if target.max() > vmax or target.min() < -vmax:  # keep the direction of motion, scale its speed
+            peak = np.abs(target).max(axis=1)
+            over = peak > vmax
+            target = target * np.where(over, vmax / np.maximum(peak, 1e-300), 1.0)[:, None]
             self.speed_saturated_ticks += over
         band = self.torque_band
         reachable = np.minimum(np.maximum(target, wheel_speeds_now - band), wheel_speeds_now + band)
-        torque = (reachable != target).any(axis=1)
-        if torque.any():
+        changed = reachable != target
+        torque = self.no_cut
+        if np.count_nonzero(changed):
+            torque = changed[:, 0] | changed[:, 1]
             self.torque_saturated_ticks += torque
-        cut = over | torque
-        v, omega = body_rates(reachable, g)
-        if cut.any():  # anti-windup: the desired motion restarts from what the wheels can do
-            self.pdot_des = np.where(cut[:, None], lookahead_velocity(heading, v, omega, b), self.pdot_des)
+        left, right = reachable[:, 0], reachable[:, 1]
+        v, omega = self._half_rw * (left + right), rw * (right - left) / g.track  # body_rates
+        if over is not None or torque is not self.no_cut:  # anti-windup: restart from what the wheels can do
+            cut = torque if over is None else over | torque
+            # lookahead_velocity(heading, v, omega, b), with this tick's cos and sin
+            side, cos, sin = b * omega, c[:, 0], s[:, 0]
+            restart = self._restart
+            np.subtract(v * cos, side * sin, out=restart[:, 0])
+            np.add(v * sin, side * cos, out=restart[:, 1])
+            self.pdot_des = np.where(cut[:, None], restart, self.pdot_des)
         # the feedback-linearizing rates, as wheel accelerations, plus reaching `reachable` within the tick
-        along, across = to_body(a, c, s)
-        accel = wheel_speeds(along + b * omega * omega, (across - v * omega) / b, g) + (reachable - setpoints) / h
+        v_dot, omega_dot = along[:, 1] + b * omega * omega, (across[:, 1] - v * omega) / b
+        accel = (v_dot / rw)[:, None] + (k * omega_dot)[:, None] * SIDES + (reachable - setpoints) / h
         self.pdot_des = self.pdot_des + h * a
         self.last_torque_limited = torque
         return accel

@@ -9,6 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimator.diffdrive import DiffDriveGeometry
+from sim.plants.mujoco import compiled
 from sim.plants.mujoco.scene import robot_prefix
 from sim.scenario.config import ROBOTS
 
@@ -88,6 +89,13 @@ class Physics:
         self.control_site = ids_of(obj.mjOBJ_SITE, ("control_point",))[:, 0]
         self.lidar_site = ids_of(obj.mjOBJ_SITE, ("lidar",))[:, 0]
         self._heading_quat_t = sensor_columns(("heading",)).T.copy()  # (4, N): rows w, x, y, z
+        self._heading_left = self._heading_quat_t[[0, 1, 2, 3]].copy()  # rows w, x, y, z
+        self._heading_right = self._heading_quat_t[[3, 2, 2, 3]].copy()  # rows z, y, y, z
+        self._heading_kernel = None
+        if compiled.ENABLED:
+            from sim.plants.mujoco import drive_kernel
+
+            self._heading_kernel = drive_kernel.heading_arguments
         self._gyro = sensor_columns(("gyro",))  # (N, 3) body frame
         self._cp_pos = sensor_columns(("control_point_pos",))  # (N, 3)
         self._cp_vel = sensor_columns(("control_point_vel",))  # (N, 3) world frame
@@ -187,8 +195,15 @@ class Physics:
 
     def headings(self) -> NDArray[np.float64]:
         """Yaw of each robot from its heading sensor (N,) [rad], in [-π, π)."""
-        w, x, y, z = self._sensordata[self._heading_quat_t]
-        return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        # atan2(2 (w z + x y), 1 - 2 (y y + z z)); the arguments compiled (the same bits, drive_kernel.py)
+        sd = self._sensordata
+        if self._heading_kernel is not None:
+            y, x = np.empty(self.n_robots), np.empty(self.n_robots)
+            self._heading_kernel(sd, self._heading_left, self._heading_right, y, x)
+            return np.arctan2(y, x)
+        wz_xy_yy_zz = sd[self._heading_left] * sd[self._heading_right]  # (4, N), the products in one call
+        twice = 2.0 * (wz_xy_yy_zz[0::2] + wz_xy_yy_zz[1::2])  # (2, N): 2 (w z + x y), 2 (y y + z z)
+        return np.arctan2(twice[0], 1.0 - twice[1])
 
     def poses_of(self, data: mujoco.MjData) -> NDArray[np.float64]:
         """(N, 3) control point (x, y) [m] and heading [rad] in another ``MjData`` of this model (a camera's

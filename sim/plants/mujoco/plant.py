@@ -204,17 +204,18 @@ class MujocoPlant:
             raise ValueError(f"u: expected {self.r.shape}, got {u.shape}")
         if self.process_accel_std > 0:
             u = u + self._rng.normal(0.0, self.process_accel_std, u.shape)
-        p, sub = self.physics, self.rates.physics_per_tick
-        halted = self._halted if self._halted.any() else None
+        p, sub, drive = self.physics, self.rates.physics_per_tick, self.drive
+        halted = self._halted if np.count_nonzero(self._halted) else None
         for _ in range(self.rates.ticks_per_step):
-            if self.drive is not None:
-                ctrl = self.drive.tick(u, p.headings(), p.wheel_setpoints(), p.wheel_speeds())
+            if drive is not None:
+                ctrl = drive.tick(u, p.headings(), p.wheel_setpoints(), p.wheel_speeds())
                 if halted is not None:  # a failed robot's wheels are locked: servos held at zero speed
                     ctrl = np.where(halted[:, None], 0.0, ctrl)
                     p.set_wheel_setpoints(np.where(halted[:, None], 0.0, p.wheel_setpoints()))
                 p.set_controls(ctrl)
                 # the drive pulls a setpoint back exactly when its servo would be at the torque limit
-                self.force_saturated_ticks += self.drive.last_torque_limited
+                if drive.last_torque_limited is not drive.no_cut:
+                    self.force_saturated_ticks += drive.last_torque_limited
             else:
                 # omni: F = m u plus what the planar joints' damping takes away, along the slide axes; a
                 # failed base brakes (the force that stops it within a tick, within the push limits)
@@ -230,8 +231,8 @@ class MujocoPlant:
         if self.odometry is not None:
             # once per dt: the mid-heading chord errs by (Δθ)²/24 of the distance, 4e-4 at 1 rad/s
             self.odometry.update(p.wheel_angles(), p.headings())
-        self.r = p.control_points().copy()
-        self.v = p.control_point_velocities().copy()
+        self.r = p.control_points()  # fancy indexing: new arrays
+        self.v = p.control_point_velocities()
 
     def halt(self, rows: NDArray[np.int64]) -> None:
         """Fail the robots of ``rows`` (``[faults]`` mode ``"stop"``): diffdrive wheels lock, omni bases brake."""
