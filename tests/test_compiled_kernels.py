@@ -97,6 +97,35 @@ def test_the_drive_tick_compiled_and_in_numpy_is_the_reference(speed, monkeypatc
         assert ref.speed_ticks.sum() > 0 and 0 <= kernel_ticks < ticks  # at the speed limit: numpy's tick
 
 
+def test_a_nan_or_inf_in_one_robot_leaves_the_others_as_the_reference():
+    """NaN spreads through max(): one robot's NaN target must not switch the speed limit off for the rest.
+    Robot 0 has a NaN heading (then a NaN command, then an infinite one), robot 1 asks for 2.5 times its
+    wheel speed limit; a scalar torque band, as the plant passes it."""
+    n = 4
+    pdot0 = np.array([[0.3, 0.0], [5.0, 0.0], [0.2, 0.1], [0.0, 0.0]])
+    fast = DiffDriveDrive(GEOMETRY, H, pdot0, torque_band=3.0, compiled=True)
+    slow = DiffDriveDrive(GEOMETRY, H, pdot0, torque_band=3.0, compiled=False)
+    ref = ReferenceDrive(pdot0, 3.0)
+    rng = np.random.default_rng(2)
+    for bad in ("heading", "nan u", "inf u"):
+        heading = rng.uniform(-np.pi, np.pi, n)
+        a = rng.normal(0.0, 0.5, (n, 2))
+        if bad == "heading":
+            heading[0] = np.nan
+        else:
+            a[0, 0] = np.nan if bad == "nan u" else np.inf
+        setpoints, now = rng.normal(0.0, 2.0, (n, 2)), rng.normal(0.0, 2.0, (n, 2))
+        with np.errstate(invalid="ignore"):
+            want, torque = ref.tick(a, heading, setpoints, now)
+            for drive in (fast, slow):
+                got = drive.tick(a, heading, setpoints, now)
+                np.testing.assert_array_equal(got, want)  # NaN where the reference has NaN
+                assert same_bits(got[1:], want[1:]) and same_bits(drive.pdot_des[1:], ref.pdot_des[1:])
+                assert np.array_equal(drive.speed_saturated_ticks, ref.speed_ticks)
+                assert np.array_equal(drive.last_torque_limited, torque)
+    assert ref.speed_ticks[1] > 0  # robot 1 was held to its limit in spite of robot 0
+
+
 def test_the_heading_arguments_are_the_quaternion_formula():
     rng = np.random.default_rng(5)
     n = 25

@@ -6,7 +6,7 @@ that is meant to change the results refreshes them with ``make golden`` and says
 Only the timing keys of the summary (``wall_time_s``, ``real_time_factor``) are left out.
 
 Bit for bit holds for the numerical libraries the files were written with (``versions.json``, written by
-``make golden``). Another release of numpy, scipy or mujoco may round differently: a fresh install on
+``make golden``). Another release of numpy, scipy, mujoco or numba may round differently: a fresh install on
 2026-12-17 (numpy 2.4.6, scipy 1.17.1) moved paper10's arrays by at most 8.4e-13 of each array's largest
 magnitude, both plants. With other versions, every number must then agree to ``CROSS_VERSION_RTOL`` of its
 array's (or the summary value's) magnitude, a thousand times that and far below what any change to the code
@@ -26,7 +26,7 @@ from tests.conftest import ROOT, SCENARIOS
 
 GOLDEN = ROOT / "tests" / "golden"
 TIMING_KEYS = ("wall_time_s", "real_time_factor")
-LIBRARIES = ("numpy", "scipy", "mujoco")
+LIBRARIES = ("numpy", "scipy", "mujoco", "numba")  # numba: the MuJoCo loop's kernels (compiled.py)
 CROSS_VERSION_RTOL = 1e-9
 
 

@@ -248,7 +248,9 @@ class DiffDriveDrive:
         target = (along[:, 0] / rw)[:, None] + (k * (across[:, 0] / b))[:, None] * SIDES  # wheel_speeds
         vmax = g.max_wheel_speed
         over = None
-        if target.max() > vmax or target.min() < -vmax:  # keep the direction of motion, scale its speed
+        # keep the direction of motion, scale its speed; written so that a NaN (which max() spreads to the
+        # whole array) falls through to the per-robot test rather than switching the limit off for everyone
+        if not (target.max() <= vmax and target.min() >= -vmax):
             peak = np.abs(target).max(axis=1)
             over = peak > vmax
             target = target * np.where(over, vmax / np.maximum(peak, 1e-300), 1.0)[:, None]
