@@ -17,15 +17,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
-
-def _jit(function):
-    """``njit`` with the numpy error model (x / 0 is inf or NaN, as in the numpy path), cached if possible."""
-    try:
-        return njit(cache=True, error_model="numpy")(function)
-    except RuntimeError:  # "cannot cache function ...: no locator available"
-        return njit(error_model="numpy")(function)
+from estimator.numba_jit import jit_cached as _jit
 
 
 @_jit

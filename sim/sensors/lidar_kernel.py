@@ -16,17 +16,10 @@ written, each process compiles it again (about a second).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+from estimator.numba_jit import jit_cached as _jit
 
 PAIRWISE_BLOCK = 128  # numpy's PW_BLOCKSIZE: up to this many terms its pairwise sum is not split
-
-
-def _jit(function):
-    """``njit`` with the numpy error model (x / 0 is inf or NaN, as in numpy), cached if possible."""
-    try:
-        return njit(cache=True, error_model="numpy")(function)
-    except RuntimeError:  # "cannot cache function ...: no locator available"
-        return njit(error_model="numpy")(function)
 
 
 @_jit
