@@ -269,6 +269,14 @@ def test_scan_of_graph_pairs_gives_their_hits_and_detections_exactly() -> None:
     full = Lidar(p.physics, RAYS, MAX_RANGE).scan()
     partial = Lidar(p.physics, RAYS, MAX_RANGE).scan(pairs)
     assert_array_equal(Lidar(p.physics, RAYS, MAX_RANGE, nearby=False).scan(pairs).dist, partial.dist)
+    # candidates(pairs), by brute force: each pair's target chassis within range + its bounding sphere
+    lidar, d = Lidar(p.physics, RAYS, MAX_RANGE), p.physics.data
+    chassis = p.physics.chassis_geom[pairs[:, 1]]
+    gap = np.linalg.norm(d.geom_xpos[chassis] - d.site_xpos[p.physics.lidar_site][pairs[:, 0]], axis=1)
+    near = gap <= MAX_RANGE + p.physics.model.geom_rbound[p.physics.chassis_geom].max() + 1e-9
+    want = sorted(zip(pairs[near, 0].tolist(), chassis[near].tolist(), strict=True))
+    got_robot, got_geom = lidar.candidates(pairs)
+    assert list(zip(got_robot.tolist(), got_geom.tolist(), strict=True)) == want and len(want) > 0
     wanted = np.zeros((n, n), dtype=bool)
     wanted[pairs[:, 0], pairs[:, 1]] = True
     target = np.append(p.physics.geom_robot, -1)[full.geom]  # -1: a miss or a wall

@@ -277,15 +277,9 @@ class Lidar:
         few and possibly large) are paired with every robot. With ``pairs`` (``(M, 2)`` observer, target rows)
         only those targets' chassis are returned (no obstacle): the rays that may hit them.
         """
-        d, p = self.physics.data, self.physics
+        p = self.physics
         if pairs is not None:
-            origin = d.site_xpos[p.lidar_site]  # (N, 3)
-            robot, geom = pairs[:, 0], p.chassis_geom[pairs[:, 1]]
-            far = np.linalg.norm(d.geom_xpos[geom] - origin[robot], axis=1) > self.max_range + self._reach
-            robot, geom = robot[~far], geom[~far]
-            keep = self._geom_body[geom] != self._robot_body[robot]  # bodyexclude: a robot never sees itself
-            order = np.lexsort((geom[keep], robot[keep]))
-            return robot[keep][order], geom[keep][order]
+            return self._pair_candidates(pairs, self._site_xpos[p.lidar_site])
         robot, geom = self._chassis_within(np.full(p.n_robots, self.max_range))
         if self._fixed.size:
             robot = np.concatenate([robot, np.repeat(np.arange(p.n_robots), self._fixed.size)])
