@@ -10,6 +10,8 @@ from 2 hits to past the kernel's pairwise-sum block (where it hands the fit back
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -179,3 +181,94 @@ def test_the_circle_fits_compiled_and_in_numpy_are_the_reference(sizes, monkeypa
         assert same_bits(centre, want)
     monkeypatch.setattr(lidar.compiled, "ENABLED", False)
     assert same_bits(lidar.fit_circle_centres(points, counts, radius), want)  # the numpy path
+
+
+def random_rotations(rng, n, planar):
+    """(n, 3, 3) sensor -> world rotations: yaw only (a level robot), or any (a tipped one)."""
+    if planar:
+        yaw = rng.uniform(-np.pi, np.pi, n)
+        c, s, z, o = np.cos(yaw), np.sin(yaw), np.zeros(n), np.ones(n)
+        return np.stack([c, -s, z, s, c, z, z, z, o], axis=1).reshape(n, 3, 3)
+    q, _ = np.linalg.qr(rng.normal(size=(n, 3, 3)))
+    return np.ascontiguousarray(q)
+
+
+def plan_case(rng, planar, n=30, geoms=60, m=400):
+    """Random candidates: sensors and geoms scattered over 30 m, bounding spheres 0.05-3 m (some around a
+    sensor), pairs drawn with repeats, some out of range, some straight behind a sensor (the ±π seam)."""
+    origin = rng.uniform(0.0, 30.0, (n, 3)) * [1.0, 1.0, 0.01]
+    xpos = rng.uniform(0.0, 30.0, (geoms, 3)) * [1.0, 1.0, 0.01]
+    rot = random_rotations(rng, n, planar)
+    inner = np.arange(n // 3)  # geom g centred next to sensor g: the sensor is inside its sphere
+    robot = np.concatenate([rng.integers(0, n, m), inner])
+    geom = np.concatenate([rng.integers(n // 3, geoms, m), inner])
+    order = np.argsort(robot, kind="stable")
+    robot, geom = robot[order], geom[order]
+    xpos[inner] = origin[inner] + [0.05, 0.0, 0.0]
+    behind = rng.choice(np.flatnonzero(geom >= n // 3), 20, replace=False)  # on the sensor's -x axis: ±π
+    xpos[geom[behind]] = origin[robot[behind]] - 4.0 * rot[robot[behind], :, 0]
+    rbound = rng.uniform(0.05, 3.0, geoms)
+    return robot, geom, xpos, origin, rot, rbound
+
+
+@pytest.mark.parametrize("planar", [True, False])
+@pytest.mark.parametrize("rays", [360, 7])
+def test_the_ray_plan_compiled_is_the_numpy_plan(planar, rays):
+    rng = np.random.default_rng(rays + planar)
+    for max_range in (6.0, 40.0):
+        robot, geom, xpos, origin, rot, rbound = case = plan_case(rng, planar)
+        n = origin.shape[0]
+        owner = SimpleNamespace(physics=SimpleNamespace(n_robots=n), rays=rays, _geom_xpos=xpos, _rbound=rbound,
+                                max_range=max_range)  # fmt: skip
+        for with_cutoff in (True, False):
+            want = lidar.Lidar._plan_numpy(owner, robot, geom, origin, rot, with_cutoff)
+            needed, cutoff = np.zeros((n, rays), dtype=bool), np.zeros(n)
+            assert lidar_kernel.plan_rays(*case[:5], rbound, rays, max_range, with_cutoff, needed, cutoff)
+            assert same_bits(needed, want[0])
+            if with_cutoff:
+                assert same_bits(cutoff, want[1])
+            else:
+                assert not cutoff.any()
+        assert 0 < np.count_nonzero(needed) < needed.size and np.all(needed.sum(axis=1)[: n // 3] == rays)
+
+
+def test_a_ray_plan_with_a_nan_is_handed_back_to_numpy():
+    rng = np.random.default_rng(2)
+    robot, geom, xpos, origin, rot, rbound = plan_case(rng, True)
+    n = origin.shape[0]
+    for bad in (xpos, origin, rot, rbound):
+        bad.reshape(-1)[-1] = np.nan
+        needed, cutoff = np.zeros((n, 360), dtype=bool), np.zeros(n)
+        assert not lidar_kernel.plan_rays(robot, np.append(geom[:-1], xpos.shape[0] - 1), xpos, origin, rot, rbound,
+                                          360, 6.0, True, needed, cutoff)  # fmt: skip
+        assert not needed.any() and not cutoff.any()
+        bad.reshape(-1)[-1] = 1.0
+
+
+def test_the_ray_plan_compiled_is_the_numpy_plan_on_its_knife_edges():
+    # one level sensor at the origin facing +x; geoms 0-3 put an interval end 5e-10 ray spacings inside the
+    # plan's 1e-9 margin or 5e-10 outside it, 4 sits on its sphere's surface (h = rb: every ray), 5 exactly
+    # max_range beyond it (still planned), 6-7 straight behind on either side of arctan2's seam
+    rays, max_range, spacing = 360, 6.0, 360 / (2.0 * np.pi)
+    h, rb = 3.0, 0.4
+    half = np.arcsin(rb / h) * spacing
+    phi = [17 + half + 5e-10, 17 + half + 1.5e-9, 40 - half - 5e-10, 40 - half - 1.5e-9]
+    xpos = [[h * np.cos(a / spacing), h * np.sin(a / spacing), 0.0] for a in phi]
+    xpos += [[rb, 0.0, 0.0], [max_range + rb, 0.0, 0.0], [-h, 1e-300, 0.0], [-h, -1e-300, 0.0]]
+    xpos, m = np.array(xpos), len(xpos)
+    rbound, origin, rot = np.full(m, rb), np.zeros((1, 3)), np.eye(3)[None].copy()
+    owner = SimpleNamespace(physics=SimpleNamespace(n_robots=1), rays=rays, _geom_xpos=xpos, _rbound=rbound,
+                            max_range=max_range)  # fmt: skip
+    plans = []
+    for g in range(m):  # each geom alone, so that its own interval ends decide
+        robot, geom = np.zeros(1, dtype=np.int64), np.array([g], dtype=np.int64)
+        want = lidar.Lidar._plan_numpy(owner, robot, geom, origin, rot, True)
+        needed, cutoff = np.zeros((1, rays), dtype=bool), np.zeros(1)
+        assert lidar_kernel.plan_rays(robot, geom, xpos, origin, rot, rbound, rays, max_range, True, needed, cutoff)
+        assert same_bits(needed, want[0]) and same_bits(cutoff, want[1]), g
+        plans.append(np.flatnonzero(needed[0]))
+    width = int(np.floor(2 * half))  # rays in an interval of 2 half-widths that starts on a ray
+    assert [p[0] for p in plans[:2]] == [17, 18] and [p[-1] for p in plans[2:4]] == [40, 39]
+    assert plans[0].size == width + 1 and plans[4].size == rays and plans[5].size > 0
+    behind = np.arange(int(np.ceil(180 - half - 1e-9)), int(np.floor(180 + half + 1e-9)) + 1) % rays
+    assert np.array_equal(plans[6], np.sort(behind)) and np.array_equal(plans[7], plans[6])

@@ -265,6 +265,14 @@ class Lidar:
         self._pair_cache: tuple[Any, NDArray[np.int64], NDArray[np.int64]] | None = None
         self.last_cast: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.int32]] | None
         self.last_cast = None  # (robot, ray, dist, geom) of the rays the last culled scan cast
+        if self.cull and compiled.ENABLED:  # compile (or load from the cache) the plan now, not in the first scan
+            from sim.sensors import lidar_kernel
+
+            none, site = np.empty(0, dtype=np.int64), physics.lidar_site
+            lidar_kernel.plan_rays(none, none, self._geom_xpos, self._site_xpos[site],
+                                   self._site_xmat[site].reshape(-1, 3, 3), self._rbound, self.rays, self.max_range,
+                                   True, np.zeros((physics.n_robots, self.rays), dtype=bool),
+                                   np.zeros(physics.n_robots))  # fmt: skip
 
     def candidates(self, pairs: NDArray[np.int64] | None = None) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         """(robot row, geom id) pairs whose geom a ray of the robot may hit within range, sorted by robot.
@@ -347,6 +355,21 @@ class Lidar:
         """:meth:`_plan` with the sensors' positions ``origin`` (N, 3) and rotations ``rot`` (N, 3, 3)."""
         n, k = self.physics.n_robots, self.rays
         robot, geom = self.candidates() if pairs is None else self._pair_candidates(pairs, origin)
+        if compiled.ENABLED:  # the same bits compiled (sim/sensors/lidar_kernel.py): a few dozen numpy calls
+            from sim.sensors import lidar_kernel
+
+            needed, cutoff = np.zeros((n, k), dtype=bool), np.zeros(n)
+            if lidar_kernel.plan_rays(robot, geom, self._geom_xpos, origin, rot, self._rbound, k, self.max_range,
+                                      pairs is not None, needed, cutoff):  # fmt: skip
+                return needed, (np.full(n, self.max_range) if pairs is None else cutoff)
+        return self._plan_numpy(robot, geom, origin, rot, pairs is not None)
+
+    def _plan_numpy(
+        self, robot: NDArray[np.int64], geom: NDArray[np.int64], origin: NDArray[np.float64],
+        rot: NDArray[np.float64], with_cutoff: bool,
+    ) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:  # fmt: skip
+        """:meth:`_plan_at` of the candidates ``(robot, geom)`` in numpy."""
+        n, k = self.physics.n_robots, self.rays
         local = np.einsum("mi,mij->mj", self._geom_xpos[geom] - origin[robot], rot[robot])  # (M, 3) sensor frame
         x, y = local[:, 0], local[:, 1]
         h = np.hypot(x, y)
@@ -366,7 +389,7 @@ class Lidar:
         first = np.repeat(lo - (ends - count), count)  # ray index of each needed ray, less its position
         needed = np.zeros((n, k), dtype=bool)
         needed[np.repeat(robot, count), (first + np.arange(ends[-1] if ends.size else 0)) % k] = True
-        if pairs is None:
+        if not with_cutoff:
             return needed, np.full(n, self.max_range)
         cutoff = np.zeros(n)
         far = local[some]

@@ -99,3 +99,52 @@ def fit_circles(points, counts, starts, radius, iterations, damping, centre, ter
             centre[j, 0] = centre[j, 0] - (c * gx - b * gy) / det
             centre[j, 1] = centre[j, 1] - (a * gy - b * gx) / det
     return True
+
+
+@_jit
+def plan_rays(robot, geom, geom_xpos, origin, rot, rbound, rays, max_range, with_cutoff, needed, cutoff):
+    """``Lidar._plan_at``'s arithmetic for the candidates ``(robot, geom)``: marks ``needed`` (N, rays), which
+    must come in all False, and, with ``with_cutoff``, raises ``cutoff`` (N,), which must come in zero.
+
+    The same operations in the same order as the numpy path, so the needed rays and the cutoffs are its bits:
+    the sensor-frame offset sums ``einsum``'s three products in index order from zero, ``hypot``, ``arcsin`` and
+    ``arctan2`` are the C library's, and ``|local|`` adds its squares left to right as ``np.add.reduce`` does
+    below eight terms. Returns False, having marked nothing, when an input is not finite (the numpy path then
+    gives NaN's own answer)."""
+    spacing = rays / (2.0 * np.pi)
+    for m in range(robot.size):
+        i, g = robot[m], geom[m]
+        for a in range(3):
+            if not (np.isfinite(geom_xpos[g, a]) and np.isfinite(origin[i, a])):
+                return False
+            for b in range(3):
+                if not np.isfinite(rot[i, a, b]):
+                    return False
+        if not np.isfinite(rbound[g]):
+            return False
+    for m in range(robot.size):
+        i, g = robot[m], geom[m]
+        gx, gy, gz = geom_xpos[g, 0] - origin[i, 0], geom_xpos[g, 1] - origin[i, 1], geom_xpos[g, 2] - origin[i, 2]
+        x = 0.0 + gx * rot[i, 0, 0] + gy * rot[i, 1, 0] + gz * rot[i, 2, 0]  # from zero, as einsum: no -0
+        y = 0.0 + gx * rot[i, 0, 1] + gy * rot[i, 1, 1] + gz * rot[i, 2, 1]
+        z = 0.0 + gx * rot[i, 0, 2] + gy * rot[i, 1, 2] + gz * rot[i, 2, 2]
+        h = np.hypot(x, y)
+        rb = rbound[g]
+        if h - rb > max_range:
+            continue
+        if h <= rb:  # the sphere surrounds the sensor's axis: any ray may hit it
+            lo, count = 0, rays
+        else:
+            half = np.arcsin(min(rb / max(h, 1e-12), 1.0)) * spacing
+            phi = np.arctan2(y, x) * spacing
+            lo = np.int64(np.ceil(phi - half - 1e-9))
+            count = np.int64(np.floor(phi + half + 1e-9)) - lo + 1
+            if count <= 0:
+                continue
+        for j in range(count):
+            needed[i, (lo + j) % rays] = True
+        if with_cutoff:
+            reach = min(np.sqrt(x * x + y * y + z * z) + rb + 1e-9, max_range)
+            if reach > cutoff[i]:
+                cutoff[i] = reach
+    return True
