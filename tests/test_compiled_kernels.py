@@ -5,7 +5,9 @@ for the same reason) against a second implementation written here the way the co
 tick from ``to_body``/``wheel_speeds``/``body_rates``/``lookahead_velocity``, the heading from the
 quaternion, the circle fits from ``np.repeat``/``np.concatenate``/``np.add.reduceat``. Inputs are random,
 with the wheel-speed and torque limits cutting in some ticks and robots, and circle groups of every size
-from 2 hits to past the kernel's pairwise-sum block (where it hands the fit back to numpy).
+from 2 hits to past the kernel's pairwise-sum block (where it hands the fit back to numpy). The lidar's ray
+plan is checked against its numpy path on random candidates and on the knife edges of its 1e-9 margin, and
+the drive tick on MjData's arrays (``physics_tick``) against the long way round on two identical plants.
 """
 
 from __future__ import annotations
@@ -272,3 +274,40 @@ def test_the_ray_plan_compiled_is_the_numpy_plan_on_its_knife_edges():
     assert plans[0].size == width + 1 and plans[4].size == rays and plans[5].size > 0
     behind = np.arange(int(np.ceil(180 - half - 1e-9)), int(np.floor(180 + half + 1e-9)) + 1) % rays
     assert np.array_equal(plans[6], np.sort(behind)) and np.array_equal(plans[7], plans[6])
+
+
+def test_the_drive_tick_on_the_physics_arrays_is_the_long_way_round():
+    # Two identical 12-robot plants, one ticking through drive_kernel.physics_tick (headings, setpoints and
+    # speeds read and controls written in one call), one the long way (Physics.headings, the numpy tick,
+    # set_controls). Commands from gentle to violent, so the torque band and the wheel speed limit (where
+    # physics_tick hands back) both cut in; every state array must stay the same bits.
+    from tests.conftest import mujoco_plant
+
+    rng = np.random.default_rng(4)
+    r0 = np.stack(np.meshgrid(np.arange(4) * 2.0, np.arange(3) * 2.0), -1).reshape(-1, 2)
+    heading = rng.uniform(-np.pi, np.pi, r0.shape[0])
+    fused, long = (mujoco_plant(r0, initial_heading=heading) for _ in range(2))
+    long.drive.compiled = False  # tick_physics declines; drive.tick runs its numpy path
+    assert fused.drive.compiled
+    handed_back = 0
+    original = fused.drive.tick_physics
+
+    def counting(a, physics):
+        nonlocal handed_back
+        done = original(a, physics)
+        handed_back += not done
+        return done
+
+    fused.drive.tick_physics = counting
+    for scale in [0.3] * 10 + [6.0] * 10 + [40.0] * 5:
+        u = rng.normal(0.0, scale, r0.shape)
+        fused.step(u)
+        long.step(u)
+        for name in ("qpos", "qvel", "act", "ctrl", "sensordata"):
+            assert same_bits(getattr(fused.physics.data, name), getattr(long.physics.data, name)), name
+        assert same_bits(fused.drive.pdot_des, long.drive.pdot_des)
+    for name in ("torque_saturated_ticks", "speed_saturated_ticks"):
+        assert same_bits(getattr(fused.drive, name), getattr(long.drive, name))
+    assert same_bits(fused.force_saturated_ticks, long.force_saturated_ticks)
+    assert fused.drive.torque_saturated_ticks.sum() > 0 and fused.drive.speed_saturated_ticks.sum() > 0
+    assert 0 < handed_back < 25 * fused.rates.ticks_per_step  # the speed limit took some ticks, not all

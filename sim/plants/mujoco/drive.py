@@ -28,6 +28,8 @@ velocity for good; with it the point follows ``∫∫ a`` delayed by about τ.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -188,7 +190,9 @@ class DiffDriveDrive:
         if self.compiled:  # compile (or load from the cache) now rather than in the loop's first tick
             from sim.plants.mujoco import drive_kernel
 
-            self._kernel = drive_kernel.tick
+            self._kernel, self._physics_kernel = drive_kernel.tick, drive_kernel.physics_tick
+            # cosines, sines | setpoints, wheel speeds, accelerations: physics_tick's scratch
+            self._scratch = (np.empty(n), np.empty(n), np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2)))
             one = np.zeros((1, 2))
             drive_kernel.tick(one.copy(), one, np.ones(1), np.zeros(1), one, one, one, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0,
                               1.0, np.empty((1, 2)), np.empty(1, dtype=bool), np.zeros(1, dtype=np.int64))  # fmt: skip
@@ -226,6 +230,41 @@ class DiffDriveDrive:
                 self.last_torque_limited = torque if cut else self.no_cut
                 return accel
         return self._tick_numpy(a, heading, setpoints, wheel_speeds_now)
+
+    def tick_physics(self, a: NDArray[np.float64], physics: Any) -> bool:
+        """:meth:`tick` on ``physics`` (a diffdrive ``Physics``): headings, setpoints and wheel speeds read from
+        its arrays and the wheel accelerations written to its controls, in one compiled call
+        (``drive_kernel.physics_tick``, the same bits as reading them, :meth:`tick` and ``set_controls``).
+
+        Returns False, having changed nothing, when the drive is not compiled or a wheel speed target is
+        beyond the limit: the caller then takes the tick the long way.
+        """
+        if not self.compiled:
+            return False
+        sd, left, right, act, setpoint_col, speed_col, ctrl, ctrl_col = physics.drive_layout()
+        n, g = self.pdot_des.shape[0], self.geometry
+        torque = np.empty(n, dtype=bool)
+        scratch = self._scratch
+        cut = self._physics_kernel(
+            sd, left, right, act, setpoint_col, speed_col, ctrl, ctrl_col, self.pdot_des,
+            np.asarray(a, dtype=np.float64), self._band, self._rw, self._half_track, self._half_rw, g.track,
+            g.lookahead, self.control_dt, g.max_wheel_speed, scratch[0], scratch[1], scratch[2], scratch[3],
+            scratch[4], torque, self.torque_saturated_ticks,
+        )  # fmt: skip
+        if cut < 0:
+            return False
+        self.last_torque_limited = torque if cut else self.no_cut
+        return True
+
+    def prepare(self, physics: Any) -> None:
+        """Compile (or load from the cache) :meth:`tick_physics` for ``physics``' array types now, on copies,
+        rather than in the loop's first tick."""
+        if self.compiled:
+            layout = [np.copy(x) for x in physics.drive_layout()]
+            n = self.pdot_des.shape[0]
+            self._physics_kernel(*layout, self.pdot_des.copy(), np.zeros((n, 2)), self._band, 1.0, 1.0, 1.0, 1.0,
+                                 1.0, 1.0, 1.0, *(np.empty_like(x) for x in self._scratch), np.empty(n, dtype=bool),
+                                 np.zeros(n, dtype=np.int64))  # fmt: skip
 
     def _tick_numpy(
         self,

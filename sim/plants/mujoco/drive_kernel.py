@@ -7,13 +7,17 @@ element and in the same order (``DiffDriveDrive._tick_numpy``, kept as the refer
 tick at the wheel speed limit), so the results are the same bits: numba compiles ``+ - * /`` to the IEEE
 operations numpy performs (no fast-math, no fused multiply-add) and the cosines and sines of the headings
 are numpy's, passed in (``DiffDriveDrive(compiled=False)`` ticks in numpy; ``tests/test_golden.py`` pins
-the paper10_mujoco run, which ticks through both paths).
+the paper10_mujoco run, which ticks through both paths). :func:`physics_tick` wraps it with the reads and
+the write around it (headings, wheel setpoints and speeds from MjData, the controls into it), which were
+another dozen calls per tick; its headings' arctan2, cosines and sines are the C library's.
 
 Compiled on first use and cached next to this file (or in the user's cache folder); where neither can be
 written, each process compiles it again (about a second).
 """
 
 from __future__ import annotations
+
+import numpy as np
 
 from estimator.numba_jit import jit_cached as _jit
 
@@ -95,3 +99,38 @@ def heading_arguments(sensordata, left, right, y, x):
         zz = sensordata[left[3, i]] * sensordata[right[3, i]]
         y[i] = 2.0 * (wz + xy)
         x[i] = 1.0 - 2.0 * (yy + zz)
+
+
+@_jit
+def physics_tick(sensordata, left, right, act, setpoint_col, speed_col, ctrl, ctrl_col, pdot, a, band, rw,
+                 half_track, half_rw, track, b, h, max_speed, c, s, setpoints, speeds, accel, torque,
+                 torque_ticks):  # fmt: skip
+    """One drive tick read from and written to the physics' arrays: what ``MujocoPlant.step`` does per tick
+    with ``Physics.headings``, ``wheel_setpoints``, ``wheel_speeds``, :func:`tick` and ``set_controls``.
+
+    ``sensordata``, ``act`` and ``ctrl`` are MjData's arrays; ``left``, ``right`` (4, N) as in
+    :func:`heading_arguments`; ``setpoint_col``, ``speed_col`` and ``ctrl_col`` (N, 2) the activation,
+    sensordata and actuator columns of each robot's (left, right) wheel. ``c``, ``s`` (N,) and ``setpoints``,
+    ``speeds`` (N, 2) are scratch; the rest as :func:`tick`. The heading is ``arctan2`` of the quaternion
+    arguments, and its cosine and sine are the C library's, which are numpy's where numpy does not bring its
+    own SIMD versions (AVX-512 builds can; ``tests/test_compiled_kernels.py`` checks it on this machine).
+
+    Returns :func:`tick`'s value; at -1 (the wheel speed limit) nothing but scratch has been written, so the
+    numpy path can take the tick.
+    """
+    n = pdot.shape[0]
+    heading_arguments(sensordata, left, right, s, c)
+    for i in range(n):
+        heading = np.arctan2(s[i], c[i])
+        c[i] = np.cos(heading)
+        s[i] = np.sin(heading)
+        for j in range(2):
+            setpoints[i, j] = act[setpoint_col[i, j]]
+            speeds[i, j] = sensordata[speed_col[i, j]]
+    cut = tick(pdot, a, c, s, setpoints, speeds, band, rw, half_track, half_rw, track, b, h, max_speed, accel,
+               torque, torque_ticks)  # fmt: skip
+    if cut >= 0:
+        for i in range(n):
+            for j in range(2):
+                ctrl[ctrl_col[i, j]] = accel[i, j]
+    return cut

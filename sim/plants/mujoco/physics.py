@@ -244,6 +244,14 @@ class Physics:
         """Wheel speed setpoints (N, 2) [rad/s] held by the wheel servos, (left, right); diffdrive only."""
         return self._act[self._wheel_setpoint]
 
+    def drive_layout(self) -> tuple[NDArray[Any], ...]:
+        """Where a compiled drive tick reads and writes (``drive_kernel.physics_tick``): sensordata and the
+        heading quaternions' (4, N) columns as ``headings`` multiplies them, the activations and the wheel
+        setpoints' (N, 2) columns, the wheel speeds' sensordata columns, the controls and the wheel actuators'
+        (N, 2) columns; diffdrive only."""
+        return (self._sensordata, self._heading_left, self._heading_right, self._act, self._wheel_setpoint,
+                self._wheel_speed, self._ctrl, self.actuators)  # fmt: skip
+
     def set_wheel_setpoints(self, setpoints: NDArray[np.float64]) -> None:
         """Overwrite the wheel servos' speed setpoints (N, 2) [rad/s]; diffdrive only."""
         self._act[self._wheel_setpoint] = setpoints

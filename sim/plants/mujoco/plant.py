@@ -173,6 +173,7 @@ class MujocoPlant:
             self.drive: DiffDriveDrive | None = DiffDriveDrive(
                 g, 1.0 / self.rates.control_hz, v0, torque_band=p.force_limit / p.servo_gain
             )
+            self.drive.prepare(p)
         else:
             self.geometry = None
             self.drive = None
@@ -208,6 +209,11 @@ class MujocoPlant:
         halted = self._halted if np.count_nonzero(self._halted) else None
         for _ in range(self.rates.ticks_per_step):
             if drive is not None:
+                if halted is None and drive.tick_physics(u, p):  # compiled, on the physics' arrays
+                    if drive.last_torque_limited is not drive.no_cut:
+                        self.force_saturated_ticks += drive.last_torque_limited
+                    p.advance(sub)
+                    continue
                 ctrl = drive.tick(u, p.headings(), p.wheel_setpoints(), p.wheel_speeds())
                 if halted is not None:  # a failed robot's wheels are locked: servos held at zero speed
                     ctrl = np.where(halted[:, None], 0.0, ctrl)
