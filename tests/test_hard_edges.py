@@ -30,7 +30,7 @@ NOBODY = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"]
 
 
 def cdcl(*args: str, as_nobody: bool = False, timeout: float = 300, **popen) -> subprocess.CompletedProcess:
-    env = {**os.environ, "MPLCONFIGDIR": "/tmp/cdcl-mpl"}
+    env = {**os.environ, "MPLCONFIGDIR": "/tmp/cdcl-mpl", **popen.pop("env", {})}
     command = [*(NOBODY if as_nobody else []), sys.executable, "-m", "sim.cli", *map(str, args)]
     return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env, **popen)
 
@@ -66,6 +66,39 @@ def test_a_run_too_long_for_memory_is_refused_before_it_starts(tmp_path, huge, c
     done = cdcl(command, huge, *extra[command])
     one_line_exit_2(done, "huge.toml: time.travel_time")
     assert "CDCL_MAX_STEPS" in done.stderr and not out.exists()
+
+
+@pytest.mark.parametrize("command", ["check", "run", "tstar", "montecarlo"])
+def test_a_bad_compiled_switch_is_refused_before_a_run_starts(tmp_path, command):
+    out = tmp_path / "out"
+    extra = {"check": [], "run": ["--out", out], "tstar": ["--out", out], "montecarlo": ["--runs", "2", "--out", out]}
+    mujoco = SCENARIOS / "paper10_mujoco.toml"
+    done = cdcl(command, mujoco, *extra[command], env={"CDCL_COMPILED": "yes"})
+    one_line_exit_2(done, "CDCL_COMPILED='yes'")
+    assert "expected 1" in done.stderr and not out.exists()
+
+
+def test_the_compiled_switch_off_runs_numpy_alone_to_the_same_bits(tmp_path):
+    # CDCL_COMPILED=0 reaches the process through its environment: numba is never imported, and the run is
+    # the compiled one's, bit for bit
+    script = (
+        "import sys, numpy as np\n"
+        "from sim.episode import run_episode\n"
+        "from sim.scenario import load_scenario\n"
+        "from sim.scenario.build import RunOptions, Setup\n"
+        f"setup = Setup.from_scenario(load_scenario({str(SCENARIOS / 'paper10_mujoco.toml')!r}))\n"
+        "r = run_episode(setup, RunOptions(seed=3, estimator='joint', duration=2.0))\n"
+        "np.save(sys.argv[1], np.stack([r.r, r.r_hat, r.u]))\n"
+        "print('numba' in sys.modules)\n"
+    )
+    seen = {}
+    for value in ("0", "1"):
+        done = subprocess.run([sys.executable, "-c", script, tmp_path / f"{value}.npy"], cwd=ROOT, text=True,
+                              capture_output=True, timeout=300, env={**os.environ, "CDCL_COMPILED": value})  # fmt: skip
+        assert done.returncode == 0, done.stderr[-2000:]
+        seen[value] = done.stdout.strip()
+    assert seen == {"0": "False", "1": "True"}
+    assert (tmp_path / "0.npy").read_bytes() == (tmp_path / "1.npy").read_bytes()
 
 
 def test_the_limits_name_their_variable_and_can_be_raised(tmp_path):

@@ -189,11 +189,16 @@ def run_size(setup: Setup, options: RunOptions) -> tuple[int, int, float]:
 
 
 def check_run_size(setup: Setup, options: RunOptions, source: str | None = None) -> None:
-    """Refuse (ScenarioError, one line) a run whose steps, agents or memory exceed :data:`RUN_LIMITS`.
+    """Refuse (ScenarioError, one line) a run whose steps, agents or memory exceed :data:`RUN_LIMITS`, or that
+    the environment's ``CDCL_COMPILED`` switch cannot run (``sim.plants.mujoco.compiled``).
 
     ``source`` names where the travel time came from for the message (a flag such as ``--travel-time``);
     by default the scenario file's ``time.travel_time``.
     """
+    from sim.plants.mujoco import compiled  # the switch alone: it imports neither mujoco nor numba
+
+    if (message := compiled.check_environment()) is not None:
+        raise ScenarioError(message)
     scenario = setup.scenario
     steps, n, size = run_size(setup, options)
     where = source or f"{scenario.source}: time.travel_time"

@@ -1,4 +1,5 @@
-"""The lidar's circle fits (``sim/sensors/lidar.py``, ``_fit_circles``), compiled.
+"""The lidar's circle fits (``sim/sensors/lidar.py``, ``_fit_circles``) and ray plan (``Lidar._plan_at``),
+compiled.
 
 Four Gauss-Newton rounds over every (observer, target) pair of a scan are some eighty numpy calls on arrays
 of a few dozen hits; at 10 scans per simulated second that was a sixth of the lidar's cost in the MuJoCo
@@ -7,7 +8,9 @@ order, so its centres are numpy's bits: numba compiles ``+ - * /`` to the IEEE o
 (no fast-math, no fused multiply-add) and ``hypot`` to the same C library call, and the group sums
 reproduce ``np.add.reduceat``'s order (the first row plus numpy's pairwise sum of the rest, see
 :func:`_pairwise`). Groups of more than ``PAIRWISE_BLOCK + 1`` hits (a target almost touching its observer)
-are left to numpy: the kernel returns False. ``sim.plants.mujoco.compiled.ENABLED = False`` fits in numpy.
+are left to numpy: the kernel returns False. :func:`plan_rays` is the ray plan's two dozen calls per scan
+(which rays can reach a candidate's bounding sphere, and how far each robot's rays must see) in one.
+``CDCL_COMPILED=0`` (``sim.plants.mujoco.compiled``) runs both in numpy.
 
 Compiled on first use and cached next to this file (or in the user's cache folder); where neither can be
 written, each process compiles it again (about a second).
