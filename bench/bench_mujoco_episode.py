@@ -7,12 +7,14 @@ the same bits, without numba's memory).
 
 A full paper10 episode (10 diffdrive robots, 360-ray lidar at 10 Hz, joint filter, no logging) at
 T = 30 s: real-time factor (target >= 20x on one core), where the loop's time goes, its overhead over bare
-``mj_step`` of the same model for the same simulated time (target <= 1.5x), the peak memory (target
+``mj_step`` of the same model for the same simulated time (target <= 1.5x; also over the loop's own time in
+``mj_step``, which a shared machine's load disturbs far less), the peak memory (target
 < 400 MB), and the cost of recording it (target: at most 10% more wall time, under 50 MB).
 """
 
 from __future__ import annotations
 
+import contextlib
 import cProfile
 import pstats
 import resource
@@ -50,6 +52,27 @@ def bare_mj_step(seconds: float) -> float:
     return time.perf_counter() - start
 
 
+@contextlib.contextmanager
+def timed_physics():
+    """Within the block, ``Physics.advance`` (every mj_step of the loop) is timed; yields a one-element list
+    holding the total, in seconds. The robots move, so their physics costs more than bare mj_step's of
+    robots at rest (solver iterations, contacts): about 12% on 2026-12-17."""
+    from sim.plants.mujoco.physics import Physics
+
+    total, advance = [0.0], Physics.advance
+
+    def timed(self, nstep):
+        start = time.perf_counter()
+        advance(self, nstep)
+        total[0] += time.perf_counter() - start
+
+    Physics.advance = timed
+    try:
+        yield total
+    finally:
+        Physics.advance = advance
+
+
 def main() -> None:
     if "--numpy" in sys.argv[1:]:
         from sim.plants.mujoco import compiled
@@ -59,10 +82,12 @@ def main() -> None:
     run_episode(setup, RunOptions(seed=9, estimator="joint", travel_time=30.0, duration=1.0))  # warm-up
     # The machine is shared: loop and bare physics are timed in interleaved pairs, and the ratio of each
     # pair (taken back to back) is what is reported, with the fastest loop.
-    walls, bares = [], []
+    walls, bares, own = [], [], []
     for seed in range(5):
-        result = run_episode(setup, RunOptions(seed=seed, estimator="joint", travel_time=30.0))
+        with timed_physics() as physics_s:
+            result = run_episode(setup, RunOptions(seed=seed, estimator="joint", travel_time=30.0))
         walls.append(result.wall_time_s)
+        own.append(result.wall_time_s / physics_s[0])
         bares.append(bare_mj_step(float(result.t[-1])))
     simulated = float(result.t[-1])
     ratios = sorted(w / b for w, b in zip(walls, bares, strict=True))
@@ -73,6 +98,9 @@ def main() -> None:
     print(f"  bare mj_step, same model and simulated time: fastest {bare:.2f} s -> overhead ratio "
           f"{loop / bare:.2f}x; per back-to-back pair median {ratios[2]:.2f}x [{ratios[0]:.2f}, {ratios[-1]:.2f}] "
           "(target <= 1.5x)")  # fmt: skip
+    own.sort()
+    print(f"  over the loop's own physics (its time in mj_step, interleaved with the rest at every tick, so the "
+          f"machine's load is shared): median {own[2]:.2f}x [{own[0]:.2f}, {own[-1]:.2f}]")  # fmt: skip
 
     profile = cProfile.Profile()
     profile.enable()

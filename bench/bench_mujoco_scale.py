@@ -1,6 +1,6 @@
 """MuJoCo at scale (issue 13): the lidar's cost per robot as N grows, and the closed loop on generated lattices.
 
-    .venv/bin/python bench/bench_mujoco_scale.py [--quick] [--skip-episodes] [--moonshot]
+    .venv/bin/python bench/bench_mujoco_scale.py [--quick] [--skip-episodes | --skip-lidar] [--moonshot]
 
 Printed:
 
@@ -12,7 +12,8 @@ Printed:
   diffdrive, ``decentralized`` split-CI, paper noise) of 30 and 100 followers at the template's 500 Hz
   physics and at 250 Hz (``tests/test_mujoco_timestep.py`` bounds what that changes): the real-time factor
   from wall time and from the process's CPU time (the machine is shared: CPU time is what the code costs),
-  and whether the run was safe;
+  the loop's wall time over its own time in ``mj_step`` (``bench_mujoco_episode.timed_physics``; the
+  issue asks that this not grow past paper10's) and whether the run was safe;
 - with ``--moonshot``: 1,000 ``omni`` followers at 250 Hz, the same lidar and filter, the first 20 s of the
   generated plan (211 s of travel; a short travel time would drive the robots past their force limits).
 
@@ -32,6 +33,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench_mujoco_episode import timed_physics  # noqa: E402  (this folder: the script's own)
 
 import sim  # noqa: E402,F401  (single-threaded BLAS before numpy)
 from sim.episode import run_episode  # noqa: E402
@@ -95,14 +98,16 @@ def episode(followers: int, physics_rate_hz: float, robot: str = "diffdrive", du
     make_components(setup, resolved, r0, 0 * r0, np.random.default_rng(0), np.random.default_rng(1))
     setup_cpu = time.process_time() - c0
     c0 = time.process_time()
-    result = run_episode(setup, options)
+    with timed_physics() as physics_s:
+        result = run_episode(setup, options)
     cpu = time.process_time() - c0 - setup_cpu
     summary = summarize(setup, result)
     simulated = float(result.t[-1])
     n = setup.formation.n_agents
     track, est = summary["max_tracking_error_m"], summary["max_estimation_error_m"]
     print(f"  {n:5d} {robot:9s} {physics_rate_hz:5.0f} Hz  {simulated:6.1f} s simulated: real-time factor "
-          f"{summary['real_time_factor']:5.2f}x wall, {simulated / cpu:5.2f}x CPU; safe {summary['safe']['all']} "
+          f"{summary['real_time_factor']:5.2f}x wall, {simulated / cpu:5.2f}x CPU, "
+          f"{result.wall_time_s / physics_s[0]:4.2f}x its own physics; safe {summary['safe']['all']} "
           f"(max tracking {track:.3f} m, estimation {est:.3f} m)")  # fmt: skip
 
 
@@ -110,9 +115,11 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="lidar scaling up to 100 robots only")
     parser.add_argument("--skip-episodes", action="store_true")
+    parser.add_argument("--skip-lidar", action="store_true", help="the episodes only")
     parser.add_argument("--moonshot", action="store_true", help="also 1,000 omni followers, the first 20 s")
     args = parser.parse_args()
-    lidar_scaling((10, 100) if args.quick else (10, 100, 1000))
+    if not args.skip_lidar:
+        lidar_scaling((10, 100) if args.quick else (10, 100, 1000))
     if args.skip_episodes:
         return
     print("\ncdcl run of generated lattices (sensing range 4.5 m, decentralized, paper noise, seed 0):")
