@@ -4,8 +4,9 @@
 ``sim/sensors/lidar_kernel.py`` (the lidar's ray plan and circle fits) give the numpy paths' bits at a fraction
 of their per-call cost (``tests/test_compiled_kernels.py``): they take about a third of the paper10_mujoco
 loop's time off what it spends besides physics (``bench/README.md``). The price is numba's memory: importing
-it and loading the kernels add about 140 MB to the peak RSS of a ``cdcl run`` (paper10_mujoco: 502 against
-360 MB with its outputs).
+it and loading the kernels from its cache add about 100 MB to the peak RSS of a ``cdcl run``
+(paper10_mujoco: 405 against 300 MB with its outputs, 250 against 150 MB without; compiling them, on a fresh
+clone's first run, costs more).
 
 The environment variable ``CDCL_COMPILED`` chooses: ``1`` (or unset) the kernels, ``0`` every path in numpy,
 without importing numba. Being the environment's, the choice reaches the worker processes of ``cdcl tstar``
