@@ -56,7 +56,9 @@ def bare_mj_step(seconds: float) -> float:
 def timed_physics():
     """Within the block, ``Physics.advance`` (every mj_step of the loop) is timed; yields a one-element list
     holding the total, in seconds. The robots move, so their physics costs more than bare mj_step's of
-    robots at rest (solver iterations, contacts): about 12% on 2026-12-17."""
+    robots at rest (solver iterations, contacts): about 10% on 2026-12-17. The total includes the plant's
+    0.1-s settle at construction, which the loop's wall time does not (0.2% of a 45-s run: the ratio of the
+    two is that much low)."""
     from sim.plants.mujoco.physics import Physics
 
     total, advance = [0.0], Physics.advance

@@ -34,9 +34,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench_mujoco_episode import timed_physics  # noqa: E402  (this folder: the script's own)
-
 import sim  # noqa: E402,F401  (single-threaded BLAS before numpy)
+from bench.bench_mujoco_episode import timed_physics  # noqa: E402
 from sim.episode import run_episode  # noqa: E402
 from sim.plants.mujoco.plant import MujocoPlant  # noqa: E402
 from sim.runs.episode import summarize  # noqa: E402

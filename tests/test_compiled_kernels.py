@@ -311,3 +311,53 @@ def test_the_drive_tick_on_the_physics_arrays_is_the_long_way_round():
     assert same_bits(fused.force_saturated_ticks, long.force_saturated_ticks)
     assert fused.drive.torque_saturated_ticks.sum() > 0 and fused.drive.speed_saturated_ticks.sum() > 0
     assert 0 < handed_back < 25 * fused.rates.ticks_per_step  # the speed limit took some ticks, not all
+
+
+def test_the_kernels_stand_aside_where_numpy_trigonometry_is_not_the_c_librarys(monkeypatch):
+    # numpy_math_is_libm holds here (the kernels' equality tests above rely on it) and catches a 1-ulp change
+    from sim.plants.mujoco import compiled
+    from tests.conftest import mujoco_plant
+
+    assert compiled.numpy_math_is_libm.__wrapped__()
+    cos = np.cos
+    monkeypatch.setattr(np, "cos", lambda a: np.nextafter(cos(a), np.inf))
+    assert not compiled.numpy_math_is_libm.__wrapped__()
+    monkeypatch.setattr(np, "cos", cos)
+    # where it fails, the drive ticks the long way and the ray plan is numpy's: neither kernel is called
+    monkeypatch.setattr(compiled, "numpy_math_is_libm", lambda: False)
+
+    def refuse(*args):
+        raise AssertionError("a kernel that should stand aside was called")
+
+    monkeypatch.setattr(drive_kernel, "physics_tick", refuse)
+    monkeypatch.setattr(lidar_kernel, "plan_rays", refuse)
+    r0 = np.array([[0.0, 0.0], [2.0, 0.0], [0.0, 2.0]])
+    p = mujoco_plant(r0)
+    assert not p.drive.tick_physics(np.zeros((3, 2)), p.physics)
+    p.step(np.ones((3, 2)))  # the long way round
+    ring = lidar.Lidar(p.physics, 90, 10.0)
+    assert ring.cull and (ring.scan().geom >= 0).any()  # culled, planned in numpy
+
+
+def test_a_halted_diffdrive_robot_stays_put_while_the_others_tick_compiled():
+    # MujocoPlant.step takes the long way for every tick while a robot is halted (its wheels locked)
+    from tests.conftest import mujoco_plant
+
+    r0 = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0], [3.0, 3.0]])
+    p = mujoco_plant(r0)
+    p.halt(np.array([1]))
+    u = np.full((4, 2), 0.8)
+    calls = 0
+    original = p.drive.tick_physics
+
+    def counting(a, physics):
+        nonlocal calls
+        calls += 1
+        return original(a, physics)
+
+    p.drive.tick_physics = counting
+    for _ in range(10):
+        p.step(u)
+    moved = np.linalg.norm(p.r - r0, axis=1)
+    assert calls == 0 and moved[1] < 0.01 and (moved[[0, 2, 3]] > 0.2).all(), moved
+    assert np.array_equal(p.physics.wheel_setpoints()[1], [0.0, 0.0])

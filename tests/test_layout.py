@@ -147,7 +147,7 @@ def test_every_imported_third_party_package_is_declared():
     distribution = {
         "rerun": "rerun-sdk", "distributed": "distributed", "yaml": "pyyaml", "PIL": "pillow", "tomli_w": "tomli-w"
     }  # fmt: skip
-    first_party = {*SOURCE_PACKAGES, "tests", "__future__"}
+    first_party = {*SOURCE_PACKAGES, "tests", "bench", "__future__"}  # bench scripts may share a helper
     used = set()
     for package in (*SOURCE_PACKAGES, "tests", "bench"):
         for path in (ROOT / package).rglob("*.py"):

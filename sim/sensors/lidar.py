@@ -265,7 +265,7 @@ class Lidar:
         self._pair_cache: tuple[Any, NDArray[np.int64], NDArray[np.int64]] | None = None
         self.last_cast: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.int32]] | None
         self.last_cast = None  # (robot, ray, dist, geom) of the rays the last culled scan cast
-        if self.cull and compiled.ENABLED:  # compile (or load from the cache) the plan now, not in the first scan
+        if self.cull and compiled.ENABLED and compiled.numpy_math_is_libm():  # compile (or load) it now
             from sim.sensors import lidar_kernel
 
             none, site = np.empty(0, dtype=np.int64), physics.lidar_site
@@ -355,7 +355,7 @@ class Lidar:
         """:meth:`_plan` with the sensors' positions ``origin`` (N, 3) and rotations ``rot`` (N, 3, 3)."""
         n, k = self.physics.n_robots, self.rays
         robot, geom = self.candidates() if pairs is None else self._pair_candidates(pairs, origin)
-        if compiled.ENABLED:  # the same bits compiled (sim/sensors/lidar_kernel.py): a few dozen numpy calls
+        if compiled.ENABLED and compiled.numpy_math_is_libm():  # the same bits compiled (lidar_kernel.py)
             from sim.sensors import lidar_kernel
 
             needed, cutoff = np.zeros((n, k), dtype=bool), np.zeros(n)

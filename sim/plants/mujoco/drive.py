@@ -236,10 +236,11 @@ class DiffDriveDrive:
         its arrays and the wheel accelerations written to its controls, in one compiled call
         (``drive_kernel.physics_tick``, the same bits as reading them, :meth:`tick` and ``set_controls``).
 
-        Returns False, having changed nothing, when the drive is not compiled or a wheel speed target is
-        beyond the limit: the caller then takes the tick the long way.
+        Returns False, having changed nothing, when the drive is not compiled, numpy's trigonometry is not the
+        C library's here (``compiled.numpy_math_is_libm``) or a wheel speed target is beyond the limit: the
+        caller then takes the tick the long way.
         """
-        if not self.compiled:
+        if not self.compiled or not compiled_kernels.numpy_math_is_libm():
             return False
         sd, left, right, act, setpoint_col, speed_col, ctrl, ctrl_col = physics.drive_layout()
         n, g = self.pdot_des.shape[0], self.geometry
@@ -259,7 +260,7 @@ class DiffDriveDrive:
     def prepare(self, physics: Any) -> None:
         """Compile (or load from the cache) :meth:`tick_physics` for ``physics``' array types now, on copies,
         rather than in the loop's first tick."""
-        if self.compiled:
+        if self.compiled and compiled_kernels.numpy_math_is_libm():
             layout = [np.copy(x) for x in physics.drive_layout()]
             n = self.pdot_des.shape[0]
             self._physics_kernel(*layout, self.pdot_des.copy(), np.zeros((n, 2)), self._band, 1.0, 1.0, 1.0, 1.0,

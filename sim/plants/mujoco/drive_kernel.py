@@ -112,8 +112,9 @@ def physics_tick(sensordata, left, right, act, setpoint_col, speed_col, ctrl, ct
     :func:`heading_arguments`; ``setpoint_col``, ``speed_col`` and ``ctrl_col`` (N, 2) the activation,
     sensordata and actuator columns of each robot's (left, right) wheel. ``c``, ``s`` (N,) and ``setpoints``,
     ``speeds`` (N, 2) are scratch; the rest as :func:`tick`. The heading is ``arctan2`` of the quaternion
-    arguments, and its cosine and sine are the C library's, which are numpy's where numpy does not bring its
-    own SIMD versions (AVX-512 builds can; ``tests/test_compiled_kernels.py`` checks it on this machine).
+    arguments, and it, its cosine and its sine are the C library's: numpy's where numpy does not bring its own
+    SIMD versions, which ``DiffDriveDrive.tick_physics`` checks before it calls this
+    (``compiled.numpy_math_is_libm``).
 
     Returns :func:`tick`'s value; at -1 (the wheel speed limit) nothing but scratch has been written, so the
     numpy path can take the tick.
