@@ -2,9 +2,10 @@
 
 Each case is a generated lattice (``cdcl generate``, seed 0, spacing 3 m) run once in its own process, so
 that its peak RSS is its own: the episode alone (``run_episode``, outputs excluded) with ``decentralized``
-split-CI localization and noise on, and noise-free runs (``--noise off``, the truth estimator). Two
+split-CI localization and noise on, and noise-free runs (``--noise off``, the truth estimator). Three
 localization graphs: the generator's default (3 nearest, plus the measurements that complete a chain to the
-leaders) and every agent within 7 m.
+leaders), every agent within 7 m, and the 3 agents within 7 m fewest hops from the leaders
+(``--toward-leaders 3``).
 
 Targets (issue 13): 1,000 followers with CL at >= 10x real time; cost per agent-step at 1,000 within 1.5x of
 that at 100; peak RSS <= 1 GB with CL, <= 500 MB noise-free. Printed, never asserted.
@@ -44,6 +45,7 @@ print(json.dumps({"wall_s": wall, "sim_s": float(result.t[-1]), "steps": int(res
 CASES = [
     ("CL, 3 nearest", [], "decentralized", "on"),
     ("CL, within 7 m", ["--sensing-range", "7"], "decentralized", "on"),
+    ("CL, 3 toward", ["--sensing-range", "7", "--toward-leaders", "3"], "decentralized", "on"),
     ("noise-free", [], "truth", "off"),
 ]
 

@@ -151,6 +151,10 @@ def build_parser() -> argparse.ArgumentParser:
     graph.add_argument(
         "--measure-nearest", type=int, metavar="K", help="each follower measures its K nearest (default 3)"
     )
+    p.add_argument(
+        "--toward-leaders", type=int, metavar="K",
+        help="with --sensing-range: of the agents in range, measure the K fewest hops from a leader",
+    )  # fmt: skip
     p.add_argument("--plant", default="point", help="point or mujoco (default point)")
     p.add_argument("--estimator", default="decentralized", help="estimator kind (default decentralized)")
     p.add_argument("--delta", type=float, metavar="D", help="deviation bound δ [m] (default paper10's 0.5)")
@@ -434,7 +438,8 @@ def cmd_generate(args: argparse.Namespace) -> int:
     options = GenerateOptions(
         followers=args.followers, layout=args.layout, spacing=args.spacing, seed=args.seed, rotation=args.rotation,
         stretch=args.stretch, shift=None if args.shift is None else tuple(args.shift), travel_time=args.travel_time,
-        sensing_range=args.sensing_range, measure_nearest=args.measure_nearest, plant=args.plant,
+        sensing_range=args.sensing_range, measure_nearest=args.measure_nearest, toward_leaders=args.toward_leaders,
+        plant=args.plant,
         estimator=args.estimator, delta=args.delta, epsilon=args.epsilon,
     )  # fmt: skip
     _check_writable_file(args.out, "OUT")

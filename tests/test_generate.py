@@ -205,7 +205,49 @@ def test_sensing_range_and_nearest_k_make_the_localization_graph():
     assert "measures" not in data["agents"][0]  # leaders localise by GPS
 
 
-@pytest.mark.parametrize("option", [dict(measure_nearest=1), dict(measure_nearest=3), dict(sensing_range=3.5)])
+@pytest.mark.parametrize(("K", "seed"), [(1, 4), (2, 5), (50, 6)])
+def test_toward_leaders_keeps_the_k_in_range_fewest_hops_from_the_leaders(K, seed):
+    # a second implementation: hops by plain relaxation over "f can measure j" within R, then per follower
+    # the K smallest by (hops, farther first, id), then the chain and clear-sight rules (expected_measures)
+    R = 5.0
+    data = generate(GenerateOptions(followers=60, sensing_range=R, toward_leaders=K, seed=seed))
+    ids, pos = agents_of(data)
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    within = {int(ids[k]): {int(ids[j]) for j in np.flatnonzero(d[k] <= R) if j != k} for k in range(3, len(ids))}
+    hops = {int(i): 0 for i in ids[:3]}
+    while True:
+        new = {f: 1 + min(hops[j] for j in w if j in hops) for f, w in within.items()
+               if f not in hops and any(j in hops for j in w)}  # fmt: skip
+        if not new:
+            break
+        hops.update(new)
+    row = {int(i): k for k, i in enumerate(ids)}
+    chosen = [set(sorted(w, key=lambda j, f=f: (hops.get(j, np.inf), -d[row[f], row[j]], j))[:K])
+              for f, w in within.items()]  # fmt: skip
+    expected = expected_measures(data, chosen)
+    assert all(set(a["measures"]) == expected[a["id"]] for a in data["agents"][3:])
+    if K < 50:  # the option dropped agents in range, and kept those nearer the leaders
+        assert sum(len(c) < len(w) for c, w in zip(chosen, within.values(), strict=True)) > 30
+        assert np.mean([hops[j] for c in chosen for j in c]) < np.mean([hops[j] for w in within.values() for j in w])
+    else:  # K above every follower's count keeps them all: the plain --sensing-range graph
+        plain = generate(GenerateOptions(followers=60, sensing_range=R, seed=seed))
+        assert [a.get("measures") for a in plain["agents"]] == [a.get("measures") for a in data["agents"]]
+
+
+def test_toward_leaders_needs_a_sensing_range_and_a_positive_count():
+    needs, count = "--toward-leaders: needs --sensing-range", "--toward-leaders: expected an integer"
+    for bad, needle in [(dict(toward_leaders=2), needs), (dict(toward_leaders=2, measure_nearest=3), needs),
+                        (dict(toward_leaders=0, sensing_range=4.0), count),
+                        (dict(toward_leaders=99, sensing_range=4.0), count)]:  # fmt: skip
+        with pytest.raises(ScenarioError, match=needle):
+            generate(GenerateOptions(followers=8, **bad))
+
+
+@pytest.mark.parametrize(
+    "option",
+    [dict(measure_nearest=1), dict(measure_nearest=3), dict(sensing_range=3.5),
+     dict(sensing_range=6.0, toward_leaders=1)],
+)  # fmt: skip
 @pytest.mark.parametrize("followers", [30, 300])
 def test_every_follower_has_a_measurement_chain_to_a_leader(option, followers):
     """Without the chain rule, no follower of these formations measures a leader (the leaders stand
@@ -268,6 +310,8 @@ def test_the_cli_writes_a_file_check_accepts_and_refuses_bad_flags(tmp_path):
     for bad, needle in [(["--followers", "0"], "--followers"), (["--followers", "5", "--layout", "hex"], "--layout"),
                         (["--followers", "5", "--spacing", "-1"], "--spacing"),
                         (["--followers", "5", "--sensing-range", "0.1"], "--sensing-range"),
+                        (["--followers", "5", "--toward-leaders", "2"], "--toward-leaders"),
+                        (["--followers", "5", "--sensing-range", "4", "--toward-leaders", "0"], "--toward-leaders"),
                         (["--followers", "5", "--estimator", "magic"], "--estimator"),
                         (["--followers", "5", "--delta", "-0.5"], "--delta"),
                         (["--followers", "5", "--epsilon", "2"], "--epsilon"),
@@ -280,3 +324,17 @@ def test_the_cli_writes_a_file_check_accepts_and_refuses_bad_flags(tmp_path):
         )
         assert not (tmp_path / "bad.toml").exists()
     assert Path(out).read_text() == out.read_text()
+
+
+def test_the_cli_writes_a_toward_leaders_graph_check_accepts(tmp_path):
+    out = tmp_path / "t.toml"
+    command = [sys.executable, "-m", "sim.cli", "generate", str(out), "--followers", "40", "--sensing-range", "6",
+               "--toward-leaders", "2", "--seed", "3"]  # fmt: skip
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    data = tomllib.loads(out.read_text())
+    assert data == generate(GenerateOptions(followers=40, sensing_range=6.0, toward_leaders=2, seed=3))
+    assert "the 2 agents within 6 m fewest hops from the leaders" in data["description"]
+    check = subprocess.run([sys.executable, "-m", "sim.cli", "check", str(out)], cwd=ROOT, capture_output=True,
+                           text=True)  # fmt: skip
+    assert check.returncode == 0 and ": valid" in check.stdout

@@ -15,13 +15,18 @@ localization graph, written as an editable scenario TOML that ``cdcl check`` acc
   weights are then positive by construction, which is the paper's condition on a follower's three
   in-neighbours.
 - **Localization graph:** each follower measures every agent within ``sensing_range``, or its
-  ``measure_nearest`` nearest agents; leaders localise by GPS. A follower's position is observable only
-  through a chain of measurements that ends at a leader (``cdcl check`` refuses a graph without one), so a
-  follower none of whose measured agents is fewer in-neighbour hops from the leaders than itself also
-  measures its in-neighbour fewest hops from them (the nearest of those). Every follower then has a measured
-  agent one hop nearer the leaders, and by induction a chain to a leader. Such an added measurement may be
-  longer than ``sensing_range`` (a leader stands a few spacings from the nearest follower); ``cdcl
-  generate`` says how many it added.
+  ``measure_nearest`` nearest agents; leaders localise by GPS. With ``toward_leaders`` K (and a
+  ``sensing_range``) it keeps, of the agents in range, the K fewest hops from a leader in the graph of
+  everyone in range (the farther first among equals): measurements that point toward the leaders, so that
+  position information reaches the deepest followers in fewer fusions. Split CI needs that at depth: on
+  1,000 followers its σ grows about 1.5x per hop, and with the 3 nearest (16 hops) the deep estimates
+  diverge, while the 5 toward the leaders within 7 m (9 hops) stay bounded (``bench/README.md``).
+  A follower's position is observable only through a chain of measurements that ends at a leader (``cdcl
+  check`` refuses a graph without one), so a follower none of whose measured agents is fewer in-neighbour hops
+  from the leaders than itself also measures its in-neighbour fewest hops from them (the nearest of those).
+  Every follower then has a measured agent one hop nearer the leaders, and by induction a chain to a leader.
+  Such an added measurement may be longer than ``sensing_range`` (a leader stands a few spacings from the
+  nearest follower); ``cdcl generate`` says how many it added.
 - **Clear lines of sight:** a measurement is lost while a third robot stands in its line of sight (the lidar
   on MuJoCo, ``[sensor] occlusion`` on the point plant), and a follower whose every chain to a leader runs
   through such a pair dead-reckons for as long, with everyone who measures it (one measured neighbour per
@@ -91,6 +96,7 @@ class GenerateOptions:
     travel_time: float | None = None
     sensing_range: float | None = None
     measure_nearest: int | None = None
+    toward_leaders: int | None = None
     plant: str = "point"
     estimator: str = "decentralized"
     delta: float | None = None
@@ -132,6 +138,11 @@ class GenerateOptions:
         if self.measure_nearest is not None:
             need(1 <= self.measure_nearest <= self.followers + 2, "measure-nearest",
                  f"an integer in [1, {self.followers + 2}] (agents but itself)", self.measure_nearest)  # fmt: skip
+        if self.toward_leaders is not None:
+            if self.sensing_range is None:
+                raise ScenarioError("--toward-leaders: needs --sensing-range (it keeps K of the agents in range)")
+            need(1 <= self.toward_leaders <= self.followers + 2, "toward-leaders",
+                 f"an integer in [1, {self.followers + 2}]", self.toward_leaders)  # fmt: skip
         need(self.plant in PLANTS, "plant", " or ".join(PLANTS), self.plant)
         need(self.estimator in ESTIMATORS, "estimator", " or ".join(ESTIMATORS), self.estimator)
         if self.delta is not None:
@@ -218,6 +229,8 @@ def localization(
         if any(not r for r in rows):
             raise ScenarioError(f"--sensing-range {options.sensing_range:g}: a follower would measure nobody "
                                 "(raise the range above the spacing)")  # fmt: skip
+        if options.toward_leaders is not None:
+            rows = toward_leaders(points, followers, rows, options.toward_leaders)
     else:
         k = options.measure_nearest or 3
         _, idx = tree.query(points[followers], k=k + 1)
@@ -233,6 +246,25 @@ def localization(
             rows[c] = sorted([*rows[c], int(toward[c])])
             added += 1
     return rows, added
+
+
+def toward_leaders(
+    points: NDArray[np.float64], followers: NDArray[np.int64], rows: list[list[int]], k: int
+) -> list[list[int]]:
+    """Of each follower's ``rows`` (the agents in sensing range), the ``k`` fewest hops from a leader in the
+    graph of those rows (information flowing from the measured agent to the observer), the farther first
+    among equals, then the lower row (module docstring)."""
+    observers = np.repeat(followers, [len(r) for r in rows])
+    targets = np.fromiter((j for r in rows for j in r), dtype=np.int64, count=observers.size)
+    hops = hops_from_leaders(points.shape[0], np.arange(3), targets, observers)
+    dist = np.linalg.norm(points[targets] - points[observers], axis=1)
+    order = np.lexsort((targets, -dist, hops[targets], observers))  # by observer, then hops, farther, row
+    kept, start = [], 0
+    for r in rows:
+        chosen = targets[order[start : start + len(r)]][:k]
+        kept.append(sorted(int(j) for j in chosen))
+        start += len(r)
+    return kept
 
 
 def _ids(rows: NDArray[np.int64]) -> str:
@@ -350,7 +382,9 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
         f"Generated by cdcl generate: {options.followers} followers on a {options.layout} of spacing "
         f"{options.spacing:g} m (seed {options.seed}) in an equilateral leading triangle of side {side:.3f} m; "
         f"in-neighbours from the Delaunay link; each follower measures "
-        + (f"every agent within {options.sensing_range:g} m" if options.sensing_range is not None
+        + (f"the {options.toward_leaders} agents within {options.sensing_range:g} m fewest hops from the leaders"
+           if options.toward_leaders is not None
+           else f"every agent within {options.sensing_range:g} m" if options.sensing_range is not None
            else f"its {options.measure_nearest or 3} nearest agents")
         + f", plus {added} measurement(s) that complete a chain to the leaders"
         + f", and {clear_added} that give a chain of clear lines of sight (no third agent within {sight:.3g} m)"
