@@ -20,7 +20,7 @@ localization graph, written as an editable scenario TOML that ``cdcl check`` acc
   everyone in range (the farther first among equals): measurements that point toward the leaders, so that
   position information reaches the deepest followers in fewer fusions. Split CI needs that at depth: on
   1,000 followers its σ grows about 1.5x per hop, and with the 3 nearest (16 hops) the deep estimates
-  diverge, while the 5 toward the leaders within 7 m (9 hops) stay bounded (``bench/README.md``).
+  diverge, while the 3 toward the leaders within 7 m (9 hops) stay within 1.24 m (``bench/README.md``).
   A follower's position is observable only through a chain of measurements that ends at a leader (``cdcl
   check`` refuses a graph without one), so a follower none of whose measured agents is fewer in-neighbour hops
   from the leaders than itself also measures its in-neighbour fewest hops from them (the nearest of those).
@@ -248,14 +248,19 @@ def localization(
     return rows, added
 
 
+def _pairs(followers: NDArray[np.int64], rows: list[list[int]]) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The (observer, target) rows of every measurement in ``rows`` (one list per follower), flattened."""
+    observers = np.repeat(followers, [len(r) for r in rows])
+    return observers, np.fromiter((j for r in rows for j in r), dtype=np.int64, count=observers.size)
+
+
 def toward_leaders(
     points: NDArray[np.float64], followers: NDArray[np.int64], rows: list[list[int]], k: int
 ) -> list[list[int]]:
     """Of each follower's ``rows`` (the agents in sensing range), the ``k`` fewest hops from a leader in the
     graph of those rows (information flowing from the measured agent to the observer), the farther first
     among equals, then the lower row (module docstring)."""
-    observers = np.repeat(followers, [len(r) for r in rows])
-    targets = np.fromiter((j for r in rows for j in r), dtype=np.int64, count=observers.size)
+    observers, targets = _pairs(followers, rows)
     hops = hops_from_leaders(points.shape[0], np.arange(3), targets, observers)
     dist = np.linalg.norm(points[targets] - points[observers], axis=1)
     order = np.lexsort((targets, -dist, hops[targets], observers))  # by observer, then hops, farther, row
@@ -309,8 +314,7 @@ def clear_sight_chains(
     ``CLEAR_CANDIDATES`` nearest qualifies); ``both_ways`` as :func:`clear_chains`."""
     n = points.shape[0]
     rows = [list(r) for r in rows]
-    observers = np.repeat(followers, [len(r) for r in rows])
-    targets = np.fromiter((j for r in rows for j in r), dtype=np.int64, count=observers.size)
+    observers, targets = _pairs(followers, rows)
     clear = sight_clearance(points, observers, targets, sight) >= sight
     k = min(CLEAR_CANDIDATES, n - 1)
     _, nearest = cKDTree(points).query(points[followers], k=k + 1)  # by distance; the first is the follower

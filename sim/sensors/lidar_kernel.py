@@ -113,27 +113,20 @@ def plan_rays(robot, geom, geom_xpos, origin, rot, rbound, rays, max_range, with
     the sensor-frame offset sums ``einsum``'s three products in index order from zero, ``hypot``, ``arcsin`` and
     ``arctan2`` are the C library's, and ``|local|`` adds its squares left to right as ``np.add.reduce`` does
     below eight terms. Returns False, having marked nothing, when an input, or the offset or its squared
-    length, is not finite (overflow): the numpy path then gives NaN's own answer. ``Lidar._plan_at`` calls it
-    only where numpy's ``arcsin`` and ``arctan2`` are the C library's (``compiled.numpy_math_is_libm``)."""
+    length, is not finite (NaN, inf or an overflow; every input enters that length): the numpy path then gives
+    NaN's own answer. ``Lidar._plan_at`` calls it only where numpy's ``arcsin`` and ``arctan2`` are the C
+    library's (``compiled.numpy_math_is_libm``)."""
     spacing = rays / (2.0 * np.pi)
-    for m in range(robot.size):
-        i, g = robot[m], geom[m]
-        for a in range(3):
-            for b in range(3):
-                if not np.isfinite(rot[i, a, b]):
-                    return False
-        gx, gy, gz = geom_xpos[g, 0] - origin[i, 0], geom_xpos[g, 1] - origin[i, 1], geom_xpos[g, 2] - origin[i, 2]
-        x = 0.0 + gx * rot[i, 0, 0] + gy * rot[i, 1, 0] + gz * rot[i, 2, 0]
-        y = 0.0 + gx * rot[i, 0, 1] + gy * rot[i, 1, 1] + gz * rot[i, 2, 1]
-        z = 0.0 + gx * rot[i, 0, 2] + gy * rot[i, 1, 2] + gz * rot[i, 2, 2]
-        if not (np.isfinite(x * x + y * y + z * z) and np.isfinite(rbound[g])):  # NaN, inf or an overflow
-            return False
     for m in range(robot.size):
         i, g = robot[m], geom[m]
         gx, gy, gz = geom_xpos[g, 0] - origin[i, 0], geom_xpos[g, 1] - origin[i, 1], geom_xpos[g, 2] - origin[i, 2]
         x = 0.0 + gx * rot[i, 0, 0] + gy * rot[i, 1, 0] + gz * rot[i, 2, 0]  # from zero, as einsum: no -0
         y = 0.0 + gx * rot[i, 0, 1] + gy * rot[i, 1, 1] + gz * rot[i, 2, 1]
         z = 0.0 + gx * rot[i, 0, 2] + gy * rot[i, 1, 2] + gz * rot[i, 2, 2]
+        if not (np.isfinite(x * x + y * y + z * z) and np.isfinite(rbound[g])):
+            needed[:] = False  # what earlier candidates marked: nothing is handed back half done
+            cutoff[:] = 0.0
+            return False
         h = np.hypot(x, y)
         rb = rbound[g]
         if h - rb > max_range:

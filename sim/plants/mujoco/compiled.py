@@ -41,8 +41,8 @@ def _from_environment() -> tuple[bool, str | None]:
     if value == "0":
         return False, None
     return True, (
-        f"environment variable {VARIABLE}={text!r}: expected 1 (the compiled kernels, the default) or 0 (every "
-        "hot path in numpy)"
+        f"environment variable {VARIABLE}={text!r}: expected 1 (the compiled kernels, the default) or 0 (the "
+        "MuJoCo plant's and lidar's hot paths in numpy)"
     )
 
 

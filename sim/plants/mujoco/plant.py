@@ -209,16 +209,13 @@ class MujocoPlant:
         halted = self._halted if np.count_nonzero(self._halted) else None
         for _ in range(self.rates.ticks_per_step):
             if drive is not None:
-                if halted is None and drive.tick_physics(u, p):  # compiled, on the physics' arrays
-                    if drive.last_torque_limited is not drive.no_cut:
-                        self.force_saturated_ticks += drive.last_torque_limited
-                    p.advance(sub)
-                    continue
-                ctrl = drive.tick(u, p.headings(), p.wheel_setpoints(), p.wheel_speeds())
-                if halted is not None:  # a failed robot's wheels are locked: servos held at zero speed
-                    ctrl = np.where(halted[:, None], 0.0, ctrl)
-                    p.set_wheel_setpoints(np.where(halted[:, None], 0.0, p.wheel_setpoints()))
-                p.set_controls(ctrl)
+                # compiled on the physics' arrays, or the long way (the speed limit, halted robots, numpy)
+                if halted is not None or not drive.tick_physics(u, p):
+                    ctrl = drive.tick(u, p.headings(), p.wheel_setpoints(), p.wheel_speeds())
+                    if halted is not None:  # a failed robot's wheels are locked: servos held at zero speed
+                        ctrl = np.where(halted[:, None], 0.0, ctrl)
+                        p.set_wheel_setpoints(np.where(halted[:, None], 0.0, p.wheel_setpoints()))
+                    p.set_controls(ctrl)
                 # the drive pulls a setpoint back exactly when its servo would be at the torque limit
                 if drive.last_torque_limited is not drive.no_cut:
                     self.force_saturated_ticks += drive.last_torque_limited
