@@ -18,9 +18,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from sim.scenario.schema import revise
 from sim.episode import run_episode  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
-from sim.scenario.build import RunOptions, Setup  # noqa: E402
+from sim.compose import RunOptions, Setup  # noqa: E402
 
 EPISODE_TARGET_S = 0.010
 MEMORY_TARGET_MB = 200.0
@@ -28,7 +29,7 @@ MEMORY_TARGET_MB = 200.0
 
 def episode_speed(repeats: int = 200) -> None:
     scenario = load_scenario(ROOT / "scenarios" / "paper10.toml")
-    scenario = scenario.replace(time=scenario.time.__class__(dt=0.1, travel_time=10.0, settle_time=15.0))
+    scenario = revise(scenario, time=scenario.time.__class__(dt=0.1, travel_time=10.0, settle_time=15.0))
     setup = Setup.from_scenario(scenario)
     options = RunOptions(estimator="truth", noise=False)
     run_episode(setup, options)  # warm-up

@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from sim.episode import run_episode  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
-from sim.scenario.build import RunOptions, Setup  # noqa: E402
+from sim.compose import RunOptions, Setup  # noqa: E402
 from sim.scenario.schema import parse_scenario  # noqa: E402
 
 PAPER10 = {

@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from sim.plants.mujoco.plant import MujocoPlant  # noqa: E402
 from sim.scenario import PlantConfig, load_scenario  # noqa: E402
-from sim.scenario.build import Setup  # noqa: E402
+from sim.compose import Setup  # noqa: E402
 from sim.sensors.lidar import Lidar, LidarSensor, detect_robots  # noqa: E402
 
 DT = 0.1  # [s]

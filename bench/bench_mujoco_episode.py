@@ -30,7 +30,7 @@ import sim  # noqa: E402,F401  (single-threaded BLAS before numpy)
 from sim.episode import run_episode  # noqa: E402
 from sim.runs.episode import summarize  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
-from sim.scenario.build import RunOptions, Setup  # noqa: E402
+from sim.compose import RunOptions, Setup  # noqa: E402
 
 OPTIONS = RunOptions(seed=0, estimator="joint", travel_time=30.0)
 

@@ -40,7 +40,7 @@ from sim.episode import run_episode  # noqa: E402
 from sim.plants.mujoco.plant import MujocoPlant  # noqa: E402
 from sim.runs.episode import summarize  # noqa: E402
 from sim.scenario import PlantConfig, load_scenario  # noqa: E402
-from sim.scenario.build import RunOptions, Setup, make_components  # noqa: E402
+from sim.compose import RunOptions, Setup, make_components  # noqa: E402
 from sim.scenario.generate import GenerateOptions, write_generated  # noqa: E402
 from sim.sensors.lidar import Lidar  # noqa: E402
 

@@ -29,10 +29,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from sim.episode import run_episode  # noqa: E402
-from sim.runs.atomic import write_json  # noqa: E402
+from sim.core.atomic import write_json  # noqa: E402
 from sim.runs.episode import summarize, write_trajectory  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
-from sim.scenario.build import RunOptions, Setup  # noqa: E402
+from sim.compose import RunOptions, Setup  # noqa: E402
 
 TARGET_RATIO = 1.25  # recording may add at most 25% to an episode's wall time (issue 5)
 TARGET_1000_MB = 100.0  # a recording of 1,000 agents stays under this (issue 13)

@@ -28,7 +28,7 @@ CHILD = r"""
 import json, resource, sys, time
 from sim.episode import run_episode
 from sim.scenario import load_scenario
-from sim.scenario.build import RunOptions, Setup
+from sim.compose import RunOptions, Setup
 
 path, estimator, noise = sys.argv[1], sys.argv[2], sys.argv[3]
 setup = Setup.from_scenario(load_scenario(path))

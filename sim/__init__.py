@@ -1,32 +1,38 @@
-"""Simulation side of cdcl: scenarios, plants, sensors, the episode loop, studies, run folders, viz and the CLI.
+"""Simulation side of cdcl, and its library façade for scripts and notebooks.
 
-Layout (README "What is here"): ``scenario/`` (dataclasses, strict schema, and ``build.py``, the one seam
-from a scenario to components), ``plants/`` (protocol, point, mujoco/), ``sensors/``, ``episode.py`` (the
-loop, written against the protocols), ``studies/`` (T*, Monte Carlo), ``datasets/`` (MRCLAM), ``runs/``
-(run-folder formats), ``viz/`` (Rerun, matplotlib) and ``cli.py`` (arguments and exit codes only).
+    import sim
+    scenario = sim.load("scenarios/paper10.toml")
+    run = sim.run(scenario, estimator="ci", travel_time=20.0, seed=0)
+    run.safe, run.summary, run.result
+    run.save("runs/x")
+
+The façade's names (:func:`load`, :func:`run`, :func:`tstar`, :func:`montecarlo`, :func:`revise` and their
+result types, ``sim/api.py``) are imported on first use, so importing a room of the house (the MuJoCo plant,
+the scenario schema) does not load every other one. Importing ``sim`` changes no environment variable; the
+command line (``sim/cli.py``) sets the ones it needs.
+
+The rooms, from the ground floor up (``tests/test_layout.py`` checks that no import runs back up):
+``core/`` (errors, atomic writes, colours), ``plants/``, ``sensors/``, ``scenario/`` (dataclasses, schema,
+generator), ``faults/``, ``compose/`` (the one seam from a resolved run to its components), ``episode.py`` (the
+loop), ``runs/`` (run-folder formats), ``datasets/`` (MRCLAM), ``studies/`` (T*, Monte Carlo, check),
+``viz/`` (Rerun, matplotlib), ``api.py`` and ``cli.py`` (arguments and exit codes only).
 """
 
-import os
+from __future__ import annotations
 
-# The matrices here are tiny (at most a few dozen rows): a multi-threaded BLAS only adds contention, and
-# halves the planner's speed when the other core is busy. Parallelism comes from running episodes in
-# separate processes instead. Set before numpy is first imported by the command line; respects a user's
-# explicit setting.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+from typing import Any
 
-# MuJoCo picks its OpenGL backend when it is first imported. Headless software EGL works on a machine without
-# a display (GLFW needs one, OSMesa a library Debian does not install by default); a user's choice wins.
-# No GL context is made unless something is rendered (``--render``, ``cdcl render``).
-os.environ.setdefault("MUJOCO_GL", "egl")
+from sim.core.errors import CdclError
+
+_API = ("load", "run", "tstar", "montecarlo", "revise", "Run", "TStar", "MonteCarlo", "register_estimator",
+        "register_control")  # fmt: skip
+
+__all__ = ["CdclError", *_API]
 
 
-class CdclError(Exception):
-    """A user error: bad input (a scenario, a flag, a dataset, a run folder) or an unmet precondition.
+def __getattr__(name: str) -> Any:
+    if name in _API:
+        from sim import api
 
-    ``str(err)`` is one line naming the file, key or flag and what was expected; the command line prints it
-    as is and exits 2 (``sim/cli.py``, the one place that maps errors to exit codes). Every user error of
-    ``sim`` derives from it; the pure packages' own errors (``control.formation.FormationError``,
-    ``control.planning.PlanningError``) are turned into :class:`~sim.scenario.ScenarioError` at the seam
-    that builds a scenario's components (``sim/scenario/build.py``).
-    """
+        return getattr(api, name)
+    raise AttributeError(f"module 'sim' has no attribute {name!r}")

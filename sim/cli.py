@@ -7,11 +7,22 @@ stderr, no traceback: any :class:`sim.CdclError`, mapped in :func:`main` alone),
 
 from __future__ import annotations
 
-import argparse
+import os
+
+# Set before numpy is first imported (the imports below bring it in); a user's explicit setting wins. The
+# matrices are tiny (a few dozen rows at most): a multi-threaded BLAS only adds contention and halves the
+# planner's speed when the other core is busy; parallelism comes from running episodes in separate processes.
+# MuJoCo picks its OpenGL backend when it is first imported: headless software EGL works without a display
+# (GLFW needs one, OSMesa a library Debian does not install by default). No GL context is made unless
+# something is rendered (``--render``, ``cdcl render``). Importing ``sim`` as a library sets none of these.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import argparse  # noqa: E402  (after the environment above)
 import concurrent.futures
 import dataclasses
 import math
-import os
 import re
 import signal
 import sys
@@ -22,12 +33,12 @@ from typing import Any, NoReturn
 
 from sim import CdclError
 from sim.episode import run_episode
-from sim.runs.atomic import to_json, write_json
+from sim.core.atomic import to_json, write_json
 from sim.runs.episode import summarize, write_trajectory
 from sim.runs.folder import RunFolder
 from sim.runs.mrclam import MEASUREMENT_SETS
 from sim.scenario import load_scenario
-from sim.scenario.build import RenderOptions, RunOptions, Setup, check_run_size
+from sim.compose import RenderOptions, RunOptions, Setup, check_run_size
 from sim.scenario.config import (
     ELLIPSE_SCALE,
     ESTIMATORS,

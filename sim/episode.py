@@ -1,7 +1,7 @@
 """One episode: plan, plant, sensors, estimator and control laws composed in the loop of DESIGN.md section 2.
 
 The loop is written against the protocols only (``sim.plants.protocol.Plant``, ``sim.sensors.suite.Sensors``,
-``estimator.base.Estimator``); ``sim/scenario/build.py`` makes the components from the scenario. Control
+``estimator.base.Estimator``); ``sim/compose/`` makes the components from the scenario. Control
 and estimation see only what the sensors deliver: the plant's true state is read in :func:`_observe` alone,
 for the sensors and the logged arrays (and once at the start, the survey the initial estimate is drawn
 around); every control law, the leaders' included, acts on estimates. ``tests/test_truth_guard.py`` fails
@@ -22,7 +22,7 @@ from control.laws import follower_control, leader_control
 from control.safety import SafetyReport, monitor
 from estimator.base import Estimate, InitialState, Motion
 from sim.plants.protocol import Plant
-from sim.scenario.build import RunOptions, Setup, check_run_size, make_components, run_scenario
+from sim.compose import RunOptions, Setup, check_run_size, make_components, run_scenario
 from sim.sensors.suite import Sensors
 
 __all__ = ["EpisodeResult", "RunOptions", "Setup", "run_episode", "step_times"]

@@ -4,16 +4,17 @@ from __future__ import annotations
 
 import os
 
-# as the command line does (sim/__init__.py), before numpy is first imported: tiny matrices, no BLAS threads
+# as the command line does (sim/cli.py), before numpy is first imported: tiny matrices, no BLAS threads; and
+# MuJoCo's headless GL backend, before any test module imports mujoco (it picks its backend then)
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-import sim  # noqa: E402, F401  (sets MUJOCO_GL before any test module imports mujoco: it picks its GL backend then)
 from control.formation import Formation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,7 +39,7 @@ def paper10_formation() -> Formation:
 @pytest.fixture(scope="session")
 def paper10_setup():
     from sim.scenario import load_scenario
-    from sim.scenario.build import Setup
+    from sim.compose import Setup
 
     return Setup.from_scenario(load_scenario(PAPER10))
 

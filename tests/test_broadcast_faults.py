@@ -22,7 +22,7 @@ from estimator.base import InitialState, Motion
 from estimator.consistency import average_bounds, nees
 from estimator.measurements import Measurements, RangeAzimuth
 from estimator.split_ci import KINDS, SplitCIFollowers, _copy_prediction
-from sim.scenario.build import Setup
+from sim.compose import Setup
 from sim.scenario.schema import load_scenario
 from tests.conftest import SCENARIOS
 from tests.test_estimator_filters import AZIMUTH_STD, DT, LEADERS, PAPER, RANGE_STD, SIGMA_ACCEL, simulate

@@ -18,7 +18,7 @@ from control.geometry import sight_clearance
 from control.planning import make_plan
 from sim.episode import RunOptions, run_episode
 from sim.scenario import load_scenario
-from sim.scenario.build import Setup, localization_pairs
+from sim.compose import Setup, localization_pairs
 from sim.scenario.generate import GenerateOptions, generate, leading_triangle, plan_shrink, write_generated
 from sim.viz.recording import measurement_mask
 from tests.test_generate import agents_of, segment_distance
@@ -219,7 +219,7 @@ def test_check_counts_reverse_chains_for_the_joint_kinds(tmp_path, capsys):
     import tomli_w
 
     from sim.cli import main
-    from sim.scenario.generate import clear_chains
+    from control.graphs import chained_to_leaders
     from tests.conftest import ROOT
 
     data = tomllib.loads((ROOT / "scenarios" / "paper10.toml").read_text())
@@ -233,5 +233,5 @@ def test_check_counts_reverse_chains_for_the_joint_kinds(tmp_path, capsys):
     assert report["clear_pairs"] == report["localization_pairs"] == 8 and report["without_clear_chain"] == []
     setup = Setup.from_scenario(load_scenario(path))
     pairs = localization_pairs(setup)
-    one_way = clear_chains(setup.formation.n_agents, np.arange(3), pairs[:, 0], pairs[:, 1])
+    one_way = chained_to_leaders(setup.formation.n_agents, np.arange(3), pairs[:, 0], pairs[:, 1])
     assert not one_way[list(setup.formation.ids).index(4)] and one_way.sum() == setup.formation.n_agents - 2

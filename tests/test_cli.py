@@ -160,7 +160,7 @@ def test_tstar_with_runs_and_confidence(tmp_path, capsys):
 def test_run_reproduces_a_monte_carlo_run(tmp_path, capsys):
     from sim.episode import run_episode
     from sim.scenario import load_scenario
-    from sim.scenario.build import RunOptions, Setup
+    from sim.compose import RunOptions, Setup
     from sim.studies.montecarlo import run_seed
 
     assert main(["run", str(PAPER10), "--seed", "4", "--run", "2", "--out", str(tmp_path), "--json"]) == 0

@@ -9,7 +9,7 @@ import pytest
 
 from sim.episode import run_episode
 from sim.runs.episode import summarize
-from sim.scenario.build import RunOptions, Setup
+from sim.compose import RunOptions, Setup
 from sim.studies.tstar import find_tstar
 from tests.conftest import SCENARIOS
 

@@ -19,7 +19,7 @@ from estimator.base import InitialState, Motion
 from estimator.fault_detection import NisDetector
 from estimator.measurements import RangeAzimuth
 from sim.faults.reconfigure import reconfigure
-from sim.scenario.build import RunOptions, make_components
+from sim.compose import RunOptions, make_components
 
 # paper10's localization graph as (observer, target) rows: 4, 5, 6, 7, 8, 9 measure 1, 2, 3, 4, 9, 5; 10
 # measures 6, 7 and 8 (rows are ids - 1)

@@ -11,7 +11,7 @@ from numpy.testing import assert_allclose
 from sim.episode import run_episode
 from sim.runs.episode import summarize
 from sim.scenario import load_scenario
-from sim.scenario.build import RunOptions, Setup
+from sim.compose import RunOptions, Setup
 from sim.scenario.schema import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]

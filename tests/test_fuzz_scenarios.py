@@ -914,7 +914,7 @@ def test_found_by_the_fuzzer_key_with_a_line_separator(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("travel_time", [1e9, 1e200])
 def test_a_huge_travel_time_loads_and_check_refuses_the_run(tmp_path: Path, travel_time: float) -> None:
-    # The schema sets no run-size limit (sim/scenario/build.py does); beyond 1.3e154 s, T**2 would overflow
+    # The schema sets no run-size limit (sim/compose/ does); beyond 1.3e154 s, T**2 would overflow
     # in check_report's sampling of the plan (an OverflowError), so cdcl check must refuse the size first.
     path = tmp_path / "huge.toml"
     path.write_text(with_value("paper10.toml", ("time", "travel_time"), travel_time), encoding="utf-8")

@@ -85,7 +85,7 @@ def test_the_compiled_switch_off_runs_numpy_alone_to_the_same_bits(tmp_path):
         "import sys, numpy as np\n"
         "from sim.episode import run_episode\n"
         "from sim.scenario import load_scenario\n"
-        "from sim.scenario.build import RunOptions, Setup\n"
+        "from sim.compose import RunOptions, Setup\n"
         f"setup = Setup.from_scenario(load_scenario({str(SCENARIOS / 'paper10_mujoco.toml')!r}))\n"
         "r = run_episode(setup, RunOptions(seed=3, estimator='joint', duration=2.0))\n"
         "np.save(sys.argv[1], np.stack([r.r, r.r_hat, r.u]))\n"

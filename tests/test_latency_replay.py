@@ -21,7 +21,7 @@ from estimator.double_integrator import CooperativeEKF
 from estimator.measurements import Measurements, RangeAzimuth
 from estimator.replay import LateMeasurementBuffer, horizon_for_latency
 from sim.scenario import load_scenario
-from sim.scenario.build import Setup, localization_pairs, make_plant, make_sensors
+from sim.compose import Setup, localization_pairs, make_plant, make_sensors
 from tests.conftest import PAPER10
 
 GPS_STD = 0.1  # [m]
@@ -67,7 +67,7 @@ def recording() -> Recording:
 def new_filter(recording: Recording, kind: str, update_method: str = "batch") -> CooperativeEKF:
     """paper10's filter of ``kind`` (its noise with GPS_STD, its gate), reset at the recording's start, seed 5.
 
-    As ``sim/scenario/build.py``'s ``make_estimator`` builds it, with a choice of update method.
+    As ``sim/compose/``'s ``make_estimator`` builds it, with a choice of update method.
     """
     s, formation = recording.setup.scenario, recording.setup.formation
     pairs = localization_pairs(recording.setup)

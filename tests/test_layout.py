@@ -74,7 +74,7 @@ def test_the_source_tree_keeps_the_import_rules():
         ("estimator/models.py", "def f():\n    import mujoco", "import nothing from mujoco"),
         ("sim/episode.py", "import matplotlib.pyplot as plt", "only sim/viz/ imports matplotlib"),
         ("sim/runs/episode.py", "from rerun import blueprint", "only sim/viz/ imports rerun"),
-        ("sim/scenario/build.py", "import mujoco", "only sim/plants/mujoco/ and sim/sensors/lidar.py"),
+        ("sim/compose/components.py", "import mujoco", "only sim/plants/mujoco/ and sim/sensors/lidar.py"),
         ("sim/studies/tstar.py", "from sim.cli import main", "nothing under sim/ imports from sim/cli.py"),
         ("sim/viz/figures.py", "from sim import cli", "nothing under sim/ imports from sim/cli.py"),
     ],

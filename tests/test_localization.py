@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 from estimator.consistency import average_bounds
+from sim.scenario.schema import revise
 from sim.episode import run_episode
 from sim.runs.episode import position_nees, summarize
 from sim.scenario import load_scenario
-from sim.scenario.build import RunOptions, Setup
+from sim.compose import RunOptions, Setup
 from tests.conftest import PAPER10
 
 RUNS = 50
@@ -88,7 +89,7 @@ def outlier_setup(fraction: float, initial_position_std: float | None = None) ->
     est = scenario.estimator
     if initial_position_std is not None:
         est = dataclasses.replace(est, initial_position_std=initial_position_std)
-    return Setup.from_scenario(scenario.replace(sensor=sensor, estimator=est))
+    return Setup.from_scenario(revise(scenario, sensor=sensor, estimator=est))
 
 
 @pytest.mark.slow
@@ -111,7 +112,7 @@ def test_gating_rejects_gross_outliers_and_stays_consistent(bounds):
     assert np.mean((avg >= low) & (avg <= high)) >= 0.85
     assert all(s["safe"]["all"] for s in summaries)
 
-    no_gate = setup.scenario.replace(estimator=dataclasses.replace(setup.scenario.estimator, gating=False))
+    no_gate = setup.revise(scenario, estimator=dataclasses.replace(setup.scenario.estimator, gating=False))
     ungated = Setup.from_scenario(no_gate)
     errors = [
         summarize(ungated, run_episode(ungated, RunOptions(seed=s, estimator="joint", travel_time=25.0)))
@@ -137,7 +138,7 @@ def test_gate_lockout_with_a_wide_initial_covariance():
 
 def test_max_range_drops_measurements(paper10_setup):
     scenario = paper10_setup.scenario
-    limited = Setup.from_scenario(scenario.replace(sensor=dataclasses.replace(scenario.sensor, max_range=5.0)))
+    limited = Setup.from_scenario(revise(scenario, sensor=dataclasses.replace(scenario.sensor, max_range=5.0)))
     full = summarize(paper10_setup, run_episode(paper10_setup, RunOptions(seed=2)))
     short = summarize(limited, run_episode(limited, RunOptions(seed=2)))
     assert short["measurements"]["used"] < full["measurements"]["used"]

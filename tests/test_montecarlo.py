@@ -11,7 +11,7 @@ from scipy.stats import chi2
 
 from sim.episode import run_episode
 from sim.scenario import load_scenario
-from sim.scenario.build import RunOptions, Setup
+from sim.compose import RunOptions, Setup
 from sim.studies.montecarlo import (
     DaskExecutor,
     Feasibility,

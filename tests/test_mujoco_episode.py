@@ -10,7 +10,7 @@ import pytest
 from sim.episode import run_episode
 from sim.runs.episode import summarize
 from sim.scenario import load_scenario
-from sim.scenario.build import RunOptions, Setup
+from sim.compose import RunOptions, Setup
 from tests.conftest import SCENARIOS
 
 TRAVEL_TIME = 30.0  # [s] within the diffdrive's 2 m/s (paper10's 12 s needs 3.96 m/s)
@@ -68,7 +68,7 @@ def test_compass_noise_is_in_the_filter_model(mujoco10, monkeypatch):
     10-run average NEES of each follower is inside its 95% interval [0.96, 3.42] at >= 90% of the times
     (measured 92-97%); a filter that leaves it out is above the interval most of the time (measured 87%).
     """
-    import sim.scenario.build as build
+    import sim.compose.components as build
     from estimator.consistency import average_bounds
 
     base = mujoco10.scenario

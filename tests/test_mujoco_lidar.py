@@ -20,7 +20,7 @@ from sim.plants.mujoco import scene as mp
 from sim.plants.mujoco.physics import Physics
 from sim.plants.mujoco.plant import MujocoPlant
 from sim.scenario import PlantConfig, config, load_scenario
-from sim.scenario.build import Setup, localization_pairs, make_sensors
+from sim.compose import Setup, localization_pairs, make_sensors
 from sim.sensors.gps import LeaderGps
 from sim.sensors.lidar import LIDAR_GROUPS, Lidar, LidarSensor, detect_robots, visible_groups
 from sim.sensors.suite import SensorSuite

@@ -14,7 +14,7 @@ import pytest
 
 from sim.episode import run_episode
 from sim.scenario import load_scenario
-from sim.scenario.build import RunOptions, Setup
+from sim.compose import RunOptions, Setup
 from tests.conftest import SCENARIOS
 
 

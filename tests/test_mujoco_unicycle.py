@@ -14,7 +14,7 @@ from estimator.unicycle_followers import UnicycleEstimation, control_point_incre
 from sim.episode import run_episode
 from sim.runs.episode import summarize
 from sim.scenario import ScenarioError, load_scenario, parse_scenario
-from sim.scenario.build import RunOptions, Setup, localization_pairs, make_components
+from sim.compose import RunOptions, Setup, localization_pairs, make_components
 from tests.conftest import SCENARIOS, lidar_sensor
 
 TRAVEL_TIME = 30.0  # [s] within the diffdrive's 2 m/s (scenarios/paper10_mujoco.toml)

@@ -18,9 +18,9 @@ import pytest
 from rerun.chunk import RrdReader
 
 from sim.episode import run_episode
-from sim.runs.atomic import write_json
+from sim.core.atomic import write_json
 from sim.runs.episode import summarize, write_trajectory
-from sim.scenario.build import RunOptions, Setup, localization_pairs
+from sim.compose import RunOptions, Setup, localization_pairs
 from sim.viz import recording
 from sim.viz.recording import CHI2_2DOF_95, RecordingError, covariance_ellipses, record_episode
 from tests.conftest import PAPER10, ROOT
@@ -127,7 +127,7 @@ def _rgb(packed: int) -> tuple[int, int, int]:
 def test_one_colour_per_agent_on_the_map_and_in_the_plots(run, paper10_setup):
     """Each agent's ε-disk, estimate, trail, ellipse and error series carry its own colour, distinct from
     every other agent's; the leaders have a halo in the role colour."""
-    from sim.viz.colors import LEADER, agent_colors
+    from sim.core.colors import LEADER, agent_colors
 
     _, _, traj, rrd = run
     static = rrd["world/agents/true"]["static"]

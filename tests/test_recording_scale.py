@@ -17,10 +17,11 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
+from sim.scenario.schema import revise
 from sim.episode import run_episode
 from sim.runs.episode import summarize
 from sim.scenario import load_scenario
-from sim.scenario.build import RunOptions, Setup, localization_pairs
+from sim.compose import RunOptions, Setup, localization_pairs
 from sim.scenario.generate import GenerateOptions, write_generated
 from sim.sensors.range_azimuth import RangeAzimuthSensor
 from sim.viz import recording
@@ -235,7 +236,7 @@ def test_what_is_logged_stays_within_the_budgets_whatever_the_size(agents, steps
 def test_a_batched_team_of_30_has_one_entity_per_layer_at_every_step(tmp_path):
     setup = generated_setup(tmp_path, 30, travel_time=5.0)
     s = setup.scenario  # measurements every 3 steps: the localization pairs are held, logged when they change
-    setup = Setup(s.replace(noise=dataclasses.replace(s.noise, measurement_period=0.3)), setup.formation, setup.plan)
+    setup = Setup(revise(s, noise=dataclasses.replace(s.noise, measurement_period=0.3)), setup.formation, setup.plan)
     result = with_covariances(setup, run_episode(setup, RunOptions(seed=1, estimator="truth")))
     assert not measurement_mask(
         setup, result
@@ -265,7 +266,7 @@ def test_measurement_mask_in_blocks_equals_the_sensor(monkeypatch, paper10_setup
     the range/azimuth sensor sees at each measurement step. Disks of 3 m (paper10's segments pass 2.8 m from
     a third agent at the closest) and a 5.5-m range make both rules cut some pairs."""
     s = paper10_setup.scenario
-    scenario = s.replace(
+    scenario = revise(s, 
         sensor=dataclasses.replace(s.sensor, occlusion=True, max_range=5.5),
         noise=dataclasses.replace(s.noise, measurement_period=0.2),
         safety=dataclasses.replace(s.safety, epsilon=3.0),
@@ -285,7 +286,7 @@ def test_measurement_mask_in_blocks_equals_the_sensor(monkeypatch, paper10_setup
         expected[k] = [(int(a), int(b)) in seen for a, b in pairs]
     np.testing.assert_array_equal(mask, expected)
     unblocked = dataclasses.replace(scenario.sensor, occlusion=False)
-    in_range = measurement_mask(Setup(scenario.replace(sensor=unblocked), setup.formation, setup.plan), result)
+    in_range = measurement_mask(Setup(revise(scenario, sensor=unblocked), setup.formation, setup.plan), result)
     assert (in_range & ~mask).any() and not (mask & ~in_range).any()  # occlusion cut some pairs in range
     assert 0 < in_range[::2].mean() < 1  # and the range some others
 

@@ -1,7 +1,7 @@
 """MuJoCo camera views (``--render``, ``cdcl render``): frames read back from ``run.rrd``, match the map, and
 cost nothing when not asked for; bad requests end with exit 2 and one line.
 
-Rendering uses the software EGL of this machine (``MUJOCO_GL=egl``, the default ``sim/__init__.py`` sets).
+Rendering uses the software EGL of this machine (``MUJOCO_GL=egl``, the default ``sim/cli.py`` and ``tests/conftest.py`` set).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from PIL import Image
 from sim.episode import run_episode
 from sim.runs.episode import summarize
 from sim.scenario import load_scenario
-from sim.scenario.build import RenderOptions, RunOptions, Setup
+from sim.compose import RenderOptions, RunOptions, Setup
 from sim.viz.recording import record_episode
 from tests.conftest import ROOT, SCENARIOS
 from tests.test_recording import read_rrd
@@ -116,7 +116,7 @@ def test_a_run_without_render_imports_no_renderer():
         "mujoco.Renderer = refuse\n"
         "from sim.episode import run_episode\n"
         "from sim.scenario import load_scenario\n"
-        "from sim.scenario.build import RunOptions, Setup\n"
+        "from sim.compose import RunOptions, Setup\n"
         f"setup = Setup.from_scenario(load_scenario({str(MUJOCO10)!r}))\n"
         "result = run_episode(setup, RunOptions(duration=0.5))\n"
         "assert result.frames is None\n"

@@ -17,6 +17,7 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 from scipy.linalg import polar
 
+from sim.scenario.schema import revise
 from sim.scenario import (
     EstimatorConfig,
     NoiseConfig,
@@ -135,10 +136,10 @@ def test_paper10_mujoco_is_paper10_on_the_mujoco_plant() -> None:
     base = load_scenario(PAPER10)
     # the same but for the plant and the travel time (12 s asks twice the diffdrive's top speed)
     assert s.time.travel_time == 30.0
-    same_but_plant = s.replace(
+    same_but_plant = revise(s, 
         plant=base.plant, time=base.time, name=base.name, description=base.description, path=None
     )
-    assert same_but_plant == base.replace(path=None)
+    assert same_but_plant == revise(base, path=None)
 
 
 def test_empty_optional_sections_and_lists_are_allowed() -> None:
@@ -189,16 +190,16 @@ def test_measurement_period_tolerates_float_rounding() -> None:
 
 def test_replace_overrides_and_revalidates() -> None:
     s = load_scenario(PAPER10)
-    t = s.replace(time=dataclasses.replace(s.time, travel_time=20.5))
+    t = revise(s, time=dataclasses.replace(s.time, travel_time=20.5))
     assert t.time.travel_time == 20.5 and s.time.travel_time == 12.0
     assert t.path == s.path and t.agents == s.agents
     with pytest.raises(ScenarioError, match=r"^paper10\.toml: time\.travel_time: expected a finite number > 0"):
-        s.replace(time=dataclasses.replace(s.time, travel_time=-1.0))
+        revise(s, time=dataclasses.replace(s.time, travel_time=-1.0))
 
 
 def test_to_dict_round_trips() -> None:
     s = load_scenario(PAPER10)
-    assert parse_scenario(s.to_dict(), "paper10.toml") == s.replace(path=None)
+    assert parse_scenario(s.to_dict(), "paper10.toml") == revise(s, path=None)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -611,7 +612,7 @@ def test_programmatic_data_may_use_tuples_and_numpy_arrays() -> None:
     d["leaders"]["final_positions"] = np.array(FINAL_POSITIONS)
     d["agents"][3]["in_neighbors"] = np.array([1, 5, 6])
     d["agents"][3]["position"] = (4.5, 2.6)
-    assert parse_scenario(d) == load_scenario(PAPER10).replace(path=None)
+    assert parse_scenario(d) == revise(load_scenario(PAPER10), path=None)
 
 
 def test_a_zero_noise_model_is_allowed_for_the_truth_estimator_only() -> None:
@@ -620,9 +621,9 @@ def test_a_zero_noise_model_is_allowed_for_the_truth_estimator_only() -> None:
     d["estimator"] = {"kind": "truth"}
     s = parse_scenario(d, "paper10.toml")
     assert s.noise.range_std == 0.0
-    # an --estimator override meets the same rule as the file (sim/scenario/build.py re-validates it)
+    # an --estimator override meets the same rule as the file (sim/compose/ re-validates it)
     with pytest.raises(ScenarioError, match=r"^paper10\.toml: noise\.range_std: the naive filter models this noise"):
-        s.replace(estimator=dataclasses.replace(s.estimator, kind="naive"))
+        revise(s, estimator=dataclasses.replace(s.estimator, kind="naive"))
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -20,17 +20,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sim.scenario.build as build
+import sim.compose.components as build
 import sim.scenario.config as config
 from sim.episode import run_episode
 from sim.scenario import load_scenario
-from sim.scenario.build import RunOptions, Setup
+from sim.compose import RunOptions, Setup
 from tests.conftest import PAPER10, ROOT, SCENARIOS
 
 GUARDED = frozenset({"r", "v", "heading", "odometry", "physics"})
 PHYSICS_CONSTANTS = frozenset({"geometry", "n_robots", "robot", "ids"})  # the model, not the state
 ALLOWED_FOLDERS = (ROOT / "sim" / "sensors", ROOT / "sim" / "plants")
-BUILD = ROOT / "sim" / "scenario" / "build.py"
+BUILD = ROOT / "sim" / "compose" / "components.py"
 ALLOWED_FUNCTIONS = {
     (ROOT / "sim" / "episode.py", "_observe"),
     (ROOT / "sim" / "episode.py", "_survey"),
@@ -138,19 +138,19 @@ def test_mujoco_episodes_read_the_truth_only_through_sensors(guarded, motion_mod
     result = run_episode(Setup.from_scenario(scenario), RunOptions(seed=2, duration=2.0))
     assert np.isfinite(result.r_hat).all()
     readers = {(f, fn, what) for f, fn, what in guarded[0].reads}
-    assert ("build.py", "make_sensors", "physics") in readers  # the lidar and encoders get the physics
+    assert ("components.py", "make_sensors", "physics") in readers  # the lidar and encoders get the physics
     assert any(f == "lidar.py" and what.startswith("physics.") for f, _, what in readers)  # and read it
 
 
 def test_a_rendering_episode_hands_the_physics_to_the_cameras_only(guarded):
     """``--render``: the build hands the physics to the cameras, which copy its state; the loop stays clean."""
-    from sim.scenario.build import RenderOptions
+    from sim.compose import RenderOptions
 
     setup = Setup.from_scenario(load_scenario(SCENARIOS / "paper10_mujoco.toml"))
     result = run_episode(setup, RunOptions(seed=2, duration=0.4, render=RenderOptions(width=64, height=48)))
     assert result.frames is not None and len(result.frames.t) == 3
     readers = {(f, fn, what) for f, fn, what in guarded[0].reads}
-    assert ("build.py", "make_film", "physics") in readers
+    assert ("components.py", "make_film", "physics") in readers
     assert any(f == "camera.py" and what.startswith("physics.") for f, _, what in readers)
 
 

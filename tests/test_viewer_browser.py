@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sim.viz.colors import agent_colors
+from sim.core.colors import agent_colors
 from sim.viz.recording import ROBOT_COLORS
 from tests.conftest import PAPER10, ROOT
 

@@ -34,8 +34,9 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from control.formation import Formation, FormationError
+from control.graphs import in_neighbor_depth
 from sim.scenario.config import AgentSpec, EstimatorConfig, ScenarioError
-from sim.scenario.schema import _check_localization, _read_agents, hops_from_leaders, localizable
+from sim.scenario.schema import check_localization, localizable, read_agents
 
 __all__ = ["Reconfiguration", "ReconfigurationError", "reconfigure"]
 
@@ -131,8 +132,8 @@ def reconfigure(
             {"id": a.id, "role": a.role, "position": a.position.tolist()}
             for a in sorted(new, key=lambda a: (a.index, a.id))
         ]  # fmt: skip
-        checked = _read_agents(raw, what)
-        _check_localization(
+        checked = read_agents(raw, what)
+        check_localization(
             tuple(a for a in checked if a.id not in gone), {"estimator": EstimatorConfig(kind=kind)}, what
         )
     except ScenarioError as err:
@@ -178,7 +179,7 @@ def _complete_chains(
         return
     followers = formation.follower_index
     triples = np.array([[row[j] for j in formation.in_neighbors[int(formation.ids[k])]] for k in followers])
-    hops = hops_from_leaders(formation.n_agents, formation.leader_index, triples.ravel(), np.repeat(followers, 3))
+    hops = in_neighbor_depth(formation.n_agents, formation.leader_index, followers, triples)
     ref = formation.reference
     for i in sorted(lost, key=lambda i: (hops[row[i]], bool(lost & set(measures[i])), i)):
         if i not in lost_now():

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sim import CdclError
+from sim.core.errors import CdclError
 
 
 class RunFolderError(CdclError, ValueError):

@@ -1,6 +1,6 @@
 """The run folder of ``cdcl run`` (DESIGN.md section 6): ``summary.json`` and ``trajectory.npz``.
 
-:func:`summarize` and :func:`write_trajectory` write them (atomically, ``sim/runs/atomic.py``);
+:func:`summarize` and :func:`write_trajectory` write them (atomically, ``sim/core/atomic.py``);
 :func:`read_run` reads them back as an :class:`EpisodeRun`, which the figures and ``cdcl plot`` use.
 """
 
@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from estimator.consistency import average_bounds, nees
 from sim.episode import EpisodeResult, Setup
 from sim.runs import RunFolderError, SummaryLookup
-from sim.runs.atomic import atomic_write
+from sim.core.atomic import atomic_write
 
 
 def path_lengths(r: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim.runs import RunFolderError
-from sim.runs.atomic import atomic_write, write_json
+from sim.core.atomic import atomic_write, write_json
 
 
 def write_montecarlo_run(

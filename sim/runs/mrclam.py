@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim.runs import RunFolderError, SummaryLookup
-from sim.runs.atomic import atomic_write, write_json
+from sim.core.atomic import atomic_write, write_json
 
 # The measurement sets a replay can use, and how a caption names them.
 MEASUREMENT_SETS = {

@@ -1,12 +1,12 @@
 """The scenario as the rest of the code sees it: one frozen dataclass per section (DESIGN.md section 5).
 
 These dataclasses are the one place a scenario default is written: a key absent from a file takes the
-field's default, and components are built from these values by ``sim/scenario/build.py`` alone. The lists
+field's default, and components are built from these values by ``sim/compose/`` alone. The lists
 of allowed values (plants, estimators, robots, arenas, ...) live here too, so the schema, the command line
 and the components agree on them.
 
 Reading and validating files is ``sim/scenario/schema.py``; turning a scenario into plant, sensors,
-estimator and controller is ``sim/scenario/build.py``.
+estimator and controller is ``sim/compose/``.
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from control.planning import KINDS as PLAN_KINDS
 from estimator.double_integrator import KINDS as FILTER_KINDS
 from estimator.split_ci import KINDS as SPLIT_CI_KINDS
 from estimator.unicycle import KINDS as UNICYCLE_KINDS
-from sim import CdclError
+from sim.core.errors import CdclError
+from sim.plants.mujoco.config import ARENAS, ROBOTS, PlantConfig  # the MuJoCo plant's own section
 
 ROLES = ("leader", "follower")
 TRAJECTORIES = PLAN_KINDS  # the planner's own list (control/planning.py)
@@ -38,8 +39,6 @@ PLANTS = ("point", "mujoco")
 # a follower is localisable there when it is linked to a leader by measurements in either direction. Every
 # other kind but truth corrects the observer only, so its measurements must lead to a leader.
 BOTH_WAY_KINDS = ("joint", "joint_sparse")
-ROBOTS = ("diffdrive", "omni")  # folders of models/ (sim/plants/mujoco/scene.py)
-ARENAS = ("floor", "walled")  # files of models/arenas/
 SECTIONS = ("time", "gains", "safety", "leaders", "noise", "estimator", "plant", "sensor", "faults")  # of Scenario
 FAILURE_MODES = ("stop", "freeze_sensor")  # [faults] failures[k].mode
 # Filters that re-run late measurements from the step they were taken (estimator/replay.py): [faults] latency_s
@@ -327,57 +326,6 @@ class SensorConfig:
 
 
 @dataclass(frozen=True)
-class PlantConfig:
-    """Which plant is simulated, and for ``kind = "mujoco"`` the robot, its rates and its lidar.
-
-    The keys after ``kind`` only matter for the MuJoCo plant (``sim/plants/mujoco/``, ``sim/sensors/lidar.py``);
-    with it the lidar period ``1 / lidar_rate_hz`` takes the place of ``noise.measurement_period``.
-
-    Attributes
-    ----------
-    kind : str
-        ``"point"`` (the paper's ideal double integrator) or ``"mujoco"``.
-    robot : str
-        ``"diffdrive"`` (differential drive, look-ahead point controlled) or ``"omni"`` (holonomic base).
-    arena : str
-        ``"floor"`` (unbounded floor) or ``"walled"`` (the floor fenced around the paper10 workspace).
-    physics_rate_hz : float
-        Physics rate, in Hz (timestep ``1 / physics_rate_hz``).
-    control_rate_hz : float
-        Drive-loop rate, in Hz; ``time.dt * control_rate_hz`` and ``physics_rate_hz / control_rate_hz`` must be
-        integers.
-    lidar_rate_hz : float
-        Lidar scans per second, in Hz; ``1 / lidar_rate_hz`` must be an integer multiple of ``time.dt``.
-    lidar_rays : int
-        Rays per scan (a ring; angular resolution ``2π / lidar_rays``).
-    lidar_max_range : float
-        Longest lidar return, in metres.
-    lidar_min_hits : int
-        Rays that must hit a robot for it to be measured (>= 2: the circle fit needs two points).
-    all_detections : bool
-        Report every robot the lidars detect, not only the localization graph's pairs.
-    initial_heading : float
-        Heading of every robot at t = 0, in radians (x axis of the robot from the world x axis).
-    compass_std : float
-        Standard deviation of the heading reading that turns a body-frame bearing into a world-frame
-        azimuth, in radians (0: exact).
-    """
-
-    kind: str = "point"
-    robot: str = "diffdrive"
-    arena: str = "floor"
-    physics_rate_hz: float = 500.0
-    control_rate_hz: float = 50.0
-    lidar_rate_hz: float = 10.0
-    lidar_rays: int = 360
-    lidar_max_range: float = 20.0
-    lidar_min_hits: int = 2
-    all_detections: bool = False
-    initial_heading: float = 0.0
-    compass_std: float = 0.0
-
-
-@dataclass(frozen=True)
 class GpsOutage:
     """A leader without GPS fixes from ``start_s`` to ``end_s`` [s] (fixes at times t with start <= t < end missed)."""
 
@@ -512,18 +460,6 @@ class Scenario:
             if a.id == agent_id:
                 return a
         raise KeyError(f"{self.source}: no agent with id {agent_id}")
-
-    def replace(self, **changes: Any) -> Scenario:
-        """A copy with some fields replaced, validated again.
-
-        For example ``s.replace(time=dataclasses.replace(s.time, travel_time=T))`` for a ``--travel-time``
-        override. The result goes through :func:`parse_scenario`, so an invalid override (a negative travel
-        time, an in-neighbour that does not exist) raises :class:`ScenarioError` instead of running.
-        """
-        from sim.scenario.schema import parse_scenario  # the schema reads these dataclasses: import late
-
-        changed = dataclasses.replace(self, **changes)
-        return parse_scenario(changed.to_dict(), changed.source, path=changed.path)
 
     def to_dict(self) -> dict[str, Any]:
         """The scenario as plain TOML-compatible data (lists, floats, str), the inverse of ``parse_scenario``.

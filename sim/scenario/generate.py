@@ -65,9 +65,9 @@ from scipy.spatial import cKDTree
 
 from control.formation import FormationError, delaunay_in_neighbors
 from control.geometry import HomogeneousTransform, sight_clearance
+from control.graphs import chained_to_leaders, in_neighbor_depth, measurement_hops
 from control.planning import LeaderPlan, make_plan
 from sim.scenario.config import BOTH_WAY_KINDS, ESTIMATORS, PLANTS, ScenarioError
-from sim.scenario.schema import hops_from_leaders
 
 LAYOUTS = ("lattice", "poisson")
 TEMPLATES = {"point": "paper10.toml", "mujoco": "paper10_mujoco.toml"}
@@ -211,7 +211,7 @@ def hop_depth(n_points: int, followers: NDArray[np.int64], in_nbrs: NDArray[np.i
     """(n_points,) fewest in-neighbour hops from each row to a leader (rows 0..2 are the leaders, depth 0).
     Every follower is reached: the formation's check has passed (``control.formation.delaunay_in_neighbors``
     builds it)."""
-    hops = hops_from_leaders(n_points, np.arange(3), in_nbrs.ravel(), np.repeat(followers, in_nbrs.shape[1]))
+    hops = in_neighbor_depth(n_points, np.arange(3), followers, in_nbrs)
     assert np.isfinite(hops).all(), "a follower no in-neighbour chain reaches from the leaders"
     return hops.astype(np.int64)
 
@@ -261,7 +261,7 @@ def toward_leaders(
     graph of those rows (information flowing from the measured agent to the observer), the farther first
     among equals, then the lower row (module docstring)."""
     observers, targets = _pairs(followers, rows)
-    hops = hops_from_leaders(points.shape[0], np.arange(3), targets, observers)
+    hops = measurement_hops(points.shape[0], np.arange(3), observers, targets)
     dist = np.linalg.norm(points[targets] - points[observers], axis=1)
     order = np.lexsort((targets, -dist, hops[targets], observers))  # by observer, then hops, farther, row
     kept, start = [], 0
@@ -286,21 +286,6 @@ def plan_shrink(plan: LeaderPlan) -> float:
     return float(1.0 / np.linalg.svd(Q, compute_uv=False)[:, -1].min())
 
 
-def clear_chains(
-    n: int,
-    leaders: NDArray[np.int64],
-    observers: NDArray[np.int64],
-    targets: NDArray[np.int64],
-    both_ways: bool = False,
-) -> NDArray[np.bool_]:
-    """(n,) bool: rows with a chain of the given (clear) pairs to a leader; information flows from the measured
-    agent to the observer, and also back for the joint kinds (``both_ways``)."""
-    src, dst = targets, observers
-    if both_ways:
-        src, dst = np.concatenate([src, observers]), np.concatenate([dst, targets])
-    return np.isfinite(hops_from_leaders(n, leaders, src, dst))
-
-
 def clear_sight_chains(
     points: NDArray[np.float64],
     followers: NDArray[np.int64],
@@ -311,7 +296,7 @@ def clear_sight_chains(
     """``rows`` with measurements added until every follower that can have one has a chain of clear pairs (no
     third point within ``sight`` of the segment) to a leader (module docstring); how many were added; and the
     rows of the followers left without such a chain (no clear line of sight to a localised agent among their
-    ``CLEAR_CANDIDATES`` nearest qualifies); ``both_ways`` as :func:`clear_chains`."""
+    ``CLEAR_CANDIDATES`` nearest qualifies); ``both_ways`` as :func:`control.graphs.chained_to_leaders`."""
     n = points.shape[0]
     rows = [list(r) for r in rows]
     observers, targets = _pairs(followers, rows)
@@ -321,7 +306,7 @@ def clear_sight_chains(
     nearest = np.atleast_2d(nearest)[:, 1:]
     added = 0
     while True:
-        anchored = clear_chains(n, np.arange(3), observers[clear], targets[clear], both_ways)
+        anchored = chained_to_leaders(n, np.arange(3), observers[clear], targets[clear], both_ways)
         missing = np.flatnonzero(~anchored[followers])
         c = np.repeat(missing, k)
         j = nearest[missing].ravel()
@@ -415,7 +400,7 @@ def write_generated(path: str | Path, options: GenerateOptions) -> dict[str, Any
     """Write the generated scenario to ``path`` (TOML, atomically, with a comment header); returns its data."""
     import tomli_w
 
-    from sim.runs.atomic import atomic_write
+    from sim.core.atomic import atomic_write
 
     data = generate(options)
     given = ", ".join(f"{k}={v}" for k, v in vars(options).items() if v is not None)

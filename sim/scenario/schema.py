@@ -22,6 +22,8 @@ diffdrive robot, ...) are the functions of :data:`_CROSS_CHECKS`, and live nowhe
 
 from __future__ import annotations
 
+import dataclasses
+
 import difflib
 import math
 import numbers
@@ -35,6 +37,8 @@ from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+
+from control.graphs import chained_to_leaders
 
 from sim.scenario.config import (
     ARENAS,
@@ -599,7 +603,7 @@ def _read_section(data: Mapping[str, Any], name: str, section: _Section, source:
     return section.build(**_read_table(table, section.keys, name, source))
 
 
-def _read_agents(raw: Any, source: str) -> tuple[AgentSpec, ...]:
+def read_agents(raw: Any, source: str) -> tuple[AgentSpec, ...]:
     """Read ``[[agents]]``: per-entry schema, role rules, unique ids, then the two graphs."""
     if not _is_array(raw) or not all(isinstance(a, Mapping) for a in raw):
         raise ScenarioError.at(source, "agents", f"expected {_AGENTS_EXPECTS}, got {_describe(raw)}")
@@ -777,19 +781,6 @@ def _check_filter_noise(data: Mapping[str, Any], sections: Mapping[str, Any], so
             )
 
 
-def hops_from_leaders(n: int, leaders: NDArray[np.int64], src: NDArray[np.int64], dst: NDArray[np.int64]):
-    """(n,) float: fewest hops along the directed edges ``src[e] -> dst[e]`` from any of the ``leaders`` rows to
-    each of ``n`` rows (0 for a leader, inf where none leads). One extra row joined to the leaders is the
-    search's source (``cdcl generate`` measures in-neighbour depth with this, the schema localisability)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import shortest_path
-
-    src = np.concatenate([np.full(leaders.size, n), src])
-    dst = np.concatenate([leaders, dst])
-    graph = coo_matrix((np.ones(src.size), (src, dst)), shape=(n + 1, n + 1)).tocsr()
-    return shortest_path(graph, directed=True, unweighted=True, indices=n)[:n] - 1.0
-
-
 def localizable(agents: tuple[AgentSpec, ...], kind: str) -> NDArray[np.bool_]:
     """(N,) bool in ``agents`` order: the ``kind`` filter can localise the agent from the leaders' GPS.
 
@@ -800,13 +791,10 @@ def localizable(agents: tuple[AgentSpec, ...], kind: str) -> NDArray[np.bool_]:
     observer = np.array([row[a.id] for a in agents for _ in a.measures], dtype=np.int64)
     target = np.array([row[j] for a in agents for j in a.measures], dtype=np.int64)
     leaders = np.array([row[a.id] for a in agents if a.role == "leader"], dtype=np.int64)
-    src, dst = target, observer  # information flows from the measured agent to the observer
-    if kind in BOTH_WAY_KINDS:
-        src, dst = np.concatenate([src, observer]), np.concatenate([dst, target])
-    return np.isfinite(hops_from_leaders(len(agents), leaders, src, dst))
+    return chained_to_leaders(len(agents), leaders, observer, target, kind in BOTH_WAY_KINDS)
 
 
-def _check_localization(agents: tuple[AgentSpec, ...], sections: Mapping[str, Any], source: str) -> None:
+def check_localization(agents: tuple[AgentSpec, ...], sections: Mapping[str, Any], source: str) -> None:
     """Every follower's position must be observable by the filter: a chain of measurements to a leader."""
     kind = sections["estimator"].kind
     if kind == "truth":
@@ -936,10 +924,10 @@ def _parse(data: Any, source: str, path: Path | None, label: str = "<scenario>")
     sections = {name: _read_section(data, name, section, source) for name, section in _SECTIONS.items()}
     if "agents" not in data:
         raise ScenarioError.at(source, "agents", f"missing required key (expected {_AGENTS_EXPECTS})")
-    agents = _read_agents(data["agents"], source)
+    agents = read_agents(data["agents"], source)
     for check in _CROSS_CHECKS:
         check(data, sections, source)
-    _check_localization(agents, sections, source)
+    check_localization(agents, sections, source)
     _check_faults(data, agents, sections, source)
     return Scenario(
         path=path,
@@ -973,6 +961,17 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>", *, path:
         On the first violation of the contract, naming ``source`` and the key.
     """
     return _parse(data, source, path, source)
+
+
+def revise(scenario: Scenario, **changes: Any) -> Scenario:
+    """A copy of ``scenario`` with some fields replaced, validated again like a file.
+
+    For example ``revise(s, time=dataclasses.replace(s.time, travel_time=T))`` for a ``--travel-time``
+    override. The result goes through :func:`parse_scenario`, so an invalid change (a negative travel time,
+    an in-neighbour that does not exist) raises :class:`ScenarioError` instead of running.
+    """
+    changed = dataclasses.replace(scenario, **changes)
+    return parse_scenario(changed.to_dict(), changed.source, path=changed.path)
 
 
 _TOML_LOCATION = re.compile(r"\(at line (\d+), column \d+\)$")

@@ -33,7 +33,7 @@ from sim.episode import run_episode
 from sim.runs.episode import consistency, position_nees
 from sim.runs.journal import Journal
 from sim.scenario import Scenario, parse_scenario
-from sim.scenario.build import RunOptions, Setup
+from sim.compose import RunOptions, Setup
 
 # ----------------------------------------------------------------------------------------------------------
 # One run, as a worker sees it

@@ -12,8 +12,8 @@ import math
 from pathlib import Path
 
 from sim.episode import run_episode
-from sim.runs.atomic import atomic_path
-from sim.scenario.build import RenderOptions, RunOptions, Setup
+from sim.core.atomic import atomic_path
+from sim.compose import RenderOptions, RunOptions, Setup
 from sim.scenario.config import ScenarioError
 
 STILL_SIZE = (1280, 720)  # [px] the default of ``cdcl render``

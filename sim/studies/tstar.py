@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from sim.runs.journal import Journal
-from sim.scenario.build import RunOptions, Setup
+from sim.compose import RunOptions, Setup
 from sim.studies.montecarlo import Feasibility, Job, LocalExecutor, evaluate_candidate, prime
 
 MAX_TRAVEL_TIME = 2000.0  # [s] give up bracketing beyond this: the plan is unsafe at any speed

@@ -36,15 +36,15 @@ from control.geometry import barycentric
 from control.safety import min_separation
 from estimator.consistency import average_bounds, nees
 from estimator.models import wrap_angle
-from sim.runs.atomic import atomic_write
+from sim.core.atomic import atomic_write
 from sim.runs.episode import EpisodeRun, read_run
 from sim.runs.montecarlo import read_montecarlo_run
 from sim.runs.mrclam import MrclamRun, read_mrclam_run
-from sim.viz.colors import agent_colors
+from sim.core.colors import agent_colors
 
 FIGSIZE = (8.0, 6.0)  # [in]
 DPI = 120  # so every figure is 960 x 720 pixels
-# colour of agent row k: sim.viz.colors.agent_colors, the same as on the recording's map and in its plots
+# colour of agent row k: sim.core.colors.agent_colors, the same as on the recording's map and in its plots
 THRESHOLD = {"color": "tab:red", "linestyle": "--", "linewidth": 1.2}
 
 

@@ -9,7 +9,7 @@ is how Rerun draws trails without resending the whole path at every step.
 Entity paths (the contract of issue 5):
 
 - the map is shown x right and y up: a static mirror transform at ``world`` (:data:`WORLD_UP`);
-- ``world/agents/true`` ε-disks in each agent's colour (``sim.viz.colors.agent_colors``, the same in every
+- ``world/agents/true`` ε-disks in each agent's colour (``sim.core.colors.agent_colors``, the same in every
   plot), labelled by id; ``world/agents/leaders`` a red halo under each leader; ``world/agents/estimated``;
 - ``world/paths/{true,estimated,desired}`` one segment per agent and step (a growing strip in the viewer);
 - ``world/leading_triangle/{actual,desired}``;
@@ -70,14 +70,14 @@ from numpy.typing import NDArray
 
 from estimator.consistency import average_bounds, nees
 from estimator.models import wrap_angle
-from sim import CdclError
+from sim.core.errors import CdclError
 from sim.episode import EpisodeResult
-from sim.runs.atomic import atomic_path
+from sim.core.atomic import atomic_path
 from sim.runs.mrclam import MrclamRun, read_mrclam_run
-from sim.scenario.build import Setup, localization_pairs
+from sim.compose import Setup, localization_pairs
 from sim.scenario.config import ELLIPSE_SCALE as _ELLIPSE_SCALE
 from sim.sensors.range_azimuth import segment_blocked
-from sim.viz.colors import LEADER, agent_colors
+from sim.core.colors import LEADER, agent_colors
 
 CHI2_2DOF_95 = 5.991  # 95% quantile of the chi-square distribution with 2 degrees of freedom
 ELLIPSE_POINTS = 21  # vertices of a covariance ellipse, the first repeated at the end (closed strip)
@@ -295,7 +295,7 @@ class Context:
 
     @property
     def colors(self) -> NDArray[np.uint8]:
-        """(N, 3) each agent's colour (``sim.viz.colors.agent_colors``), in row order."""
+        """(N, 3) each agent's colour (``sim.core.colors.agent_colors``), in row order."""
         return agent_colors(self.ids.size)
 
     def columns(self, steps: NDArray[np.int64]) -> list[rr.TimeColumn]:
@@ -999,7 +999,7 @@ def record_episode(
     summary : mapping
         The run's ``summary.json`` record (``sim.runs.episode.summarize``).
     measured : (K, M) bool, optional
-        Which localization pair (``sim.scenario.build.localization_pairs`` rows) delivered a measurement at each
+        Which localization pair (``sim.compose.localization_pairs`` rows) delivered a measurement at each
         step; reconstructed from the scenario when None (:func:`measurement_mask`).
     lidar : mapping agent id -> (K, R, 2) float, [m], optional
         World-frame lidar hit points, NaN rows where a ray hit nothing.

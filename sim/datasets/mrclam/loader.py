@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from estimator.models import wrap_angle
-from sim import CdclError
+from sim.core.errors import CdclError
 
 ROBOT_IDS = (1, 2, 3, 4, 5)
 LANDMARK_IDS = tuple(range(6, 21))

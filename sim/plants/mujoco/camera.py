@@ -7,7 +7,7 @@ therefore do not include rendering; its cost is reported separately (``summary.j
 
 The OpenGL context is made when a :class:`Film` is made, before the loop starts, so a machine without a
 working backend fails at once (:class:`RenderError`, one line naming the ``MUJOCO_GL`` backend tried)
-instead of after the simulation. ``sim/__init__.py`` sets ``MUJOCO_GL=egl`` unless the user chose one.
+instead of after the simulation. The command line (``sim/cli.py``) sets ``MUJOCO_GL=egl`` unless the user chose one; a library user sets it.
 
 Camera model (:class:`CameraPose`): MuJoCo's free camera, looking at ``lookat`` from ``distance`` along
 ``forward = (cos e cos a, cos e sin a, sin e)`` (azimuth a, elevation e), with the vertical field of view
@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from sim import CdclError
+from sim.core.errors import CdclError
 from sim.plants.mujoco.physics import Physics
 from sim.plants.mujoco.scene import LABEL_GROUP
 

@@ -13,7 +13,7 @@ lidar's paths in numpy, which then do not import numba (the split-CI estimators'
 ``estimator/split_ci_kernel.py``, is not governed by this switch: it is always compiled). Being the
 environment's, the choice reaches the local worker processes of ``cdcl tstar`` and ``cdcl montecarlo`` too,
 but not Dask workers on other machines (``--scheduler``), which read their own. Any other value is refused
-before a run starts (``check_environment``, called by ``sim.scenario.build.check_run_size``: one line,
+before a run starts (``check_environment``, called by ``sim.compose.check_run_size``: one line,
 exit 2). In Python, ``ENABLED`` may also be set directly, before the plant and the lidar are built; that
 reaches this process only.
 

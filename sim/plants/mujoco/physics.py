@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 from estimator.diffdrive import DiffDriveGeometry
 from sim.plants.mujoco import compiled
 from sim.plants.mujoco.scene import robot_prefix
-from sim.scenario.config import ROBOTS
+from sim.plants.mujoco.config import ROBOTS
 
 
 class Physics:

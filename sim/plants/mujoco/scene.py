@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.scenario.config import ARENAS, ROBOTS
+from sim.plants.mujoco.config import ARENAS, ROBOTS
 
 MODELS = Path(__file__).resolve().parents[3] / "models"
 
@@ -64,7 +64,7 @@ def compose_scene(
     physics_rate_hz : float
         Physics rate; the timestep is its inverse, in seconds.
     rgba : (N, 4) float, optional
-        Colour (0-1) of each robot's chassis, e.g. by role (``sim.viz.colors.role_rgba``); the model's own
+        Colour (0-1) of each robot's chassis, e.g. by role (``sim.core.colors.role_rgba``); the model's own
         when None.
 
     Every robot carries a site named by its id (``"7"``, group :data:`LABEL_GROUP`: a white dot, no mass,

@@ -1,6 +1,6 @@
 """The roles' colours, shared by the map (``sim/viz/recording.py``), the figures and the MuJoCo scene.
 
-Dependency-free on purpose: the scene (``sim/scenario/build.py`` hands it to the MuJoCo plant) imports it
+Dependency-free on purpose: the scene (``sim/compose/`` hands it to the MuJoCo plant) imports it
 without importing rerun or matplotlib. RGB, 0-255.
 """
 

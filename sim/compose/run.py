@@ -1,0 +1,301 @@
+"""What a resolved run is: its formation and plan (:class:`Setup`), its choices (:class:`RunOptions`), and the
+bounds checked before it starts.
+
+``sim/compose/components.py`` turns these into the plant, sensors and estimator. The pure packages' errors
+(``FormationError``, ``PlanningError``) become :class:`ScenarioError` here, naming the file and key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.formation import Formation, FormationError
+from control.planning import LeaderPlan, PlanningError, make_plan
+from sim.scenario.config import RENDER_RATE_HZ, RENDER_SIZE, Scenario, ScenarioError
+from sim.scenario.schema import revise
+
+
+def build_formation(scenario: Scenario) -> Formation:
+    """The scenario's formation; a violated assumption becomes a ScenarioError naming file and key."""
+    try:
+        return Formation(
+            ids=scenario.ids,
+            reference=scenario.positions,
+            leader_ids=tuple(int(i) for i in scenario.leader_ids),
+            in_neighbors={a.id: a.in_neighbors for a in scenario.agents if a.role == "follower"},
+        )
+    except FormationError as err:
+        agent = next((a for a in scenario.agents if a.id == err.agent_id), None)
+        key = "agents" if agent is None else f"agents[{agent.index}]"
+        if err.field and agent is not None:
+            key += f".{err.field}"
+        raise ScenarioError(f"{scenario.source}: {key}: {err}") from None
+
+
+@dataclass(frozen=True)
+class Setup:
+    """A scenario made ready to run: its formation and leader plan.
+
+    Attributes
+    ----------
+    scenario : Scenario
+    formation : Formation
+    plan : LeaderPlan
+        The leaders' plan at the scenario's travel time; ``plan_for(T)`` rescales it.
+    """
+
+    scenario: Scenario
+    formation: Formation
+    plan: LeaderPlan
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> Setup:
+        formation = build_formation(scenario)
+        start = formation.reference[formation.leader_index]
+        try:
+            plan = make_plan(
+                scenario.leaders.trajectory,
+                start,
+                scenario.leaders.final_positions,
+                scenario.time.travel_time,
+            )
+        except PlanningError as err:
+            raise ScenarioError(f"{scenario.source}: leaders: {err}") from None
+        return cls(scenario, formation, plan)
+
+    def plan_for(self, travel_time: float | None) -> LeaderPlan:
+        """The plan time-scaled to ``travel_time`` [s] (the scenario's when None); no re-solve."""
+        if travel_time is None or travel_time == self.plan.travel_time:
+            return self.plan
+        if not travel_time > 0:
+            raise ValueError(f"travel time must be > 0, got {travel_time}")
+        return self.plan.with_travel_time(float(travel_time))
+
+
+@dataclass(frozen=True)
+class RenderOptions:
+    """Camera views of a MuJoCo run: ``rate_hz`` frames per simulated second per camera, ``width`` x
+    ``height`` pixels, the chase camera behind agent ``follow_id`` (None: the first follower); which
+    ``cameras``, their ``encoding`` (JPEG or PNG) and whether to draw ``shadows`` (``sim/plants/mujoco/camera.py``)."""
+
+    rate_hz: float = RENDER_RATE_HZ
+    width: int = RENDER_SIZE[0]
+    height: int = RENDER_SIZE[1]
+    follow_id: int | None = None
+    cameras: tuple[str, ...] = ("top", "chase")
+    encoding: str = "JPEG"
+    shadows: bool = False
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Choices of one run, overriding the scenario's where given.
+
+    Attributes
+    ----------
+    seed : int or numpy.random.SeedSequence
+        Root of all randomness of the run (plant, sensors and estimator each get a child stream).
+    plant, estimator : str or None
+        Plant kind and estimator kind; None takes the scenario's.
+    noise : bool
+        False switches off process and measurement noise (the paper's noise-free case).
+    travel_time : float or None
+        Travel time T in seconds; None takes the scenario's.
+    feedforward : bool
+        Add the plan's acceleration to the leaders' law (the paper has none).
+    record_lidar : bool
+        Keep every lidar scan's world-frame hit points (MuJoCo plant), for the recording.
+    duration : float or None
+        Stop after this simulated time [s] instead of at ``travel_time + settle_time`` (short episodes).
+    render : RenderOptions or None
+        Record camera views of the MuJoCo scene (``sim/plants/mujoco/camera.py``); None: no rendering.
+    progress : bool
+        A progress bar on stderr (a terminal only) when the episode turns out to take over 2 s.
+    """
+
+    seed: int | np.random.SeedSequence = 0
+    plant: str | None = None
+    estimator: str | None = None
+    noise: bool = True
+    travel_time: float | None = None
+    feedforward: bool = False
+    record_lidar: bool = False
+    duration: float | None = None
+    render: RenderOptions | None = None
+    progress: bool = False
+
+    def resolved(self, scenario: Scenario) -> RunOptions:
+        return dataclasses.replace(
+            self,
+            plant=self.plant or scenario.plant.kind,
+            estimator=self.estimator or scenario.estimator.kind,
+            travel_time=self.travel_time or scenario.time.travel_time,
+        )
+
+
+# Bounds on one run's size, checked before it starts (cdcl run, tstar, montecarlo, check); each can be raised
+# with its environment variable.
+RUN_LIMITS = {"steps": ("CDCL_MAX_STEPS", 10_000_000), "agents": ("CDCL_MAX_AGENTS", 5_000),
+              "memory_gb": ("CDCL_MAX_MEMORY_GB", 8.0)}  # fmt: skip
+BYTES_PER_AGENT_STEP = 8 * (7 * 2 + 4)  # r, v, r_hat, v_hat, r_ht, v_ht, u (2 floats each) and P (4)
+LIDAR_BYTES_PER_RAY = 4 * 2  # float32 (x, y) hit points, when a recording keeps the scans
+
+
+def run_limit(name: str) -> float:
+    """The limit ``name`` of :data:`RUN_LIMITS`, from its environment variable when set."""
+    var, default = RUN_LIMITS[name]
+    text = os.environ.get(var)
+    if text is None:
+        return default
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0:
+        raise ScenarioError(f"environment variable {var}={text!r}: expected a positive number")
+    return value
+
+
+def step_count(span: float, dt: float) -> int:
+    """Samples of a run lasting ``span`` [s] at step ``dt`` [s]: times 0, dt, ..., round(span / dt) dt.
+
+    The one definition of a run's length in steps (the loop, the size check, the broadcast horizon and
+    ``cdcl render`` all use it). A span beyond 1e18 steps counts as 1e18 + 1, over every limit."""
+    ratio = span / dt
+    if not ratio < 1e18:  # also inf and NaN: the size check refuses them
+        return 10**18 + 1
+    return int(round(ratio)) + 1
+
+
+def run_span(scenario: Scenario, options: RunOptions) -> float:
+    """Simulated time [s] of a run: travel plus settle time, or ``options.duration`` when shorter."""
+    travel = float(options.travel_time or scenario.time.travel_time)
+    span = travel + scenario.time.settle_time
+    return span if options.duration is None else min(options.duration, span)
+
+
+def run_size(setup: Setup, options: RunOptions) -> tuple[int, int, float]:
+    """Steps, agents and the predicted memory [bytes] of the arrays one run keeps."""
+    scenario = setup.scenario
+    steps = step_count(run_span(scenario, options), scenario.time.dt)
+    n = setup.formation.n_agents
+    per_step = n * BYTES_PER_AGENT_STEP
+    if options.record_lidar and (options.plant or scenario.plant.kind) == "mujoco":
+        per_step += n * scenario.plant.lidar_rays * LIDAR_BYTES_PER_RAY
+    return steps, n, float(steps) * per_step
+
+
+def check_run_size(setup: Setup, options: RunOptions, source: str | None = None) -> None:
+    """Refuse (ScenarioError, one line) a run whose steps, agents or memory exceed :data:`RUN_LIMITS`, or that
+    the environment's ``CDCL_COMPILED`` switch cannot run (``sim.plants.mujoco.compiled``).
+
+    ``source`` names where the travel time came from for the message (a flag such as ``--travel-time``);
+    by default the scenario file's ``time.travel_time``.
+    """
+    from sim.plants.mujoco import compiled  # the switch alone: it imports neither mujoco nor numba
+
+    if (message := compiled.check_environment()) is not None:
+        raise ScenarioError(message)
+    scenario = setup.scenario
+    steps, n, size = run_size(setup, options)
+    where = source or f"{scenario.source}: time.travel_time"
+    travel = float(options.travel_time or scenario.time.travel_time)
+    what = f"{where}: a run of {travel:g} s (plus {scenario.time.settle_time:g} s settle) at dt {scenario.time.dt:g} s"
+    if steps > run_limit("steps"):
+        var = RUN_LIMITS["steps"][0]
+        limit = run_limit("steps")
+        raise ScenarioError(f"{what} is {steps:.3g} steps, over the limit of {limit:.3g} (set {var} to raise it)")
+    if n > run_limit("agents"):
+        var = RUN_LIMITS["agents"][0]
+        limit = run_limit("agents")
+        raise ScenarioError(f"{scenario.source}: {n} agents, over the limit of {limit:g} (set {var} to raise it)")
+    if size > run_limit("memory_gb") * 1e9:
+        var = RUN_LIMITS["memory_gb"][0]
+        raise ScenarioError(
+            f"{what} keeps about {size / 1e9:.3g} GB of arrays ({steps:.3g} steps of {n} agents), over the limit of "
+            f"{run_limit('memory_gb'):g} GB (set {var} to raise it)"
+        )
+
+
+def run_scenario(scenario: Scenario, options: RunOptions) -> Scenario:
+    """The scenario with the run's plant kind, estimator kind and travel time, validated again by the schema.
+
+    An override must meet every rule a file would (rates that divide ``dt`` on MuJoCo, the unicycle model's
+    robot, a filter's noise model, fault times within the run), so the overrides go through the schema's
+    cross-key rules rather than being checked again here. Without an override the scenario itself is returned.
+    """
+    plant = options.plant or scenario.plant.kind
+    estimator = options.estimator or scenario.estimator.kind
+    travel = float(options.travel_time or scenario.time.travel_time)
+    if (plant, estimator, travel) == (scenario.plant.kind, scenario.estimator.kind, scenario.time.travel_time):
+        return scenario
+    return revise(
+        scenario,
+        plant=dataclasses.replace(scenario.plant, kind=plant),
+        estimator=dataclasses.replace(scenario.estimator, kind=estimator),
+        time=dataclasses.replace(scenario.time, travel_time=travel),
+    )
+
+
+@dataclass(frozen=True)
+class ResolvedRun:
+    """One run with every override applied, built once (:func:`resolve`) and handed to every factory.
+
+    Attributes
+    ----------
+    setup : Setup
+        The scenario file's formation and plan (overrides change neither the agents nor the plan's shape).
+    scenario : Scenario
+        The scenario with the run's plant, estimator and travel time (:func:`run_scenario`), validated.
+    options : RunOptions
+        The run's choices, resolved: ``plant``, ``estimator`` and ``travel_time`` are never None.
+    plan : LeaderPlan
+        The leaders' plan at the run's travel time (the file's plan, time-scaled: no re-solve).
+    steps : int
+        Samples of the run (:func:`step_count` of :func:`run_span`).
+    """
+
+    setup: Setup
+    scenario: Scenario
+    options: RunOptions
+    plan: LeaderPlan
+    steps: int
+
+    @property
+    def formation(self) -> Formation:
+        return self.setup.formation
+
+    @property
+    def dt(self) -> float:
+        """Control step [s]."""
+        return self.scenario.time.dt
+
+    def times(self) -> NDArray[np.float64]:
+        """(steps,) sample times [s]: 0, dt, ..."""
+        return self.dt * np.arange(self.steps)
+
+
+def resolve(setup: Setup, options: RunOptions | None = None) -> ResolvedRun:
+    """``setup`` with ``options`` applied: the one place a run's overrides, plan and length are worked out.
+
+    Raises
+    ------
+    ScenarioError
+        When an override breaks a rule of the schema.
+    """
+    options = (options or RunOptions()).resolved(setup.scenario)
+    scenario = run_scenario(setup.scenario, options)
+    plan = setup.plan_for(options.travel_time)
+    return ResolvedRun(setup, scenario, options, plan, step_count(run_span(scenario, options), scenario.time.dt))
+
+
+def localization_pairs(setup: Setup) -> NDArray[np.int64]:
+    """(M, 2) int: ``(observer row, target row)`` of every edge of the scenario's localization graph."""
+    row = {int(i): k for k, i in enumerate(setup.formation.ids)}
+    pairs = [(row[a.id], row[j]) for a in setup.scenario.agents for j in a.measures]
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
