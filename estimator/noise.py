@@ -8,6 +8,7 @@ arguments, and the scenario's ``[noise]`` and ``[estimator]`` sections become on
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 
@@ -50,12 +51,12 @@ class NoiseModel:
     def __post_init__(self) -> None:
         for name in ("process_accel_std", "range_std", "azimuth_std", "gps_std", "compass_std"):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+            if not (isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         for name in ("initial_position_std", "initial_velocity_std", "initial_heading_std"):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            if not (isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
         p = self.gate_probability
-        if p is not None and not (isinstance(p, int | float) and 0 < p < 1):
+        if p is not None and not (isinstance(p, numbers.Real) and not isinstance(p, bool) and 0 < p < 1):
             raise ValueError(f"gate_probability must be in (0, 1) or None, got {p!r}")
