@@ -22,10 +22,10 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from estimator.consistency import average_bounds  # noqa: E402
+from sim.compose import RunOptions, Setup  # noqa: E402
 from sim.episode import run_episode  # noqa: E402
 from sim.runs.episode import position_nees  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
-from sim.compose import RunOptions, Setup  # noqa: E402
 
 KINDS = ("joint", "decentralized", "ci", "joint_sparse", "naive")
 

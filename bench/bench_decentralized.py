@@ -27,6 +27,7 @@ from estimator import models  # noqa: E402
 from estimator.base import InitialState, Motion  # noqa: E402
 from estimator.double_integrator import CooperativeEKF  # noqa: E402
 from estimator.measurements import Measurements, RangeAzimuth  # noqa: E402
+from estimator.noise import NoiseModel  # noqa: E402
 from estimator.split_ci import SplitCIFollowers  # noqa: E402
 
 DT, SIGMA_A, RANGE_STD, AZIMUTH_STD = 0.1, 0.5, 0.03, 0.01
@@ -48,9 +49,11 @@ def team(n: int, seed: int = 0):
 
 def make(kind: str, n: int, leaders, followers, pairs):
     common = dict(
-        n_agents=n, leader_index=leaders, follower_index=followers, dt=DT, process_accel_std=SIGMA_A,
-        range_std=RANGE_STD, azimuth_std=AZIMUTH_STD, gps_std=0.0, compass_std=0.0, initial_position_std=0.1,
-        initial_velocity_std=0.05, gate_probability=0.9999,
+        n_agents=n, leader_index=leaders, follower_index=followers, dt=DT,
+        noise=NoiseModel(
+            process_accel_std=SIGMA_A, range_std=RANGE_STD, azimuth_std=AZIMUTH_STD, gps_std=0.0, compass_std=0.0,
+            initial_position_std=0.1, initial_velocity_std=0.05, gate_probability=0.9999,
+        ),
     )  # fmt: skip
     if kind in ("decentralized", "ci"):
         return SplitCIFollowers(kind, **common)

@@ -18,10 +18,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sim.scenario.schema import revise
+from sim.compose import RunOptions, Setup  # noqa: E402
 from sim.episode import run_episode  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
-from sim.compose import RunOptions, Setup  # noqa: E402
+from sim.scenario.schema import revise  # noqa: E402
 
 EPISODE_TARGET_S = 0.010
 MEMORY_TARGET_MB = 200.0

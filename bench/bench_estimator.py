@@ -37,6 +37,7 @@ from estimator.base import InitialState, Motion  # noqa: E402
 from estimator.consistency import average_bounds, follower_nees
 from estimator.double_integrator import CooperativeEKF
 from estimator.measurements import Measurements, RangeAzimuth
+from estimator.noise import NoiseModel
 
 DT = 0.1  # [s]
 STEPS = 1000
@@ -95,15 +96,18 @@ def simulate(rng: np.random.Generator, steps: int) -> Scene:
 
 
 def new_filter(kind: str, truncation: str = "conservative", **kwargs) -> CooperativeEKF:
+    """``kwargs``: NoiseModel fields that replace the defaults below."""
     options = dict(
         gps_std=0.0, compass_std=0.0, gate_probability=0.9999
     )  # exact GPS anchors; the scenario's default gate
     options.update(kwargs)
-    return CooperativeEKF(
-        kind, n_agents=10, leader_index=LEADERS, follower_index=FOLLOWERS, dt=DT,
+    noise = NoiseModel(
         process_accel_std=SIGMA_ACCEL, range_std=RANGE_STD, azimuth_std=AZIMUTH_STD,
-        initial_position_std=INITIAL_POSITION_STD, initial_velocity_std=INITIAL_VELOCITY_STD,
-        measures=MEASURES, truncation=truncation, **options,
+        initial_position_std=INITIAL_POSITION_STD, initial_velocity_std=INITIAL_VELOCITY_STD, **options,
+    )  # fmt: skip
+    return CooperativeEKF(
+        kind, n_agents=10, leader_index=LEADERS, follower_index=FOLLOWERS, dt=DT, noise=noise,
+        measures=MEASURES, truncation=truncation,
     )  # fmt: skip
 
 

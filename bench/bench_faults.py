@@ -24,9 +24,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from sim.compose import RunOptions, Setup  # noqa: E402
 from sim.episode import run_episode  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
-from sim.compose import RunOptions, Setup  # noqa: E402
 from sim.scenario.schema import parse_scenario  # noqa: E402
 
 PAPER10 = {

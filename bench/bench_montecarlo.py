@@ -21,8 +21,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import sim  # noqa: E402,F401  (single-threaded BLAS before numpy)
-from sim.scenario import load_scenario  # noqa: E402
 from sim.compose import RunOptions, Setup  # noqa: E402
+from sim.scenario import load_scenario  # noqa: E402
 from sim.studies.montecarlo import LocalExecutor, monte_carlo  # noqa: E402
 
 OPTIONS = RunOptions(seed=1, estimator="joint", noise=True, travel_time=20.0)

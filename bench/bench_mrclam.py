@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+from estimator import registry  # noqa: E402
 from sim.datasets.mrclam import calibration, loader, replay  # noqa: E402
 
 DATASET7 = ROOT.parent / "shared" / "data" / "mrclam" / "MRCLAM_Dataset7"
@@ -29,7 +30,7 @@ FULL_TARGET_S = 30.0
 
 def full_runs(path: Path) -> None:
     print("1. full dataset, all measurements (wall time includes loading the folder)")
-    for estimator in replay.ESTIMATORS:
+    for estimator in registry.pose_filter_names():
         t = time.perf_counter()
         s = replay.run_mrclam(path, estimator, "all", keep_arrays=False).summary
         wall = time.perf_counter() - t
@@ -41,7 +42,7 @@ def table(data: loader.Dataset) -> None:
     print("2. first 600 s (scored window)")
     print(f"   {'estimator':13s} {'measurements':13s} {'mean RMSE':>9s}   per robot 1..5 [m]"
           f"{'':14s} {'heading':>7s} {'ANEES':>6s} {'used':>6s} {'gated':>5s}")  # fmt: skip
-    for estimator in replay.ESTIMATORS:
+    for estimator in registry.pose_filter_names():
         configs = [("all", None), ("landmarks", None), ("robots", 1), ("robots", None)]
         if estimator == "odometry":
             configs = [("all", None)]

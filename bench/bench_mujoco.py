@@ -31,10 +31,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from sim.compose import Setup  # noqa: E402
 from sim.plants.mujoco.plant import MujocoPlant  # noqa: E402
 from sim.scenario import PlantConfig, load_scenario  # noqa: E402
-from sim.compose import Setup  # noqa: E402
-from sim.sensors.lidar import Lidar, LidarSensor, detect_robots  # noqa: E402
+from sim.sensors.lidar import LidarSensor  # noqa: E402
+from sim.sensors.lidar_detection import detect_robots  # noqa: E402
+from sim.sensors.lidar_rays import Lidar  # noqa: E402
 
 DT = 0.1  # [s]
 DURATION = 27.0  # [s] paper10's 12 s travel + 15 s settle

@@ -27,10 +27,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import sim  # noqa: E402,F401  (single-threaded BLAS before numpy)
+from sim.compose import RunOptions, Setup  # noqa: E402
 from sim.episode import run_episode  # noqa: E402
 from sim.runs.episode import summarize  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
-from sim.compose import RunOptions, Setup  # noqa: E402
 
 OPTIONS = RunOptions(seed=0, estimator="joint", travel_time=30.0)
 

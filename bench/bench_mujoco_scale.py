@@ -5,7 +5,7 @@
 Printed:
 
 - lidar per scan, per robot, on jittered 3-m lattices of N = 10, 100 and 1,000 ``omni`` robots (360 rays,
-  20 m): the culled scan against nearby scenes (``sim/sensors/lidar.py``), the culled scan of the graph's
+  20 m): the culled scan against nearby scenes (``sim/sensors/lidar_rays.py``), the culled scan of the graph's
   pairs only (each robot measuring everything within 4.5 m, what ``LidarSensor`` casts) and, up to 100
   robots, the full ring in the composed scene; each the best of a few repeats;
 - ``cdcl run`` of generated lattices (``cdcl generate --followers F --plant mujoco --sensing-range 4.5``,
@@ -36,13 +36,13 @@ sys.path.insert(0, str(ROOT))
 
 import sim  # noqa: E402,F401  (single-threaded BLAS before numpy)
 from bench.bench_mujoco_episode import timed_physics  # noqa: E402
+from sim.compose import RunOptions, Setup, make_components, resolve  # noqa: E402
 from sim.episode import run_episode  # noqa: E402
 from sim.plants.mujoco.plant import MujocoPlant  # noqa: E402
 from sim.runs.episode import summarize  # noqa: E402
 from sim.scenario import PlantConfig, load_scenario  # noqa: E402
-from sim.compose import RunOptions, Setup, make_components  # noqa: E402
 from sim.scenario.generate import GenerateOptions, write_generated  # noqa: E402
-from sim.sensors.lidar import Lidar  # noqa: E402
+from sim.sensors.lidar_rays import Lidar  # noqa: E402
 
 RAYS, MAX_RANGE = PlantConfig().lidar_rays, PlantConfig().lidar_max_range
 SENSING_RANGE = 4.5  # [m] 1.5 lattice spacings: every first-ring neighbour
@@ -92,9 +92,8 @@ def episode(followers: int, physics_rate_hz: float, robot: str = "diffdrive", du
     setup = Setup.from_scenario(load_scenario(path))
     options = RunOptions(seed=0, duration=duration)
     c0 = time.process_time()  # the CPU time of the set-up, measured alone, is taken off the run's
-    resolved = options.resolved(setup.scenario)
     r0 = setup.formation.reference
-    make_components(setup, resolved, r0, 0 * r0, np.random.default_rng(0), np.random.default_rng(1))
+    make_components(resolve(setup, options), r0, 0 * r0, np.random.default_rng(0), np.random.default_rng(1))
     setup_cpu = time.process_time() - c0
     c0 = time.process_time()
     with timed_physics() as physics_s:

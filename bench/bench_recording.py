@@ -28,11 +28,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sim.episode import run_episode  # noqa: E402
+from sim.compose import RunOptions, Setup  # noqa: E402
 from sim.core.atomic import write_json  # noqa: E402
+from sim.episode import run_episode  # noqa: E402
 from sim.runs.episode import summarize, write_trajectory  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
-from sim.compose import RunOptions, Setup  # noqa: E402
 
 TARGET_RATIO = 1.25  # recording may add at most 25% to an episode's wall time (issue 5)
 TARGET_1000_MB = 100.0  # a recording of 1,000 agents stays under this (issue 13)
@@ -62,6 +62,7 @@ def paper10(args: argparse.Namespace) -> None:
     import sim.viz.recording as recording
 
     import_s = time.perf_counter() - start
+    import sim.viz.viewer as viewer  # record_in_background (after the timed import: rerun is loaded by then)
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
@@ -94,7 +95,7 @@ def paper10(args: argparse.Namespace) -> None:
             write_trajectory(out / "trajectory.npz", setup, result)
             write_json(out / "summary.json", summary)
             middle = time.perf_counter()
-            pending = recording.record_in_background(out / "run.rrd", setup, result, summary)
+            pending = viewer.record_in_background(out / "run.rrd", setup, result, summary)
             write_trajectory(out / "trajectory.npz", setup, result)
             write_json(out / "summary.json", summary)
             pending.result()

@@ -18,10 +18,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from sim.compose import RenderOptions, RunOptions, Setup  # noqa: E402
 from sim.episode import run_episode  # noqa: E402
 from sim.runs.episode import summarize  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
-from sim.compose import RenderOptions, RunOptions, Setup  # noqa: E402
 from sim.viz.recording import record_episode  # noqa: E402
 
 SIZE_TARGET_MB = 30.0

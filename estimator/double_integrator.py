@@ -116,6 +116,7 @@ from estimator.base import Estimate, InitialState, Motion
 from estimator.covariance import drop_blocks_conservatively, gate_threshold, nis_2d
 from estimator.leaders import LeaderTracker
 from estimator.measurements import Measurements
+from estimator.noise import NoiseModel
 
 KINDS = ("joint", "joint_sparse", "naive")
 TRUNCATIONS = ("conservative", "plain")
@@ -155,22 +156,21 @@ class CooperativeEKF:
     dt : float
         Nominal sample time, in seconds (``predict`` takes its own ``dt``; this one sets F for the observer
         check before the first predict).
-    process_accel_std : float
-        σ of the acceleration disturbance on each axis, in m/s².
-    range_std : float
-        Range noise standard deviation, in m (for ``measurement_model="relative_position"``: the noise on
-        each axis of the relative position, in m).
-    azimuth_std : float
-        Azimuth noise standard deviation, in rad (unused by the relative-position model).
-    gps_std : float
-        Leaders' GPS position noise on each axis, in m (0: exact).
-    compass_std : float
-        Standard deviation of the observer's heading reading added to every world-frame azimuth it reports
-        in a scan, in rad (0: no compass error; see the module docstring).
-    initial_position_std, initial_velocity_std : float
-        Square roots of the diagonal of P0, in m and m/s (> 0).
-    gate_probability : float or None
-        Probability of the chi-square(2) gate on each measurement's NIS, in (0, 1); None disables gating.
+    noise : NoiseModel
+        What the filter assumes (SI units); it reads:
+
+        - ``process_accel_std``: σ of the acceleration disturbance on each axis, in m/s².
+        - ``range_std``: range noise standard deviation, in m (> 0; for
+          ``measurement_model="relative_position"``: the noise on each axis of the relative position, in m).
+        - ``azimuth_std``: azimuth noise standard deviation, in rad (unused by the relative-position model).
+        - ``gps_std``: leaders' GPS position noise on each axis, in m (0: exact).
+        - ``compass_std``: standard deviation of the observer's heading reading added to every world-frame
+          azimuth it reports in a scan, in rad (0: no compass error; see the module docstring).
+        - ``initial_position_std``, ``initial_velocity_std``: square roots of the diagonal of P0, in m and m/s.
+        - ``gate_probability``: probability of the chi-square(2) gate on each measurement's NIS, in (0, 1);
+          None disables gating.
+
+        ``initial_heading_std`` is unused (no heading in this state).
     measures : mapping of int to sequence of int, optional
         The localization graph, observer row -> target rows. Required by ``joint_sparse`` (it fixes which
         cross-covariances are kept), ignored by the other kinds.
@@ -228,14 +228,7 @@ class CooperativeEKF:
         leader_index: Sequence[int],
         follower_index: Sequence[int],
         dt: float,
-        process_accel_std: float,
-        range_std: float,
-        azimuth_std: float,
-        gps_std: float,
-        compass_std: float,
-        initial_position_std: float,
-        initial_velocity_std: float,
-        gate_probability: float | None,
+        noise: NoiseModel,
         measures: Mapping[int, Sequence[int]] | None = None,
         truncation: str = "conservative",
         measurement_model: str = "range_azimuth",
@@ -263,21 +256,21 @@ class CooperativeEKF:
         self.truncation = truncation
         self.measurement_model = measurement_model
         self._dt = models.positive(dt, "dt")
-        self._sigma_accel = models.positive(process_accel_std, "process_accel_std", allow_zero=True)
-        range_std = models.positive(range_std, "range_std")
+        self._sigma_accel = models.positive(noise.process_accel_std, "process_accel_std", allow_zero=True)
+        range_std = models.positive(noise.range_std, "range_std")
         if measurement_model == "range_azimuth":
-            self.R = np.diag([range_std**2, models.positive(azimuth_std, "azimuth_std") ** 2])
+            self.R = np.diag([range_std**2, models.positive(noise.azimuth_std, "azimuth_std") ** 2])
             self._linearized, self._residual = models.range_azimuth_linearized, models.range_azimuth_residual
         else:
             self.R = range_std**2 * np.eye(2)
             self._linearized, self._residual = models.relative_position_linearized, np.subtract
-        self.gps_std = models.positive(gps_std, "gps_std", allow_zero=True)
+        self.gps_std = models.positive(noise.gps_std, "gps_std", allow_zero=True)
         self._gps_cov = self.gps_std**2 * np.eye(2)
-        self.compass_std = models.positive(compass_std, "compass_std", allow_zero=True)
+        self.compass_std = models.positive(noise.compass_std, "compass_std", allow_zero=True)
         if self.compass_std > 0 and (update_method != "batch" or measurement_model != "range_azimuth"):
             raise ValueError("compass_std > 0 needs update_method='batch' and measurement_model='range_azimuth'")
-        sp = models.positive(initial_position_std, "initial_position_std")
-        sv = models.positive(initial_velocity_std, "initial_velocity_std")
+        sp = models.positive(noise.initial_position_std, "initial_position_std")
+        sv = models.positive(noise.initial_velocity_std, "initial_velocity_std")
         self.leaders = LeaderTracker(
             self.leader_index.size,
             process_accel_std=self._sigma_accel,
@@ -288,7 +281,7 @@ class CooperativeEKF:
         n_f = self.follower_index.size
         self.n = _STATE * n_f
         self._P0_diag = np.tile([sp**2, sp**2, sv**2, sv**2], n_f)  # P0, cross-covariances zero
-        self.gate_threshold = gate_threshold(gate_probability)
+        self.gate_threshold = gate_threshold(noise.gate_probability)
 
         # Column offset of each agent's position in the stacked state; -1 for a leader (not estimated).
         self._col = np.full(self.n_agents, -1, dtype=np.int64)

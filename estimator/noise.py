@@ -49,13 +49,16 @@ class NoiseModel:
     gate_probability: float | None = None
 
     def __post_init__(self) -> None:
+        def real(x: object) -> bool:
+            return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
+
         for name in ("process_accel_std", "range_std", "azimuth_std", "gps_std", "compass_std"):
             value = getattr(self, name)
-            if not (isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value) and value >= 0):
+            if not (real(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         for name in ("initial_position_std", "initial_velocity_std", "initial_heading_std"):
             value = getattr(self, name)
-            if not (isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value) and value > 0):
+            if not (real(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
         p = self.gate_probability
         if p is not None and not (isinstance(p, numbers.Real) and not isinstance(p, bool) and 0 < p < 1):

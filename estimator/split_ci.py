@@ -84,6 +84,7 @@ from estimator.base import Estimate, InitialState, Motion
 from estimator.covariance import gate_threshold, nis_2d
 from estimator.leaders import LeaderTracker
 from estimator.measurements import Measurements, RangeAzimuth
+from estimator.noise import NoiseModel
 from estimator.unicycle import check_fixes, check_landmarks, check_relative, check_start, compound, compound_jacobians
 
 KINDS = ("decentralized", "ci")
@@ -336,9 +337,13 @@ class SplitCIFollowers:
     Parameters
     ----------
     kind : {"decentralized", "ci"}
-    n_agents, leader_index, follower_index, dt, process_accel_std, range_std, azimuth_std, gps_std,
-    compass_std, initial_position_std, initial_velocity_std, gate_probability
+    n_agents, leader_index, follower_index, dt
         As :class:`estimator.double_integrator.CooperativeEKF`.
+    noise : NoiseModel
+        As :class:`estimator.double_integrator.CooperativeEKF` (SI units): ``process_accel_std`` [m/s²],
+        ``range_std`` [m] (> 0), ``azimuth_std`` [rad], ``gps_std`` [m], ``compass_std`` [rad],
+        ``initial_position_std`` [m], ``initial_velocity_std`` [m/s] and ``gate_probability`` (in (0, 1), or
+        None: no gate); ``initial_heading_std`` is unused.
     compiled : bool
         Fuse with the compiled kernel (``estimator/split_ci_kernel.py``, the default) or with the numpy
         reference (:meth:`_fuse`); the two agree to rounding (``tests/test_split_ci.py``).
@@ -374,14 +379,7 @@ class SplitCIFollowers:
         leader_index: ArrayLike,
         follower_index: ArrayLike,
         dt: float,
-        process_accel_std: float,
-        range_std: float,
-        azimuth_std: float,
-        gps_std: float,
-        compass_std: float,
-        initial_position_std: float,
-        initial_velocity_std: float,
-        gate_probability: float | None,
+        noise: NoiseModel,
         compiled: bool = True,
         broadcast_horizon_steps: int = 0,
         broadcast_input_change_std: float | None = None,
@@ -398,16 +396,16 @@ class SplitCIFollowers:
         self._row = np.full(self.n_agents, -1, dtype=np.int64)  # agent row -> follower position, -1: leader
         self._row[self.follower_index] = np.arange(self.follower_index.size)
         self._dt = models.positive(dt, "dt")
-        self._sigma_accel = models.positive(process_accel_std, "process_accel_std", allow_zero=True)
-        sr, sa = models.positive(range_std, "range_std"), models.positive(azimuth_std, "azimuth_std")
+        self._sigma_accel = models.positive(noise.process_accel_std, "process_accel_std", allow_zero=True)
+        sr, sa = models.positive(noise.range_std, "range_std"), models.positive(noise.azimuth_std, "azimuth_std")
         self.R = np.diag([sr**2, sa**2])
-        self.gps_std = models.positive(gps_std, "gps_std", allow_zero=True)
-        self.compass_std = models.positive(compass_std, "compass_std", allow_zero=True)
+        self.gps_std = models.positive(noise.gps_std, "gps_std", allow_zero=True)
+        self.compass_std = models.positive(noise.compass_std, "compass_std", allow_zero=True)
         self._compass = np.diag([0.0, self.compass_std**2])  # one heading error per observer and scan: dependent
-        sp = models.positive(initial_position_std, "initial_position_std")
-        sv = models.positive(initial_velocity_std, "initial_velocity_std")
+        sp = models.positive(noise.initial_position_std, "initial_position_std")
+        sv = models.positive(noise.initial_velocity_std, "initial_velocity_std")
         self._P0_diag = np.array([sp**2, sp**2, sv**2, sv**2])
-        self.gate_threshold = gate_threshold(gate_probability)
+        self.gate_threshold = gate_threshold(noise.gate_probability)
         self.leaders = LeaderTracker(
             self.leader_index.size, process_accel_std=self._sigma_accel, gps_std=self.gps_std,
             initial_position_std=sp, initial_velocity_std=sv,

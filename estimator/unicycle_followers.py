@@ -45,6 +45,7 @@ from estimator.base import Estimate, InitialState, Motion
 from estimator.diffdrive import DiffDriveGeometry, body_rates, lookahead_velocity
 from estimator.leaders import LeaderTracker
 from estimator.measurements import EncoderReading, Measurements
+from estimator.noise import NoiseModel
 from estimator.split_ci import KINDS as SPLIT_CI_KINDS
 from estimator.split_ci import SplitCIUnicycle
 from estimator.unicycle import UnicycleCL
@@ -101,20 +102,19 @@ class UnicycleEstimation:
         Wheel radius, track and look-ahead b of the robots (read from their model by the plant).
     leader_index, follower_index : sequence of int
         Rows of the leaders (in ``Measurements.gps_r`` order) and of the followers.
-    range_std, azimuth_std : float
-        Lidar noise σ_ρ [m] and body-frame bearing noise σ_β [rad].
-    gps_std : float
-        σ of the leaders' GPS on each axis [m] (0: exact anchors).
-    process_accel_std : float
-        σ of the acceleration disturbance on each axis [m/s²], in the leaders' own filters.
-    initial_velocity_std : float
-        σ of the leaders' initial velocity estimate [m/s].
-    initial_position_std : float
-        σ of each follower's initial control-point position on each axis [m].
-    initial_heading_std : float
-        σ of each follower's initial heading [rad].
-    gate_probability : float or None
-        Chi-square(2) NIS gate of each measurement; None disables it.
+    noise : NoiseModel
+        What the filter assumes (SI units); it reads:
+
+        - ``range_std``, ``azimuth_std``: lidar noise σ_ρ [m] and body-frame bearing noise σ_β [rad].
+        - ``gps_std``: σ of the leaders' GPS on each axis [m] (0: exact anchors).
+        - ``process_accel_std``: σ of the acceleration disturbance on each axis [m/s²], in the leaders' own
+          filters.
+        - ``initial_velocity_std``: σ of the leaders' initial velocity estimate [m/s].
+        - ``initial_position_std``: σ of each follower's initial control-point position on each axis [m].
+        - ``initial_heading_std``: σ of each follower's initial heading [rad].
+        - ``gate_probability``: chi-square(2) NIS gate of each measurement, in (0, 1); None disables it.
+
+        ``compass_std`` is unused (the bearings are body-frame; the heading is a state).
     measures : mapping of int to sequence of int, optional
         Localization graph by rows (observer -> targets); for ``joint_sparse``, the follower pairs in it keep
         their cross-covariances.
@@ -134,18 +134,14 @@ class UnicycleEstimation:
         leader_index: Sequence[int],
         follower_index: Sequence[int],
         *,
-        range_std: float,
-        azimuth_std: float,
-        gps_std: float,
-        process_accel_std: float,
-        initial_position_std: float,
-        initial_velocity_std: float,
-        initial_heading_std: float,
-        gate_probability: float | None,
+        noise: NoiseModel,
         measures: Mapping[int, Sequence[int]] | None = None,
     ) -> None:
         if kind not in ("joint", *SPLIT_CI_KINDS, "joint_sparse", "naive"):
             raise ValueError(f"kind: expected joint, decentralized, ci, joint_sparse or naive, got {kind!r}")
+        range_std, azimuth_std, gps_std = noise.range_std, noise.azimuth_std, noise.gps_std
+        initial_position_std, initial_heading_std = noise.initial_position_std, noise.initial_heading_std
+        gate_probability = noise.gate_probability
         if min(range_std, azimuth_std, gps_std) < 0 or min(initial_position_std, initial_heading_std) <= 0:
             raise ValueError("noise standard deviations must be >= 0 and initial ones > 0")
         self.name = kind
@@ -181,10 +177,10 @@ class UnicycleEstimation:
             )
         self.leaders = LeaderTracker(
             self.leader_index.size,
-            process_accel_std=process_accel_std,
+            process_accel_std=noise.process_accel_std,
             gps_std=self.gps_std,
             initial_position_std=initial_position_std,
-            initial_velocity_std=initial_velocity_std,
+            initial_velocity_std=noise.initial_velocity_std,
         )
         self.R = np.diag([range_std**2, azimuth_std**2])
         self.P0 = np.diag([initial_position_std**2, initial_position_std**2, initial_heading_std**2])

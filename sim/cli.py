@@ -20,29 +20,25 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse  # noqa: E402  (after the environment above)
-import concurrent.futures
 import dataclasses
 import math
 import re
 import signal
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any, NoReturn
 
-from sim import CdclError
-from sim.episode import run_episode
+import sim.api as api
+from estimator import registry
+from sim.compose import RenderOptions, RunOptions, Setup, check_run_size, resolve
 from sim.core.atomic import to_json, write_json
-from sim.runs.episode import summarize, write_trajectory
+from sim.core.errors import CdclError
 from sim.runs.folder import RunFolder
 from sim.runs.mrclam import MEASUREMENT_SETS
 from sim.scenario import load_scenario
-from sim.compose import RenderOptions, RunOptions, Setup, check_run_size
 from sim.scenario.config import (
     ELLIPSE_SCALE,
-    ESTIMATORS,
-    MRCLAM_ESTIMATORS,
     PLANTS,
     RENDER_RATE_HZ,
     RENDER_SIZE,
@@ -76,10 +72,21 @@ def _positive(kind: type) -> Any:
     return parse
 
 
+def _estimator_kind(text: str) -> str:
+    """``--estimator``: a registered kind or a ``package.module:factory`` plug-in (imported and checked here)."""
+    try:
+        registry.get(text)
+    except registry.RegistryError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return text
+
+
 def _add_run_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=_seed, default=0, help="root seed of all randomness (default 0)")
     p.add_argument("--plant", choices=PLANTS, help="plant kind (default: the scenario's [plant] kind)")
-    p.add_argument("--estimator", choices=ESTIMATORS, help="estimator (default: the scenario's)")
+    p.add_argument("--estimator", type=_estimator_kind, metavar="KIND",
+                   help=f"estimator: {', '.join(registry.names())} or a plug-in package.module:factory "
+                   "(default: the scenario's)")  # fmt: skip
     p.add_argument("--noise", choices=("on", "off"), help="process and measurement noise")
     p.add_argument("--travel-time", type=_positive(float), metavar="T", help="travel time T [s]")
     p.add_argument("--feedforward", action="store_true", help="add the plan's acceleration to the leaders' law")
@@ -186,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("mrclam", help="replay a UTIAS MRCLAM dataset through a cooperative-localization filter")
     p.add_argument("dataset_dir", type=Path)
-    p.add_argument("--estimator", choices=MRCLAM_ESTIMATORS, default="joint")
+    p.add_argument("--estimator", choices=registry.pose_filter_names(), default=registry.DEFAULT_KIND)
     p.add_argument("--measurements", choices=tuple(MEASUREMENT_SETS), default="all")
     p.add_argument(
         "--anchor", type=_positive(int), metavar="ROBOT", help="GPS-equipped leader fed from its ground truth"
@@ -325,18 +332,6 @@ def _add_execution_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
 
-def _executor(args: argparse.Namespace) -> Any:
-    from sim.studies.montecarlo import CONNECT_TIMEOUT_S, make_executor
-
-    if args.scheduler and sys.stderr.isatty():  # a wait worth announcing (errors alone stay one line)
-        print(f"connecting to the Dask scheduler at {args.scheduler} (up to {CONNECT_TIMEOUT_S} s)", file=sys.stderr)
-    try:
-        return make_executor(args.workers, args.scheduler)
-    except (OSError, ValueError) as err:  # an unreachable scheduler, an address Dask cannot parse
-        reason = " ".join(str(err).split())
-        raise BadInput(f"--scheduler {args.scheduler}: no Dask scheduler answered ({reason})") from None
-
-
 def _progress(args: argparse.Namespace, total: int | None, unit: str = "run") -> Any:
     from tqdm import tqdm
 
@@ -383,45 +378,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     check_run_size(setup, options, _size_sources(args))
     out = args.out or Path("runs") / scenario.name
     inside = args.rrd is not None and Path(os.path.abspath(args.rrd)).is_relative_to(Path(os.path.abspath(out)))
-    rrd_outside = args.rrd is not None and not inside
     if args.rrd is not None:
         _check_writable_file(args.rrd, "--rrd")
-    folder = RunFolder(out, force=args.force)
-    with folder as staging:  # the run appears in `out` whole, or not at all
-        result = run_episode(setup, options)
-        summary = summarize(setup, result)
-        where = Path("run.rrd")  # inside the folder: its place relative to it
-        if inside:
-            where = Path(os.path.abspath(args.rrd)).relative_to(Path(os.path.abspath(out)))
-        rrd = None if args.no_rrd or args.spawn else (args.rrd if rrd_outside else staging / where)
-        lidar = None
-        if result.lidar_hits is not None:
-            lidar = {int(i): result.lidar_hits[:, k] for k, i in enumerate(setup.formation.ids)}
-        pending = None
-        if rrd is not None:  # recorded in a thread while the arrays and figures are written
-            from sim.viz.recording import record_in_background
-
-            pending = record_in_background(rrd, setup, result, summary, lidar=lidar, ellipse_scale=args.ellipse_scale)
-        try:
-            write_trajectory(staging / "trajectory.npz", setup, result)
-            write_json(staging / "summary.json", summary)
-            if args.spawn:
-                from sim.viz.recording import spawn_episode
-
-                spawn_episode(setup, result, summary, lidar=lidar)
-            figures = []
-            if not args.no_figures:
-                from sim.viz.figures import draw_figures
-
-                figures = draw_figures(staging)
-        except BaseException:
-            if pending is not None:  # let the recording thread finish before the staging folder goes
-                concurrent.futures.wait([pending])
-            raise
-        if pending is not None:
-            pending.result()
-    written = ["summary.json", "trajectory.npz"] + ([str(rrd) if rrd_outside else str(where)] if rrd else [])
-    written += [f"figures/ ({len(figures)} PNG)"] if figures else []
+    with RunFolder(out, force=args.force) as staging:  # the run appears in `out` whole, or not at all
+        run = api.run_resolved(resolve(setup, options))
+        rrd: bool | Path = not (args.no_rrd or args.spawn)
+        if rrd and args.rrd is not None and inside:  # its place in the staging folder
+            rrd = staging / Path(os.path.abspath(args.rrd)).relative_to(Path(os.path.abspath(out)))
+        elif rrd and args.rrd is not None:
+            rrd = args.rrd
+        written = run.write(staging, rrd=rrd, figures=not args.no_figures, ellipse_scale=args.ellipse_scale,
+                            spawn=args.spawn)  # fmt: skip
+    summary = run.summary
     if args.json:
         print(to_json(summary))
     else:
@@ -480,33 +448,24 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_tstar(args: argparse.Namespace) -> int:
-    from sim.studies.montecarlo import Feasibility
-    from sim.studies.tstar import find_tstar
-
-    setup = Setup.from_scenario(load_scenario(args.scenario))
-    # without --noise the search is the paper's noise-free, full-state case unless runs or an estimator are asked
-    options = _options(args, noise_default=args.runs > 1 or args.estimator not in (None, "truth"))
-    if options.estimator is None and options.noise is False:
-        options = dataclasses.replace(options, estimator="truth")
-    from sim.studies.tstar import MAX_TRAVEL_TIME
-
-    largest = max(float(options.resolved(setup.scenario).travel_time), MAX_TRAVEL_TIME)  # the longest candidate
-    check_run_size(setup, dataclasses.replace(options, travel_time=largest), _size_sources(args))
+    scenario = load_scenario(args.scenario)
     if args.out is not None:
         if args.out.exists() and not args.out.is_dir():
             raise BadInput(f"--out {args.out}: is a file; expected a folder (tstar.json and the run journal go there)")
         _check_writable_file(args.out / "tstar.json", "--out")
-    rule = Feasibility(args.confidence, args.max_violation)
-    start = time.perf_counter()
-    executor = _executor(args)
-    try:
-        with _progress(args, None) as bar:
-            record = find_tstar(
-                setup, options, tol=args.tol, runs=args.runs, executor=executor, rule=rule, out=args.out, progress=bar
-            )
-    finally:
-        executor.close()
-    record["wall_time_s"] = time.perf_counter() - start
+    if args.scheduler and sys.stderr.isatty():  # a wait worth announcing (errors alone stay one line)
+        from sim.studies.montecarlo import CONNECT_TIMEOUT_S
+
+        print(f"connecting to the Dask scheduler at {args.scheduler} (up to {CONNECT_TIMEOUT_S} s)", file=sys.stderr)
+    with _progress(args, None) as bar:
+        search = api.tstar(
+            scenario, runs=args.runs, estimator=args.estimator, plant=args.plant,
+            noise=None if args.noise is None else args.noise == "on", travel_time=args.travel_time, seed=args.seed,
+            tol=args.tol, workers=args.workers, scheduler=args.scheduler, confidence=args.confidence,
+            max_violation=args.max_violation, feedforward=args.feedforward, out=args.out, progress=bar,
+            size_source=_size_sources(args),
+        )  # fmt: skip
+    record = search.summary
     record["workers"] = args.workers or (None if args.scheduler else os.cpu_count())
     if args.out:
         write_json(args.out / "tstar.json", record)
@@ -528,28 +487,25 @@ def cmd_tstar(args: argparse.Namespace) -> int:
 
 
 def cmd_montecarlo(args: argparse.Namespace) -> int:
-    from sim.runs.montecarlo import write_montecarlo_run
-    from sim.studies.montecarlo import monte_carlo
-
     scenario = load_scenario(args.scenario)
     setup = Setup.from_scenario(scenario)
     options = _options(args)
     check_run_size(setup, options.resolved(scenario), _size_sources(args))
     out = args.out or Path("runs") / f"{scenario.name}-montecarlo"
     with RunFolder(out, force=args.force) as staging:  # the job appears in `out` whole, or not at all
-        start = time.perf_counter()
-        executor = _executor(args)
-        try:
-            with _progress(args, args.runs) as bar:
-                summary, envelope = monte_carlo(setup, options, args.runs, executor, progress=bar)
-        finally:
-            executor.close()
-        summary["wall_time_s"] = time.perf_counter() - start
-        write_montecarlo_run(staging, summary, envelope)
-        if not args.no_figures:
-            from sim.viz.figures import draw_montecarlo_figures
+        if args.scheduler and sys.stderr.isatty():
+            from sim.studies.montecarlo import CONNECT_TIMEOUT_S
 
-            draw_montecarlo_figures(staging)
+            print(f"connecting to the Dask scheduler at {args.scheduler} (up to {CONNECT_TIMEOUT_S} s)",
+                  file=sys.stderr)  # fmt: skip
+        with _progress(args, args.runs) as bar:
+            job = api.montecarlo(
+                scenario, runs=args.runs, travel_time=args.travel_time, estimator=args.estimator, plant=args.plant,
+                noise=options.noise, seed=args.seed, feedforward=args.feedforward, workers=args.workers,
+                scheduler=args.scheduler, progress=bar, size_source=_size_sources(args),
+            )  # fmt: skip
+        job.write(staging, figures=not args.no_figures)
+    summary = job.summary
     if args.json:
         print(to_json(summary))
     else:
@@ -587,7 +543,7 @@ def cmd_mrclam(args: argparse.Namespace) -> int:
         if staging is not None:
             write_mrclam_run(run, staging)
             if not args.no_rrd:
-                from sim.viz.recording import record_mrclam
+                from sim.viz.recording_mrclam import record_mrclam
 
                 record_mrclam(staging / "run.rrd", run)
             if not args.no_figures:
@@ -615,7 +571,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from sim.viz.recording import view
+    from sim.viz.viewer import view
 
     return view(args.run_dir)
 

@@ -18,14 +18,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from control.laws import follower_control, leader_control
+from control.laws import leader_control
 from control.safety import SafetyReport, monitor
 from estimator.base import Estimate, InitialState, Motion
+from sim.compose import ResolvedRun, RunOptions, Setup, check_run_size, make_components, resolve, step_count
 from sim.plants.protocol import Plant
-from sim.compose import RunOptions, Setup, check_run_size, make_components, run_scenario
 from sim.sensors.suite import Sensors
 
-__all__ = ["EpisodeResult", "RunOptions", "Setup", "run_episode", "step_times"]
+__all__ = ["EpisodeResult", "ResolvedRun", "RunOptions", "Setup", "run_episode", "step_times"]
 
 
 @dataclass(frozen=True)
@@ -141,8 +141,8 @@ def _seed_sequence(seed: int | np.random.SeedSequence) -> np.random.SeedSequence
 
 
 def step_times(travel_time: float, settle_time: float, dt: float) -> NDArray[np.float64]:
-    """Sample times 0, dt, ..., T + settle [s] (the last one rounded to the grid)."""
-    return dt * np.arange(int(round((travel_time + settle_time) / dt)) + 1)
+    """Sample times 0, dt, ..., T + settle [s] (the last one rounded to the grid: ``sim.compose.step_count``)."""
+    return dt * np.arange(step_count(travel_time + settle_time, dt))
 
 
 def _survey(plant: Plant, sensors: Sensors) -> InitialState:
@@ -156,12 +156,14 @@ def _observe(plant: Plant, sensors: Sensors, k: int) -> tuple[NDArray[np.float64
     return r, v, sensors.measure(k, r, v)
 
 
-def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResult:
+def run_episode(setup: Setup | ResolvedRun, options: RunOptions | None = None) -> EpisodeResult:
     """Simulate one run.
 
     Parameters
     ----------
-    setup : Setup
+    setup : Setup or ResolvedRun
+        The scenario's formation and plan, or a run resolved already (``sim.compose.resolve``; then
+        ``options`` must be None).
     options : RunOptions, optional
         The run's choices; the scenario's own when None.
 
@@ -174,22 +176,24 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
     ScenarioError
         When an override of ``options`` breaks a rule of the scenario schema.
     """
-    options = (options or RunOptions()).resolved(setup.scenario)
-    scenario, formation = run_scenario(setup.scenario, options), setup.formation  # the schema checks overrides
-    check_run_size(setup, options)  # before any array is allocated
-    plan = setup.plan_for(options.travel_time)
+    if isinstance(setup, ResolvedRun):
+        if options is not None:
+            raise ValueError("a resolved run has its options already: pass options=None")
+        run = setup
+    else:
+        run = resolve(setup, options)  # the one resolution: overrides checked by the schema, plan, steps
+    options, scenario, formation = run.options, run.scenario, run.formation
+    check_run_size(run.setup, options)  # before any array is allocated
+    plan = run.plan
     rng_plant, rng_sensor, rng_estimator = (np.random.default_rng(s) for s in _seed_sequence(options.seed).spawn(3))
     dt, g1, g2 = scenario.time.dt, scenario.gains.g1, scenario.gains.g2
-    steps = int(round((options.travel_time + scenario.time.settle_time) / dt)) + 1  # as step_times, not built
-    if options.duration is not None:
-        steps = min(steps, int(round(options.duration / dt)) + 1)
-    t = dt * np.arange(steps)
+    t = run.times()
     rL_ht, vL_ht, aL_ht = plan.state(t)  # (K, 3, 2) each
     r_ht = formation.desired_positions(rL_ht)
     v_ht = formation.desired_positions(vL_ht)
     # agents start on their desired state (for rest-to-rest plans: at rest on the reference positions)
-    parts = make_components(setup, options, r_ht[0], v_ht[0], rng_plant, rng_sensor)
-    plant, estimator, sensors = parts.plant, parts.estimator, parts.sensors
+    parts = make_components(run, r_ht[0], v_ht[0], rng_plant, rng_sensor)
+    plant, estimator, sensors, law = parts.plant, parts.estimator, parts.sensors, parts.follower_law
     if not options.feedforward:
         aL_ht = None
     K, N = t.size, formation.n_agents
@@ -224,7 +228,7 @@ def run_episode(setup: Setup, options: RunOptions | None = None) -> EpisodeResul
             r_hat[k], v_hat[k], P[k] = est.r, est.v, est.P
             # leaders track the plan on their own estimates (from their GPS fixes), as followers act on theirs
             uk[L] = leader_control(est.r[L], est.v[L], rL_ht[k], vL_ht[k], g1, g2, None if aL_ht is None else aL_ht[k])
-            uk[F] = follower_control(formation, est.r, est.v, g1, g2)
+            uk[F] = law(formation, est.r, est.v)  # [control] follower_law: the paper's consensus by default
             if failures is not None:  # a robot excluded after its failure is told to stop
                 failures.hold(uk)
             u[k] = uk

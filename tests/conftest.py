@@ -38,8 +38,8 @@ def paper10_formation() -> Formation:
 
 @pytest.fixture(scope="session")
 def paper10_setup():
-    from sim.scenario import load_scenario
     from sim.compose import Setup
+    from sim.scenario import load_scenario
 
     return Setup.from_scenario(load_scenario(PAPER10))
 

@@ -21,11 +21,12 @@ from estimator import models
 from estimator.base import InitialState, Motion
 from estimator.consistency import average_bounds, nees
 from estimator.measurements import Measurements, RangeAzimuth
+from estimator.noise import NoiseModel
 from estimator.split_ci import KINDS, SplitCIFollowers, _copy_prediction
 from sim.compose import Setup
 from sim.scenario.schema import load_scenario
 from tests.conftest import SCENARIOS
-from tests.test_estimator_filters import AZIMUTH_STD, DT, LEADERS, PAPER, RANGE_STD, SIGMA_ACCEL, simulate
+from tests.test_estimator_filters import DT, LEADERS, NOISE, PAPER, SIGMA_ACCEL, simulate
 
 HORIZON = 10  # [steps] kept: a copy older than this is left out (30% loss and 2 steps' delay: 0.3^9 of them)
 INPUT_CHANGE_STD = 1.0  # [m/s^2] per step; paper10's closed loop: 0.68-0.80 RMS (either kind, these faults or none)
@@ -65,9 +66,7 @@ class BroadcastChannel:
 def followers(kind: str, horizon: int = 0, input_change_std: float | None = None, **kw) -> SplitCIFollowers:
     return SplitCIFollowers(
         kind, n_agents=PAPER.n, leader_index=LEADERS, follower_index=PAPER.followers, dt=DT,
-        process_accel_std=SIGMA_ACCEL, range_std=RANGE_STD, azimuth_std=AZIMUTH_STD, gps_std=0.0,
-        compass_std=0.0, initial_position_std=0.5, initial_velocity_std=0.1, gate_probability=0.9999,
-        broadcast_horizon_steps=horizon, broadcast_input_change_std=input_change_std, **kw,
+        noise=NOISE, broadcast_horizon_steps=horizon, broadcast_input_change_std=input_change_std, **kw,
     )  # fmt: skip
 
 
@@ -354,9 +353,11 @@ def episode(kind: str, seed: np.random.SeedSequence, loss: float = 0.0, delay: i
     faults = loss > 0 or delay > 0
     f = SplitCIFollowers(
         kind, n_agents=formation.n_agents, leader_index=L, follower_index=F, dt=dt,
-        process_accel_std=noise.process_accel_std, range_std=noise.range_std, azimuth_std=noise.azimuth_std,
-        gps_std=noise.gps_std, compass_std=0.0, initial_position_std=est.initial_position_std,
-        initial_velocity_std=est.initial_velocity_std, gate_probability=est.gate_probability,
+        noise=NoiseModel(
+            process_accel_std=noise.process_accel_std, range_std=noise.range_std, azimuth_std=noise.azimuth_std,
+            gps_std=noise.gps_std, compass_std=0.0, initial_position_std=est.initial_position_std,
+            initial_velocity_std=est.initial_velocity_std, gate_probability=est.gate_probability,
+        ),
         broadcast_horizon_steps=HORIZON if faults else 0,
         broadcast_input_change_std=INPUT_CHANGE_STD if faults else None,
     )  # fmt: skip

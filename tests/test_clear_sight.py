@@ -16,9 +16,9 @@ import pytest
 
 from control.geometry import sight_clearance
 from control.planning import make_plan
+from sim.compose import Setup, localization_pairs
 from sim.episode import RunOptions, run_episode
 from sim.scenario import load_scenario
-from sim.compose import Setup, localization_pairs
 from sim.scenario.generate import GenerateOptions, generate, leading_triangle, plan_shrink, write_generated
 from sim.viz.recording import measurement_mask
 from tests.test_generate import agents_of, segment_distance
@@ -218,8 +218,8 @@ def test_check_counts_reverse_chains_for_the_joint_kinds(tmp_path, capsys):
 
     import tomli_w
 
-    from sim.cli import main
     from control.graphs import chained_to_leaders
+    from sim.cli import main
     from tests.conftest import ROOT
 
     data = tomllib.loads((ROOT / "scenarios" / "paper10.toml").read_text())

@@ -120,7 +120,7 @@ def test_bad_scenario_is_one_line_exit_2(tmp_path, kind, capsys):
     [
         (["run", "missing.toml"], r"missing\.toml: no such scenario file"),
         (["run", str(PAPER10), "--travel-time", "-3"], r"--travel-time: expected a value > 0"),
-        (["run", str(PAPER10), "--estimator", "kalman"], r"--estimator: invalid choice"),
+        (["run", str(PAPER10), "--estimator", "kalman"], r"--estimator: unknown estimator 'kalman'; expected one of joint"),
         (["tstar", str(PAPER10), "--tol", "zero"], r"--tol: expected a float"),
         (["tstar", str(PAPER10), "--confidence", "1.5"], r"--confidence: expected a number in \(0, 1\)"),
         (["montecarlo", str(PAPER10)], r"the following arguments are required: --runs"),
@@ -158,9 +158,9 @@ def test_tstar_with_runs_and_confidence(tmp_path, capsys):
 
 
 def test_run_reproduces_a_monte_carlo_run(tmp_path, capsys):
+    from sim.compose import RunOptions, Setup
     from sim.episode import run_episode
     from sim.scenario import load_scenario
-    from sim.compose import RunOptions, Setup
     from sim.studies.montecarlo import run_seed
 
     assert main(["run", str(PAPER10), "--seed", "4", "--run", "2", "--out", str(tmp_path), "--json"]) == 0

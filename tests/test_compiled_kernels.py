@@ -20,7 +20,7 @@ import pytest
 from estimator.diffdrive import DiffDriveGeometry, body_rates, lookahead_velocity, to_body, wheel_speeds
 from sim.plants.mujoco import drive_kernel
 from sim.plants.mujoco.drive import DiffDriveDrive
-from sim.sensors import lidar, lidar_kernel
+from sim.sensors import lidar_detection, lidar_kernel, lidar_rays
 
 GEOMETRY = DiffDriveGeometry(wheel_radius=0.1, track=0.42, lookahead=0.15, max_wheel_speed=20.0)
 H = 0.02  # [s] a 50-Hz drive tick
@@ -152,7 +152,8 @@ def reference_fit(points, counts, radius, iterations):
         rho = np.hypot(d[:, 0], d[:, 1])
         jac = d / -rho[:, None]
         terms = np.concatenate([jac * jac, jac[:, :1] * jac[:, 1:], jac * (rho - radius)[:, None]], axis=1)
-        a, c, b, gx, gy = (np.add.reduceat(terms, starts, axis=0) + [lidar.FIT_DAMPING, lidar.FIT_DAMPING, 0, 0, 0]).T
+        damping = [lidar_detection.FIT_DAMPING, lidar_detection.FIT_DAMPING, 0, 0, 0]
+        a, c, b, gx, gy = (np.add.reduceat(terms, starts, axis=0) + damping).T
         centre = centre - np.column_stack([c * gx - b * gy, a * gy - b * gx]) / (a * c - b * b)[:, None]
     return centre
 
@@ -173,16 +174,17 @@ def test_the_circle_fits_compiled_and_in_numpy_are_the_reference(sizes, monkeypa
     radius = 0.2
     counts = np.array(list(sizes), dtype=np.int64)
     points = arcs(rng, counts, radius)
-    want = reference_fit(points, counts, radius, lidar.FIT_ITERATIONS)
-    assert same_bits(lidar.fit_circle_centres(points, counts, radius), want)  # compiled, or handed back
+    want = reference_fit(points, counts, radius, lidar_detection.FIT_ITERATIONS)
+    assert same_bits(lidar_detection.fit_circle_centres(points, counts, radius), want)  # compiled, or handed back
     centre = np.empty((counts.size, 2))
-    took = lidar_kernel.fit_circles(points, counts, np.cumsum(counts) - counts, radius, lidar.FIT_ITERATIONS,
-                                    lidar.FIT_DAMPING, centre, np.empty((points.shape[0], 5)))  # fmt: skip
+    took = lidar_kernel.fit_circles(points, counts, np.cumsum(counts) - counts, radius,
+                                    lidar_detection.FIT_ITERATIONS, lidar_detection.FIT_DAMPING, centre,
+                                    np.empty((points.shape[0], 5)))  # fmt: skip
     assert took == (counts.max() <= lidar_kernel.PAIRWISE_BLOCK + 1)
     if took:
         assert same_bits(centre, want)
-    monkeypatch.setattr(lidar.compiled, "ENABLED", False)
-    assert same_bits(lidar.fit_circle_centres(points, counts, radius), want)  # the numpy path
+    monkeypatch.setattr(lidar_detection.compiled, "ENABLED", False)
+    assert same_bits(lidar_detection.fit_circle_centres(points, counts, radius), want)  # the numpy path
 
 
 def random_rotations(rng, n, planar):
@@ -223,7 +225,7 @@ def test_the_ray_plan_compiled_is_the_numpy_plan(planar, rays):
         owner = SimpleNamespace(physics=SimpleNamespace(n_robots=n), rays=rays, _geom_xpos=xpos, _rbound=rbound,
                                 max_range=max_range)  # fmt: skip
         for with_cutoff in (True, False):
-            want = lidar.Lidar._plan_numpy(owner, robot, geom, origin, rot, with_cutoff)
+            want = lidar_rays.Lidar._plan_numpy(owner, robot, geom, origin, rot, with_cutoff)
             needed, cutoff = np.zeros((n, rays), dtype=bool), np.zeros(n)
             assert lidar_kernel.plan_rays(*case[:5], rbound, rays, max_range, with_cutoff, needed, cutoff)
             assert same_bits(needed, want[0])
@@ -264,7 +266,7 @@ def test_the_ray_plan_compiled_is_the_numpy_plan_on_its_knife_edges():
     plans = []
     for g in range(m):  # each geom alone, so that its own interval ends decide
         robot, geom = np.zeros(1, dtype=np.int64), np.array([g], dtype=np.int64)
-        want = lidar.Lidar._plan_numpy(owner, robot, geom, origin, rot, True)
+        want = lidar_rays.Lidar._plan_numpy(owner, robot, geom, origin, rot, True)
         needed, cutoff = np.zeros((1, rays), dtype=bool), np.zeros(1)
         assert lidar_kernel.plan_rays(robot, geom, xpos, origin, rot, rbound, rays, max_range, True, needed, cutoff)
         assert same_bits(needed, want[0]) and same_bits(cutoff, want[1]), g
@@ -335,7 +337,7 @@ def test_the_kernels_stand_aside_where_numpy_trigonometry_is_not_the_c_librarys(
     p = mujoco_plant(r0)
     assert not p.drive.tick_physics(np.zeros((3, 2)), p.physics)
     p.step(np.ones((3, 2)))  # the long way round
-    ring = lidar.Lidar(p.physics, 90, 10.0)
+    ring = lidar_rays.Lidar(p.physics, 90, 10.0)
     assert ring.cull and (ring.scan().geom >= 0).any()  # culled, planned in numpy
 
 

@@ -18,6 +18,7 @@ from numpy.testing import assert_allclose
 from estimator.base import InitialState, Motion
 from estimator.double_integrator import CooperativeEKF
 from estimator.measurements import Measurements, RangeAzimuth
+from estimator.noise import NoiseModel
 
 DT, SIGMA_A, RANGE_STD, AZIMUTH_STD = 0.1, 0.5, 0.03, 0.01
 POSITIONS = np.array([[0, 0], [20, 0], [10, 17.3205], [4.5, 2.6], [15.5, 2.6], [10.0, 12.6], [7.0, 5.8],
@@ -26,6 +27,13 @@ LEADERS, FOLLOWERS = [0, 1, 2], [3, 4, 5, 6, 7, 8, 9]
 # paper10's localization graph, rows: (observer, target), and two more measurements of leaders 1 and 3, so
 # that leaders' fixes are shared by several measurements of one batch
 PAIRS = [(3, 0), (4, 1), (5, 2), (6, 3), (7, 8), (8, 4), (9, 5), (9, 6), (9, 7), (6, 0), (9, 2)]
+
+
+def noise(gps_std: float, compass_std: float) -> NoiseModel:
+    return NoiseModel(
+        process_accel_std=SIGMA_A, range_std=RANGE_STD, azimuth_std=AZIMUTH_STD, gps_std=gps_std,
+        compass_std=compass_std, initial_position_std=0.3, initial_velocity_std=0.1, gate_probability=None,
+    )  # fmt: skip
 
 
 def wrap(a: float) -> float:
@@ -126,9 +134,8 @@ def simulate(steps: int, gps_std: float, compass_std: float, seed: int):
 @pytest.mark.parametrize(("gps_std", "compass_std"), [(0.0, 0.0), (0.2, 0.0), (0.0, 0.02), (0.1, 0.03)])
 def test_the_joint_batch_filter_equals_the_reference(gps_std, compass_std):
     f = CooperativeEKF(
-        "joint", n_agents=10, leader_index=LEADERS, follower_index=FOLLOWERS, dt=DT, process_accel_std=SIGMA_A,
-        range_std=RANGE_STD, azimuth_std=AZIMUTH_STD, gps_std=gps_std, compass_std=compass_std,
-        initial_position_std=0.3, initial_velocity_std=0.1, gate_probability=None,
+        "joint", n_agents=10, leader_index=LEADERS, follower_index=FOLLOWERS, dt=DT,
+        noise=noise(gps_std, compass_std),
     )  # fmt: skip
     f.reset(InitialState(POSITIONS, np.zeros((10, 2))), np.random.default_rng(5))
     ref = ReferenceEKF(gps_std, compass_std)
@@ -151,9 +158,7 @@ def test_the_compass_term_changes_the_update():
     """The reference without the compass correlation differs from the filter with it: the term matters."""
     steps = simulate(5, 0.0, 0.02, seed=3)
     f = CooperativeEKF(
-        "joint", n_agents=10, leader_index=LEADERS, follower_index=FOLLOWERS, dt=DT, process_accel_std=SIGMA_A,
-        range_std=RANGE_STD, azimuth_std=AZIMUTH_STD, gps_std=0.0, compass_std=0.02,
-        initial_position_std=0.3, initial_velocity_std=0.1, gate_probability=None,
+        "joint", n_agents=10, leader_index=LEADERS, follower_index=FOLLOWERS, dt=DT, noise=noise(0.0, 0.02),
     )  # fmt: skip
     f.reset(InitialState(POSITIONS, np.zeros((10, 2))), np.random.default_rng(5))
     ref = ReferenceEKF(0.0, 0.0)
@@ -164,8 +169,7 @@ def test_the_compass_term_changes_the_update():
     assert np.abs(f.P - ref.P).max() > 1e-6
     with pytest.raises(ValueError, match="compass_std > 0 needs update_method='batch'"):
         CooperativeEKF(
-            "joint", n_agents=10, leader_index=LEADERS, follower_index=FOLLOWERS, dt=DT, process_accel_std=0.5,
-            range_std=0.03, azimuth_std=0.01, gps_std=0.0, compass_std=0.02, initial_position_std=0.3,
-            initial_velocity_std=0.1, gate_probability=None, update_method="sequential",
+            "joint", n_agents=10, leader_index=LEADERS, follower_index=FOLLOWERS, dt=DT, noise=noise(0.0, 0.02),
+            update_method="sequential",
         )  # fmt: skip
     assert_allclose(f.R, np.diag([RANGE_STD**2, AZIMUTH_STD**2]))

@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
+from sim.compose import RunOptions, Setup
 from sim.episode import run_episode
 from sim.runs.episode import summarize
-from sim.compose import RunOptions, Setup
 from sim.studies.tstar import find_tstar
 from tests.conftest import SCENARIOS
 

@@ -9,6 +9,7 @@ from numpy.testing import assert_allclose
 from estimator.base import InitialState
 from estimator.consistency import average_bounds, follower_nees, nees, nees_sequence
 from estimator.double_integrator import CooperativeEKF
+from estimator.noise import NoiseModel
 
 
 @pytest.mark.parametrize(
@@ -54,14 +55,16 @@ def test_follower_nees_per_follower_summed_and_joint():
         leader_index=[0, 1, 2],
         follower_index=[3, 4],
         dt=0.1,
-        process_accel_std=0.5,
-        range_std=0.03,
-        azimuth_std=0.01,
-        gps_std=0.0,
-        compass_std=0.0,
-        initial_position_std=0.5,
-        initial_velocity_std=0.1,
-        gate_probability=0.9999,
+        noise=NoiseModel(
+            process_accel_std=0.5,
+            range_std=0.03,
+            azimuth_std=0.01,
+            gps_std=0.0,
+            compass_std=0.0,
+            initial_position_std=0.5,
+            initial_velocity_std=0.1,
+            gate_probability=0.9999,
+        ),
     )
     r0 = np.array([[0, 0], [1, 0], [0, 1], [0.2, 0.2], [0.3, 0.4]], dtype=float)
     f.reset(InitialState(r0, np.zeros((5, 2))), np.random.default_rng(1))

@@ -7,7 +7,7 @@ relative-position) measurements over a localization graph. Everything is seeded.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import pytest
@@ -19,6 +19,7 @@ from estimator.consistency import average_bounds, follower_nees, nis_samples
 from estimator.covariance import conservative_truncation
 from estimator.double_integrator import KINDS, CooperativeEKF
 from estimator.measurements import Measurements, RangeAzimuth
+from estimator.noise import NoiseModel
 
 DT = 0.1  # [s]
 SIGMA_ACCEL, RANGE_STD, AZIMUTH_STD = 0.5, 0.03, 0.01  # [m/s^2], [m], [rad]: the paper's noise
@@ -105,22 +106,30 @@ def simulate(
     return out
 
 
+NOISE = NoiseModel(
+    process_accel_std=SIGMA_ACCEL,
+    range_std=RANGE_STD,
+    azimuth_std=AZIMUTH_STD,
+    gps_std=0.0,
+    compass_std=0.0,
+    # what the tests were written with (the scenario's defaults are 0.1 m, 0.05 m/s: sim/scenario/config.py)
+    initial_position_std=0.5,
+    initial_velocity_std=0.1,
+    gate_probability=0.9999,
+)
+NOISE_FIELDS = frozenset(field.name for field in fields(NoiseModel))
+
+
 def new_filter(kind: str, scene: Scene = PAPER, **kwargs) -> CooperativeEKF:
+    """A filter of the scene; a keyword named like a NoiseModel field replaces that field of :data:`NOISE`."""
+    noise = replace(NOISE, **{name: kwargs.pop(name) for name in NOISE_FIELDS & kwargs.keys()})
     options = dict(
         n_agents=scene.n,
         leader_index=LEADERS,
         follower_index=scene.followers,
         dt=DT,
-        process_accel_std=SIGMA_ACCEL,
-        range_std=RANGE_STD,
-        azimuth_std=AZIMUTH_STD,
+        noise=noise,
         measures=scene.measures,
-        # what the tests were written with (the scenario's defaults are 0.1 m, 0.05 m/s: sim/scenario/config.py)
-        gps_std=0.0,
-        compass_std=0.0,
-        initial_position_std=0.5,
-        initial_velocity_std=0.1,
-        gate_probability=0.9999,
     )
     options.update(kwargs)
     return CooperativeEKF(kind, **options)

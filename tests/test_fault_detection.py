@@ -18,8 +18,8 @@ from control.laws import follower_control, leader_control
 from estimator.base import InitialState, Motion
 from estimator.fault_detection import NisDetector
 from estimator.measurements import RangeAzimuth
+from sim.compose import RunOptions, make_components, resolve
 from sim.faults.reconfigure import reconfigure
-from sim.compose import RunOptions, make_components
 
 # paper10's localization graph as (observer, target) rows: 4, 5, 6, 7, 8, 9 measure 1, 2, 3, 4, 9, 5; 10
 # measures 6, 7 and 8 (rows are ids - 1)
@@ -39,15 +39,15 @@ def episode(setup, seed, detector, stop_row=None, exclude_when_named=False):
     -------
     t (K,) [s], r (K, N, 2) true positions [m], r_ht (K, N, 2) desired positions [m]
     """
-    options = RunOptions(seed=seed, estimator="joint").resolved(setup.scenario)
-    scenario, formation = setup.scenario, setup.formation
-    plan = setup.plan_for(options.travel_time)
+    run = resolve(setup, RunOptions(seed=seed, estimator="joint"))
+    options, scenario, formation = run.options, setup.scenario, setup.formation
+    plan = run.plan
     rng_plant, rng_sensor, rng_estimator = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
     dt, g1, g2 = scenario.time.dt, scenario.gains.g1, scenario.gains.g2
     t = dt * np.arange(int(round((options.travel_time + scenario.time.settle_time) / dt)) + 1)
     rL, vL, _ = plan.state(t)
     r_ht = formation.desired_positions(rL)
-    parts = make_components(setup, options, r_ht[0], formation.desired_positions(vL)[0], rng_plant, rng_sensor)
+    parts = make_components(run, r_ht[0], formation.desired_positions(vL)[0], rng_plant, rng_sensor)
     plant, estimator, sensors = parts.plant, parts.estimator, parts.sensors
     estimator.reset(InitialState(plant.r, plant.v, plant.heading, sensors.odometry()), rng_estimator)
     L, F = formation.leader_index, formation.follower_index

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
+from sim.compose import RunOptions, Setup
 from sim.episode import run_episode
 from sim.runs.episode import summarize
 from sim.scenario import load_scenario
-from sim.compose import RunOptions, Setup
 from sim.scenario.schema import parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sim.episode import run_episode
-from sim.core.atomic import write_json
-from sim.runs.episode import read_run, summarize, write_trajectory
 from sim.compose import RunOptions
+from sim.core.atomic import write_json
+from sim.episode import run_episode
+from sim.runs.episode import read_run, summarize, write_trajectory
 from sim.viz import figures
 from sim.viz.figures import DPI, FIGSIZE, draw_figures, safety_margins
 from tests.conftest import ROOT

@@ -128,8 +128,8 @@ def test_consensus_is_W_times_x_on_both_paths_and_the_loop_never_builds_the_dens
     import tracemalloc
 
     from control import formation as fm
-    from sim.scenario import load_scenario
     from sim.compose import build_formation
+    from sim.scenario import load_scenario
     from sim.scenario.generate import GenerateOptions, write_generated
 
     rng = np.random.default_rng(7)

@@ -19,9 +19,11 @@ from control.laws import follower_control, leader_control
 from estimator.base import InitialState, Motion
 from estimator.double_integrator import CooperativeEKF
 from estimator.measurements import Measurements, RangeAzimuth
+from estimator.noise import NoiseModel
 from estimator.replay import LateMeasurementBuffer, horizon_for_latency
+from sim.compose import Setup, localization_pairs, make_plant, make_sensors, resolve
 from sim.scenario import load_scenario
-from sim.compose import Setup, localization_pairs, make_plant, make_sensors
+from sim.scenario.schema import revise
 from tests.conftest import PAPER10
 
 GPS_STD = 0.1  # [m]
@@ -43,13 +45,14 @@ class Recording:
 @pytest.fixture(scope="module")
 def recording() -> Recording:
     base = load_scenario(PAPER10)
-    setup = Setup.from_scenario(base.replace(noise=dataclasses.replace(base.noise, gps_std=GPS_STD)))
+    setup = Setup.from_scenario(revise(base, noise=dataclasses.replace(base.noise, gps_std=GPS_STD)))
     scenario, formation = setup.scenario, setup.formation
     dt, g1, g2 = scenario.time.dt, scenario.gains.g1, scenario.gains.g2
     rng_plant, rng_sensors = np.random.default_rng(11), np.random.default_rng(12)
     rL, vL, _ = setup.plan.state(dt * np.arange(STEPS))
-    plant = make_plant(scenario, formation, True, formation.desired_positions(rL[0]), np.zeros((10, 2)), rng_plant)
-    sensors = make_sensors(setup, scenario, True, plant, rng_sensors)
+    run = resolve(setup)
+    plant = make_plant(run, formation.desired_positions(rL[0]), np.zeros((10, 2)), rng_plant)
+    sensors = make_sensors(run, plant, rng_sensors)
     initial = InitialState(plant.r, plant.v)
     measurements, motions = [], []
     for k in range(STEPS):
@@ -73,10 +76,13 @@ def new_filter(recording: Recording, kind: str, update_method: str = "batch") ->
     pairs = localization_pairs(recording.setup)
     f = CooperativeEKF(
         kind, n_agents=formation.n_agents, leader_index=formation.leader_index,
-        follower_index=formation.follower_index, dt=s.time.dt, process_accel_std=s.noise.process_accel_std,
-        range_std=s.noise.range_std, azimuth_std=s.noise.azimuth_std, gps_std=s.noise.gps_std, compass_std=0.0,
-        initial_position_std=s.estimator.initial_position_std, initial_velocity_std=s.estimator.initial_velocity_std,
-        gate_probability=s.estimator.gate_probability,
+        follower_index=formation.follower_index, dt=s.time.dt,
+        noise=NoiseModel(
+            process_accel_std=s.noise.process_accel_std, range_std=s.noise.range_std,
+            azimuth_std=s.noise.azimuth_std, gps_std=s.noise.gps_std, compass_std=0.0,
+            initial_position_std=s.estimator.initial_position_std,
+            initial_velocity_std=s.estimator.initial_velocity_std, gate_probability=s.estimator.gate_probability,
+        ),
         measures={int(o): [int(t) for t in pairs[pairs[:, 0] == o, 1]] for o in np.unique(pairs[:, 0])},
         update_method=update_method,
     )  # fmt: skip

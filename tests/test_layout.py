@@ -54,11 +54,163 @@ def violations(tree: dict[str, set[str]]) -> list[str]:
         if not module.startswith("sim/viz/"):
             for bad in sorted(tops & {"rerun", "matplotlib"}):
                 found.append(f"{module}: only sim/viz/ imports {bad}")
-        if "mujoco" in tops and not module.startswith(("sim/plants/mujoco/", "sim/sensors/lidar.py")):
-            found.append(f"{module}: only sim/plants/mujoco/ and sim/sensors/lidar.py import mujoco")
+        if "mujoco" in tops and not module.startswith(("sim/plants/mujoco/", "sim/sensors/lidar_rays.py")):
+            found.append(f"{module}: only sim/plants/mujoco/ and sim/sensors/lidar_rays.py import mujoco")
         if module.startswith("sim/") and module != "sim/cli.py" and any(n.startswith("sim.cli") for n in imports):
             found.append(f"{module}: nothing under sim/ imports from sim/cli.py")
     return found
+
+
+# The floors of the house, from the ground up: a module may import from its own room or from a room below,
+# never from one above, and no chain of imports may run in a circle. A room is a package (or a module) of the
+# source tree; ``sim/__init__.py`` is the façade on the top floor, whose names are imported on first use.
+FLOORS = (
+    "control",
+    "estimator",
+    "sim/core",
+    "sim/plants",
+    "sim/sensors",
+    "sim/scenario",
+    "sim/faults",
+    "sim/compose",
+    "sim/episode.py",
+    "sim/runs",
+    "sim/datasets",
+    "sim/studies",
+    "sim/viz",
+    "sim/api.py",
+    "sim/cli.py",
+    "sim/__init__.py",
+)
+
+
+def floor_of(path: str) -> int:
+    """The floor of a module given by its path (``sim/compose/run.py``); ValueError for a module of no room."""
+    for k, room in enumerate(FLOORS):
+        if path == room or path.startswith(room + "/"):
+            return k
+    raise ValueError(f"{path}: in no room of FLOORS")
+
+
+def module_path(name: str, known: set[str]) -> str | None:
+    """The path of the source module a dotted import name refers to (its longest prefix that is a module of
+    ``known``: ``sim.compose.resolve`` -> ``sim/compose/__init__.py``), or None for a third-party name."""
+    parts = name.split(".")
+    for n in range(len(parts), 0, -1):
+        base = "/".join(parts[:n])
+        for candidate in (f"{base}.py", f"{base}/__init__.py"):
+            if candidate in known:
+                return candidate
+    return None
+
+
+def arrows(tree: dict[str, set[str]]) -> dict[str, set[str]]:
+    """Module path -> the source module paths its import statements name (itself excluded)."""
+    known = set(tree)
+    out = {}
+    for module, imports in tree.items():
+        targets = {module_path(n, known) for n in imports} - {None, module}
+        out[module] = {t for t in targets if t is not None}
+    return out
+
+
+def arrows_up(tree: dict[str, set[str]]) -> list[str]:
+    """Every import that runs from a module to a room on a higher floor, as ``"<module> -> <module>"``."""
+    return sorted(f"{m} -> {t}" for m, ts in arrows(tree).items() for t in ts if floor_of(t) > floor_of(m))
+
+
+def circles(tree: dict[str, set[str]]) -> list[list[str]]:
+    """The import circles among the modules (strongly connected components of more than one module)."""
+    graph = arrows(tree)
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:  # Tarjan's algorithm; the tree is a few hundred modules deep at most
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_every_module_has_a_floor():
+    for module in modules():
+        floor_of(module)  # raises for a module in no room
+
+
+def test_no_import_runs_back_up_the_floors():
+    assert arrows_up(modules()) == []
+
+
+def test_no_imports_run_in_a_circle():
+    assert circles(modules()) == []
+
+
+def test_the_floor_checks_catch_what_they_exist_for():
+    """A made-up lower room importing a higher one, and a made-up circle, are both found."""
+    up = {
+        "sim/plants/point.py": imported_modules("from sim.scenario.config import Scenario"),
+        "sim/scenario/config.py": set(),
+        "sim/core/atomic.py": imported_modules("def f():\n    import sim.api"),
+        "sim/__init__.py": set(),
+        "sim/api.py": set(),
+    }
+    assert arrows_up(up) == ["sim/core/atomic.py -> sim/api.py", "sim/plants/point.py -> sim/scenario/config.py"]
+    circle = {
+        "sim/scenario/config.py": imported_modules("from sim.scenario.schema import parse_scenario"),
+        "sim/scenario/schema.py": imported_modules("import sim.scenario.config"),
+        "sim/scenario/generate.py": imported_modules("from sim.scenario import schema"),
+    }
+    assert circles(circle) == [["sim/scenario/config.py", "sim/scenario/schema.py"]]
+    assert circles({k: v for k, v in circle.items() if k != "sim/scenario/schema.py"}) == []
+
+
+def test_importing_the_mujoco_plant_loads_no_scenario_and_no_filter():
+    """The plant is a low room: importing it must not pull in the schema or the filters (it did, through
+    the scenario's configuration)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, sim.plants.mujoco.plant, sim.sensors.lidar\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('sim.scenario', 'sim.compose', 'estimator.split_ci',"
+            " 'estimator.double_integrator', 'estimator.registry'))))")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_importing_sim_changes_no_environment_variable():
+    import subprocess
+    import sys
+
+    code = ("import os\nbefore = dict(os.environ)\nimport sim\nsim.load, sim.run\n"
+            "import sim.compose, sim.episode, sim.studies.montecarlo\n"
+            "print(sorted(set(os.environ.items()) ^ set(before.items())))")  # fmt: skip
+    set_by_the_cli = ("MUJOCO_GL", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+    env = {k: v for k, v in __import__("os").environ.items() if k not in set_by_the_cli}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True, env=env)
+    assert out.stdout.strip() == "[]", out.stdout
 
 
 def test_the_source_tree_keeps_the_import_rules():
@@ -74,7 +226,9 @@ def test_the_source_tree_keeps_the_import_rules():
         ("estimator/models.py", "def f():\n    import mujoco", "import nothing from mujoco"),
         ("sim/episode.py", "import matplotlib.pyplot as plt", "only sim/viz/ imports matplotlib"),
         ("sim/runs/episode.py", "from rerun import blueprint", "only sim/viz/ imports rerun"),
-        ("sim/compose/components.py", "import mujoco", "only sim/plants/mujoco/ and sim/sensors/lidar.py"),
+        ("sim/compose/components.py", "import mujoco", "only sim/plants/mujoco/ and sim/sensors/lidar_rays.py"),
+        ("sim/sensors/lidar.py", "import mujoco", "only sim/plants/mujoco/ and sim/sensors/lidar_rays.py"),
+        ("sim/sensors/lidar_detection.py", "import mujoco", "only sim/plants/mujoco/ and sim/sensors/lidar_rays.py"),
         ("sim/studies/tstar.py", "from sim.cli import main", "nothing under sim/ imports from sim/cli.py"),
         ("sim/viz/figures.py", "from sim import cli", "nothing under sim/ imports from sim/cli.py"),
     ],
@@ -88,16 +242,16 @@ def test_the_allowed_imports_are_not_flagged():
     ok = {
         "sim/viz/recording.py": imported_modules("import rerun as rr\nimport matplotlib"),
         "sim/plants/mujoco/scene.py": imported_modules("import mujoco"),
-        "sim/sensors/lidar.py": imported_modules("import mujoco"),
+        "sim/sensors/lidar_rays.py": imported_modules("import mujoco"),
         "sim/cli.py": imported_modules("from sim.cli import main"),
         "estimator/base.py": imported_modules("import numpy as np\nfrom scipy.stats import chi2"),
     }
     assert violations(ok) == []
 
 
-def test_sim_root_holds_at_most_three_modules():
+def test_sim_root_holds_the_facade_the_loop_and_the_command_line_only():
     root_modules = sorted(p.name for p in (ROOT / "sim").glob("*.py"))
-    assert root_modules == ["__init__.py", "cli.py", "episode.py"]
+    assert root_modules == ["__init__.py", "api.py", "cli.py", "episode.py"]
 
 
 def test_every_subfolder_of_sim_is_a_package():

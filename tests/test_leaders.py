@@ -12,6 +12,7 @@ from estimator.base import InitialState, Motion
 from estimator.double_integrator import CooperativeEKF
 from estimator.leaders import LeaderTracker
 from estimator.measurements import Measurements
+from estimator.noise import NoiseModel
 
 DT, SIGMA_A = 0.1, 0.5  # [s], [m/s^2]
 
@@ -152,9 +153,11 @@ def test_the_cooperative_filter_reports_the_leaders_own_estimates():
     """CooperativeEKF's leader rows are a LeaderTracker fed with the same fixes and inputs."""
     positions = np.array([[0.0, 0.0], [20.0, 0.0], [10.0, 17.3], [10.0, 6.0]])
     f = CooperativeEKF(
-        "joint", n_agents=4, leader_index=[0, 1, 2], follower_index=[3], dt=DT, process_accel_std=SIGMA_A,
-        range_std=0.03, azimuth_std=0.01, gps_std=0.2, compass_std=0.0, initial_position_std=0.1,
-        initial_velocity_std=0.05, gate_probability=None,
+        "joint", n_agents=4, leader_index=[0, 1, 2], follower_index=[3], dt=DT,
+        noise=NoiseModel(
+            process_accel_std=SIGMA_A, range_std=0.03, azimuth_std=0.01, gps_std=0.2, compass_std=0.0,
+            initial_position_std=0.1, initial_velocity_std=0.05, gate_probability=None,
+        ),
     )  # fmt: skip
     t = tracker(3, 0.2)
     f.reset(InitialState(positions, np.zeros((4, 2))), np.random.default_rng(7))

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from estimator.consistency import average_bounds
-from sim.scenario.schema import revise
+from sim.compose import RunOptions, Setup
 from sim.episode import run_episode
 from sim.runs.episode import position_nees, summarize
 from sim.scenario import load_scenario
-from sim.compose import RunOptions, Setup
+from sim.scenario.schema import revise
 from tests.conftest import PAPER10
 
 RUNS = 50
@@ -112,7 +112,7 @@ def test_gating_rejects_gross_outliers_and_stays_consistent(bounds):
     assert np.mean((avg >= low) & (avg <= high)) >= 0.85
     assert all(s["safe"]["all"] for s in summaries)
 
-    no_gate = setup.revise(scenario, estimator=dataclasses.replace(setup.scenario.estimator, gating=False))
+    no_gate = revise(setup.scenario, estimator=dataclasses.replace(setup.scenario.estimator, gating=False))
     ungated = Setup.from_scenario(no_gate)
     errors = [
         summarize(ungated, run_episode(ungated, RunOptions(seed=s, estimator="joint", travel_time=25.0)))

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from sim.compose import RunOptions, Setup
 from sim.episode import run_episode
 from sim.scenario import load_scenario
-from sim.compose import RunOptions, Setup
+from sim.scenario.schema import revise
 from sim.studies.montecarlo import (
     DaskExecutor,
     Feasibility,
@@ -178,7 +179,7 @@ def test_localization_raises_tstar_and_the_gap_shrinks_with_less_noise(paper10):
     noise_free = find_tstar(paper10, RunOptions(estimator="truth", noise=False), tol=0.1)["tstar"]
     scenario = paper10.scenario
     quiet = Setup.from_scenario(
-        scenario.replace(noise=dataclasses.replace(scenario.noise, range_std=0.003, azimuth_std=0.001))
+        revise(scenario, noise=dataclasses.replace(scenario.noise, range_std=0.003, azimuth_std=0.001))
     )
     runs, options = 12, RunOptions(seed=5, estimator="joint")
     with_cl = find_tstar(paper10, options, tol=0.1, runs=runs)["tstar"]

@@ -28,7 +28,8 @@ from sim.runs import RunFolderError
 from sim.runs import mrclam as mrclam_run
 from sim.runs.mrclam import read_mrclam_run
 from sim.viz.figures import DPI, FIGSIZE, draw_mrclam_figures
-from sim.viz.recording import ACCEPTED, CHI2_2DOF_95, GATED, measurement_rays, record_mrclam
+from sim.viz.recording_common import CHI2_2DOF_95
+from sim.viz.recording_mrclam import ACCEPTED, GATED, measurement_rays, record_mrclam
 from tests.test_figures import png_size
 from tests.test_mrclam import DATASET7, needs_dataset
 

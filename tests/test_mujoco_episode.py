@@ -7,10 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
+from sim.compose import RunOptions, Setup
 from sim.episode import run_episode
 from sim.runs.episode import summarize
 from sim.scenario import load_scenario
-from sim.compose import RunOptions, Setup
+from sim.scenario.schema import revise
 from tests.conftest import SCENARIOS
 
 TRAVEL_TIME = 30.0  # [s] within the diffdrive's 2 m/s (paper10's 12 s needs 3.96 m/s)
@@ -68,19 +69,22 @@ def test_compass_noise_is_in_the_filter_model(mujoco10, monkeypatch):
     10-run average NEES of each follower is inside its 95% interval [0.96, 3.42] at >= 90% of the times
     (measured 92-97%); a filter that leaves it out is above the interval most of the time (measured 87%).
     """
-    import sim.compose.components as build
+    import estimator.double_integrator as filters  # the registry's factory looks the class up there
     from estimator.consistency import average_bounds
 
     base = mujoco10.scenario
-    setup = Setup.from_scenario(base.replace(plant=dataclasses.replace(base.plant, compass_std=0.02)))
+    setup = Setup.from_scenario(revise(base, plant=dataclasses.replace(base.plant, compass_std=0.02)))
     runs = 10
     low, high = average_bounds(runs, dof=2)
     nees = _compass_nees(setup, runs)
     inside = (nees >= low) & (nees <= high)
     assert inside.mean(axis=0).min() >= 0.9, inside.mean(axis=0)
     assert (nees > high).mean() <= 0.05
-    real = build.CooperativeEKF
-    monkeypatch.setattr(build, "CooperativeEKF", lambda *a, **k: real(*a, **{**k, "compass_std": 0.0}))
+    real = filters.CooperativeEKF
+    monkeypatch.setattr(
+        filters, "CooperativeEKF",
+        lambda *a, **k: real(*a, **{**k, "noise": dataclasses.replace(k["noise"], compass_std=0.0)}),
+    )  # fmt: skip
     unmodelled = _compass_nees(setup, runs)
     assert (unmodelled > high).mean() > 0.5
 
@@ -90,6 +94,6 @@ def test_all_detections_run_with_every_double_integrator_filter(mujoco10, kind):
     """plant.all_detections adds the leaders' own detections: the joint filter folds them in (a leader is an
     anchor), the per-agent filters leave them out (leaders localise by GPS)."""
     base = mujoco10.scenario
-    scenario = base.replace(plant=dataclasses.replace(base.plant, all_detections=True))
+    scenario = revise(base, plant=dataclasses.replace(base.plant, all_detections=True))
     result = run_episode(Setup.from_scenario(scenario), RunOptions(seed=1, estimator=kind, duration=1.0))
     assert np.isfinite(result.r_hat).all()

@@ -16,13 +16,17 @@ from scipy.optimize import least_squares
 
 from estimator.measurements import Measurements
 from estimator.models import wrap_angle
+from sim.compose import RunOptions, Setup, localization_pairs, make_sensors, resolve
+from sim.plants.mujoco import config
 from sim.plants.mujoco import scene as mp
 from sim.plants.mujoco.physics import Physics
 from sim.plants.mujoco.plant import MujocoPlant
-from sim.scenario import PlantConfig, config, load_scenario
-from sim.compose import Setup, localization_pairs, make_sensors
+from sim.scenario import PlantConfig, load_scenario
+from sim.scenario.schema import revise
 from sim.sensors.gps import LeaderGps
-from sim.sensors.lidar import LIDAR_GROUPS, Lidar, LidarSensor, detect_robots, visible_groups
+from sim.sensors.lidar import LidarSensor
+from sim.sensors.lidar_detection import detect_robots
+from sim.sensors.lidar_rays import LIDAR_GROUPS, Lidar, visible_groups
 from sim.sensors.suite import SensorSuite
 from tests.conftest import PAPER10_REFERENCE, SCENARIOS, lidar_sensor, mujoco_plant
 
@@ -218,17 +222,17 @@ def test_the_build_seam_reads_the_noise_and_plant_sections() -> None:
     base = load_scenario(SCENARIOS / "paper10_mujoco.toml")
     plant_config = PlantConfig(kind="mujoco", lidar_rate_hz=5.0, lidar_rays=720, lidar_max_range=12.0,
                                lidar_min_hits=3, all_detections=True, compass_std=0.002)  # fmt: skip
-    scenario = base.replace(plant=plant_config, noise=dataclasses.replace(base.noise, gps_std=0.2))
+    scenario = revise(base, plant=plant_config, noise=dataclasses.replace(base.noise, gps_std=0.2))
     setup = Setup.from_scenario(scenario)
     p = plant(PAPER10_REFERENCE)
-    s = make_sensors(setup, scenario, True, p, np.random.default_rng(0))
+    s = make_sensors(resolve(setup), p, np.random.default_rng(0))
     lidar = s.relative
     assert (s.period_steps, lidar.lidar.rays, lidar.lidar.max_range, lidar.min_hits, lidar.all_detections) == (
         2, 720, 12.0, 3, True)  # fmt: skip
     assert_allclose(lidar.std, [0.03, 0.01]) and s.gps.gps_std == 0.2 and lidar.compass_std == 0.002
     assert s.encoders is None and lidar.frame == "world"  # the double-integrator model
     assert_array_equal(np.argwhere(lidar._wanted.reshape(10, 10)), sorted(map(tuple, localization_pairs(setup))))
-    quiet = make_sensors(setup, scenario, False, p, np.random.default_rng(0))
+    quiet = make_sensors(resolve(setup, RunOptions(noise=False)), p, np.random.default_rng(0))
     assert_array_equal(quiet.relative.std, 0.0) and quiet.gps.gps_std == 0.0 and quiet.relative.compass_std == 0.0
 
 

@@ -10,10 +10,9 @@ import mujoco
 import numpy as np
 import pytest
 
+from sim.plants.mujoco import config
 from sim.plants.mujoco import scene as mp
 from sim.plants.mujoco.physics import Physics
-from sim.scenario import config
-from sim.scenario import config as sc
 from tests.conftest import PAPER10_REFERENCE
 
 MODELS = mp.MODELS
@@ -41,7 +40,7 @@ def test_the_models_folder_has_what_the_plant_expects() -> None:
     assert {p.parent.name for p in SCENES} == set(config.ROBOTS)
     assert all(p.is_file() for p in ROBOT_FILES + ARENA_FILES)
     assert all((MODELS / r / "README.md").is_file() for r in config.ROBOTS)
-    assert config.ROBOTS == sc.ROBOTS and config.ARENAS == sc.ARENAS  # the scenario's choices are the model files
+    assert {p.stem for p in (MODELS / "arenas").glob("*.xml")} == set(config.ARENAS)  # the schema's choices
 
 
 @pytest.mark.parametrize("path", SCENES + ARENA_FILES, ids=lambda p: f"{p.parent.name}/{p.name}")

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
+from sim.plants.mujoco import config
 from sim.plants.mujoco import scene as mp
 from sim.plants.mujoco.plant import MujocoPlant, Rates
-from sim.scenario import PlantConfig, config
+from sim.scenario import PlantConfig
 from tests.conftest import PAPER10_REFERENCE, mujoco_plant
 
 DT = 0.1  # [s] paper10's control sample time

@@ -12,15 +12,16 @@ import dataclasses
 import numpy as np
 import pytest
 
+from sim.compose import RunOptions, Setup
 from sim.episode import run_episode
 from sim.scenario import load_scenario
-from sim.compose import RunOptions, Setup
+from sim.scenario.schema import revise
 from tests.conftest import SCENARIOS
 
 
 def _at_rate(setup: Setup, physics_rate_hz: float) -> Setup:
     plant = dataclasses.replace(setup.scenario.plant, physics_rate_hz=physics_rate_hz)
-    return dataclasses.replace(setup, scenario=setup.scenario.replace(plant=plant))
+    return dataclasses.replace(setup, scenario=revise(setup.scenario, plant=plant))
 
 
 @pytest.fixture(scope="module")

@@ -11,10 +11,11 @@ from estimator.base import InitialState, Motion
 from estimator.diffdrive import DiffDriveGeometry
 from estimator.measurements import Measurements
 from estimator.unicycle_followers import UnicycleEstimation, control_point_increments
+from sim.compose import RunOptions, Setup, localization_pairs, make_components, resolve
 from sim.episode import run_episode
 from sim.runs.episode import summarize
 from sim.scenario import ScenarioError, load_scenario, parse_scenario
-from sim.compose import RunOptions, Setup, localization_pairs, make_components
+from sim.scenario.schema import revise
 from tests.conftest import SCENARIOS, lidar_sensor
 
 TRAVEL_TIME = 30.0  # [s] within the diffdrive's 2 m/s (scenarios/paper10_mujoco.toml)
@@ -30,10 +31,10 @@ def unicycle10():
 
 
 def _plant_and_estimation(setup, seed=3):
-    options = RunOptions(seed=seed, travel_time=TRAVEL_TIME).resolved(setup.scenario)
+    run = resolve(setup, RunOptions(seed=seed, travel_time=TRAVEL_TIME))
     r0 = setup.formation.reference
     rngs = np.random.default_rng(seed), np.random.default_rng(seed + 1)
-    parts = make_components(setup, options, r0, np.zeros_like(r0), *rngs)
+    parts = make_components(run, r0, np.zeros_like(r0), *rngs)
     return parts.plant, parts.estimator, parts.sensors
 
 
@@ -176,6 +177,6 @@ def test_leaders_lidar_detections_enter_no_filter(unicycle10, kind):
     """With plant.all_detections the leaders' lidars report robots too; leaders localise by GPS, so the
     filters leave those measurements out instead of failing (as they once did, exit 1)."""
     base = unicycle10.scenario
-    scenario = base.replace(plant=dataclasses.replace(base.plant, all_detections=True))
+    scenario = revise(base, plant=dataclasses.replace(base.plant, all_detections=True))
     result = run_episode(Setup.from_scenario(scenario), RunOptions(seed=1, estimator=kind, duration=1.0))
     assert np.isfinite(result.r_hat).all()

@@ -17,12 +17,15 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
-from sim.episode import run_episode
-from sim.core.atomic import write_json
-from sim.runs.episode import summarize, write_trajectory
 from sim.compose import RunOptions, Setup, localization_pairs
-from sim.viz import recording
-from sim.viz.recording import CHI2_2DOF_95, RecordingError, covariance_ellipses, record_episode
+from sim.core.atomic import write_json
+from sim.episode import run_episode
+from sim.runs.episode import summarize, write_trajectory
+from sim.scenario.schema import revise
+from sim.viz import viewer
+from sim.viz.recording import record_episode
+from sim.viz.recording_common import CHI2_2DOF_95, covariance_ellipses
+from sim.viz.viewer import RecordingError
 from tests.conftest import PAPER10, ROOT
 
 SEED = 3
@@ -262,7 +265,7 @@ def test_recording_is_written_atomically(run):
 
 def test_localization_edges_only_when_a_measurement_arrived(tmp_path, paper10_setup):
     s = paper10_setup.scenario
-    scenario = s.replace(noise=dataclasses.replace(s.noise, measurement_period=0.3))
+    scenario = revise(s, noise=dataclasses.replace(s.noise, measurement_period=0.3))
     setup = Setup(scenario, paper10_setup.formation, paper10_setup.plan)
     folder, result = write_run(tmp_path, setup, RunOptions(seed=SEED))
     rrd = read_rrd(folder / "run.rrd")
@@ -343,13 +346,13 @@ def test_covariance_ellipses_closed_form():
 
 def test_view_errors_are_one_line(tmp_path, monkeypatch):
     with pytest.raises(RecordingError, match="no recording"):
-        recording.view(tmp_path)
+        viewer.view(tmp_path)
     (tmp_path / "run.rrd").write_bytes(b"")
     monkeypatch.setattr(sys, "platform", "linux")
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(RecordingError, match="no display") as err:
-        recording.view(tmp_path)
+        viewer.view(tmp_path)
     assert "\n" not in str(err.value)
 
 
@@ -359,11 +362,11 @@ def test_spawn_without_display_is_a_clear_error(monkeypatch, paper10_setup):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     result = run_episode(paper10_setup, RunOptions(seed=SEED, travel_time=5.0))
     with pytest.raises(RecordingError, match="--spawn: no display"):
-        recording.spawn_episode(paper10_setup, result, summarize(paper10_setup, result))
+        viewer.spawn_episode(paper10_setup, result, summarize(paper10_setup, result))
 
 
 def test_viewer_command_opens_the_file():
-    command = recording.viewer_command("/some/run.rrd")
+    command = viewer.viewer_command("/some/run.rrd")
     assert command[-1] == "/some/run.rrd"
     assert Path(command[0]).name.startswith(("rerun", "python"))
 

@@ -17,23 +17,23 @@ import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
-from sim.scenario.schema import revise
+from sim.compose import RunOptions, Setup, localization_pairs
 from sim.episode import run_episode
 from sim.runs.episode import summarize
 from sim.scenario import load_scenario
-from sim.compose import RunOptions, Setup, localization_pairs
 from sim.scenario.generate import GenerateOptions, write_generated
+from sim.scenario.schema import revise
 from sim.sensors.range_azimuth import RangeAzimuthSensor
 from sim.viz import recording
 from sim.viz.recording import (
     BATCH_AGENTS,
-    CHI2_2DOF_95,
     ELLIPSE_POINTS_AT_SCALE,
     episode_sampling,
     measurement_mask,
     record_episode,
     sampling,
 )
+from sim.viz.recording_common import CHI2_2DOF_95
 
 # `cdcl generate --followers 1000` (seed 0, T = 84.4 s, 995 steps), truth estimator with synthetic covariances
 # and estimates, recorded on the project's machine: 68.2 MB in 1.2-1.7 s (the code before issue 13 wrote 580 MB
@@ -266,7 +266,7 @@ def test_measurement_mask_in_blocks_equals_the_sensor(monkeypatch, paper10_setup
     the range/azimuth sensor sees at each measurement step. Disks of 3 m (paper10's segments pass 2.8 m from
     a third agent at the closest) and a 5.5-m range make both rules cut some pairs."""
     s = paper10_setup.scenario
-    scenario = revise(s, 
+    scenario = revise(s,
         sensor=dataclasses.replace(s.sensor, occlusion=True, max_range=5.5),
         noise=dataclasses.replace(s.noise, measurement_period=0.2),
         safety=dataclasses.replace(s.safety, epsilon=3.0),

@@ -1,7 +1,8 @@
 """MuJoCo camera views (``--render``, ``cdcl render``): frames read back from ``run.rrd``, match the map, and
 cost nothing when not asked for; bad requests end with exit 2 and one line.
 
-Rendering uses the software EGL of this machine (``MUJOCO_GL=egl``, the default ``sim/cli.py`` and ``tests/conftest.py`` set).
+Rendering uses the software EGL of this machine (``MUJOCO_GL=egl``, the default that ``sim/cli.py`` and
+``tests/conftest.py`` set).
 """
 
 from __future__ import annotations
@@ -14,10 +15,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from sim.compose import RenderOptions, RunOptions, Setup
 from sim.episode import run_episode
 from sim.runs.episode import summarize
 from sim.scenario import load_scenario
-from sim.compose import RenderOptions, RunOptions, Setup
 from sim.viz.recording import record_episode
 from tests.conftest import ROOT, SCENARIOS
 from tests.test_recording import read_rrd

@@ -17,7 +17,6 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 from scipy.linalg import polar
 
-from sim.scenario.schema import revise
 from sim.scenario import (
     EstimatorConfig,
     NoiseConfig,
@@ -28,6 +27,7 @@ from sim.scenario import (
     schema,
 )
 from sim.scenario import config as sc
+from sim.scenario.schema import revise
 
 PAPER10 = Path(__file__).resolve().parents[1] / "scenarios" / "paper10.toml"
 PAPER10_TEXT = PAPER10.read_text(encoding="utf-8")
@@ -136,7 +136,7 @@ def test_paper10_mujoco_is_paper10_on_the_mujoco_plant() -> None:
     base = load_scenario(PAPER10)
     # the same but for the plant and the travel time (12 s asks twice the diffdrive's top speed)
     assert s.time.travel_time == 30.0
-    same_but_plant = revise(s, 
+    same_but_plant = revise(s,
         plant=base.plant, time=base.time, name=base.name, description=base.description, path=None
     )
     assert same_but_plant == revise(base, path=None)
@@ -408,8 +408,8 @@ CASES = [
     ),
     (
         put("estimator", "kind", value="ekf"),
-        r'estimator\.kind: expected one of "joint", "decentralized", "ci", "joint_sparse", "naive", "truth", '
-        r'got "ekf"$',
+        r'estimator\.kind: expected one of "joint", "decentralized", "ci", "joint_sparse", "naive", "truth" or a '
+        r'plug-in "package\.module:factory", got "ekf"$',
     ),
     (put("plant", "kind", value="gazebo"), r'plant\.kind: expected one of "point", "mujoco", got "gazebo"$'),
     # the MuJoCo plant's keys

@@ -8,6 +8,8 @@ update bit-identical.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
@@ -15,14 +17,13 @@ from numpy.testing import assert_allclose, assert_array_equal
 from estimator.base import InitialState, Motion
 from estimator.measurements import Measurements, RangeAzimuth
 from estimator.split_ci import KINDS, OMEGAS, SplitCIFollowers, SplitCIUnicycle, fuse
-from tests.test_estimator_filters import AZIMUTH_STD, DT, LEADERS, PAPER, RANGE_STD, SIGMA_ACCEL, simulate
+from tests.test_estimator_filters import DT, LEADERS, NOISE, PAPER, simulate
 
 
 def followers(kind: str, compass_std: float = 0.0, gps_std: float = 0.0) -> SplitCIFollowers:
     return SplitCIFollowers(
         kind, n_agents=PAPER.n, leader_index=LEADERS, follower_index=PAPER.followers, dt=DT,
-        process_accel_std=SIGMA_ACCEL, range_std=RANGE_STD, azimuth_std=AZIMUTH_STD, gps_std=gps_std,
-        compass_std=compass_std, initial_position_std=0.5, initial_velocity_std=0.1, gate_probability=0.9999,
+        noise=replace(NOISE, gps_std=gps_std, compass_std=compass_std),
     )  # fmt: skip
 
 

@@ -4,7 +4,7 @@ Every plant the build makes is wrapped in a guard that lets its true state (``r`
 ``odometry``, ``physics``) be read only by the sensors (``sim/sensors/``), the plant itself
 (``sim/plants/``), the build seam's ``make_sensors`` (which hands the physics to the lidar and encoders),
 ``make_film`` (which hands it to the cameras of a ``--render`` run, ``sim/plants/mujoco/camera.py``) and
-``make_estimator`` (which may read the robots' geometry, a model constant, and nothing else of the physics),
+``filter_context`` (which may read the robots' geometry, a model constant, and nothing else of the physics),
 and the loop's two readers of the truth: ``_observe`` (the sensors' input and the logged arrays) and
 ``_survey`` (the start the initial estimate is drawn around). The physics is guarded the same way, so no
 component can reach the truth through it either. Any other reader raises. Whole episodes of every plant and
@@ -22,9 +22,9 @@ import pytest
 
 import sim.compose.components as build
 import sim.scenario.config as config
+from sim.compose import RunOptions, Setup, resolve
 from sim.episode import run_episode
 from sim.scenario import load_scenario
-from sim.compose import RunOptions, Setup
 from tests.conftest import PAPER10, ROOT, SCENARIOS
 
 GUARDED = frozenset({"r", "v", "heading", "odometry", "physics"})
@@ -35,7 +35,7 @@ ALLOWED_FUNCTIONS = {
     (ROOT / "sim" / "episode.py", "_observe"),
     (ROOT / "sim" / "episode.py", "_survey"),
     (BUILD, "make_sensors"),
-    (BUILD, "make_estimator"),
+    (BUILD, "filter_context"),  # reads the robots' geometry for the unicycle filter (a model constant)
     (BUILD, "make_film"),  # hands the physics to the cameras (sim/plants/mujoco/camera.py), as to the lidar
 }
 
@@ -157,8 +157,7 @@ def test_a_rendering_episode_hands_the_physics_to_the_cameras_only(guarded):
 def test_the_guard_catches_the_leak_it_exists_for(guarded):
     """The old loop's leader law read ``plant.r[L]`` inside ``run_episode``: the guard refuses exactly that."""
     setup = Setup.from_scenario(load_scenario(PAPER10))
-    options = RunOptions(seed=0).resolved(setup.scenario)
-    parts = build.make_components(setup, options, setup.formation.reference, np.zeros((10, 2)),
+    parts = build.make_components(resolve(setup, RunOptions(seed=0)), setup.formation.reference, np.zeros((10, 2)),
                                   np.random.default_rng(0), np.random.default_rng(1))  # fmt: skip
     plant = parts.plant
     source = "def run_episode(plant):\n    return plant.r[[0, 1, 2]]\n"
@@ -177,8 +176,7 @@ def test_the_physics_is_guarded_too(guarded):
     """A component handed the physics (say, by build.py) could read the truth through it: the guard refuses."""
     scenario = load_scenario(SCENARIOS / "paper10_mujoco.toml")
     setup = Setup.from_scenario(scenario)
-    options = RunOptions(seed=0).resolved(setup.scenario)
-    parts = build.make_components(setup, options, setup.formation.reference, np.zeros((10, 2)),
+    parts = build.make_components(resolve(setup, RunOptions(seed=0)), setup.formation.reference, np.zeros((10, 2)),
                                   np.random.default_rng(0), np.random.default_rng(1))  # fmt: skip
     physics = parts.sensors.relative.physics  # the lidar holds the (guarded) physics
     assert physics.geometry.lookahead > 0  # a model constant: anyone may read it

@@ -27,7 +27,7 @@ import pytest
 from PIL import Image
 
 from sim.core.colors import agent_colors
-from sim.viz.recording import ROBOT_COLORS
+from sim.viz.recording_mrclam import ROBOT_COLORS
 from tests.conftest import PAPER10, ROOT
 
 pytestmark = pytest.mark.browser

@@ -1,15 +1,14 @@
-"""The one seam from a scenario to the components of a run: formation, plan, plant, sensors, estimator.
+"""The components of one resolved run: plant, sensors, estimator, cameras and the ``[faults]`` channel.
 
-Nothing else reads a :class:`~sim.scenario.config.Scenario` to build a component: the plant, the sensors
-and the estimators take explicit arguments (or, for the MuJoCo plant, its typed ``PlantConfig``), and this
-module is where the scenario's values, with the run's overrides applied, become those arguments. The pure
-packages' errors (``FormationError``, ``PlanningError``) become :class:`ScenarioError` here, naming the
-file and key.
+Nothing else reads a :class:`~sim.scenario.config.Scenario` to build a component: the plant, the sensors and
+the estimators take explicit arguments (the MuJoCo plant its typed ``PlantConfig``, a filter one
+:class:`~estimator.registry.FilterContext`), and this module is where a :class:`~sim.compose.run.ResolvedRun`
+(the scenario with the run's overrides applied, resolved once) becomes those arguments. Which filter runs, and
+what it can do, comes from the estimator registry (``estimator/registry.py``).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -17,31 +16,28 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from control.formation import Formation, FormationError
-from control.planning import LeaderPlan, PlanningError, make_plan
+from control import registry as control_registry
+from estimator import registry
 from estimator.base import Estimator
-from estimator.double_integrator import CooperativeEKF
-from estimator.split_ci import KINDS as SPLIT_CI_KINDS
-from estimator.split_ci import SplitCIFollowers
-from estimator.truth import TruthEstimator
+from estimator.noise import NoiseModel
+from sim.compose.run import ResolvedRun, localization_pairs
 from sim.plants.point import PointPlant
 from sim.plants.protocol import Plant
-from sim.scenario.config import BROADCAST_KINDS, PERIOD_RTOL, RENDER_RATE_HZ, RENDER_SIZE, Scenario, ScenarioError
+from sim.scenario.config import PERIOD_RTOL, Scenario, ScenarioError
 from sim.sensors.gps import LeaderGps
 from sim.sensors.range_azimuth import RangeAzimuthSensor
 from sim.sensors.suite import FullStateSensor, Sensors, SensorSuite
 
 
-def make_plant(
-    scenario: Scenario,
-    formation: Formation,
-    noise_on: bool,
-    r0: NDArray[np.float64],
-    v0: NDArray[np.float64],
-    rng: np.random.Generator,
-) -> Plant:
-    """The scenario's plant with agents at ``r0`` (N, 2) [m] moving at ``v0`` (N, 2) [m/s]."""
-    sigma = scenario.noise.process_accel_std if noise_on else 0.0
+def capabilities(scenario: Scenario) -> registry.Capabilities:
+    """What the scenario's estimator can do, for its motion model (the registry's answer)."""
+    return registry.get(scenario.estimator.kind).capabilities(scenario.estimator.motion_model)
+
+
+def make_plant(run: ResolvedRun, r0: NDArray[np.float64], v0: NDArray[np.float64], rng: np.random.Generator) -> Plant:
+    """The run's plant with agents at ``r0`` (N, 2) [m] moving at ``v0`` (N, 2) [m/s]."""
+    scenario, formation = run.scenario, run.formation
+    sigma = scenario.noise.process_accel_std if run.options.noise else 0.0
     if scenario.plant.kind == "mujoco":
         try:
             from sim.plants.mujoco.plant import MujocoPlant  # imports mujoco: only when asked for
@@ -64,16 +60,17 @@ def make_plant(
     return PointPlant(r0, v0, scenario.time.dt, sigma, rng)
 
 
-def make_sensors(setup: Setup, scenario: Scenario, noise_on: bool, plant: Plant, rng: np.random.Generator) -> Sensors:
-    """The sensor suite of the scenario's plant and estimator: full state, range/azimuth or lidar.
+def make_sensors(run: ResolvedRun, plant: Plant, rng: np.random.Generator) -> Sensors:
+    """The sensor suite of the run's plant and estimator: full state, range/azimuth or lidar.
 
-    ``noise_on`` False makes every simulated sensor exact (the filters keep the scenario's noise model).
+    ``run.options.noise`` False makes every simulated sensor exact (the filters keep the scenario's noise model).
     """
-    if scenario.estimator.kind == "truth":
+    scenario = run.scenario
+    if not capabilities(scenario).needs_measurements:  # the reference is handed the full state
         return FullStateSensor()
-    noise, formation = scenario.noise, setup.formation
-    on = noise_on
-    pairs = localization_pairs(setup)
+    noise, formation = scenario.noise, run.formation
+    on = run.options.noise
+    pairs = localization_pairs(run.setup)
     gps = LeaderGps(formation.leader_index, gps_std=noise.gps_std if on else 0.0, rng=rng)
     if scenario.plant.kind == "mujoco":
         from sim.plants.mujoco.plant import MujocoPlant
@@ -109,58 +106,58 @@ def make_sensors(setup: Setup, scenario: Scenario, noise_on: bool, plant: Plant,
     return SensorSuite(gps, relative, int(round(noise.measurement_period / scenario.time.dt)), None)
 
 
-def make_estimator(setup: Setup, scenario: Scenario, plant: Plant) -> Estimator:
-    """The scenario's estimator. The filters always model the scenario's noise (``[noise]``).
+def noise_model(scenario: Scenario) -> NoiseModel:
+    """The noise the scenario's filter models (``[noise]``, ``[estimator]`` and, on MuJoCo, the compass).
 
-    ``--noise off`` with a filter is therefore a noise-free world seen by a filter that does not know it; the
-    initial estimation error is drawn either way.
-    """
-    est, noise, formation = scenario.estimator, scenario.noise, setup.formation
-    if est.kind == "truth":
-        return TruthEstimator()
-    pairs = localization_pairs(setup)
-    measures = {int(o): [int(t) for t in pairs[pairs[:, 0] == o, 1]] for o in np.unique(pairs[:, 0])}
-    gate = est.gate_probability if est.gating else None
-    if est.motion_model == "unicycle":  # the schema allows it only on the MuJoCo diffdrive plant
-        from estimator.unicycle_followers import UnicycleEstimation
+    The filters always model the scenario's noise: ``--noise off`` with a filter is a noise-free world seen
+    by a filter that does not know it (the initial estimation error is drawn either way)."""
+    noise, est = scenario.noise, scenario.estimator
+    return NoiseModel(
+        process_accel_std=noise.process_accel_std, range_std=noise.range_std, azimuth_std=noise.azimuth_std,
+        gps_std=noise.gps_std,
+        # the world-frame azimuth of the MuJoCo lidar carries its observer's compass error (sim/sensors/lidar.py)
+        compass_std=scenario.plant.compass_std if scenario.plant.kind == "mujoco" else 0.0,
+        initial_position_std=est.initial_position_std, initial_velocity_std=est.initial_velocity_std,
+        initial_heading_std=est.initial_heading_std, gate_probability=est.gate_probability if est.gating else None,
+    )  # fmt: skip
+
+
+def filter_context(run: ResolvedRun, plant: Plant) -> registry.FilterContext:
+    """What the run's filter factory is given (``estimator/registry.py``)."""
+    scenario, formation = run.scenario, run.formation
+    pairs = localization_pairs(run.setup)
+    measures = {int(o): tuple(int(t) for t in pairs[pairs[:, 0] == o, 1]) for o in np.unique(pairs[:, 0])}
+    geometry = None
+    if scenario.estimator.motion_model == "unicycle":  # the schema allows it only on the MuJoCo diffdrive plant
         from sim.plants.mujoco.plant import MujocoPlant
 
         if not isinstance(plant, MujocoPlant) or plant.robot != "diffdrive":
             raise TypeError("the unicycle model needs the geometry of MuJoCo diffdrive robots")
+        geometry = plant.physics.geometry
+    return registry.FilterContext(
+        kind=scenario.estimator.kind, n_agents=formation.n_agents, leader_index=formation.leader_index,
+        follower_index=formation.follower_index, dt=scenario.time.dt, noise=noise_model(scenario),
+        measures=measures, motion_model=scenario.estimator.motion_model, geometry=geometry,
+        **broadcast_options(run),
+    )  # fmt: skip
 
-        return UnicycleEstimation(
-            est.kind, plant.physics.geometry, formation.leader_index, formation.follower_index,
-            range_std=noise.range_std, azimuth_std=noise.azimuth_std, gps_std=noise.gps_std,
-            process_accel_std=noise.process_accel_std, initial_position_std=est.initial_position_std,
-            initial_velocity_std=est.initial_velocity_std, initial_heading_std=est.initial_heading_std,
-            gate_probability=gate, measures=measures,
-        )  # fmt: skip
-    compass = scenario.plant.compass_std if scenario.plant.kind == "mujoco" else 0.0
-    if est.kind in SPLIT_CI_KINDS:  # one filter per follower, fused with its neighbours' broadcasts
-        return SplitCIFollowers(
-            est.kind, n_agents=formation.n_agents, leader_index=formation.leader_index,
-            follower_index=formation.follower_index, dt=scenario.time.dt, process_accel_std=noise.process_accel_std,
-            range_std=noise.range_std, azimuth_std=noise.azimuth_std, gps_std=noise.gps_std, compass_std=compass,
-            initial_position_std=est.initial_position_std, initial_velocity_std=est.initial_velocity_std,
-            gate_probability=gate, **broadcast_options(scenario),
-        )  # fmt: skip
-    return CooperativeEKF(
-        est.kind,
-        n_agents=formation.n_agents,
-        leader_index=formation.leader_index,
-        follower_index=formation.follower_index,
-        dt=scenario.time.dt,
-        process_accel_std=noise.process_accel_std,
-        range_std=noise.range_std,
-        azimuth_std=noise.azimuth_std,
-        gps_std=noise.gps_std,
-        # the world-frame azimuth of the MuJoCo lidar carries its observer's compass error (sim/sensors/lidar.py)
-        compass_std=compass,
-        initial_position_std=est.initial_position_std,
-        initial_velocity_std=est.initial_velocity_std,
-        gate_probability=gate,
-        measures=measures,
-    )
+
+def make_estimator(run: ResolvedRun, plant: Plant) -> Estimator:
+    """The run's estimator, made by the registry's factory for its kind and motion model."""
+    kind = run.scenario.estimator.kind
+    try:
+        estimator = registry.get(kind).make(filter_context(run, plant))
+    except registry.RegistryError as err:
+        raise ScenarioError(f"{run.scenario.source}: estimator.kind: {err}") from None
+    if not registry.is_plugin(kind) or kind in registry.names():
+        return estimator
+    missing = registry.protocol_gaps(estimator)
+    if missing:
+        raise ScenarioError(
+            f"{run.scenario.source}: estimator.kind: plug-in {kind!r} made a {type(estimator).__name__} without "
+            f"{', '.join(missing)} (the estimator.base.Estimator protocol)"
+        )
+    return estimator
 
 
 # A copy of a broadcast older than this many steps beyond the delay is discarded (counted, ``broadcast.expired``)
@@ -168,20 +165,22 @@ def make_estimator(setup: Setup, scenario: Scenario, plant: Plant) -> Estimator:
 BROADCAST_EXPIRY_PROBABILITY = 1e-6
 
 
-def broadcast_options(scenario: Scenario) -> dict[str, Any]:
-    """``SplitCIFollowers``' arguments for ``[faults] broadcast_*``: how many past broadcasts to keep (the
-    delay, plus the losses in a row that are more likely than :data:`BROADCAST_EXPIRY_PROBABILITY`) and the
-    bound on command changes; ``{}`` without broadcast faults (today's filter, bit for bit)."""
+def broadcast_options(run: ResolvedRun) -> dict[str, Any]:
+    """The per-agent filters' ``[faults] broadcast_*`` arguments: how many past broadcasts to keep (the delay,
+    plus the losses in a row that are more likely than :data:`BROADCAST_EXPIRY_PROBABILITY`) and the bound on
+    command changes; ``{}`` without broadcast faults, or for a filter that fuses no broadcasts."""
+    scenario = run.scenario
     f, dt = scenario.faults, scenario.time.dt
     if not (f.broadcast_loss_probability or f.broadcast_delay_s or f.communication_range_m):
+        return {}
+    if not capabilities(scenario).fuses_broadcasts:  # the schema refuses this pairing; a direct caller may not
         return {}
     from sim.faults.channels import steps_of
 
     p = f.broadcast_loss_probability
     losses = int(np.ceil(np.log(BROADCAST_EXPIRY_PROBABILITY) / np.log(p))) if p > 0 else 0
-    run_steps = int(round((scenario.time.travel_time + scenario.time.settle_time) / dt)) + 1
-    return {  # no copy can be older than the run
-        "broadcast_horizon_steps": min(steps_of(f.broadcast_delay_s, dt) + losses + 1, run_steps),
+    return {  # no copy can be older than the run (at its own travel time)
+        "broadcast_horizon_steps": min(steps_of(f.broadcast_delay_s, dt) + losses + 1, run.steps),
         "broadcast_input_change_std": f.broadcast_input_change_std,
     }
 
@@ -193,7 +192,7 @@ class Components:
     Attributes
     ----------
     scenario : Scenario
-        The scenario with the run's overrides applied (:func:`run_scenario`).
+        The scenario with the run's overrides applied (``ResolvedRun.scenario``).
     plant : Plant
     estimator : Estimator
     sensors : Sensors
@@ -205,18 +204,19 @@ class Components:
     sensors: Sensors
     film: Any = None  # sim.plants.mujoco.camera.Film when the run renders
     failures: Any = None  # sim.faults.schedule.FailureSchedule when [faults] fails an agent
+    follower_law: Any = None  # control.registry.FollowerLaw: law(formation, r_hat, v_hat) -> (N-3, 2)
 
 
-def make_film(setup: Setup, scenario: Scenario, options: RunOptions, plant: Plant) -> Any:
+def make_film(run: ResolvedRun, plant: Plant) -> Any:
     """The cameras of a ``--render`` run (a GL context is made here, before the loop), or None."""
-    render = options.render
+    scenario, render = run.scenario, run.options.render
     if render is None:
         return None
     if scenario.plant.kind != "mujoco":
         raise ScenarioError(
             f"{scenario.source}: --render needs the MuJoCo plant (--plant mujoco), not {scenario.plant.kind!r}"
         )
-    formation, dt = setup.formation, scenario.time.dt
+    formation, dt = run.formation, scenario.time.dt
     if not 0 < render.rate_hz <= 1.0 / dt * (1 + PERIOD_RTOL):
         raise ScenarioError(
             f"--render-rate: expected a rate in (0, {1.0 / dt:g}] Hz (at most a frame per step), got {render.rate_hz:g}"
@@ -237,52 +237,58 @@ def make_film(setup: Setup, scenario: Scenario, options: RunOptions, plant: Plan
 
 
 def make_components(
-    setup: Setup,
-    options: RunOptions,
+    run: ResolvedRun,
     r0: NDArray[np.float64],
     v0: NDArray[np.float64],
     rng_plant: np.random.Generator,
     rng_sensors: np.random.Generator,
 ) -> Components:
-    """Plant (agents at ``r0``, ``v0`` (N, 2)), estimator and sensors of one run of ``setup`` with ``options``.
+    """Plant (agents at ``r0``, ``v0`` (N, 2)), estimator and sensors of one resolved run.
 
     Raises
     ------
     ScenarioError
-        When an override of ``options`` breaks a rule of the schema, or the robots would overlap.
+        When the robots would overlap, or a plug-in estimator cannot be made.
     """
-    scenario = run_scenario(setup.scenario, options)
-    plant = make_plant(scenario, setup.formation, options.noise, r0, v0, rng_plant)
-    estimator = make_estimator(setup, scenario, plant)
-    sensors = make_sensors(setup, scenario, options.noise, plant, rng_sensors)
+    scenario = run.scenario
+    plant = make_plant(run, r0, v0, rng_plant)
+    estimator = make_estimator(run, plant)
+    sensors = make_sensors(run, plant, rng_sensors)
     failures = None
     if scenario.faults.active:  # nothing below runs without [faults]: such runs keep their bits
-        estimator, failures = add_faults(setup, scenario, plant, estimator, sensors, rng_sensors, options.noise)
-    film = make_film(setup, scenario, options, plant)
-    return Components(scenario, plant, estimator, sensors, film, failures)
+        estimator, failures = add_faults(run, plant, estimator, sensors, rng_sensors)
+    law = make_follower_law(run)
+    film = make_film(run, plant)
+    return Components(scenario, plant, estimator, sensors, film, failures, law)
+
+
+def make_follower_law(run: ResolvedRun) -> control_registry.FollowerLaw:
+    """The followers' law of ``[control] follower_law`` (``control/registry.py``), made once for the run."""
+    scenario = run.scenario
+    try:
+        return control_registry.make_law(
+            scenario.control.follower_law, run.formation, scenario.gains.g1, scenario.gains.g2, scenario.time.dt
+        )
+    except control_registry.ControlLawError as err:
+        raise ScenarioError(f"{scenario.source}: control.follower_law: {err}") from None
 
 
 def add_faults(
-    setup: Setup,
-    scenario: Scenario,
-    plant: Plant,
-    estimator: Estimator,
-    sensors: Sensors,
-    rng: np.random.Generator,
-    noise_on: bool,
+    run: ResolvedRun, plant: Plant, estimator: Estimator, sensors: Sensors, rng: np.random.Generator
 ) -> tuple[Estimator, Any]:
     """Put the ``[faults]`` channel between sensors and estimator, wrap the estimator to re-run late
-    measurements, and make the failure schedule (None without failures); ``noise_on``: whether the sensors
-    are noisy (a frozen sensor is named by its repeated readings only then)."""
+    measurements, and make the failure schedule (None without failures); a frozen sensor is named by its
+    repeated readings only when the sensors are noisy (``run.options.noise``)."""
     from sim.faults.channels import FaultChannel
     from sim.faults.schedule import FailureSchedule
 
-    faults, formation, dt = scenario.faults, setup.formation, scenario.time.dt
+    scenario = run.scenario
+    faults, formation, dt = scenario.faults, run.formation, scenario.time.dt
+    able = capabilities(scenario)
     if isinstance(sensors, SensorSuite):
         sensors.faults = FaultChannel(
             faults, n_agents=formation.n_agents, leader_index=formation.leader_index, ids=formation.ids,
-            pairs=localization_pairs(setup), dt=dt, rng=rng.spawn(1)[0],
-            broadcasts=scenario.estimator.kind in BROADCAST_KINDS,
+            pairs=localization_pairs(run.setup), dt=dt, rng=rng.spawn(1)[0], broadcasts=able.fuses_broadcasts,
         )  # fmt: skip
         if faults.latency_s[1] > 0:
             from estimator.replay import LateMeasurementBuffer, horizon_for_latency
@@ -291,12 +297,12 @@ def add_faults(
     if not faults.failures:
         return estimator, None
     detector = None
-    if hasattr(estimator, "innovations"):  # the double-integrator filters; truth and the unicycle ones have none
+    if able.exposes_innovations:
         from estimator.fault_detection import NisDetector
 
         detector = NisDetector(formation.n_agents, exempt=formation.leader_index)  # leaders: GPS anchors
     repeats = None
-    if noise_on and isinstance(sensors, SensorSuite):
+    if run.options.noise and isinstance(sensors, SensorSuite):
         from estimator.fault_detection import RepeatDetector
 
         repeats = RepeatDetector(formation.n_agents)

@@ -35,6 +35,7 @@ import numpy as np
 
 from control.formation import Formation, FormationError
 from control.graphs import in_neighbor_depth
+from estimator import registry
 from sim.scenario.config import AgentSpec, EstimatorConfig, ScenarioError
 from sim.scenario.schema import check_localization, localizable, read_agents
 
@@ -78,7 +79,8 @@ def reconfigure(
     excluded_ids : iterable of int
         Ids of the agents to exclude (followers).
     kind : str
-        The estimator kind, for which chains of measurements localise (``BOTH_WAY_KINDS``: either way).
+        The estimator kind, for which chains of measurements localise (either way for a filter that corrects
+        the target: ``estimator.registry.Capabilities.corrects_target``).
     source : str
         What error messages start with (the scenario file's name in a run).
 
@@ -166,7 +168,7 @@ def _complete_chains(
     By induction on the hops every one ends localised: when a follower is taken, every agent fewer hops from
     the leaders already is, and it measures one of them (or is given its in-neighbour that is).
     """
-    if kind == "truth":
+    if not registry.get(kind).capabilities().needs_measurements:  # the reference localises every agent
         return
     active = [a for a in agents if a.id not in gone]
 

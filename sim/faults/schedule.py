@@ -115,7 +115,7 @@ class FailureSchedule:
         if relative is None or not len(relative):
             return None
         named: dict[int, str] = {}
-        if self.detector is not None and hasattr(estimator, "innovations"):
+        if self.detector is not None:  # made only for a filter that exposes innovations (sim/compose/)
             observer, target, nis = estimator.innovations()
             for row in self.detector.observe(observer, target, nis, k * self.dt).tolist():
                 named.setdefault(row, "nis")

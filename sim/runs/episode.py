@@ -15,9 +15,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimator.consistency import average_bounds, nees
+from sim.core.atomic import atomic_write
 from sim.episode import EpisodeResult, Setup
 from sim.runs import RunFolderError, SummaryLookup
-from sim.core.atomic import atomic_write
 
 
 def path_lengths(r: np.ndarray) -> np.ndarray:

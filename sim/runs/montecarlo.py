@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.runs import RunFolderError
 from sim.core.atomic import atomic_write, write_json
+from sim.runs import RunFolderError
 
 
 def write_montecarlo_run(

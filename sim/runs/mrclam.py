@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.runs import RunFolderError, SummaryLookup
 from sim.core.atomic import atomic_write, write_json
+from sim.runs import RunFolderError, SummaryLookup
 
 # The measurement sets a replay can use, and how a caption names them.
 MEASUREMENT_SETS = {

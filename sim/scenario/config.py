@@ -20,31 +20,19 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from control import registry as control_registry
 from control.planning import KINDS as PLAN_KINDS
-from estimator.double_integrator import KINDS as FILTER_KINDS
-from estimator.split_ci import KINDS as SPLIT_CI_KINDS
-from estimator.unicycle import KINDS as UNICYCLE_KINDS
+from estimator import registry
 from sim.core.errors import CdclError
-from sim.plants.mujoco.config import ARENAS, ROBOTS, PlantConfig  # the MuJoCo plant's own section
+from sim.plants.mujoco.config import PlantConfig  # the MuJoCo plant's own section
 
 ROLES = ("leader", "follower")
 TRAJECTORIES = PLAN_KINDS  # the planner's own list (control/planning.py)
-# what the episode loop can run: the joint filter, the per-agent (split) CI filters, the sparse and naive ones
-ESTIMATORS = (FILTER_KINDS[0], *SPLIT_CI_KINDS, *FILTER_KINDS[1:], "truth")
-# what `cdcl mrclam` replays: the same kinds of the unicycle family, and dead reckoning
-MRCLAM_ESTIMATORS = (UNICYCLE_KINDS[0], *SPLIT_CI_KINDS, *UNICYCLE_KINDS[1:])
-MOTION_MODELS = ("double_integrator", "unicycle")  # what the filters assume of each robot's motion
+# Estimator kinds, their motion models and what each can do: the registry (estimator/registry.py)
 PLANTS = ("point", "mujoco")
-# Filters whose relative update corrects the target as well as the observer (they hold the cross-covariance):
-# a follower is localisable there when it is linked to a leader by measurements in either direction. Every
-# other kind but truth corrects the observer only, so its measurements must lead to a leader.
-BOTH_WAY_KINDS = ("joint", "joint_sparse")
-SECTIONS = ("time", "gains", "safety", "leaders", "noise", "estimator", "plant", "sensor", "faults")  # of Scenario
+# the sections of Scenario, in its field order
+SECTIONS = ("time", "gains", "safety", "leaders", "noise", "estimator", "plant", "sensor", "faults", "control")
 FAILURE_MODES = ("stop", "freeze_sensor")  # [faults] failures[k].mode
-# Filters that re-run late measurements from the step they were taken (estimator/replay.py): [faults] latency_s
-LATENCY_KINDS = FILTER_KINDS
-# Filters that fuse their neighbours' broadcasts, so that their loss and delay matter: [faults] broadcast_*
-BROADCAST_KINDS = SPLIT_CI_KINDS
 
 NUM_LEADERS = 3  # the leading triangle
 NUM_IN_NEIGHBORS = 3  # a follower's weights are barycentric coordinates in its in-neighbours' triangle
@@ -268,8 +256,8 @@ class EstimatorConfig:
     Attributes
     ----------
     kind : str
-        ``"joint"``, ``"decentralized"`` (split CI, per agent), ``"ci"``, ``"joint_sparse"``, ``"naive"`` or
-        ``"truth"`` (DESIGN.md section 5).
+        A kind of the estimator registry (``estimator/registry.py``; ``cdcl run --help`` lists them) or a
+        user's filter named ``"package.module:factory"``.
     initial_position_std, initial_velocity_std : float
         Standard deviations of the initial estimate, in m and m/s: P0 is diagonal with their squares, and the
         initial estimate is drawn from N(truth, P0).
@@ -287,7 +275,7 @@ class EstimatorConfig:
         Standard deviation of the initial heading estimate, in radians (the unicycle model's heading state).
     """
 
-    kind: str = "joint"
+    kind: str = registry.DEFAULT_KIND
     # The robots start at rest on surveyed reference positions, so the initial estimate is good; an initial
     # error comparable to delta (0.5 m) would make the followers' first second violate boundedness whatever
     # the travel time, and T* would not exist.
@@ -397,6 +385,20 @@ class FaultsConfig:
 
 
 @dataclass(frozen=True)
+class ControlConfig:
+    """Which law the followers run (``control/registry.py``).
+
+    Attributes
+    ----------
+    follower_law : str
+        ``"consensus"`` (the paper's weighted consensus on estimates), a law registered from Python, or a
+        user's law named ``"package.module:factory"``.
+    """
+
+    follower_law: str = control_registry.DEFAULT_LAW
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A validated scenario.
 
@@ -406,7 +408,7 @@ class Scenario:
         File it was loaded from, as given to :func:`load_scenario`; None when built from a dict.
     name, description : str
         Identification.
-    time, gains, safety, leaders, noise, estimator, plant, sensor, faults
+    time, gains, safety, leaders, noise, estimator, plant, sensor, faults, control
         The sections of the file, with defaults filled in.
     agents : tuple of AgentSpec
         Sorted by id.
@@ -427,6 +429,7 @@ class Scenario:
     plant: PlantConfig = PlantConfig()
     sensor: SensorConfig = SensorConfig()
     faults: FaultsConfig = FaultsConfig()
+    control: ControlConfig = ControlConfig()
     label: str = field(default="<scenario>", kw_only=True, repr=False, compare=False)
 
     @property

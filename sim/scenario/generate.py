@@ -67,7 +67,8 @@ from control.formation import FormationError, delaunay_in_neighbors
 from control.geometry import HomogeneousTransform, sight_clearance
 from control.graphs import chained_to_leaders, in_neighbor_depth, measurement_hops
 from control.planning import LeaderPlan, make_plan
-from sim.scenario.config import BOTH_WAY_KINDS, ESTIMATORS, PLANTS, ScenarioError
+from estimator import registry
+from sim.scenario.config import PLANTS, ScenarioError
 
 LAYOUTS = ("lattice", "poisson")
 TEMPLATES = {"point": "paper10.toml", "mujoco": "paper10_mujoco.toml"}
@@ -144,7 +145,10 @@ class GenerateOptions:
             need(1 <= self.toward_leaders <= self.followers + 2, "toward-leaders",
                  f"an integer in [1, {self.followers + 2}]", self.toward_leaders)  # fmt: skip
         need(self.plant in PLANTS, "plant", " or ".join(PLANTS), self.plant)
-        need(self.estimator in ESTIMATORS, "estimator", " or ".join(ESTIMATORS), self.estimator)
+        try:
+            registry.get(self.estimator)
+        except registry.RegistryError as err:
+            raise ScenarioError(f"--estimator: {err}") from None
         if self.delta is not None:
             need(math.isfinite(self.delta) and 0 < self.delta <= 1e4, "delta", "a deviation bound in (0, 1e4] m",
                  self.delta)  # fmt: skip
@@ -362,7 +366,7 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
         time["travel_time"] = round(float(template["time"]["travel_time"]) * max(1.0, side / PAPER_SIDE), 3)
     plan = make_plan(template["leaders"]["trajectory"], triangle, final, time["travel_time"])
     sight = (eps + 2.0 * float(safety["delta"])) * plan_shrink(plan) + SIGHT_SLACK
-    both_ways = options.estimator in BOTH_WAY_KINDS
+    both_ways = registry.get(options.estimator).capabilities().corrects_target
     measures, clear_added, unclear = clear_sight_chains(points, rows_f, measures, sight, both_ways)
 
     scenario = {k: v for k, v in template.items() if k not in ("agents",)}

@@ -23,7 +23,6 @@ diffdrive robot, ...) are the functions of :data:`_CROSS_CHECKS`, and live nowhe
 from __future__ import annotations
 
 import dataclasses
-
 import difflib
 import math
 import numbers
@@ -38,27 +37,24 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from control import plugins
+from control import registry as control_registry
 from control.graphs import chained_to_leaders
-
+from estimator import registry
+from sim.plants.mujoco.config import ARENAS, ROBOTS
 from sim.scenario.config import (
-    ARENAS,
-    BOTH_WAY_KINDS,
-    BROADCAST_KINDS,
     COORDINATE_LIMIT,
-    ESTIMATORS,
     FAILURE_MODES,
-    LATENCY_KINDS,
     MIN_AGENTS,
-    MOTION_MODELS,
     NUM_IN_NEIGHBORS,
     NUM_LEADERS,
     PERIOD_RTOL,
     PLANTS,
-    ROBOTS,
     ROLES,
     SECTIONS,
     TRAJECTORIES,
     AgentSpec,
+    ControlConfig,
     EstimatorConfig,
     Failure,
     FaultsConfig,
@@ -221,6 +217,49 @@ class _Text:
             raise _Invalid(f"expected {prefix}{self.expects}, got {_describe(v)}")
         if (self.choices and v not in self.choices) or (self.nonempty and not v.strip()):
             raise _Invalid(f"expected {self.expects}, got {_render(v)}")
+        return v
+
+
+@dataclass(frozen=True)
+class _EstimatorKind:
+    """An estimator kind: a name of the registry, or a ``package.module:factory`` plug-in, imported and checked
+    here (``estimator/registry.py``), so that ``cdcl check`` refuses one that ``cdcl run`` could not make."""
+
+    @property
+    def expects(self) -> str:
+        return "one of " + ", ".join(f'"{c}"' for c in registry.names()) + ' or a plug-in "package.module:factory"'
+
+    def __call__(self, v: Any) -> str:
+        if not isinstance(v, str):
+            raise _Invalid(f"expected a string, {self.expects}, got {_describe(v)}")
+        try:
+            registry.get(v)
+        except registry.RegistryError as err:
+            if plugins.is_plugin(v):
+                raise _Invalid(str(err)) from None
+            raise _Invalid(f"expected {self.expects}, got {_render(v)}") from None
+        return v
+
+
+@dataclass(frozen=True)
+class _FollowerLaw:
+    """A follower law: a name of the control-law registry or a ``package.module:factory`` plug-in, imported and
+    checked here (``control/registry.py``)."""
+
+    @property
+    def expects(self) -> str:
+        return ("one of " + ", ".join(f'"{c}"' for c in control_registry.names())
+                + ' or a plug-in "package.module:factory"')  # fmt: skip
+
+    def __call__(self, v: Any) -> str:
+        if not isinstance(v, str):
+            raise _Invalid(f"expected a string, {self.expects}, got {_describe(v)}")
+        try:
+            control_registry.get(v)
+        except control_registry.ControlLawError as err:
+            if plugins.is_plugin(v):
+                raise _Invalid(str(err)) from None
+            raise _Invalid(f"expected {self.expects}, got {_render(v)}") from None
         return v
 
 
@@ -465,12 +504,12 @@ _SECTIONS: dict[str, _Section] = {
     "estimator": _Section(
         EstimatorConfig,
         {
-            "kind": _Key(_Text(ESTIMATORS)),
+            "kind": _Key(_EstimatorKind()),
             "initial_position_std": _Key(_Number(above=0.0, unit="m")),
             "initial_velocity_std": _Key(_Number(above=0.0, unit="m/s")),
             "gating": _Key(_Bool()),
             "gate_probability": _Key(_Number(above=0.0, below=1.0)),
-            "motion_model": _Key(_Text(MOTION_MODELS)),
+            "motion_model": _Key(_Text(registry.MOTION_MODELS)),
             "initial_heading_std": _Key(_Number(above=0.0, unit="rad")),
         },
         required=False,
@@ -537,6 +576,11 @@ _SECTIONS: dict[str, _Section] = {
             ),
             "reconfigure": _Key(_Bool()),
         },
+        required=False,
+    ),
+    "control": _Section(
+        ControlConfig,
+        {"follower_law": _Key(_FollowerLaw())},
         required=False,
     ),
 }
@@ -768,7 +812,7 @@ def _check_motion_model(data: Mapping[str, Any], sections: Mapping[str, Any], so
 
 def _check_filter_noise(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
     """A filter models the lidar noise: its R must be positive definite (``truth`` needs no noise model)."""
-    if sections["estimator"].kind == "truth":
+    if not _capabilities(sections).needs_measurements:
         return
     noise = sections["noise"]
     for key in ("range_std", "azimuth_std"):
@@ -781,36 +825,56 @@ def _check_filter_noise(data: Mapping[str, Any], sections: Mapping[str, Any], so
             )
 
 
-def localizable(agents: tuple[AgentSpec, ...], kind: str) -> NDArray[np.bool_]:
+def localizable(agents: tuple[AgentSpec, ...], kind: str, motion_model: str = "double_integrator") -> NDArray[np.bool_]:
     """(N,) bool in ``agents`` order: the ``kind`` filter can localise the agent from the leaders' GPS.
 
-    A leader always can. A follower can when a chain of ``measures`` leads from it to a leader; for the kinds
-    of ``BOTH_WAY_KINDS``, whose update also corrects the target, a chain in either direction will do.
+    A leader always can. A follower can when a chain of ``measures`` leads from it to a leader; for a filter
+    whose update also corrects the target (``Capabilities.corrects_target``), a chain in either direction will do.
     """
     row = {a.id: k for k, a in enumerate(agents)}
     observer = np.array([row[a.id] for a in agents for _ in a.measures], dtype=np.int64)
     target = np.array([row[j] for a in agents for j in a.measures], dtype=np.int64)
     leaders = np.array([row[a.id] for a in agents if a.role == "leader"], dtype=np.int64)
-    return chained_to_leaders(len(agents), leaders, observer, target, kind in BOTH_WAY_KINDS)
+    both = registry.get(kind).capabilities(motion_model).corrects_target
+    return chained_to_leaders(len(agents), leaders, observer, target, both)
 
 
 def check_localization(agents: tuple[AgentSpec, ...], sections: Mapping[str, Any], source: str) -> None:
     """Every follower's position must be observable by the filter: a chain of measurements to a leader."""
-    kind = sections["estimator"].kind
-    if kind == "truth":
+    kind, model = sections["estimator"].kind, sections["estimator"].motion_model
+    able = _capabilities(sections)
+    if not able.needs_measurements:
         return
-    lost = [a for a, ok in zip(agents, localizable(agents, kind), strict=True) if not ok]
+    lost = [a for a, ok in zip(agents, localizable(agents, kind, model), strict=True) if not ok]
     if not lost:
         return
     shown = ", ".join(str(a.id) for a in lost[:8]) + (f" and {len(lost) - 8} more" if len(lost) > 8 else "")
-    way = "either way " if kind in BOTH_WAY_KINDS else ""
+    way = "either way " if able.corrects_target else ""
     raise ScenarioError.at(
         source,
         f"{lost[0].key}.measures",
         f"the {kind} filter cannot localise follower(s) {shown}: no chain of measurements links them {way}to a "
-        "leader, so their estimates would drift without bound; expected each follower to measure a leader or a "
-        'follower that does (or estimator.kind = "truth")',
+        f"leader, so their estimates would drift without bound; expected each follower to measure a leader or a "
+        f'follower that does (or estimator.kind = "{registry.reference_name()}")',
     )
+
+
+def _capabilities(sections: Mapping[str, Any]) -> registry.Capabilities:
+    """What the section's estimator kind can do for its motion model (checked by :func:`_check_estimator_model`)."""
+    est = sections["estimator"]
+    return registry.get(est.kind).capabilities(est.motion_model)
+
+
+def _check_estimator_model(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
+    """The estimator kind has a filter for the motion model asked for (a plug-in may run only one)."""
+    est = sections["estimator"]
+    kind = registry.get(est.kind)
+    if est.motion_model not in kind.motion_models:
+        raise ScenarioError.at(
+            source, "estimator.motion_model",
+            f'estimator.kind = "{est.kind}" runs the {" and ".join(kind.motion_models)} motion model(s), got '
+            f'"{est.motion_model}"',
+        )  # fmt: skip
 
 
 # Rules that involve more than one section; a later section adds its own here.
@@ -818,8 +882,14 @@ _CROSS_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, Any], str], None]
     _check_measurement_period,
     _check_plant_rates,
     _check_motion_model,
+    _check_estimator_model,
     _check_filter_noise,
 )
+
+
+def _able(capability: str) -> list[str]:
+    """The registered kinds whose double-integrator filter has ``capability``, for messages."""
+    return [n for n in registry.names() if getattr(registry.get(n).capabilities("double_integrator"), capability)]
 
 
 def _check_faults(
@@ -845,8 +915,9 @@ def _check_faults(
             'not modelled by the unicycle filters (estimator.motion_model = "unicycle"); expected the '
             '"double_integrator" model',
         )  # fmt: skip
-    if faults.failures and faults.reconfigure and (kind == "truth" or unicycle):
-        what = 'estimator.kind = "truth"' if kind == "truth" else 'estimator.motion_model = "unicycle"'
+    able = _capabilities(sections)
+    if faults.failures and faults.reconfigure and not able.exposes_innovations:
+        what = f'estimator.kind = "{kind}"' if not unicycle else 'estimator.motion_model = "unicycle"'
         raise ScenarioError.at(
             source, "faults.reconfigure",
             f"detection reads a filter's innovations, and {what} reports none: nothing would be detected or "
@@ -858,18 +929,18 @@ def _check_faults(
             "missing: bursts are on (burst_enter_probability > 0), so give the probability in (0, 1] that a "
             "burst ends at each measurement time",
         )  # fmt: skip
-    if faults.latency_s[1] > 0 and kind not in LATENCY_KINDS:
+    if faults.latency_s[1] > 0 and not able.replays_late:
         raise ScenarioError.at(
             source, "faults.latency_s",
-            f"late measurements are re-run by the {', '.join(LATENCY_KINDS)} filters only; got estimator.kind = "
-            f'"{kind}"',
+            f"late measurements are re-run by the {', '.join(_able('replays_late'))} filters only; got "
+            f'estimator.kind = "{kind}"',
         )  # fmt: skip
     for key in ("broadcast_loss_probability", "broadcast_delay_s", "communication_range_m"):
-        if getattr(faults, key) and kind not in BROADCAST_KINDS:  # 0 and None inject nothing
+        if getattr(faults, key) and not able.fuses_broadcasts:  # 0 and None inject nothing
             raise ScenarioError.at(
                 source, f"faults.{key}",
-                f"broadcasts are fused by the {', '.join(BROADCAST_KINDS)} filters only; got estimator.kind = "
-                f'"{kind}"',
+                f"broadcasts are fused by the {', '.join(_able('fuses_broadcasts'))} filters only; got "
+                f'estimator.kind = "{kind}"',
             )  # fmt: skip
     for k, outage in enumerate(faults.gps_outages):
         at = f"faults.gps_outages[{k}]"

@@ -15,8 +15,8 @@ from control.geometry import sight_clearance
 from control.graphs import chained_to_leaders
 from control.laws import spectral_radius
 from control.safety import SIDES, certificate
+from estimator import registry
 from sim.compose import Setup, localization_pairs
-from sim.scenario.config import BOTH_WAY_KINDS
 
 PLAN_SAMPLES = 1001  # times over [0, T] at which Q(t) and the certificate are evaluated
 
@@ -41,7 +41,8 @@ def check_report(setup: Setup) -> dict[str, Any]:
     else:  # the plan collapses the formation at some time: no line of sight can be shown clear
         sight, clear = None, np.zeros(pairs.shape[0], dtype=bool)
     lead_rows = np.flatnonzero(np.isin(f.ids, f.leader_ids))
-    anchored = chained_to_leaders(f.n_agents, lead_rows, pairs[clear, 0], pairs[clear, 1], s.estimator.kind in BOTH_WAY_KINDS)
+    both = registry.get(s.estimator.kind).capabilities(s.estimator.motion_model).corrects_target
+    anchored = chained_to_leaders(f.n_agents, lead_rows, pairs[clear, 0], pairs[clear, 1], both)
     return {
         "scenario": s.name,
         "agents": f.n_agents,

@@ -29,11 +29,13 @@ import numpy as np
 from scipy.stats import norm
 from threadpoolctl import threadpool_limits
 
+from control import registry as control_registry
+from estimator import registry
+from sim.compose import ResolvedRun, RunOptions, Setup, resolve
 from sim.episode import run_episode
 from sim.runs.episode import consistency, position_nees
 from sim.runs.journal import Journal
-from sim.scenario import Scenario, parse_scenario
-from sim.compose import RunOptions, Setup
+from sim.scenario import Scenario, ScenarioError, parse_scenario
 
 # ----------------------------------------------------------------------------------------------------------
 # One run, as a worker sees it
@@ -57,6 +59,10 @@ class Job:
         Return per-step arrays (NEES, error envelopes) with each run, for statistics.
     fault_marker : str or None
         Test hook: a worker that finds no file at this path creates it and dies, once.
+    registrations : tuple
+        The estimator kind and follower law the job uses that were registered from Python (not built in, not a
+        ``module:factory`` plug-in), as the registries' ``portable`` describes them: each worker process
+        registers them again before its first run (``spawn`` workers and Dask start without them).
     """
 
     scenario: dict[str, Any]
@@ -65,6 +71,7 @@ class Job:
     runs: int
     arrays: bool = False
     fault_marker: str | None = None
+    registrations: tuple[tuple[Any, Any], ...] = ()
 
     @classmethod
     def from_scenario(
@@ -72,7 +79,12 @@ class Job:
     ) -> Job:
         if not isinstance(options.seed, int):
             raise ValueError("a Monte Carlo job needs an int root seed")
-        return cls(scenario.to_dict(), scenario.source, options, int(runs), arrays, fault_marker)
+        kind = options.estimator or scenario.estimator.kind
+        try:
+            registrations = (registry.portable(kind), control_registry.portable(scenario.control.follower_law))
+        except (registry.RegistryError, control_registry.ControlLawError) as err:
+            raise ScenarioError(f"{scenario.source}: {err}") from None
+        return cls(scenario.to_dict(), scenario.source, options, int(runs), arrays, fault_marker, registrations)
 
     def key(self) -> str:
         """Digest of everything that determines the runs' results (for the journal)."""
@@ -87,6 +99,11 @@ _SETUPS: dict[str, Setup] = {}  # per process: the plan is solved once per scena
 
 
 def _setup(job: Job) -> Setup:
+    estimator_entry, law_entry = job.registrations or (None, None)
+    if estimator_entry is not None:
+        registry.restore(estimator_entry)
+    if law_entry is not None:
+        control_registry.restore(law_entry)
     digest = hashlib.sha256(json.dumps(job.scenario, sort_keys=True, default=str).encode()).hexdigest()
     if digest not in _SETUPS:
         _SETUPS[digest] = Setup.from_scenario(parse_scenario(job.scenario, job.source))
@@ -111,10 +128,24 @@ def run_one(job: Job, travel_time: float, m: int) -> dict[str, Any]:
         return _run_one(job, travel_time, m)
 
 
+_RESOLVED: dict[tuple[str, float], ResolvedRun] = {}  # per process: each candidate's run resolved once
+
+
+def _resolved(job: Job, travel_time: float) -> ResolvedRun:
+    """The job's run at ``travel_time`` resolved once per process (the seed is the only thing runs vary)."""
+    key = (job.key(), float(travel_time))
+    if key not in _RESOLVED:
+        if len(_RESOLVED) > 64:  # a long search: keep the memory flat
+            _RESOLVED.clear()
+        _RESOLVED[key] = resolve(_setup(job), dataclasses.replace(job.options, travel_time=travel_time))
+    return _RESOLVED[key]
+
+
 def _run_one(job: Job, travel_time: float, m: int) -> dict[str, Any]:
-    setup = _setup(job)
-    options = dataclasses.replace(job.options, travel_time=travel_time, seed=run_seed(job.options.seed, m))
-    result = run_episode(setup, options)
+    run = _resolved(job, travel_time)
+    setup = run.setup
+    options = dataclasses.replace(run.options, seed=run_seed(job.options.seed, m))
+    result = run_episode(dataclasses.replace(run, options=options))
     F = setup.formation.follower_index
     tracking = np.linalg.norm(result.r - result.r_ht, axis=-1)  # (K, N)
     estimation = np.linalg.norm(result.r_hat[:, F] - result.r[:, F], axis=-1)  # (K, N-3)
@@ -458,8 +489,10 @@ def monte_carlo(
     runs: int,
     executor: Any,
     progress: Any = None,
+    records: list[dict[str, Any]] | None = None,
 ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """Statistics of ``runs`` seeded runs at one travel time (``options.travel_time``).
+    """Statistics of ``runs`` seeded runs at one travel time (``options.travel_time``); each run's own record
+    (verdict, largest errors, ANEES; no arrays) is appended to ``records`` when given, in run order.
 
     Returns
     -------
@@ -482,7 +515,10 @@ def monte_carlo(
         stats.add(rec)
         if progress is not None:
             progress.update(1)
-    records = sorted(stats.records, key=lambda r: r["m"])
+    ordered = sorted(stats.records, key=lambda r: r["m"])
+    if records is not None:
+        records.extend({k: v for k, v in r.items() if k != "arrays"} for r in ordered)
+    records = ordered
     violations = sum(not r["safe"]["all"] for r in records)
     low, high = wilson_interval(violations, runs)
     by_condition = {c: sum(not r["safe"][c] for r in records) for c in ("collision", "boundedness", "containment")}

@@ -11,9 +11,9 @@ import dataclasses
 import math
 from pathlib import Path
 
-from sim.episode import run_episode
+from sim.compose import RenderOptions, RunOptions, Setup, resolve, step_count
 from sim.core.atomic import atomic_path
-from sim.compose import RenderOptions, RunOptions, Setup
+from sim.episode import run_episode
 from sim.scenario.config import ScenarioError
 
 STILL_SIZE = (1280, 720)  # [px] the default of ``cdcl render``
@@ -24,18 +24,19 @@ def render_still(
 ) -> float:
     """Simulate ``setup`` on the MuJoCo plant up to ``time`` [s] (None: half the travel time) and write the
     overview camera's view there to ``out`` (PNG, atomically). Returns the time rendered, on the step grid."""
-    options = dataclasses.replace(options, plant="mujoco").resolved(setup.scenario)
-    dt = setup.scenario.time.dt
-    end = dt * round((options.travel_time + setup.scenario.time.settle_time) / dt)  # the last step's time
-    t = 0.5 * options.travel_time if time is None else float(time)
+    run = resolve(setup, dataclasses.replace(options, plant="mujoco"))
+    dt = run.dt
+    end = dt * (step_count(run.options.travel_time + run.scenario.time.settle_time, dt) - 1)  # the last step's time
+    t = 0.5 * run.options.travel_time if time is None else float(time)
     if not 0 < t <= end:
         raise ScenarioError(f"--time: expected a time in (0, {end:g}] s (travel time plus settle time), got {t:g}")
     if not math.isfinite(end):
-        raise ScenarioError(f"--travel-time: expected a finite travel time, got {options.travel_time:g}")
+        raise ScenarioError(f"--travel-time: expected a finite travel time, got {run.options.travel_time:g}")
     k = max(1, int(round(t / dt)))
     render = RenderOptions(rate_hz=1.0 / (k * dt), width=width, height=height, cameras=("overview",), encoding="PNG",
                            shadows=True)  # fmt: skip
-    result = run_episode(setup, dataclasses.replace(options, duration=k * dt, render=render))
+    short = dataclasses.replace(run.options, duration=k * dt, render=render)
+    result = run_episode(dataclasses.replace(run, options=short, steps=step_count(k * dt, dt)))
     image = result.frames.images["overview"][-1]  # frames at steps 0 and k: the last is at time k dt
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

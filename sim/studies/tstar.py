@@ -13,8 +13,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from sim.runs.journal import Journal
 from sim.compose import RunOptions, Setup
+from sim.runs.journal import Journal
 from sim.studies.montecarlo import Feasibility, Job, LocalExecutor, evaluate_candidate, prime
 
 MAX_TRAVEL_TIME = 2000.0  # [s] give up bracketing beyond this: the plan is unsafe at any speed

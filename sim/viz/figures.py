@@ -37,10 +37,10 @@ from control.safety import min_separation
 from estimator.consistency import average_bounds, nees
 from estimator.models import wrap_angle
 from sim.core.atomic import atomic_write
+from sim.core.colors import agent_colors
 from sim.runs.episode import EpisodeRun, read_run
 from sim.runs.montecarlo import read_montecarlo_run
 from sim.runs.mrclam import MrclamRun, read_mrclam_run
-from sim.core.colors import agent_colors
 
 FIGSIZE = (8.0, 6.0)  # [in]
 DPI = 120  # so every figure is 960 x 720 pixels

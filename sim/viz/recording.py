@@ -1,4 +1,4 @@
-"""Rerun recording of a finished episode (DESIGN.md section 6): the only module that imports ``rerun``.
+"""Rerun recording of a finished episode (DESIGN.md section 6): its streams, its sampling at scale, its blueprint.
 
 Everything is logged after the loop, from the :class:`~sim.episode.EpisodeResult`, with the columnar API:
 one ``send_columns`` call per entity sends a whole time series on the ``sim_time`` timeline (a duration,
@@ -8,7 +8,8 @@ is how Rerun draws trails without resending the whole path at every step.
 
 Entity paths (the contract of issue 5):
 
-- the map is shown x right and y up: a static mirror transform at ``world`` (:data:`WORLD_UP`);
+- the map is shown x right and y up: a static mirror transform at ``world``
+  (:data:`~sim.viz.recording_common.WORLD_UP`);
 - ``world/agents/true`` ε-disks in each agent's colour (``sim.core.colors.agent_colors``, the same in every
   plot), labelled by id; ``world/agents/leaders`` a red halo under each leader; ``world/agents/estimated``;
 - ``world/paths/{true,estimated,desired}`` one segment per agent and step (a growing strip in the viewer);
@@ -38,50 +39,49 @@ vertices instead of 20; ``run/summary`` then says what was left out. A recording
 
 Adding a stream is one function ``(rec, ctx) -> None`` appended to :data:`STREAMS`.
 
-:func:`record_mrclam` records a replay of the MRCLAM dataset (``cdcl mrclam``, issue 7) from its record or
-its output folder, on ``sim_time`` alone (seconds on the dataset clock): ``world/robots/{true,estimated}/<id>``
-(a point) and ``.../<id>/path`` (one segment per sample, a trail), ``world/landmarks`` (static, labelled by
-subject), ``world/covariance/<id>``, ``world/measurements`` (rays at the times the measurements arrived,
-accepted and gated coloured apart), ``world/gps`` (an anchor's fixes), ``plots/position_error/<id>``,
-``plots/heading_error/<id>``, ``plots/nees`` and ``run/summary``; its streams are :data:`MRCLAM_STREAMS`.
+The other rooms of ``sim/viz/``: what this recording shares with the MRCLAM one is
+:mod:`sim.viz.recording_common`; the MRCLAM replay's recording is :mod:`sim.viz.recording_mrclam`; writing
+in a worker thread, streaming to a live viewer and ``cdcl view`` are :mod:`sim.viz.viewer`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import shutil
-import socket
-import subprocess
-import sys
 import uuid
 from collections.abc import Callable, Mapping
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 from numpy.typing import NDArray
 
 from estimator.consistency import average_bounds, nees
-from estimator.models import wrap_angle
-from sim.core.errors import CdclError
-from sim.episode import EpisodeResult
-from sim.core.atomic import atomic_path
-from sim.runs.mrclam import MrclamRun, read_mrclam_run
 from sim.compose import Setup, localization_pairs
+from sim.core.atomic import atomic_path
+from sim.core.colors import LEADER, agent_colors
+from sim.episode import EpisodeResult
 from sim.scenario.config import ELLIPSE_SCALE as _ELLIPSE_SCALE
 from sim.sensors.range_azimuth import segment_blocked
-from sim.core.colors import LEADER, agent_colors
-
-CHI2_2DOF_95 = 5.991  # 95% quantile of the chi-square distribution with 2 degrees of freedom
-ELLIPSE_POINTS = 21  # vertices of a covariance ellipse, the first repeated at the end (closed strip)
-APPLICATION_ID = "cdcl"
+from sim.viz.recording_common import (
+    APPLICATION_ID,
+    DISK_ALPHA,
+    ELLIPSE_POINTS,
+    ESTIMATE_ALPHA,
+    ESTIMATE_RADIUS,
+    VALUE_LOW_HIGH,
+    _plain,
+    _series,
+    _trail,
+    _xy_norm,
+    agent_series_style,
+    covariance_ellipses,
+    log_world_frame,
+    strips_array,
+)
 
 # colours, RGBA 0-255
 ESTIMATE = (255, 127, 14)
@@ -89,14 +89,9 @@ DESIRED = (127, 127, 127)
 COMMUNICATION = (90, 90, 90, 110)
 LOCALIZATION = (44, 160, 44, 220)
 LIDAR = (23, 190, 207)
-XY_NORM = [(31, 119, 180), (255, 127, 14), (40, 40, 40)]
-VALUE_LOW_HIGH = [(40, 40, 40), (214, 39, 40), (214, 39, 40)]
 
-DISK_ALPHA = 110  # the ε-disks are translucent so paths and edges under them stay visible
 # the exaggerated covariance ellipses (world/covariance_x10): 3-cm ellipses on a 40-m map
 ELLIPSE_SCALE = _ELLIPSE_SCALE
-ESTIMATE_ALPHA = 170  # an estimate is drawn in its agent's colour, a little lighter than the truth
-ESTIMATE_RADIUS = 0.12  # [m] marker of an estimated position
 LIDAR_RADIUS = 0.04  # [m]
 
 # Recordings at scale (issue 13). The viewer slows down with hundreds of entities (rerun #7115), so above
@@ -110,10 +105,6 @@ PATH_BYTES = 10e6  # [B] the three growing paths together
 PLOT_BYTES = 20e6  # [B] the per-agent error series together
 LIDAR_BYTES = 10e6  # [B] lidar hit points
 ELLIPSE_POINTS_AT_SCALE = 9  # vertices of an ellipse (an octagon, closed) when 21 would not fit the map
-
-
-class RecordingError(CdclError, RuntimeError):
-    """A recording could not be written or streamed, or the viewer could not be started (one line)."""
 
 
 def _every(stride: int, n_steps: int, first: int = 0) -> NDArray[np.int64]:
@@ -306,43 +297,7 @@ class Context:
         ]
 
 
-# --- geometry ----------------------------------------------------------------------------------------------
-def covariance_ellipses(
-    centre: NDArray[np.float64], P: NDArray[np.float64], n_points: int = ELLIPSE_POINTS
-) -> NDArray[np.float64]:
-    """Closed polygons of the 95% confidence ellipses ``(x - c)ᵀ P⁻¹ (x - c) = χ²₂(0.95)``.
-
-    Parameters
-    ----------
-    centre : (..., 2) float, [m]
-        Ellipse centres (the position estimates).
-    P : (..., 2, 2) float, [m^2]
-        Position covariances, symmetric positive semi-definite.
-    n_points : int
-        Vertices per ellipse, the first one repeated at the end.
-
-    Returns
-    -------
-    (..., n_points, 2) float, [m]
-    """
-    centre = np.asarray(centre, dtype=np.float64)
-    P = np.asarray(P, dtype=np.float64)
-    if P.shape != centre.shape + (2,) or centre.shape[-1:] != (2,):
-        raise ValueError(f"centre (..., 2) and P (..., 2, 2) expected, got {centre.shape} and {P.shape}")
-    # x = c + sqrt(χ²) L [cos θ, sin θ] with L Lᵀ = P (Cholesky, in closed form for 2x2) sweeps the
-    # ellipse; the last θ equals the first, so the strip closes
-    a, b, c = P[..., 0, 0, None], P[..., 0, 1, None], P[..., 1, 1, None]
-    l11 = np.sqrt(np.clip(a, 0.0, None))
-    l21 = np.divide(b, l11, out=np.zeros_like(b), where=l11 > 0)
-    l22 = np.sqrt(np.clip(c - l21**2, 0.0, None))
-    theta = np.linspace(0.0, 2.0 * np.pi, n_points)
-    cos, sin = np.sqrt(CHI2_2DOF_95) * np.cos(theta), np.sqrt(CHI2_2DOF_95) * np.sin(theta)
-    out = np.empty(centre.shape[:-1] + (n_points, 2))
-    out[..., 0] = centre[..., 0, None] + l11 * cos
-    out[..., 1] = centre[..., 1, None] + l21 * cos + l22 * sin
-    return out
-
-
+# --- measurements ------------------------------------------------------------------------------------------
 def measurement_mask(setup: Setup, result: EpisodeResult) -> NDArray[np.bool_]:
     """(K, M) bool: localization pairs that delivered a measurement at each step.
 
@@ -393,24 +348,6 @@ def _measurement_period(setup: Setup) -> int:
 
 
 # --- streams -----------------------------------------------------------------------------------------------
-# Arrow type of a batch of 2-D line strips, taken from the SDK itself (list of fixed-size lists of float32)
-_STRIPS_TYPE = rr.components.LineStrip2DBatch([[[0.0, 0.0], [1.0, 1.0]]]).as_arrow_array().type
-
-
-def strips_array(points: NDArray[np.float64]) -> pa.Array:
-    """Equal-length line strips as one Arrow array, without the SDK's per-strip Python loop.
-
-    Parameters
-    ----------
-    points : (S, n, 2) float, [m]
-        S strips of n points each.
-    """
-    S, n = points.shape[0], points.shape[1]
-    flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).reshape(-1), type=_STRIPS_TYPE.value_type.value_type)
-    inner = pa.FixedSizeListArray.from_arrays(flat, type=_STRIPS_TYPE.value_type)
-    return pa.ListArray.from_arrays(pa.array(n * np.arange(S + 1, dtype=np.int32)), inner, type=_STRIPS_TYPE)
-
-
 def _with_alpha(colors: NDArray[np.uint8], alpha: int) -> NDArray[np.uint8]:
     return np.column_stack([colors, np.full(len(colors), alpha, dtype=np.uint8)])
 
@@ -647,30 +584,6 @@ def log_lidar(rec: rr.RecordingStream, ctx: Context) -> None:
         rec.send_columns(path, columns, rr.Points2D.columns(positions=hits[hit]).partition(hit.sum(axis=1)))
 
 
-def _series(
-    rec: rr.RecordingStream, index: list[rr.TimeColumn], path: str, values: NDArray[np.float64], style: rr.SeriesLines
-) -> None:
-    # one entity, several lines: Scalars with one instance per line, named by a static SeriesLines
-    rec.log(path, style, static=True)
-    rec.send_columns(path, index, rr.Scalars.columns(scalars=values))
-
-
-def _xy_norm(e: NDArray[np.float64]) -> NDArray[np.float64]:
-    return np.concatenate([e, np.linalg.norm(e, axis=-1, keepdims=True)], axis=-1)
-
-
-def agent_series_style(agent_id: int, color: Any, noun: str = "agent") -> rr.SeriesLines:
-    """x, y and norm of one agent's error, named by agent and in its colour; only the norm is shown at
-    first (x and y are one click away: the series' visibility in the selection panel)."""
-    light = tuple(int(c + (255 - c) * 0.45) for c in color)
-    return rr.SeriesLines(
-        names=[f"{noun} {agent_id} x [m]", f"{noun} {agent_id} y [m]", f"{noun} {agent_id} [m]"],
-        colors=[light, light, tuple(color)],
-        widths=[1.0, 1.0, 1.5],
-        visible_series=[False, False, True],
-    )
-
-
 def log_errors(rec: rr.RecordingStream, ctx: Context) -> None:
     """``plots/tracking_error/<id>`` (every agent) and ``plots/estimation_error/<id>`` (followers) [m]:
     x, y and the norm, named ``agent <id>`` and in the agent's colour (:func:`agent_series_style`).
@@ -738,19 +651,6 @@ def scenario_text(setup: Setup) -> str:
     return json.dumps(s.to_dict(), indent=2)
 
 
-# Rerun's 2-D views draw y downwards and ignore view coordinates (rerun issue #1387, open), so a map logged
-# in world coordinates (x right, y up, as in the paper's figures) shows upside down. The data stay in world
-# coordinates; one static transform at ``world`` mirrors y for display, and the map view is rooted above
-# it (origin "/", contents ``world/**``), so the mirror applies to everything under ``world``. Labels are
-# drawn by the viewer, not transformed, so they stay readable.
-WORLD_UP = rr.Transform3D(scale=[1.0, -1.0, 1.0])
-
-
-def log_world_frame(rec: rr.RecordingStream, ctx: Any) -> None:
-    """``world``: the mirror that shows the world's y axis upwards (comment above)."""
-    rec.log("world", WORLD_UP, static=True)
-
-
 def log_documents(rec: rr.RecordingStream, ctx: Context) -> None:
     """``run/scenario`` and ``run/summary``: static markdown, so that a recording explains itself."""
     s = ctx.setup.scenario
@@ -765,18 +665,6 @@ def log_documents(rec: rr.RecordingStream, ctx: Context) -> None:
     note = ctx.sampling.describe(s.time.dt)  # what a recording at scale leaves out, before the record
     rec.log("run/summary", rr.TextDocument(f"{note}```json\n{summary}\n```\n", media_type=rr.MediaType.MARKDOWN),
             static=True)  # fmt: skip
-
-
-def _plain(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
 
 
 def log_cameras(rec: rr.RecordingStream, ctx: Context) -> None:
@@ -864,12 +752,6 @@ STREAMS: tuple[Callable[[rr.RecordingStream, Context], None], ...] = (
 
 
 # --- blueprint and sinks -----------------------------------------------------------------------------------
-def _trail(*timelines: str) -> rrb.VisibleTimeRanges:
-    """Visible time range "from the start to the cursor" on each timeline: segments add up to a trail."""
-    start, end = rrb.TimeRangeBoundary.infinite(), rrb.TimeRangeBoundary.cursor_relative()
-    return rrb.VisibleTimeRanges([rrb.VisibleTimeRange(t, start=start, end=end) for t in timelines])
-
-
 def safety_axes(result: EpisodeResult) -> dict[str, tuple[float, float]]:
     """y range of each safety plot: the data and its threshold, from 0 (a margin is read against zero)."""
     s = result.safety
@@ -1025,390 +907,3 @@ def record_episode(
             _log_all(rec, ctx)
         rec.disconnect()
     return path
-
-
-def record_in_background(
-    path: str | Path,
-    setup: Setup,
-    result: EpisodeResult,
-    summary: Mapping[str, Any],
-    *,
-    measured: NDArray[np.bool_] | None = None,
-    lidar: Mapping[int, NDArray[np.float64]] | None = None,
-    ellipse_scale: float = ELLIPSE_SCALE,
-) -> Future[Path]:
-    """:func:`record_episode` in a worker thread; ``.result()`` waits for the file (and re-raises its errors).
-
-    Writing ``trajectory.npz`` (zlib) and drawing figures overlap with the recording this way: both spend
-    most of their time outside the GIL, as rerun's encoder does.
-    """
-    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cdcl-rrd")
-    future = pool.submit(
-        record_episode, path, setup, result, summary, measured=measured, lidar=lidar, ellipse_scale=ellipse_scale
-    )
-    pool.shutdown(wait=False)  # the worker finishes its one job; the interpreter joins it at exit
-    return future
-
-
-# ----------------------------------------------------------------------------------------------------------
-# MRCLAM real-data runs (``cdcl mrclam``, issue 7): the replay's arrays, on ``sim_time`` only
-
-# robot k has the k-th colour of matplotlib's tab10, as in the figures
-ROBOT_COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-                (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]  # fmt: skip
-LANDMARK = (90, 90, 90)
-ACCEPTED = (23, 190, 207, 200)  # measurement rays the filter used
-GATED = (255, 0, 255, 255)  # rays its NIS gate rejected
-ROBOT_RADIUS = 0.17  # [m] an iRobot Create's footprint
-LANDMARK_RADIUS = 0.08  # [m]
-GPS_RADIUS = 0.06  # [m]
-
-
-@dataclass(frozen=True)
-class MrclamContext:
-    """What the MRCLAM streams read.
-
-    Attributes
-    ----------
-    summary : mapping
-        The ``cdcl mrclam`` record without its arrays (``summary.json``).
-    a : mapping
-        Its arrays (``sim.runs.mrclam.MrclamRun`` lists them): ``t (K,)`` [s], ``r``, ``r_hat (K, N, 2)`` [m],
-        ``theta``, ``theta_hat (K, N)`` [rad], ``P (K, N, 2, 2)`` [m²], ``nees (K, N)``, the measurements
-        ``meas_* (M, ...)``, ``landmarks (L, 2)`` [m] and the GPS fixes ``gps_* (G, ...)``.
-    index : list of rerun.TimeColumn
-        ``sim_time`` [s] of every sample.
-    """
-
-    summary: Mapping[str, Any]
-    a: Mapping[str, NDArray[Any]]
-    index: list[rr.TimeColumn]
-
-    @property
-    def ids(self) -> NDArray[np.int64]:
-        return np.asarray(self.a["ids"], dtype=np.int64)
-
-
-def _robot_color(k: int, alpha: int = 255) -> tuple[int, ...]:
-    return (*ROBOT_COLORS[k % len(ROBOT_COLORS)], alpha)
-
-
-def log_mrclam_robots(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
-    """``world/robots/{true,estimated}/<id>`` (a point, labelled) and ``.../<id>/path`` (one segment per sample)."""
-    t = np.asarray(ctx.a["t"], dtype=np.float64)
-    later = [rr.TimeColumn("sim_time", duration=t[1:])]
-    for kind, r in (("true", ctx.a["r"]), ("estimated", ctx.a["r_hat"])):
-        for k, i in enumerate(ctx.ids):
-            path = f"world/robots/{kind}/{int(i)}"
-            if kind == "true":
-                color, radius = _robot_color(k, DISK_ALPHA), ROBOT_RADIUS
-            else:  # the robot's colour, lighter: one colour per robot on the map and in the plots
-                color, radius = _robot_color(k, ESTIMATE_ALPHA), ESTIMATE_RADIUS / 2
-            style = rr.Points2D.from_fields(radii=radius, colors=color, labels=str(int(i)), show_labels=kind == "true")
-            rec.log(path, style, static=True)
-            rec.send_columns(path, ctx.index, rr.Points2D.columns(positions=r[:, k]))
-            if t.size < 2:
-                continue
-            # the true path on top (draw order), the estimate thinner and lighter under it
-            line = rr.LineStrips2D.from_fields(
-                colors=_robot_color(k) if kind == "true" else _robot_color(k, 120),
-                radii=rr.Radius.ui_points(2.0 if kind == "true" else 1.0),
-                draw_order=30.0 if kind == "true" else 20.0,
-            )
-            rec.log(f"{path}/path", line, static=True)
-            segments = np.stack([r[:-1, k], r[1:, k]], axis=1)  # (K-1, 2, 2)
-            rec.send_columns(f"{path}/path", later, rr.LineStrips2D.columns(strips=strips_array(segments)))
-
-
-def log_mrclam_landmarks(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
-    """``world/landmarks``: the surveyed landmarks, static, labelled by subject."""
-    labels = [str(int(s)) for s in ctx.a["landmark_ids"]]
-    rec.log(
-        "world/landmarks",
-        rr.Points2D(ctx.a["landmarks"], radii=LANDMARK_RADIUS, colors=LANDMARK, labels=labels, show_labels=True),
-        static=True,
-    )
-
-
-def log_mrclam_covariance(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
-    """``world/covariance/<id>``: each robot's 95% position ellipse around its estimate (closed strip)."""
-    P = np.asarray(ctx.a["P"], dtype=np.float64)
-    if np.isnan(P).all():
-        return
-    ellipses = covariance_ellipses(ctx.a["r_hat"], np.nan_to_num(P))  # (K, N, n, 2)
-    for k, i in enumerate(ctx.ids):
-        path = f"world/covariance/{int(i)}"
-        rec.log(path, rr.LineStrips2D.from_fields(colors=_robot_color(k)), static=True)
-        rec.send_columns(path, ctx.index, rr.LineStrips2D.columns(strips=strips_array(ellipses[:, k])))
-
-
-def measurement_rays(a: Mapping[str, NDArray[Any]]) -> NDArray[np.float64]:
-    """(M, 2, 2) [m]: each measurement drawn from its observer's estimated position to the point it measured.
-
-    The range/bearing ``z`` is in the observer's body frame; it is rotated by the observer's estimated
-    heading. The replay records the estimate only at its samples (``t``), so the observer's estimated pose
-    at a measurement's time is interpolated between the samples around it (the heading along the shorter
-    arc; held before the first sample), which is within one sample period of the filter's own.
-    """
-    t, ids = np.asarray(a["t"], dtype=np.float64), np.asarray(a["ids"])
-    meas_t, observer, z = a["meas_t"], a["meas_observer"], np.asarray(a["meas_z"], dtype=np.float64)
-    rays = np.empty((meas_t.size, 2, 2))
-    for k, i in enumerate(ids):
-        mine = observer == i
-        tm = meas_t[mine]
-        x = np.interp(tm, t, a["r_hat"][:, k, 0])
-        y = np.interp(tm, t, a["r_hat"][:, k, 1])
-        heading = np.interp(tm, t, np.unwrap(a["theta_hat"][:, k])) + z[mine, 1]
-        rays[mine, 0, 0], rays[mine, 0, 1] = x, y
-        rays[mine, 1, 0] = x + z[mine, 0] * np.cos(heading)
-        rays[mine, 1, 1] = y + z[mine, 0] * np.sin(heading)
-    return rays
-
-
-def _events(event_t: NDArray[np.float64], t: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-    """Times at which a stream of events is logged, and how many events fall at each.
-
-    The union of the event times and the samples ``t``: at a sample without an event an empty row is
-    logged, so that what arrived at an event shows until the next sample or event, not until the next event.
-    """
-    times = np.union1d(event_t, t)
-    counts = np.zeros(times.size, dtype=np.int64)
-    np.add.at(counts, np.searchsorted(times, event_t), 1)
-    return times, counts
-
-
-def log_mrclam_measurements(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
-    """``world/measurements``: rays at the times the measurements arrived, accepted and gated coloured apart."""
-    a = ctx.a
-    order = np.argsort(a["meas_t"], kind="stable")
-    meas_t = np.asarray(a["meas_t"], dtype=np.float64)[order]
-    rays = measurement_rays(a)[order]
-    colors = np.where(np.asarray(a["meas_accepted"], dtype=bool)[order, None], ACCEPTED, GATED).astype(np.uint8)
-    times, counts = _events(meas_t, np.asarray(a["t"], dtype=np.float64))
-    rec.send_columns(
-        "world/measurements",
-        [rr.TimeColumn("sim_time", duration=times)],
-        rr.LineStrips2D.columns(strips=strips_array(rays), colors=colors).partition(counts),
-    )
-
-
-def log_mrclam_gps(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
-    """``world/gps``: the anchor's GPS fixes at their times (accepted and gated coloured apart), when any."""
-    gps_t = np.asarray(ctx.a["gps_t"], dtype=np.float64)
-    if gps_t.size == 0:
-        return
-    colors = np.where(np.asarray(ctx.a["gps_accepted"], dtype=bool)[:, None], ACCEPTED, GATED).astype(np.uint8)
-    rec.log("world/gps", rr.Points2D.from_fields(radii=GPS_RADIUS), static=True)
-    rec.send_columns(
-        "world/gps",
-        [rr.TimeColumn("sim_time", duration=gps_t)],
-        rr.Points2D.columns(positions=ctx.a["gps_z"], colors=colors),
-    )
-
-
-def log_mrclam_errors(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
-    """``plots/position_error/<id>`` (x, y, norm [m]) and ``plots/heading_error/<id>`` ([rad], wrapped)."""
-    position = _xy_norm(ctx.a["r_hat"] - ctx.a["r"])  # (K, N, 3)
-    heading = wrap_angle(ctx.a["theta_hat"] - ctx.a["theta"])  # (K, N)
-    for k, i in enumerate(ctx.ids):
-        style = agent_series_style(int(i), _robot_color(k)[:3], noun="robot")
-        _series(rec, ctx.index, f"plots/position_error/{int(i)}", position[:, k], style)
-        _series(rec, ctx.index, f"plots/heading_error/{int(i)}", heading[:, k, None],
-                rr.SeriesLines(names=f"robot {int(i)} [rad]", colors=_robot_color(k)))  # fmt: skip
-
-
-def log_mrclam_nees(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
-    """``plots/nees``: the robots' mean position NEES divided by 2 (1 is ideal, as ``anees``), with the
-    summary's 95% interval ``nees_bounds`` when it has one."""
-    mean = np.asarray(ctx.a["nees"], dtype=np.float64).mean(axis=1) / 2.0
-    if np.isnan(mean).all():
-        return
-    n = ctx.ids.size
-    names, columns = [f"mean NEES / 2 of {n} robots"], [mean]
-    bounds = ctx.summary.get("nees_bounds")
-    if bounds is not None:
-        names += ["95% low", "95% high"]
-        columns += [np.full_like(mean, bounds[0]), np.full_like(mean, bounds[1])]
-    style = rr.SeriesLines(names=names, colors=VALUE_LOW_HIGH[: len(names)])
-    _series(rec, ctx.index, "plots/nees", np.column_stack(columns), style)
-
-
-def log_mrclam_summary(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
-    """``run/summary``: the ``summary.json`` record as a static markdown document."""
-    s = ctx.summary
-    text = json.dumps(_plain(s), indent=2)
-    title = f"# {s.get('dataset')}: {s.get('estimator')} filter, {s.get('measurement_set')} measurements"
-    rec.log("run/summary", rr.TextDocument(f"{title}\n\n```json\n{text}\n```\n", media_type=rr.MediaType.MARKDOWN),
-            static=True)  # fmt: skip
-
-
-MRCLAM_STREAMS: tuple[Callable[[rr.RecordingStream, MrclamContext], None], ...] = (
-    log_world_frame,
-    log_mrclam_summary,
-    log_mrclam_landmarks,
-    log_mrclam_robots,
-    log_mrclam_covariance,
-    log_mrclam_measurements,
-    log_mrclam_gps,
-    log_mrclam_errors,
-    log_mrclam_nees,
-)
-
-
-def mrclam_blueprint(ids: NDArray[np.int64]) -> rrb.Blueprint:
-    """The arena map (paths as trails) beside tabs of position error, heading error and NEES, and the summary."""
-    trail = _trail("sim_time")
-    paths = [f"world/robots/{kind}/{int(i)}/path" for kind in ("true", "estimated") for i in ids]
-    world = rrb.Spatial2DView(name="arena (x right, y up)", origin="/", contents=["+ /world/**"],
-                              overrides=dict.fromkeys(paths, trail))  # fmt: skip
-    plots = rrb.Vertical(
-        rrb.Tabs(
-            rrb.TimeSeriesView(
-                name="position error", origin="plots/position_error", plot_legend=rrb.PlotLegend(visible=False)
-            ),
-            rrb.TimeSeriesView(
-                name="heading error", origin="plots/heading_error", plot_legend=rrb.PlotLegend(visible=False)
-            ),
-            rrb.TimeSeriesView(name="NEES", origin="plots/nees"),
-        ),
-        rrb.TextDocumentView(name="summary", origin="run/summary"),
-        row_shares=[3, 2],
-    )
-    return rrb.Blueprint(rrb.Horizontal(world, plots, column_shares=[3, 2]), rrb.TimePanel(timeline="sim_time"))
-
-
-def _mrclam_context(run: MrclamRun | str | Path) -> MrclamContext:
-    if isinstance(run, str | Path):
-        run = read_mrclam_run(run)
-    if run.arrays is None:
-        raise ValueError("the MRCLAM run has no arrays (run_mrclam(..., keep_arrays=True) keeps them)")
-    t = np.asarray(run.arrays["t"], dtype=np.float64)
-    return MrclamContext(run.summary, run.arrays, [rr.TimeColumn("sim_time", duration=t)])
-
-
-def record_mrclam(path: str | Path, run: MrclamRun | str | Path) -> Path:
-    """Write the recording of an MRCLAM replay to ``path`` (``run.rrd``), atomically, with its blueprint.
-
-    Parameters
-    ----------
-    path : str or Path
-        The ``.rrd`` file; it appears only once complete.
-    run : MrclamRun, str or Path
-        The run ``sim.datasets.mrclam.replay.run_mrclam`` returned (with its arrays), or the folder
-        ``sim.runs.mrclam.write_mrclam_run`` wrote it into (``summary.json`` and ``trajectory.npz``).
-
-    Returns
-    -------
-    Path
-        ``path``.
-
-    Raises
-    ------
-    RunFolderError
-        When ``run`` is a folder that holds no MRCLAM outputs.
-    ValueError
-        When the run kept no arrays.
-    """
-    path = Path(path)
-    ctx = _mrclam_context(run)
-    with atomic_path(path) as tmp:
-        rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
-        rec.save(str(tmp), default_blueprint=mrclam_blueprint(ctx.ids))
-        with rec:
-            for stream in MRCLAM_STREAMS:
-                stream(rec, ctx)
-        rec.disconnect()
-    return path
-
-
-def _display_available() -> bool:
-    if sys.platform != "linux":
-        return True
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
-VIEWER_PORT = 9876  # rerun's default: a viewer already open there receives the stream
-FLUSH_TIMEOUT_S = 30.0  # [s]
-NO_DISPLAY = "no display to open the Rerun viewer on (DISPLAY and WAYLAND_DISPLAY are unset)"
-
-
-def spawn_episode(
-    setup: Setup,
-    result: EpisodeResult,
-    summary: Mapping[str, Any],
-    *,
-    measured: NDArray[np.bool_] | None = None,
-    lidar: Mapping[int, NDArray[np.float64]] | None = None,
-) -> None:
-    """Stream the run to a live Rerun viewer (started if none is running); arguments as :func:`record_episode`.
-
-    Raises
-    ------
-    RecordingError
-        When no viewer can be started (no display, no ``rerun`` executable, or the spawn fails).
-    """
-    if not _display_available():
-        raise RecordingError(f"--spawn: {NO_DISPLAY}; record a file instead and open it elsewhere")
-    ctx = _context(setup, result, summary, measured, lidar)
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
-    try:
-        blueprint = default_blueprint(
-        cameras=result.frames is not None, safety=safety_axes(result), faults=bool(result.faults)
-    )
-        rr.spawn(port=VIEWER_PORT, executable_path=viewer_executable(), default_blueprint=blueprint, recording=rec)
-    except Exception as err:  # the bindings raise assorted errors with paragraphs of advice; keep the first line
-        first = " ".join(str(err).split()).split(". ")[0].rstrip(".")
-        raise RecordingError(f"--spawn: could not start the Rerun viewer: {first}") from None
-    # a viewer that dies on start-up (no usable display or GPU) still lets spawn() return, and flushing to it
-    # would then wait forever: check that something listens before sending
-    try:
-        socket.create_connection(("127.0.0.1", VIEWER_PORT), timeout=1.0).close()
-    except OSError:
-        rec.disconnect()
-        raise RecordingError(
-            f"--spawn: the Rerun viewer did not start (nothing listens on port {VIEWER_PORT}; see its message above)"
-        ) from None
-    _log_all(rec, ctx)
-    try:
-        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
-    except Exception as err:
-        raise RecordingError(f"--spawn: streaming to the Rerun viewer failed: {' '.join(str(err).split())}") from None
-
-
-def viewer_executable() -> str | None:
-    """The ``rerun`` executable: on PATH, else next to this Python (an unactivated venv); None if neither."""
-    exe = shutil.which("rerun")
-    if exe is None and Path(sys.executable).with_name("rerun").is_file():
-        exe = str(Path(sys.executable).with_name("rerun"))
-    return exe
-
-
-def viewer_command(rrd: str | Path) -> list[str]:
-    """The command that opens ``rrd`` in the native Rerun viewer (the ``rerun`` CLI of rerun-sdk)."""
-    exe = viewer_executable()
-    return [exe, str(rrd)] if exe is not None else [sys.executable, "-m", "rerun", str(rrd)]
-
-
-def view(run_dir: str | Path) -> int:
-    """Open ``run_dir/run.rrd`` (or an ``.rrd`` file given directly) in the Rerun viewer; wait for it to close.
-
-    Returns
-    -------
-    int
-        The viewer's exit code.
-
-    Raises
-    ------
-    RecordingError
-        When the recording is missing or no viewer can be started (headless machine).
-    """
-    run_dir = Path(run_dir)
-    rrd = run_dir if run_dir.suffix == ".rrd" else run_dir / "run.rrd"
-    if not rrd.is_file():
-        raise RecordingError(f"{rrd}: no recording (run `cdcl run` without --no-rrd first)")
-    if not _display_available():
-        raise RecordingError(f"{NO_DISPLAY}; copy {rrd} to a machine with a display and run `rerun {rrd.name}`")
-    try:
-        return subprocess.run(viewer_command(rrd), check=False).returncode
-    except OSError as err:
-        raise RecordingError(f"could not start the Rerun viewer: {err}") from None

@@ -16,18 +16,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from estimator import registry
 from estimator.consistency import average_bounds, nees
 from estimator.models import wrap_angle
-from estimator.split_ci import KINDS as SPLIT_CI_KINDS
 from estimator.split_ci import SplitCIUnicycle
-from estimator.unicycle import KINDS as UNICYCLE_KINDS
 from estimator.unicycle import UnicycleCL, odometry_increments
 from sim.datasets.mrclam.calibration import NOISE, NoiseModel
 from sim.datasets.mrclam.loader import Dataset, MrclamError, Robot, load_dataset
 from sim.episode import LoopProgress
 from sim.runs.mrclam import MEASUREMENT_SETS, MrclamRun
-
-ESTIMATORS = (UNICYCLE_KINDS[0], *SPLIT_CI_KINDS, *UNICYCLE_KINDS[1:])  # what a replay can run
 
 # ----------------------------------------------------------------------------------------------------------
 # replay
@@ -171,7 +168,8 @@ def run_mrclam(
     ----------
     dataset : str, Path or Dataset
         A dataset folder (read with :func:`load_dataset`) or a loaded dataset.
-    estimator : {"joint", "decentralized", "ci", "joint_sparse", "naive", "odometry"}
+    estimator : str
+        One of ``estimator.registry.pose_filter_names()``.
         The filter kind (:mod:`estimator.unicycle`; ``decentralized`` and ``ci``: one filter per robot,
         :class:`estimator.split_ci.SplitCIUnicycle`).
     measurements : {"landmarks", "robots", "all"}
@@ -212,8 +210,8 @@ def run_mrclam(
     MrclamError
         For a bad argument or dataset (the message says which).
     """
-    if estimator not in ESTIMATORS:
-        raise MrclamError(f"unknown estimator {estimator!r}; valid: {', '.join(ESTIMATORS)}")
+    if estimator not in registry.pose_filter_names():
+        raise MrclamError(f"unknown estimator {estimator!r}; valid: {', '.join(registry.pose_filter_names())}")
     if measurements not in MEASUREMENT_SETS:
         raise MrclamError(f"unknown measurement set {measurements!r}; valid: {', '.join(MEASUREMENT_SETS)}")
     data = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
@@ -252,23 +250,10 @@ def run_mrclam(
     R_gps = gps_std**2 * np.eye(2)
 
     landmark_cov = np.stack([np.diag(s**2) for s in data.landmark_std])
-    if estimator in SPLIT_CI_KINDS:
-        filt: UnicycleCL | SplitCIUnicycle = SplitCIUnicycle(
-            estimator,
-            n_robots=N,
-            landmarks=data.landmarks,
-            landmark_cov=landmark_cov,
-            gate_probability=gate_probability,
-        )
-    else:
-        filt = UnicycleCL(
-            estimator,
-            n_robots=N,
-            landmarks=data.landmarks,
-            landmark_cov=landmark_cov,
-            gate_probability=gate_probability,
-            neighbors=None if not neighbors else {int(i) - 1: [int(j) - 1 for j in v] for i, v in neighbors.items()},
-        )
+    filt: UnicycleCL | SplitCIUnicycle = registry.make_pose_filter(
+        estimator, n_robots=N, landmarks=data.landmarks, landmark_cov=landmark_cov, gate_probability=gate_probability,
+        neighbors=None if not neighbors else {int(i) - 1: [int(j) - 1 for j in v] for i, v in neighbors.items()},
+    )  # fmt: skip
     x0 = np.stack([r.pose_at(t_start)[0] for r in data.robots])
     filt.reset(x0, np.diag([initial_position_std**2, initial_position_std**2, initial_heading_std**2]))
 

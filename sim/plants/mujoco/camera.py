@@ -7,7 +7,8 @@ therefore do not include rendering; its cost is reported separately (``summary.j
 
 The OpenGL context is made when a :class:`Film` is made, before the loop starts, so a machine without a
 working backend fails at once (:class:`RenderError`, one line naming the ``MUJOCO_GL`` backend tried)
-instead of after the simulation. The command line (``sim/cli.py``) sets ``MUJOCO_GL=egl`` unless the user chose one; a library user sets it.
+instead of after the simulation. The command line (``sim/cli.py``) sets ``MUJOCO_GL=egl`` unless the user
+chose one; a library user sets it before importing mujoco.
 
 Camera model (:class:`CameraPose`): MuJoCo's free camera, looking at ``lookat`` from ``distance`` along
 ``forward = (cos e cos a, cos e sin a, sin e)`` (azimuth a, elevation e), with the vertical field of view

@@ -10,8 +10,8 @@ from numpy.typing import NDArray
 
 from estimator.diffdrive import DiffDriveGeometry
 from sim.plants.mujoco import compiled
-from sim.plants.mujoco.scene import robot_prefix
 from sim.plants.mujoco.config import ROBOTS
+from sim.plants.mujoco.scene import robot_prefix
 
 
 class Physics:

@@ -32,11 +32,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from sim.plants.mujoco.config import PlantConfig
 from sim.plants.mujoco.drive import DiffDriveDrive, Odometry
 from sim.plants.mujoco.physics import Physics
 from sim.plants.mujoco.scene import compose_scene
 from sim.plants.protocol import check_initial_state
-from sim.plants.mujoco.config import PlantConfig
 
 SETTLE_TIME = 0.1  # [s] simulated at construction so the wheels are seated on the floor at t = 0
 
