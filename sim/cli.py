@@ -596,6 +596,10 @@ def _terminated(signum: int, frame: Any) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``cdcl`` console script; returns the exit code."""
     signal.signal(signal.SIGTERM, _terminated)  # a polite kill cleans up like Ctrl-C (exit 130)
+    # A plug-in "package.module:factory" is imported as Python finds modules, and from the current folder as
+    # `python -m` would (the console script's own folder is not the user's); last, so it shadows nothing.
+    if os.getcwd() not in sys.path:
+        sys.path.append(os.getcwd())
     try:
         args = build_parser().parse_args(argv)
         return COMMANDS[args.command](args)
