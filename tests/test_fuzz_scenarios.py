@@ -42,7 +42,8 @@ from hypothesis import strategies as st
 
 from sim import CdclError
 from sim.cli import build_parser, cmd_check
-from sim.scenario import ScenarioError, load_scenario, schema
+from sim.scenario import ScenarioError, load_scenario
+from sim.scenario.keys import AGENT_KEYS, SECTION_ROWS, TOP_KEYS
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE_FILES = ("paper10.toml", "paper10_mujoco.toml")
@@ -291,13 +292,13 @@ def valid_ids(d: dict[str, Any]) -> list[Any]:
 def value_paths(d: dict[str, Any]) -> list[list[tuple[Any, ...]]]:
     """Every key the schema knows (present in the file or not), with the elements of positions and graphs, in
     groups (top level, each section, the final positions, the agents) so that each group is drawn as often."""
-    groups: list[list[tuple[Any, ...]]] = [[(k,) for k in (*schema._TOP_KEYS, *schema._SECTIONS, "agents")]]
-    groups += [[(section, k) for k in row.keys] for section, row in schema._SECTIONS.items()]
+    groups: list[list[tuple[Any, ...]]] = [[(k,) for k in (*TOP_KEYS, *SECTION_ROWS, "agents")]]
+    groups += [[(section, k) for k in row.keys] for section, row in SECTION_ROWS.items()]
     groups += [[("leaders", "final_positions", i) for i in range(3)]]
     groups += [[("leaders", "final_positions", i, j) for i in range(3) for j in range(2)]]
     agents: list[tuple[Any, ...]] = []
     for index, agent in enumerate(d["agents"]):
-        agents += [("agents", index)] + [("agents", index, k) for k in schema._AGENT_KEYS]
+        agents += [("agents", index)] + [("agents", index, k) for k in AGENT_KEYS]
         agents += [("agents", index, "position", j) for j in range(2)]
         for key in ("in_neighbors", "measures"):
             agents += [("agents", index, key, j) for j in range(len(agent.get(key, ())))]
@@ -307,10 +308,10 @@ def value_paths(d: dict[str, Any]) -> list[list[tuple[Any, ...]]]:
 def scalar_paths() -> list[tuple[Any, ...]]:
     """One path per kind of scalar of the schema: every section key, the top-level keys, one agent's keys and
     one coordinate of each kind of position."""
-    paths: list[tuple[Any, ...]] = [(k,) for k in schema._TOP_KEYS]
-    paths += [(section, k) for section, row in schema._SECTIONS.items() for k in row.keys]
+    paths: list[tuple[Any, ...]] = [(k,) for k in TOP_KEYS]
+    paths += [(section, k) for section, row in SECTION_ROWS.items() for k in row.keys]
     paths += [("leaders", "final_positions", 1, 0), ("agents", 2, "position", 1), ("agents", 9, "position", 0)]
-    paths += [("agents", 9, k) for k in schema._AGENT_KEYS] + [("agents", 9, "in_neighbors", 0)]
+    paths += [("agents", 9, k) for k in AGENT_KEYS] + [("agents", 9, "in_neighbors", 0)]
     return paths
 
 
@@ -417,7 +418,7 @@ def structure_mutation(draw: st.DrawFn, d: dict[str, Any]) -> str:
         )
         return f"{key} = {d[key]!r}"[:300]
     # a section, the agents array or one entry that is not a table
-    path = draw(st.sampled_from([(k,) for k in schema._SECTIONS] + [("agents",), ("agents", 0), ("agents", 5)]))
+    path = draw(st.sampled_from([(k,) for k in SECTION_ROWS] + [("agents",), ("agents", 0), ("agents", 5)]))
     value = draw(st.one_of(wrong_types, numbers, st.just([]), st.just({}), st.just([{}]), st.just([[]])))
     put(d, path, value)
     return f"{path} = {value!r}"[:300]

@@ -301,9 +301,9 @@ def test_every_imported_third_party_package_is_declared():
     distribution = {
         "rerun": "rerun-sdk", "distributed": "distributed", "yaml": "pyyaml", "PIL": "pillow", "tomli_w": "tomli-w"
     }  # fmt: skip
-    first_party = {*SOURCE_PACKAGES, "tests", "bench", "__future__"}  # bench scripts may share a helper
+    first_party = {*SOURCE_PACKAGES, "tests", "bench", "examples", "__future__"}  # bench scripts may share a helper
     used = set()
-    for package in (*SOURCE_PACKAGES, "tests", "bench"):
+    for package in (*SOURCE_PACKAGES, "tests", "bench", "examples"):
         for path in (ROOT / package).rglob("*.py"):
             used |= {top(n) for n in imported_modules(path.read_text(encoding="utf-8"))}
     third_party = {m for m in used - first_party if m not in sys.stdlib_module_names}

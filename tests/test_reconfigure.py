@@ -18,7 +18,7 @@ from control.formation import Formation, FormationError, delaunay_in_neighbors
 from sim.faults.reconfigure import ReconfigurationError, reconfigure
 from sim.scenario import AgentSpec, load_scenario
 from sim.scenario.generate import GenerateOptions, generate
-from sim.scenario.schema import localizable
+from sim.scenario.rules import localizable
 from tests.conftest import PAPER10
 
 KINDS = ("joint", "decentralized")

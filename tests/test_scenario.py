@@ -22,9 +22,10 @@ from sim.scenario import (
     NoiseConfig,
     PlantConfig,
     ScenarioError,
+    keys,
     load_scenario,
     parse_scenario,
-    schema,
+    rules,
 )
 from sim.scenario import config as sc
 from sim.scenario.schema import revise
@@ -596,9 +597,9 @@ def test_non_utf8_file(tmp_path: Path) -> None:
 # The schema table and the dataclasses must not drift apart.
 
 
-@pytest.mark.parametrize("name", list(schema._SECTIONS))
+@pytest.mark.parametrize("name", list(keys.SECTION_ROWS))
 def test_schema_rows_match_dataclass_fields(name: str) -> None:
-    section = schema._SECTIONS[name]
+    section = keys.SECTION_ROWS[name]
     fields = dataclasses.fields(section.build)
     assert list(section.keys) == [f.name for f in fields]
     required = {f.name for f in fields if f.default is dataclasses.MISSING}
@@ -681,5 +682,5 @@ def test_localizable_agrees_with_a_relaxation_on_random_graphs(seed: int) -> Non
     )  # fmt: skip
     for kind, both_ways in (("decentralized", False), ("joint", True)):
         expected = _reached_by_relaxation(measures, set(ids[:3]), both_ways)
-        got = {a.id for a, ok in zip(agents, schema.localizable(agents, kind), strict=True) if ok}
+        got = {a.id for a, ok in zip(agents, rules.localizable(agents, kind), strict=True) if ok}
         assert got == expected

@@ -10,16 +10,16 @@
   row influences nobody and never needs revising.
 - **Localization graph:** measurements of or by an excluded agent are dropped (its sensor, or the motion the
   filter predicts for it, can no longer be trusted). A follower the filter can then no longer localise
-  (``sim.scenario.schema.localizable``: its chain of measurements to a leader ran through an excluded agent)
+  (``sim.scenario.rules.localizable``: its chain of measurements to a leader ran through an excluded agent)
   also measures its in-neighbour fewest hops from the leaders in the new communication graph (the nearest
   of those), the chain rule of ``cdcl generate``, unless it already measures an agent nearer the leaders:
   taken in increasing hops, each then measures an agent that is localised, so by induction on the hops
   each has a chain to a leader. They are taken one at a time and only while still lost, so a follower whose
   chain another's new measurement restores keeps its measures, as do the followers still localised.
-- **Validation:** the new entries go through ``cdcl check``'s rules of ``sim/scenario/schema.py``: its agent
-  rules (three distinct existing in-neighbours, measured agents that exist, nobody listing itself) over all
-  agents, and its localisability rule over the agents not excluded; the geometry (each triple holds its
-  follower strictly, every follower reached from the leaders) is the Formation's.
+- **Validation:** the new entries go through ``cdcl check``'s rules: the agent rules of ``sim/scenario/keys.py``
+  (three distinct existing in-neighbours, measured agents that exist, nobody listing itself) over all agents,
+  and the localisability rule of ``sim/scenario/rules.py`` over the agents not excluded; the geometry (each
+  triple holds its follower strictly, every follower reached from the leaders) is the Formation's.
 
 Leaders cannot be excluded: their triangle defines the deformation (and they localise by GPS, not by the
 relative measurements a detector watches). When no valid reconfiguration exists, :class:`ReconfigurationError`
@@ -37,7 +37,8 @@ from control.formation import Formation, FormationError
 from control.graphs import in_neighbor_depth
 from estimator import registry
 from sim.scenario.config import AgentSpec, EstimatorConfig, ScenarioError
-from sim.scenario.schema import check_localization, localizable, read_agents
+from sim.scenario.keys import read_agents
+from sim.scenario.rules import check_localization, localizable
 
 __all__ = ["Reconfiguration", "ReconfigurationError", "reconfigure"]
 

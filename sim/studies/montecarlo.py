@@ -27,7 +27,6 @@ from typing import Any
 
 import numpy as np
 from scipy.stats import norm
-from threadpoolctl import threadpool_limits
 
 from control import registry as control_registry
 from estimator import registry
@@ -124,6 +123,8 @@ def run_one(job: Job, travel_time: float, m: int) -> dict[str, Any]:
     if job.fault_marker is not None and not os.path.exists(job.fault_marker):
         Path(job.fault_marker).touch()
         os._exit(17)  # a worker dying mid-job, for the retry test
+    from threadpoolctl import threadpool_limits  # here: importing it sets KMP_DUPLICATE_LIB_OK
+
     with threadpool_limits(limits=1):
         return _run_one(job, travel_time, m)
 

@@ -1,0 +1,384 @@
+"""The key table of scenario files, and the reading of tables, sections and agents by it.
+
+Loading is strict because a misspelt key silently replaced by a default is a wrong experiment that still
+runs: every unknown key, wrong type, missing key or out-of-range value is a :class:`ScenarioError` whose
+one-line message names the file and the key, e.g.::
+
+    paper10.toml: agents[5].in_neighbors: expected exactly 3 agent ids, got 2 (agent 6)
+
+Array indices in key paths are 0-based positions in the file (``agents[5]`` is the sixth ``[[agents]]``
+entry); the agent's id is added in parentheses. Only per-key and graph-bookkeeping rules live here; rules
+across keys are ``sim/scenario/rules.py``.
+
+The validator is table-driven: each section is a row of :data:`SECTION_ROWS` (a dataclass of
+``sim/scenario/config.py`` plus a schema of key -> reader of ``sim/scenario/readers.py``); a reader checks
+type and range and returns the value. A new section ([lidar], [montecarlo], ...) is a frozen dataclass in
+``config.py`` (with its defaults, written nowhere else), a row in :data:`SECTION_ROWS` and a field of
+:class:`Scenario`.
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from estimator import registry
+from sim.plants.mujoco.config import ARENAS, ROBOTS
+from sim.scenario.config import (
+    FAILURE_MODES,
+    MIN_AGENTS,
+    NUM_IN_NEIGHBORS,
+    NUM_LEADERS,
+    PLANTS,
+    ROLES,
+    SECTIONS,
+    TRAJECTORIES,
+    AgentSpec,
+    ControlConfig,
+    EstimatorConfig,
+    Failure,
+    FaultsConfig,
+    Gains,
+    GpsOutage,
+    LeadersConfig,
+    NoiseConfig,
+    PlantConfig,
+    SafetyConfig,
+    ScenarioError,
+    SensorConfig,
+    TimeConfig,
+)
+from sim.scenario.readers import (
+    INT64_MAX,
+    AgentId,
+    Bool,
+    EstimatorKind,
+    FollowerLaw,
+    IdList,
+    Integer,
+    Interval,
+    Invalid,
+    Key,
+    Number,
+    Points,
+    Records,
+    Text,
+    describe,
+    is_array,
+    is_integer,
+    render,
+)
+
+__all__ = [
+    "AGENTS_EXPECTS",
+    "AGENT_KEYS",
+    "ALL_TOP",
+    "SECTION_ROWS",
+    "TOP_KEYS",
+    "Section",
+    "read_agents",
+    "read_section",
+    "read_table",
+    "unknown",
+]
+
+
+@dataclass(frozen=True)
+class Section:
+    """One ``[section]``: the dataclass it builds and the schema of its keys (field name = TOML key)."""
+
+    build: type
+    keys: Mapping[str, Key]
+    required: bool
+
+
+# ----------------------------------------------------------------------------------------------------------
+# The schema. Units in the rows appear in messages.
+
+TOP_KEYS: dict[str, Key] = {
+    "name": Key(Text(nonempty=True), required=True),
+    "description": Key(Text()),
+}
+
+SECTION_ROWS: dict[str, Section] = {
+    "time": Section(
+        TimeConfig,
+        {
+            "dt": Key(Number(above=0.0, unit="s"), required=True),
+            "travel_time": Key(Number(above=0.0, unit="s"), required=True),
+            "settle_time": Key(Number(at_least=0.0, unit="s")),
+        },
+        required=True,
+    ),
+    "gains": Section(
+        Gains,
+        {
+            "g1": Key(Number(above=0.0, unit="1/s"), required=True),
+            "g2": Key(Number(above=0.0, unit="1/s^2"), required=True),
+        },
+        required=True,
+    ),
+    "safety": Section(
+        SafetyConfig,
+        {
+            "epsilon": Key(Number(above=0.0, unit="m"), required=True),
+            "delta": Key(Number(above=0.0, unit="m"), required=True),
+        },
+        required=True,
+    ),
+    "leaders": Section(
+        LeadersConfig,
+        {
+            "trajectory": Key(Text(TRAJECTORIES), required=True),
+            "final_positions": Key(Points(NUM_LEADERS, unit="m"), required=True),
+        },
+        required=True,
+    ),
+    "noise": Section(
+        NoiseConfig,
+        {
+            "process_accel_std": Key(Number(at_least=0.0, unit="m/s^2")),
+            "range_std": Key(Number(at_least=0.0, unit="m")),
+            "azimuth_std": Key(Number(at_least=0.0, unit="rad")),
+            "measurement_period": Key(Number(above=0.0, unit="s")),
+            "gps_std": Key(Number(at_least=0.0, unit="m")),
+        },
+        required=False,
+    ),
+    "estimator": Section(
+        EstimatorConfig,
+        {
+            "kind": Key(EstimatorKind()),
+            "initial_position_std": Key(Number(above=0.0, unit="m")),
+            "initial_velocity_std": Key(Number(above=0.0, unit="m/s")),
+            "gating": Key(Bool()),
+            "gate_probability": Key(Number(above=0.0, below=1.0)),
+            "motion_model": Key(Text(registry.MOTION_MODELS)),
+            "initial_heading_std": Key(Number(above=0.0, unit="rad")),
+        },
+        required=False,
+    ),
+    "plant": Section(
+        PlantConfig,
+        {
+            "kind": Key(Text(PLANTS)),
+            "robot": Key(Text(ROBOTS)),
+            "arena": Key(Text(ARENAS)),
+            "physics_rate_hz": Key(Number(above=0.0, unit="Hz")),
+            "control_rate_hz": Key(Number(above=0.0, unit="Hz")),
+            "lidar_rate_hz": Key(Number(above=0.0, unit="Hz")),
+            "lidar_rays": Key(Integer(at_least=3)),
+            "lidar_max_range": Key(Number(above=0.0, unit="m")),
+            "lidar_min_hits": Key(Integer(at_least=2)),
+            "all_detections": Key(Bool()),
+            "initial_heading": Key(Number(unit="rad")),
+            "compass_std": Key(Number(at_least=0.0, unit="rad")),
+        },
+        required=False,
+    ),
+    "sensor": Section(
+        SensorConfig,
+        {
+            "max_range": Key(Number(above=0.0, unit="m")),
+            "occlusion": Key(Bool()),
+            "outlier_fraction": Key(Number(at_least=0.0, below=1.0)),
+            "outlier_range_m": Key(Number(unit="m")),
+            "outlier_start_s": Key(Number(at_least=0.0, unit="s")),
+        },
+        required=False,
+    ),
+    "faults": Section(
+        FaultsConfig,
+        {
+            "dropout_probability": Key(Number(at_least=0.0, below=1.0)),
+            "burst_enter_probability": Key(Number(at_least=0.0, below=1.0)),
+            "burst_exit_probability": Key(Number(above=0.0, at_most=1.0)),
+            "latency_s": Key(Interval(unit="s")),
+            "broadcast_loss_probability": Key(Number(at_least=0.0, below=1.0)),
+            "broadcast_delay_s": Key(Number(at_least=0.0, unit="s")),
+            "communication_range_m": Key(Number(above=0.0, unit="m")),
+            "broadcast_input_change_std": Key(Number(at_least=0.0, unit="m/s^2")),
+            "gps_outages": Key(
+                Records(
+                    GpsOutage,
+                    {
+                        "agent": Key(AgentId(), required=True),
+                        "start_s": Key(Number(at_least=0.0, unit="s"), required=True),
+                        "end_s": Key(Number(above=0.0, unit="s"), required=True),
+                    },
+                )
+            ),
+            "failures": Key(
+                Records(
+                    Failure,
+                    {
+                        "agent": Key(AgentId(), required=True),
+                        "time_s": Key(Number(at_least=0.0, unit="s"), required=True),
+                        "mode": Key(Text(FAILURE_MODES), required=True),
+                    },
+                )
+            ),
+            "reconfigure": Key(Bool()),
+        },
+        required=False,
+    ),
+    "control": Section(
+        ControlConfig,
+        {"follower_law": Key(FollowerLaw())},
+        required=False,
+    ),
+}
+
+# in_neighbors and measures are optional here; which role needs or forbids them is checked afterwards.
+AGENT_KEYS: dict[str, Key] = {
+    "id": Key(AgentId(), required=True),
+    "role": Key(Text(ROLES), required=True),
+    "position": Key(Points(unit="m"), required=True),
+    "in_neighbors": Key(IdList()),
+    "measures": Key(IdList()),
+}
+
+AGENTS_EXPECTS = "an array of tables, one [[agents]] entry per agent"
+ALL_TOP = (*TOP_KEYS, *SECTION_ROWS, "agents")
+assert tuple(SECTION_ROWS) == SECTIONS, "the schema has one row per section of Scenario, in its field order"
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Reading.
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def unknown(source: str, path: str, key: Any, expected: tuple[str, ...], suffix: str = "") -> ScenarioError:
+    detail = f"unknown key {str(key)!r} (expected one of: {', '.join(expected)})"
+    guess = difflib.get_close_matches(str(key), expected, n=1)
+    if guess:
+        detail += f"; did you mean {guess[0]!r}?"
+    return ScenarioError.at(source, _join(path, str(key)), detail + suffix)
+
+
+def read_table(
+    table: Mapping[str, Any], keys: Mapping[str, Key], path: str, source: str, suffix: str = ""
+) -> dict[str, Any]:
+    """Read the keys of one table by its schema; only keys present in ``table`` are in the result."""
+    for k in table:
+        if k not in keys:
+            raise unknown(source, path, k, tuple(keys), suffix)
+    out: dict[str, Any] = {}
+    for k, row in keys.items():
+        kp = _join(path, k)
+        if k not in table:
+            if row.required:
+                raise ScenarioError.at(source, kp, f"missing required key (expected {row.read.expects}){suffix}")
+            continue
+        try:
+            out[k] = row.read(table[k])
+        except Invalid as e:
+            raise ScenarioError.at(source, kp + e.at, e.detail + suffix) from None
+    return out
+
+
+def read_section(data: Mapping[str, Any], name: str, section: Section, source: str) -> Any:
+    if name not in data:
+        if section.required:
+            raise ScenarioError.at(source, name, f"missing required section [{name}]")
+        return section.build()
+    table = data[name]
+    if not isinstance(table, Mapping):
+        raise ScenarioError.at(source, name, f"expected a table ([{name}] section), got {describe(table)}")
+    return section.build(**read_table(table, section.keys, name, source))
+
+
+def read_agents(raw: Any, source: str) -> tuple[AgentSpec, ...]:
+    """Read ``[[agents]]``: per-entry schema, role rules, unique ids, then the two graphs."""
+    if not is_array(raw) or not all(isinstance(a, Mapping) for a in raw):
+        raise ScenarioError.at(source, "agents", f"expected {AGENTS_EXPECTS}, got {describe(raw)}")
+    agents: list[AgentSpec] = []
+    first_index: dict[int, int] = {}
+    for index, table in enumerate(raw):
+        path = f"agents[{index}]"
+        # The id makes every later message about this entry easier to act on; it may itself be invalid.
+        raw_id = table.get("id")
+        tag = f" (agent {raw_id})" if is_integer(raw_id) and 1 <= raw_id <= INT64_MAX else ""
+        values = read_table(table, AGENT_KEYS, path, source, tag)
+        agent_id, role = values["id"], values["role"]
+        if agent_id in first_index:
+            raise ScenarioError.at(
+                source,
+                f"{path}.id",
+                f"duplicate agent id {agent_id} (already used by agents[{first_index[agent_id]}])",
+            )
+        first_index[agent_id] = index
+        if role == "leader":
+            # Leaders track the planned trajectory and have GPS: they neither listen nor measure.
+            for key, why in (
+                ("in_neighbors", "leaders track their planned trajectory"),
+                ("measures", "only followers take measurements"),
+            ):
+                if values.get(key):
+                    raise ScenarioError.at(
+                        source,
+                        f"{path}.{key}",
+                        f"{why}; expected absent or [], got {render(list(values[key]))}{tag}",
+                    )
+        elif "in_neighbors" not in values:
+            raise ScenarioError.at(
+                source,
+                f"{path}.in_neighbors",
+                f"missing required key for a follower (expected exactly {NUM_IN_NEIGHBORS} agent ids){tag}",
+            )
+        agents.append(
+            AgentSpec(
+                id=agent_id,
+                role=role,
+                position=values["position"],
+                in_neighbors=values.get("in_neighbors", ()),
+                measures=values.get("measures", ()),
+                index=index,
+            )
+        )
+
+    if len(agents) < MIN_AGENTS:
+        raise ScenarioError.at(
+            source,
+            "agents",
+            f"expected at least {MIN_AGENTS} agents ({NUM_LEADERS} leaders and at least one follower), "
+            f"got {len(agents)}",
+        )
+    leaders = [a.id for a in agents if a.role == "leader"]
+    if len(leaders) != NUM_LEADERS:
+        found = f" (ids {', '.join(map(str, leaders))})" if leaders else ""
+        raise ScenarioError.at(
+            source,
+            "agents",
+            f'expected exactly {NUM_LEADERS} agents with role "leader", got {len(leaders)}{found}',
+        )
+
+    for a in agents:
+        _check_id_list(a, "in_neighbors", first_index, source, count=NUM_IN_NEIGHBORS if a.role == "follower" else None)
+        _check_id_list(a, "measures", first_index, source)
+    return tuple(sorted(agents, key=lambda a: a.id))
+
+
+def _check_id_list(a: AgentSpec, key: str, known: Mapping[int, int], source: str, count: int | None = None) -> None:
+    ids = getattr(a, key)
+    path, tag = f"{a.key}.{key}", f" (agent {a.id})"
+    if count is not None and len(ids) != count:
+        raise ScenarioError.at(source, path, f"expected exactly {count} agent ids, got {len(ids)}{tag}")
+    repeated = sorted({j for j in ids if ids.count(j) > 1})
+    if repeated:
+        raise ScenarioError.at(
+            source,
+            path,
+            f"expected distinct agent ids, got {render(list(ids))} (repeats {repeated[0]}){tag}",
+        )
+    for k, j in enumerate(ids):
+        if j == a.id:
+            raise ScenarioError.at(source, f"{path}[{k}]", f"an agent cannot list itself, got {j}{tag}")
+        if j not in known:
+            existing = ", ".join(map(str, sorted(known)))
+            raise ScenarioError.at(source, f"{path}[{k}]", f"no agent has id {j} (existing ids: {existing}){tag}")

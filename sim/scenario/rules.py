@@ -1,0 +1,270 @@
+"""The rules of scenario files that involve more than one key, checked once every key has been read.
+
+A rule across keys (``measurement_period`` a multiple of ``dt``, the unicycle model needing the diffdrive
+robot, ...) is a function of :data:`CROSS_CHECKS`, and lives nowhere else; so do the rules over the agents
+and the sections: every follower localisable by the filter (:func:`check_localization`) and the [faults]
+schedule (:func:`check_faults`). Geometric conditions (triangles, containment, M-matrix) belong to
+``control/``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.graphs import chained_to_leaders
+from estimator import registry
+from sim.scenario.config import PERIOD_RTOL, AgentSpec, ScenarioError
+
+__all__ = ["CROSS_CHECKS", "check_faults", "check_localization", "localizable"]
+
+
+def _whole(ratio: float) -> bool:
+    """``ratio`` is a positive integer, but for float rounding (False for inf: 1e308 / 0.1, 0.1 / 5e-324)."""
+    return math.isfinite(ratio) and round(ratio) >= 1 and abs(ratio - round(ratio)) <= PERIOD_RTOL * ratio
+
+
+def _check_measurement_period(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
+    """Measurements arrive on control steps, so their period must be a whole number of steps.
+
+    A period shorter than one step is the period's fault, unless the step is not even shorter than the
+    manoeuvre (``dt = 100`` with T = 12 s): then ``time.dt`` is the value to fix.
+    """
+    timing = sections["time"]
+    dt, period = timing.dt, sections["noise"].measurement_period
+    steps = period / dt
+    if _whole(steps):
+        return
+    if steps < 1 and dt >= timing.travel_time:
+        raise ScenarioError.at(
+            source,
+            "time.dt",
+            f"expected a sample time shorter than time.travel_time = {timing.travel_time:g} [s] and at most "
+            f"noise.measurement_period = {period:g} [s], got {dt:g}",
+        )
+    key = "noise.measurement_period"
+    if "measurement_period" in data.get("noise", {}):
+        detail = f"expected an integer multiple of time.dt = {dt:g} [s], got {period:g} ({steps:.6g} dt)"
+    else:
+        detail = (
+            f"the default {period:g} [s] is not an integer multiple of time.dt = {dt:g} [s]; "
+            "set measurement_period in [noise]"
+        )
+    raise ScenarioError.at(source, key, detail)
+
+
+def _check_plant_rates(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
+    """The MuJoCo plant's drive ticks fit whole into dt and physics steps into ticks; scans fall on steps."""
+    plant, dt = sections["plant"], sections["time"].dt
+    if plant.kind != "mujoco":
+        return
+    given = data.get("plant", {})
+    scan = plant.lidar_rate_hz * dt  # 0.0 when the product underflows (5e-324 Hz)
+    for key, ratio, what in (
+        ("control_rate_hz", dt * plant.control_rate_hz, f"time.dt * control_rate_hz (dt = {dt:g} s)"),
+        (
+            "physics_rate_hz",
+            plant.physics_rate_hz / plant.control_rate_hz,
+            f"physics_rate_hz / control_rate_hz (control_rate_hz = {plant.control_rate_hz:g} Hz)",
+        ),
+        ("lidar_rate_hz", 1.0 / scan if scan else math.inf, f"1 / (lidar_rate_hz * time.dt) (dt = {dt:g} s)"),
+    ):
+        if _whole(ratio):
+            continue
+        value = getattr(plant, key)
+        origin = "" if key in given else "the default "
+        raise ScenarioError.at(
+            source, f"plant.{key}", f"expected {what} to be a positive integer, got {ratio:.6g} ({origin}{value:g} Hz)"
+        )
+
+
+def _check_motion_model(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
+    """The unicycle model runs on wheel encoders and a body-frame lidar: only the MuJoCo diffdrive has them."""
+    plant = sections["plant"]
+    if sections["estimator"].motion_model != "unicycle" or (plant.kind, plant.robot) == ("mujoco", "diffdrive"):
+        return
+    raise ScenarioError.at(
+        source,
+        "estimator.motion_model",
+        '"unicycle" needs wheel encoders: expected plant.kind = "mujoco" and plant.robot = "diffdrive", '
+        f'got plant.kind = "{plant.kind}", plant.robot = "{plant.robot}"',
+    )
+
+
+def _check_filter_noise(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
+    """A filter models the lidar noise: its R must be positive definite (``truth`` needs no noise model)."""
+    if not _capabilities(sections).needs_measurements:
+        return
+    noise = sections["noise"]
+    for key in ("range_std", "azimuth_std"):
+        if getattr(noise, key) <= 0:
+            raise ScenarioError.at(
+                source,
+                f"noise.{key}",
+                f"the {sections['estimator'].kind} filter models this noise: expected > 0, got {getattr(noise, key):g} "
+                "(to simulate exact sensors, keep the model and run with --noise off)",
+            )
+
+
+def localizable(agents: tuple[AgentSpec, ...], kind: str, motion_model: str = "double_integrator") -> NDArray[np.bool_]:
+    """(N,) bool in ``agents`` order: the ``kind`` filter can localise the agent from the leaders' GPS.
+
+    A leader always can. A follower can when a chain of ``measures`` leads from it to a leader; for a filter
+    whose update also corrects the target (``Capabilities.corrects_target``), a chain in either direction will do.
+    """
+    row = {a.id: k for k, a in enumerate(agents)}
+    observer = np.array([row[a.id] for a in agents for _ in a.measures], dtype=np.int64)
+    target = np.array([row[j] for a in agents for j in a.measures], dtype=np.int64)
+    leaders = np.array([row[a.id] for a in agents if a.role == "leader"], dtype=np.int64)
+    both = registry.get(kind).capabilities(motion_model).corrects_target
+    return chained_to_leaders(len(agents), leaders, observer, target, both)
+
+
+def check_localization(agents: tuple[AgentSpec, ...], sections: Mapping[str, Any], source: str) -> None:
+    """Every follower's position must be observable by the filter: a chain of measurements to a leader."""
+    kind, model = sections["estimator"].kind, sections["estimator"].motion_model
+    able = _capabilities(sections)
+    if not able.needs_measurements:
+        return
+    lost = [a for a, ok in zip(agents, localizable(agents, kind, model), strict=True) if not ok]
+    if not lost:
+        return
+    shown = ", ".join(str(a.id) for a in lost[:8]) + (f" and {len(lost) - 8} more" if len(lost) > 8 else "")
+    way = "either way " if able.corrects_target else ""
+    raise ScenarioError.at(
+        source,
+        f"{lost[0].key}.measures",
+        f"the {kind} filter cannot localise follower(s) {shown}: no chain of measurements links them {way}to a "
+        f"leader, so their estimates would drift without bound; expected each follower to measure a leader or a "
+        f'follower that does (or estimator.kind = "{registry.reference_name()}")',
+    )
+
+
+def _capabilities(sections: Mapping[str, Any]) -> registry.Capabilities:
+    """What the section's estimator kind can do for its motion model (checked by :func:`_check_estimator_model`)."""
+    est = sections["estimator"]
+    return registry.get(est.kind).capabilities(est.motion_model)
+
+
+def _check_estimator_model(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
+    """The estimator kind has a filter for the motion model asked for (a plug-in may run only one)."""
+    est = sections["estimator"]
+    kind = registry.get(est.kind)
+    if est.motion_model not in kind.motion_models:
+        raise ScenarioError.at(
+            source, "estimator.motion_model",
+            f'estimator.kind = "{est.kind}" runs the {" and ".join(kind.motion_models)} motion model(s), got '
+            f'"{est.motion_model}"',
+        )  # fmt: skip
+
+
+# Rules that involve more than one section; a later section adds its own here.
+CROSS_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, Any], str], None], ...] = (
+    _check_measurement_period,
+    _check_plant_rates,
+    _check_motion_model,
+    _check_estimator_model,
+    _check_filter_noise,
+)
+
+
+def _able(capability: str) -> list[str]:
+    """The registered kinds whose double-integrator filter has ``capability``, for messages."""
+    return [n for n in registry.names() if getattr(registry.get(n).capabilities("double_integrator"), capability)]
+
+
+def check_faults(
+    data: Mapping[str, Any], agents: tuple[AgentSpec, ...], sections: Mapping[str, Any], source: str
+) -> None:
+    """[faults]: scheduled agents exist and have the right role, windows are ordered, each fault has a filter
+    it acts on (latency needs one that re-runs late measurements, broadcasts one that fuses them)."""
+    faults, kind = sections["faults"], sections["estimator"].kind
+    given = data.get("faults", {})
+    role = {a.id: a.role for a in agents}
+    timing = sections["time"]
+    length = timing.travel_time + timing.settle_time  # the run's length [s]
+    run = f"time.travel_time + time.settle_time = {length:g} [s]"
+    unicycle = sections["estimator"].motion_model == "unicycle"
+    for key, value in (("latency_s", faults.latency_s[1]), ("broadcast_delay_s", faults.broadcast_delay_s)):
+        if value >= length:
+            raise ScenarioError.at(source, f"faults.{key}", f"expected less than the run's length {run}, got {value:g}")
+    broadcasting = bool(faults.broadcast_loss_probability or faults.broadcast_delay_s or faults.communication_range_m)
+    if unicycle and (faults.latency_s[1] > 0 or broadcasting):
+        key = "latency_s" if faults.latency_s[1] > 0 else "broadcast_*"
+        raise ScenarioError.at(
+            source, f"faults.{key}",
+            'not modelled by the unicycle filters (estimator.motion_model = "unicycle"); expected the '
+            '"double_integrator" model',
+        )  # fmt: skip
+    able = _capabilities(sections)
+    if faults.failures and faults.reconfigure and not able.exposes_innovations:
+        what = f'estimator.kind = "{kind}"' if not unicycle else 'estimator.motion_model = "unicycle"'
+        raise ScenarioError.at(
+            source, "faults.reconfigure",
+            f"detection reads a filter's innovations, and {what} reports none: nothing would be detected or "
+            "reconfigured; expected a double-integrator filter, or reconfigure = false",
+        )  # fmt: skip
+    if faults.burst_enter_probability > 0 and "burst_exit_probability" not in given:
+        raise ScenarioError.at(
+            source, "faults.burst_exit_probability",
+            "missing: bursts are on (burst_enter_probability > 0), so give the probability in (0, 1] that a "
+            "burst ends at each measurement time",
+        )  # fmt: skip
+    if faults.latency_s[1] > 0 and not able.replays_late:
+        raise ScenarioError.at(
+            source, "faults.latency_s",
+            f"late measurements are re-run by the {', '.join(_able('replays_late'))} filters only; got "
+            f'estimator.kind = "{kind}"',
+        )  # fmt: skip
+    for key in ("broadcast_loss_probability", "broadcast_delay_s", "communication_range_m"):
+        if getattr(faults, key) and not able.fuses_broadcasts:  # 0 and None inject nothing
+            raise ScenarioError.at(
+                source, f"faults.{key}",
+                f"broadcasts are fused by the {', '.join(_able('fuses_broadcasts'))} filters only; got "
+                f'estimator.kind = "{kind}"',
+            )  # fmt: skip
+    for k, outage in enumerate(faults.gps_outages):
+        at = f"faults.gps_outages[{k}]"
+        if role.get(outage.agent) != "leader":
+            found = "no such agent" if outage.agent not in role else "a follower"
+            raise ScenarioError.at(source, f"{at}.agent", f"expected a leader's id, got {outage.agent} ({found})")
+        if not outage.end_s > outage.start_s:
+            raise ScenarioError.at(
+                source, f"{at}.end_s", f"expected > start_s = {outage.start_s:g} [s], got {outage.end_s:g}"
+            )
+        if outage.start_s >= length:
+            raise ScenarioError.at(
+                source, f"{at}.start_s", f"expected a time within the run, before {run}, got {outage.start_s:g}"
+            )
+        for j, other in enumerate(faults.gps_outages[:k]):
+            if other.agent == outage.agent and outage.start_s < other.end_s and other.start_s < outage.end_s:
+                raise ScenarioError.at(
+                    source, f"{at}.start_s",
+                    f"overlaps faults.gps_outages[{j}] of the same leader {outage.agent} "
+                    f"([{other.start_s:g}, {other.end_s:g}) s): merge them into one window",
+                )  # fmt: skip
+    failed: dict[int, int] = {}
+    for k, failure in enumerate(faults.failures):
+        at = f"faults.failures[{k}].agent"
+        if failure.agent not in role:
+            raise ScenarioError.at(source, at, f"expected an agent id, got {failure.agent} (no such agent)")
+        if failure.agent in failed:
+            raise ScenarioError.at(
+                source, at, f"agent {failure.agent} already fails in faults.failures[{failed[failure.agent]}]"
+            )
+        failed[failure.agent] = k
+        if failure.time_s >= length:
+            raise ScenarioError.at(
+                source, f"faults.failures[{k}].time_s",
+                f"expected a time within the run, before {run}, got {failure.time_s:g}",
+            )  # fmt: skip
+        if faults.reconfigure and role[failure.agent] == "leader":
+            raise ScenarioError.at(
+                source, at,
+                f"reconfigure = true excludes failed followers only; agent {failure.agent} is a leader (the "
+                "leading triangle has no replacement)",
+            )  # fmt: skip
