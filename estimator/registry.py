@@ -317,6 +317,12 @@ def protocol_gaps(estimator: Any) -> list[str]:
     return [m for m in PROTOCOL_METHODS if not callable(getattr(estimator, m, None))]
 
 
+def first_of_family(family: str) -> str:
+    """The first registered kind of ``family`` (``"per_agent"``: the default of generated formations, whose
+    filters scale to thousands of followers)."""
+    return next(n for n, k in _REGISTRY.items() if k.family == family)
+
+
 def reference_name() -> str:
     """The kind that is handed the exact state (the noise-free reference of ``cdcl tstar``)."""
     return next(n for n, k in _REGISTRY.items() if not k.capabilities(k.motion_models[0]).needs_measurements)
@@ -426,6 +432,19 @@ _POSE_FILTERS: dict[str, Callable[..., Any]] = {
     "joint": _pose_cl, "decentralized": _pose_split_ci, "ci": _pose_split_ci, "joint_sparse": _pose_cl,
     "naive": _pose_cl, "odometry": _pose_cl,
 }  # fmt: skip
+
+
+_DEAD_RECKONING = ("odometry",)  # pose filters that fold in no measurement
+
+
+def pose_filter_label(kind: str) -> str:
+    """How a replay's title names its filter: ``"<kind> filter"``, or what dead reckoning is."""
+    return "dead reckoning (odometry only)" if kind in _DEAD_RECKONING else f"{kind} filter"
+
+
+def pose_filter_measures(kind: str) -> bool:
+    """Whether the replay's filter folds in measurements (False for dead reckoning)."""
+    return kind not in _DEAD_RECKONING
 
 
 def pose_filter_names() -> tuple[str, ...]:

@@ -174,7 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --sensing-range: of the agents in range, measure the K fewest hops from a leader",
     )  # fmt: skip
     p.add_argument("--plant", default="point", help="point or mujoco (default point)")
-    p.add_argument("--estimator", default="decentralized", help="estimator kind (default decentralized)")
+    p.add_argument("--estimator", default=registry.first_of_family("per_agent"),
+                   help=f"estimator kind (default {registry.first_of_family('per_agent')})")  # fmt: skip
     p.add_argument("--delta", type=float, metavar="D", help="deviation bound δ [m] (default paper10's 0.5)")
     p.add_argument("--epsilon", type=float, metavar="E", help="agent radius ε [m] (default paper10's 0.5)")
     p.add_argument("--force", action="store_true", help="overwrite OUT.toml if it exists")

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from estimator import registry
 from sim.core.atomic import atomic_write, write_json
 from sim.runs import RunFolderError, SummaryLookup
 
@@ -85,11 +86,9 @@ class MrclamRun(SummaryLookup):
         parts = [str(s.get("dataset", "MRCLAM"))]
         if s.get("duration_s") is not None:
             parts.append(f"{s.get('start_s') or 0.0:g}-{(s.get('start_s') or 0.0) + s['duration_s']:g} s")
-        if s.get("estimator") == "odometry":
-            parts.append("dead reckoning (odometry only)")
-        elif "estimator" in s:
-            parts.append(f"{s['estimator']} filter")
-            if "measurement_set" in s:
+        if "estimator" in s:
+            parts.append(registry.pose_filter_label(s["estimator"]))
+            if "measurement_set" in s and registry.pose_filter_measures(s["estimator"]):
                 parts.append(MEASUREMENT_SETS.get(s["measurement_set"], f"{s['measurement_set']} measurements"))
         if s.get("anchor") is not None:
             parts.append(f"GPS anchor robot {s['anchor']}")

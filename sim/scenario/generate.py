@@ -99,7 +99,7 @@ class GenerateOptions:
     measure_nearest: int | None = None
     toward_leaders: int | None = None
     plant: str = "point"
-    estimator: str = "decentralized"
+    estimator: str = registry.first_of_family("per_agent")  # a per-agent filter scales to thousands
     delta: float | None = None
     epsilon: float | None = None
 

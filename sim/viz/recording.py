@@ -59,6 +59,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from numpy.typing import NDArray
 
+from estimator import registry
 from estimator.consistency import average_bounds, nees
 from sim.compose import Setup, localization_pairs
 from sim.core.atomic import atomic_path
@@ -303,13 +304,14 @@ def measurement_mask(setup: Setup, result: EpisodeResult) -> NDArray[np.bool_]:
 
     Reconstructed from the scenario: measurements arrive every ``noise.measurement_period`` from step 0,
     for the pairs within ``sensor.max_range`` whose line of sight no third ε-disk blocks (when
-    ``sensor.occlusion``); none with the ``truth`` estimator. Visibility depends only on the true positions,
+    ``sensor.occlusion``); none for the reference that reads the full state
+    (``truth``). Visibility depends only on the true positions,
     so this is what the synthetic sensor delivered; a plant with its own sensor passes its mask instead.
     """
     scenario = setup.scenario
     pairs = localization_pairs(setup)
     K, M = result.t.size, pairs.shape[0]
-    if result.options.estimator == "truth" or M == 0:
+    if M == 0 or not registry.get(result.options.estimator).capabilities().needs_measurements:
         return np.zeros((K, M), dtype=bool)
     period = _measurement_period(setup)
     steps = np.arange(0, K, period)  # only the steps at which measurements arrive are tested

@@ -140,7 +140,7 @@ def odometry_increments_of(
 
 def run_mrclam(
     dataset: str | Path | Dataset,
-    estimator: str = "joint",
+    estimator: str = registry.DEFAULT_KIND,
     measurements: str = "all",
     anchor: int | None = None,
     duration: float | None = None,
