@@ -25,10 +25,10 @@ from scipy.spatial import cKDTree  # noqa: E402
 import sim  # noqa: E402,F401  (single-threaded BLAS before numpy)
 from estimator import models  # noqa: E402
 from estimator.base import InitialState, Motion  # noqa: E402
-from estimator.double_integrator import CooperativeEKF  # noqa: E402
+from estimator.double_integrator.ekf import CooperativeEKF  # noqa: E402
+from estimator.double_integrator.split_ci import SplitCIFollowers  # noqa: E402
 from estimator.measurements import Measurements, RangeAzimuth  # noqa: E402
 from estimator.noise import NoiseModel  # noqa: E402
-from estimator.split_ci import SplitCIFollowers  # noqa: E402
 
 DT, SIGMA_A, RANGE_STD, AZIMUTH_STD = 0.1, 0.5, 0.03, 0.01
 FLAT_TARGET, SPEEDUP_TARGET = 1.5, 20.0

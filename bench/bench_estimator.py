@@ -35,7 +35,7 @@ import numpy as np
 from estimator import models
 from estimator.base import InitialState, Motion  # noqa: E402
 from estimator.consistency import average_bounds, follower_nees
-from estimator.double_integrator import CooperativeEKF
+from estimator.double_integrator.ekf import CooperativeEKF
 from estimator.measurements import Measurements, RangeAzimuth
 from estimator.noise import NoiseModel
 

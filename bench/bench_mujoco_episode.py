@@ -118,7 +118,7 @@ def main() -> None:
         "physics (mj_step, mj_step1, mj_step2)": spent(lambda f, n: "mj_step" in n and f == "~"),
         "lidar (scan + circle fits)": spent(lambda f, n: n == "relative" and f.endswith("lidar.py")),
         "estimator (predict + update)": spent(
-            lambda f, n: n in ("predict", "update") and f.endswith("double_integrator.py")
+            lambda f, n: n in ("predict", "update") and f.endswith(str(Path("double_integrator", "ekf.py")))
         ),
         "control laws": spent(lambda f, n: n in ("leader_control", "follower_control")),
     }

@@ -29,10 +29,10 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
 from estimator.consistency import average_bounds  # noqa: E402
+from sim.compose import RunOptions, Setup  # noqa: E402
 from sim.episode import run_episode  # noqa: E402
 from sim.runs.episode import position_nees, summarize  # noqa: E402
 from sim.scenario import load_scenario  # noqa: E402
-from sim.compose import RunOptions, Setup  # noqa: E402
 from sim.scenario.schema import parse_scenario  # noqa: E402
 
 FAIL_AGENT, FAIL_TIME = 5, 6.0

@@ -17,7 +17,7 @@ from filterpy.stats import NEES as filterpy_nees
 from numpy.typing import ArrayLike, NDArray
 from scipy.stats import chi2
 
-from estimator.double_integrator import CooperativeEKF
+from estimator.double_integrator.ekf import CooperativeEKF
 
 __all__ = ["FollowerNEES", "average_bounds", "follower_nees", "nees", "nees_sequence", "nis_samples"]
 

@@ -1,6 +1,6 @@
 """Covariance helpers shared by both filter families: the conservative block truncation, 2-D NIS, the gate.
 
-The truncation's derivation is in ``estimator/double_integrator.py`` (the ``decentralized`` kind); the
+The truncation's derivation is in ``estimator/double_integrator/ekf.py`` (the ``decentralized`` kind); the
 unicycle filters use the same bound with 3x3 pose blocks.
 """
 

@@ -4,7 +4,7 @@ The axle centre ``c`` moves with forward speed ``v`` along the heading ``θ`` an
 control point ``p = c + b e1(θ)``, with ``e1 = [cos θ, sin θ]`` and ``e2 = [-sin θ, cos θ]``, moves at
 ``ṗ = v e1 + b ω e2``. Wheel speeds are ``φ̇_L,R = (v ∓ ω L/2) / R_w``.
 
-Pure numpy: the motion model of the unicycle filters (``estimator/unicycle_followers.py``) and of the MuJoCo
+Pure numpy: the motion model of the unicycle filters (``estimator/unicycle/followers.py``) and of the MuJoCo
 drive law (``sim/plants/mujoco/drive.py``), which both import it from here.
 """
 

@@ -1,4 +1,4 @@
-"""One way to compile the project's numba kernels (``estimator/split_ci_kernel.py``,
+"""One way to compile the project's numba kernels (``estimator/double_integrator/split_ci_kernel.py``,
 ``sim/plants/mujoco/drive_kernel.py``, ``sim/sensors/lidar_kernel.py``).
 
 ``njit`` with numpy's error model, so that ``x / 0`` gives inf or NaN as in the numpy paths the kernels must

@@ -333,7 +333,7 @@ def reference_name() -> str:
 
 
 def _cooperative_ekf(context: FilterContext) -> Estimator:
-    from estimator.double_integrator import CooperativeEKF
+    from estimator.double_integrator.ekf import CooperativeEKF
 
     return CooperativeEKF(
         context.kind, n_agents=context.n_agents, leader_index=context.leader_index,
@@ -342,7 +342,7 @@ def _cooperative_ekf(context: FilterContext) -> Estimator:
 
 
 def _split_ci(context: FilterContext) -> Estimator:
-    from estimator.split_ci import SplitCIFollowers
+    from estimator.double_integrator.split_ci import SplitCIFollowers
 
     broadcast: dict[str, Any] = {}
     if context.broadcast_horizon_steps:
@@ -355,7 +355,7 @@ def _split_ci(context: FilterContext) -> Estimator:
 
 
 def _unicycle(context: FilterContext) -> Estimator:
-    from estimator.unicycle_followers import UnicycleEstimation
+    from estimator.unicycle.followers import UnicycleEstimation
 
     if context.geometry is None:
         raise RegistryError("the unicycle motion model needs the robots' geometry (FilterContext.geometry)")
@@ -371,7 +371,7 @@ def _truth(context: FilterContext) -> Estimator:
     return TruthEstimator()
 
 
-# The unicycle filters (estimator/unicycle_followers.py) re-run no late measurement, fuse no broadcast and keep
+# The unicycle filters (estimator/unicycle/followers.py) re-run no late measurement, fuse no broadcast and keep
 # no innovations; their joint kinds correct the target as the double-integrator ones do.
 _UNICYCLE_ONE_WAY = Capabilities()
 _UNICYCLE_BOTH_WAYS = Capabilities(corrects_target=True)
@@ -414,7 +414,7 @@ for _built_in in BUILT_IN:
 
 def _pose_cl(kind: str, n_robots: int, landmarks: Any, landmark_cov: Any, gate_probability: float | None,
              neighbors: Mapping[int, Any] | None) -> Any:  # fmt: skip
-    from estimator.unicycle import UnicycleCL
+    from estimator.unicycle.ekf import UnicycleCL
 
     return UnicycleCL(kind, n_robots=n_robots, landmarks=landmarks, landmark_cov=landmark_cov,
                       gate_probability=gate_probability, neighbors=neighbors)  # fmt: skip
@@ -422,7 +422,7 @@ def _pose_cl(kind: str, n_robots: int, landmarks: Any, landmark_cov: Any, gate_p
 
 def _pose_split_ci(kind: str, n_robots: int, landmarks: Any, landmark_cov: Any, gate_probability: float | None,
                    neighbors: Mapping[int, Any] | None) -> Any:  # fmt: skip
-    from estimator.split_ci import SplitCIUnicycle
+    from estimator.unicycle.split_ci import SplitCIUnicycle
 
     return SplitCIUnicycle(kind, n_robots=n_robots, landmarks=landmarks, landmark_cov=landmark_cov,
                            gate_probability=gate_probability)  # fmt: skip
@@ -454,9 +454,10 @@ def pose_filter_names() -> tuple[str, ...]:
 
 def make_pose_filter(kind: str, *, n_robots: int, landmarks: Any, landmark_cov: Any, gate_probability: float | None,
                      neighbors: Mapping[int, Any] | None = None) -> Any:  # fmt: skip
-    """The robot-pose filter ``kind`` of a replay (``estimator.unicycle.UnicycleCL`` or ``SplitCIUnicycle``):
-    ``n_robots`` robots, landmarks (L, 2) [m] with covariances (L, 2, 2) [m^2], the gate, and for
-    ``joint_sparse`` the robot rows whose cross-covariances are kept (``neighbors``)."""
+    """The robot-pose filter ``kind`` of a replay (``estimator.unicycle.ekf.UnicycleCL`` or
+    ``estimator.unicycle.split_ci.SplitCIUnicycle``): ``n_robots`` robots, landmarks (L, 2) [m] with covariances
+    (L, 2, 2) [m^2], the gate, and for ``joint_sparse`` the robot rows whose cross-covariances are kept
+    (``neighbors``)."""
     if kind not in _POSE_FILTERS:
         raise RegistryError(f"unknown estimator {kind!r}; valid: {', '.join(_POSE_FILTERS)}")
     return _POSE_FILTERS[kind](kind, n_robots, landmarks, landmark_cov, gate_probability,

@@ -4,7 +4,7 @@ Under measurement latency (``[faults] latency_s``) a range/azimuth measurement t
 arrives at a step k > j (``RangeAzimuth.taken``), possibly after measurements taken later than it. Folding
 it in at step k would use it against the wrong prior (and anchor it on the wrong fix); dropping it loses
 it. :class:`LateMeasurementBuffer` re-runs instead. It wraps a filter that can save and restore its state
-(:class:`Rewindable`: :class:`estimator.double_integrator.CooperativeEKF`) and keeps, for each of the last
+(:class:`Rewindable`: :class:`estimator.double_integrator.ekf.CooperativeEKF`) and keeps, for each of the last
 ``horizon_steps`` steps,
 
 - the filter's checkpoint from just before that step's update,
@@ -144,7 +144,7 @@ class LateMeasurementBuffer:
     ----------
     inner : Rewindable
         The filter that is run (and re-run); for example a
-        :class:`estimator.double_integrator.CooperativeEKF`.
+        :class:`estimator.double_integrator.ekf.CooperativeEKF`.
     horizon_steps : int
         How many steps back a late measurement is folded in: one taken at step j and delivered at step k is
         folded in when ``k - j <= horizon_steps`` and counted in ``too_old`` otherwise (>= 0; 0 counts every

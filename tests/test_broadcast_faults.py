@@ -1,5 +1,6 @@
-"""Imperfect communication in the decentralized filters (``estimator/split_ci.py``, "Imperfect communication"):
-measurements fused with older copies of their targets' broadcasts, predicted to the measurement time.
+"""Imperfect communication in the decentralized filters (``estimator/double_integrator/split_ci.py``, "Imperfect
+communication"): measurements fused with older copies of their targets' broadcasts, predicted to the measurement
+time.
 
 The channel is written here (:class:`BroadcastChannel`): every broadcast of a measured target is lost on its
 way to the observer with a fixed probability, drawn with a seeded generator when it is sent, and arrives a
@@ -20,9 +21,10 @@ from control.laws import follower_control, leader_control
 from estimator import models
 from estimator.base import InitialState, Motion
 from estimator.consistency import average_bounds, nees
+from estimator.double_integrator.split_ci import SplitCIFollowers, _copy_prediction
 from estimator.measurements import Measurements, RangeAzimuth
 from estimator.noise import NoiseModel
-from estimator.split_ci import KINDS, SplitCIFollowers, _copy_prediction
+from estimator.split_ci_common import KINDS
 from sim.compose import Setup
 from sim.scenario.schema import load_scenario
 from tests.conftest import SCENARIOS

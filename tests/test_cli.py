@@ -120,7 +120,7 @@ def test_bad_scenario_is_one_line_exit_2(tmp_path, kind, capsys):
     [
         (["run", "missing.toml"], r"missing\.toml: no such scenario file"),
         (["run", str(PAPER10), "--travel-time", "-3"], r"--travel-time: expected a value > 0"),
-        (["run", str(PAPER10), "--estimator", "kalman"], r"--estimator: unknown estimator 'kalman'; expected one of joint"),
+        (["run", str(PAPER10), "--estimator", "kalman"], r"--estimator: unknown estimator 'kalman'; expected one of "),
         (["tstar", str(PAPER10), "--tol", "zero"], r"--tol: expected a float"),
         (["tstar", str(PAPER10), "--confidence", "1.5"], r"--confidence: expected a number in \(0, 1\)"),
         (["montecarlo", str(PAPER10)], r"the following arguments are required: --runs"),

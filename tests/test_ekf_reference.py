@@ -16,7 +16,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from estimator.base import InitialState, Motion
-from estimator.double_integrator import CooperativeEKF
+from estimator.double_integrator.ekf import CooperativeEKF
 from estimator.measurements import Measurements, RangeAzimuth
 from estimator.noise import NoiseModel
 

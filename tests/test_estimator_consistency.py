@@ -8,7 +8,7 @@ from numpy.testing import assert_allclose
 
 from estimator.base import InitialState
 from estimator.consistency import average_bounds, follower_nees, nees, nees_sequence
-from estimator.double_integrator import CooperativeEKF
+from estimator.double_integrator.ekf import CooperativeEKF
 from estimator.noise import NoiseModel
 
 

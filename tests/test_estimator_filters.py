@@ -17,7 +17,7 @@ from estimator import models
 from estimator.base import Estimate, InitialState, Motion
 from estimator.consistency import average_bounds, follower_nees, nis_samples
 from estimator.covariance import conservative_truncation
-from estimator.double_integrator import KINDS, CooperativeEKF
+from estimator.double_integrator.ekf import KINDS, CooperativeEKF
 from estimator.measurements import Measurements, RangeAzimuth
 from estimator.noise import NoiseModel
 

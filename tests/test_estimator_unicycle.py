@@ -14,7 +14,7 @@ from scipy.stats import chi2
 from estimator import models
 from estimator.consistency import average_bounds, nees
 from estimator.covariance import drop_blocks_conservatively
-from estimator.unicycle import (
+from estimator.unicycle.ekf import (
     KINDS,
     UnicycleCL,
     compound,

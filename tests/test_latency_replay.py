@@ -17,7 +17,7 @@ from numpy.testing import assert_array_equal
 
 from control.laws import follower_control, leader_control
 from estimator.base import InitialState, Motion
-from estimator.double_integrator import CooperativeEKF
+from estimator.double_integrator.ekf import CooperativeEKF
 from estimator.measurements import Measurements, RangeAzimuth
 from estimator.noise import NoiseModel
 from estimator.replay import LateMeasurementBuffer, horizon_for_latency

@@ -318,3 +318,24 @@ def test_source_modules_are_where_the_readme_says():
                    "sim/viz/", "control/", "estimator/", "models/", "scenarios/", "tests/", "bench/"):  # fmt: skip
         assert f"`{folder}" in readme, folder
     assert Path(ROOT / "bench" / "README.md").is_file()
+
+
+def kind_literals(source: str, kinds: tuple[str, ...]) -> list[int]:
+    """Lines of ``source`` where a string literal is exactly an estimator kind's name."""
+    return sorted(n.lineno for n in ast.walk(ast.parse(source))
+                  if isinstance(n, ast.Constant) and isinstance(n.value, str) and n.value in kinds)  # fmt: skip
+
+
+def test_no_estimator_kind_is_named_in_sim_outside_the_registry():
+    """Which filters exist, and what each can do, is asked of estimator/registry.py; no module of sim/ tests a
+    kind by its name (the help text may list the registered kinds, through the registry)."""
+    from estimator import registry
+
+    kinds = (*registry.BUILT_IN_NAMES, *registry.pose_filter_names())
+    found = {}
+    for path in sorted((ROOT / "sim").rglob("*.py")):
+        lines = kind_literals(path.read_text(encoding="utf-8"), kinds)
+        if lines:
+            found[path.relative_to(ROOT).as_posix()] = lines
+    assert found == {}
+    assert kind_literals('if est.kind == "truth":\n    pass\n', kinds) == [1]  # the check can fail

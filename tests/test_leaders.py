@@ -9,7 +9,7 @@ from numpy.testing import assert_allclose
 from scipy.stats import chi2
 
 from estimator.base import InitialState, Motion
-from estimator.double_integrator import CooperativeEKF
+from estimator.double_integrator.ekf import CooperativeEKF
 from estimator.leaders import LeaderTracker
 from estimator.measurements import Measurements
 from estimator.noise import NoiseModel

@@ -160,8 +160,8 @@ def _monte_carlo(setup: Setup, estimator: str, runs: int = RUNS, travel_time: fl
 @pytest.mark.slow
 @pytest.mark.parametrize("estimator", ["decentralized", "ci"])
 def test_per_agent_filters_are_never_overconfident_and_safe(paper10_setup, bounds, estimator):
-    """One filter per follower (estimator/split_ci.py), 50 runs at T = 25 s: the run-averaged NEES is above
-    its 95% interval at no more than 5% of the update times, every run is safe, and the position RMSE is
+    """One filter per follower (estimator/double_integrator/split_ci.py), 50 runs at T = 25 s: the run-averaged NEES
+    is above its 95% interval at no more than 5% of the update times, every run is safe, and the position RMSE is
     within 1.5x of the joint filter's (measured: bench/README.md, "Decentralized filters")."""
     low, high = bounds
     nees, safe, rmse = _monte_carlo(paper10_setup, estimator)

@@ -228,7 +228,7 @@ def test_decentralized_is_conservative_and_naive_overconfident(runs):
     joint, sparse, naive = runs("joint", "all"), runs("joint_sparse", "all"), runs("naive", "all")
     assert sparse["mean_rmse_m"] <= 0.12
     assert sparse["anees"] < joint["anees"]
-    # one filter per robot (estimator/split_ci.py; measured: 0.117 m / 2.34 split CI, 0.135 m / 1.63 CI)
+    # one filter per robot (estimator/unicycle/split_ci.py; measured: 0.117 m / 2.34 split CI, 0.135 m / 1.63 CI)
     dec, ci = runs("decentralized", "all"), runs("ci", "all")
     assert dec["mean_rmse_m"] <= 0.15 and dec["anees"] <= 3.0
     assert ci["anees"] < dec["anees"] and ci["mean_rmse_m"] <= 0.15

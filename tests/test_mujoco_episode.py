@@ -65,11 +65,11 @@ def _compass_nees(setup, runs: int) -> np.ndarray:
 def test_compass_noise_is_in_the_filter_model(mujoco10, monkeypatch):
     """compass_std = 0.02 rad: every world-frame azimuth of a scan shares its observer's heading error.
 
-    With that error in R (common to the azimuths of one observer, estimator/double_integrator.py) the
+    With that error in R (common to the azimuths of one observer, estimator/double_integrator/ekf.py) the
     10-run average NEES of each follower is inside its 95% interval [0.96, 3.42] at >= 90% of the times
     (measured 92-97%); a filter that leaves it out is above the interval most of the time (measured 87%).
     """
-    import estimator.double_integrator as filters  # the registry's factory looks the class up there
+    import estimator.double_integrator.ekf as filters  # the registry's factory looks the class up there
     from estimator.consistency import average_bounds
 
     base = mujoco10.scenario

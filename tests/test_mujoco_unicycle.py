@@ -10,7 +10,7 @@ import pytest
 from estimator.base import InitialState, Motion
 from estimator.diffdrive import DiffDriveGeometry
 from estimator.measurements import Measurements
-from estimator.unicycle_followers import UnicycleEstimation, control_point_increments
+from estimator.unicycle.followers import UnicycleEstimation, control_point_increments
 from sim.compose import RunOptions, Setup, localization_pairs, make_components, resolve
 from sim.episode import run_episode
 from sim.runs.episode import summarize
@@ -168,7 +168,7 @@ def test_full_episode_is_safe_and_estimates_as_well_as_the_double_integrator_fil
     assert unicycle["safe"]["all"], unicycle["first_violation"]
     assert unicycle["max_estimation_error_m"] < 1.5 * di["max_estimation_error_m"]
     assert unicycle["max_tracking_error_m"] < 1.5 * di["max_tracking_error_m"]
-    # the odometry noise is about twice what the physics shows (estimator/unicycle_followers.py): conservative
+    # the odometry noise is about twice what the physics shows (estimator/unicycle/followers.py): conservative
     assert 0.2 < unicycle["anees"] < 1.5
 
 

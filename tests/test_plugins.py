@@ -209,3 +209,67 @@ def test_registry_refuses_bad_registrations():
         sim.register_estimator("x_model", information_filter.make, motion_models=("bicycle",))
     with pytest.raises(sim.CdclError, match="is registered already"):
         sim.register_control("consensus", saturated_consensus.make)
+
+
+@pytest.mark.slow
+def test_plugins_run_on_dask_workers():
+    """On a Dask cluster of worker processes the plug-in named by module:factory and the one registered from
+    Python both run, and give the runs of this process."""
+    from distributed import LocalCluster
+
+    spec = sim.revise(sim.load(PAPER10), estimator=FILTER, follower_law=LAW)
+    here = sim.montecarlo(spec, runs=4, travel_time=16.0, workers=1)
+    sim.register_estimator("info_dask", information_filter.make, replace=True)
+    try:
+        named = sim.revise(sim.load(PAPER10), estimator="info_dask", follower_law=LAW)
+        with LocalCluster(n_workers=2, threads_per_worker=1, host="127.0.0.1", dashboard_address=None) as cluster:
+            by_spec = sim.montecarlo(spec, runs=4, travel_time=16.0, scheduler=cluster.scheduler_address)
+            by_name = sim.montecarlo(named, runs=4, travel_time=16.0, scheduler=cluster.scheduler_address)
+    finally:
+        registry.unregister("info_dask")
+    errors = [r["max_tracking_error_m"] for r in here.runs]
+    assert [r["max_tracking_error_m"] for r in by_spec.runs] == errors
+    assert [r["max_tracking_error_m"] for r in by_name.runs] == errors
+
+
+def test_the_plugin_filter_is_what_runs(tmp_path):
+    """Not a built-in in disguise: its estimates differ from every built-in filter's on the same seed."""
+    scenario = sim.load(PAPER10)
+    mine = sim.run(scenario, estimator=FILTER, travel_time=20.0, seed=2).result.r_hat
+    for kind in ("joint", "joint_sparse", "naive", "decentralized", "ci"):
+        other = sim.run(scenario, estimator=kind, travel_time=20.0, seed=2).result.r_hat
+        assert not np.array_equal(mine, other), kind
+
+
+def test_the_information_update_is_the_kalman_update():
+    """One follower measuring two leaders: the information-form update equals the covariance-form EKF update
+    x⁺ = x + K (z - h), P⁺ = (I - K H) P, K = P Hᵀ (H P Hᵀ + R_eff)⁻¹ with the stacked measurements, computed
+    here from the measurement model's closed form (R_eff = R + H_t σ_gps² I H_tᵀ)."""
+    from estimator.base import InitialState
+    from estimator.measurements import Measurements, RangeAzimuth
+    from estimator.noise import NoiseModel
+
+    noise = NoiseModel(process_accel_std=0.5, range_std=0.05, azimuth_std=0.02, gps_std=0.3,
+                       initial_position_std=0.4, initial_velocity_std=0.2)  # fmt: skip
+    context = registry.FilterContext(kind=FILTER, n_agents=4, leader_index=np.array([0, 1, 2]),
+                                     follower_index=np.array([3]), dt=0.1, noise=noise)  # fmt: skip
+    f = information_filter.make(context)
+    r0 = np.array([[0.0, 0.0], [10.0, 0.0], [5.0, 8.0], [4.0, 3.0]])
+    f.reset(InitialState(r0, np.zeros((4, 2))), np.random.default_rng(5))
+    x, P = f.x[0].copy(), f.P[0].copy()
+    gps = r0[:3] + np.array([[0.1, -0.2], [0.05, 0.3], [0.0, 0.1]])
+    z = np.array([[5.2, np.arctan2(-3.1, -3.9)], [6.1, np.arctan2(-2.9, 6.1)]])
+    f.update(Measurements(gps_r=gps, relative=RangeAzimuth(np.array([3, 3]), np.array([0, 1]), z)))
+    H, h, R = np.zeros((4, 4)), np.zeros(4), np.zeros((4, 4))
+    for m, leader in enumerate((0, 1)):
+        d = gps[leader] - x[:2]
+        rho = np.hypot(*d)
+        h[2 * m:2 * m + 2] = rho, np.arctan2(d[1], d[0])
+        J = np.array([[-d[0] / rho, -d[1] / rho], [d[1] / rho**2, -d[0] / rho**2]])  # d h / d p_observer
+        H[2 * m:2 * m + 2, :2] = J
+        R[2 * m:2 * m + 2, 2 * m:2 * m + 2] = np.diag([0.05**2, 0.02**2]) + noise.gps_std**2 * J @ J.T
+    y = z.ravel() - h
+    y[1::2] = (y[1::2] + np.pi) % (2 * np.pi) - np.pi
+    K = P @ H.T @ np.linalg.inv(H @ P @ H.T + R)
+    np.testing.assert_allclose(f.x[0], x + K @ y, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(f.P[0], (np.eye(4) - K @ H) @ P, rtol=1e-9, atol=1e-14)

@@ -1,5 +1,5 @@
-"""Decentralized cooperative localization (estimator/split_ci.py): locality, the fusion against closed
-forms, and consistency.
+"""Decentralized cooperative localization (estimator/split_ci_common.py, estimator/*/split_ci.py): locality, the
+fusion against closed forms, and consistency.
 
 Locality is the point of these filters: an agent's update may use only its own prior, its own measurements
 and what its measured neighbours broadcast, so perturbing one measurement must leave every other agent's
@@ -15,8 +15,10 @@ import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from estimator.base import InitialState, Motion
+from estimator.double_integrator.split_ci import SplitCIFollowers
 from estimator.measurements import Measurements, RangeAzimuth
-from estimator.split_ci import KINDS, OMEGAS, SplitCIFollowers, SplitCIUnicycle, fuse
+from estimator.split_ci_common import KINDS, OMEGAS, fuse
+from estimator.unicycle.split_ci import SplitCIUnicycle
 from tests.test_estimator_filters import DT, LEADERS, NOISE, PAPER, simulate
 
 
@@ -161,7 +163,7 @@ def test_a_target_broadcasts_after_fusing_its_own_measurements():
 @pytest.mark.parametrize("ci", [False, True])
 def test_omega_minimises_the_posterior_determinant_over_the_grid(ci):
     """The closed-form score picks the grid point a brute-force search over full posteriors picks."""
-    from estimator.split_ci import _best_omega
+    from estimator.split_ci_common import _best_omega
 
     rng = np.random.default_rng(8)
     M, n = 50, 4
@@ -225,7 +227,7 @@ def test_closed_form_determinants_and_the_pencil_match_lapack(n):
     """_det (entries first) and _det_pencil's polynomial against np.linalg.det at every grid point; the
     tolerance is 5x what the interpolation leaves (measured 2e-10 relative, at omega = 1/80), far below
     what one grid step changes."""
-    from estimator.split_ci import _U, _det, _det_pencil
+    from estimator.split_ci_common import U, _det, _det_pencil
 
     rng = np.random.default_rng(n)
     A = rng.standard_normal((200, n, n))
@@ -233,17 +235,17 @@ def test_closed_form_determinants_and_the_pencil_match_lapack(n):
     X, Y = rng.standard_normal((2, 200, n, n))
     P_i, P_d = X @ np.swapaxes(X, -1, -2) * 0.01, Y @ np.swapaxes(Y, -1, -2) * 0.02  # positive semidefinite
     P_i[:50] = 0.0  # plain CI: det(P_d / ω) = det P_d ω^-n
-    direct = np.linalg.det(P_i[None] + _U[:, None, None, None] * P_d[None])  # (G, M)
+    direct = np.linalg.det(P_i[None] + U[:, None, None, None] * P_d[None])  # (G, M)
     np.testing.assert_allclose(_det_pencil(P_i, P_d), direct, rtol=1e-9)
 
 
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("compass_std", [0.0, 0.01])
 def test_the_compiled_fusion_equals_the_numpy_reference(kind, compass_std):
-    """estimator/split_ci_kernel.py against SplitCIFollowers' numpy path (a second implementation of the same
-    arithmetic), step by step over 60 steps of paper10 with gross outliers that the gate rejects: the same
-    measurements used and gated, the same ω, states and covariances to rounding: measured here 9.7e-15 m on
-    x and 3.1e-15 of each part's largest entry on P_i and P_d; the bounds are ten times that."""
+    """estimator/double_integrator/split_ci_kernel.py against SplitCIFollowers' numpy path (a second implementation
+    of the same arithmetic), step by step over 60 steps of paper10 with gross outliers that the gate rejects: the
+    same measurements used and gated, the same ω, states and covariances to rounding: measured here 9.7e-15 m on x
+    and 3.1e-15 of each part's largest entry on P_i and P_d; the bounds are ten times that."""
     steps = simulate(PAPER, 60, seed=5)
     a, b = followers(kind, compass_std=compass_std), followers(kind, compass_std=compass_std)
     b.compiled = False

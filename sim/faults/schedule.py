@@ -59,7 +59,7 @@ class FailureSchedule:
         The scenario's agents (their graphs are what reconfiguration changes).
     formation : Formation
     kind : str
-        The estimator kind (which measurement chains localise, ``sim.scenario.schema.localizable``).
+        The estimator kind (which measurement chains localise, ``sim.scenario.rules.localizable``).
     dt : float
         Control step [s].
     plant, sensors

@@ -269,7 +269,7 @@ class EstimatorConfig:
     motion_model : str
         ``"double_integrator"`` (the paper's model, driven by the commanded accelerations) or ``"unicycle"``
         (each robot's control-point pose driven by its wheel encoders, body-frame lidar bearings;
-        ``estimator/unicycle_followers.py``), the latter only with ``plant.kind = "mujoco"`` and
+        ``estimator/unicycle/followers.py``), the latter only with ``plant.kind = "mujoco"`` and
         ``plant.robot = "diffdrive"``.
     initial_heading_std : float
         Standard deviation of the initial heading estimate, in radians (the unicycle model's heading state).
@@ -357,8 +357,8 @@ class FaultsConfig:
         Broadcasts reach only receivers within this distance [m]; None (key absent): unlimited.
     broadcast_input_change_std : float
         What a receiver assumes of a sender's commands since a copy it predicts forward [m/s² per step, per
-        axis]: a bound on how much a command changes in one step (``estimator/split_ci.py``). The default is
-        above what paper10's closed loop does (0.68-0.80 m/s² rms per step, with or without faults).
+        axis]: a bound on how much a command changes in one step (``estimator/double_integrator/split_ci.py``).
+        The default is above what paper10's closed loop does (0.68-0.80 m/s² rms per step, with or without faults).
     gps_outages : tuple of GpsOutage
     failures : tuple of Failure
     reconfigure : bool

@@ -10,7 +10,7 @@ class WheelEncoders:
     """Every robot's two wheel encoders (angle and rate, left and right), read from the physics' sensors.
 
     The encoders are exact (no quantisation): what the odometry model misses is how the soft wheel contacts
-    move relative to rolling without slip (``estimator/unicycle_followers.py``).
+    move relative to rolling without slip (``estimator/unicycle/followers.py``).
 
     Parameters
     ----------

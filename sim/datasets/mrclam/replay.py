@@ -1,7 +1,7 @@
 """Replay of an MRCLAM dataset through the unicycle cooperative-localization filters, scored on ground truth.
 
 :func:`run_mrclam` replays odometry and measurements in time order through
-:class:`estimator.unicycle.UnicycleCL` and scores the estimate against ground truth (the ``cdcl mrclam``
+:class:`estimator.unicycle.ekf.UnicycleCL` and scores the estimate against ground truth (the ``cdcl mrclam``
 record of DESIGN.md section 6), returning a typed :class:`~sim.runs.mrclam.MrclamRun`;
 ``sim/runs/mrclam.py`` writes and reads its folder. The noise model is ``calibration.NOISE``.
 """
@@ -19,8 +19,8 @@ from numpy.typing import NDArray
 from estimator import registry
 from estimator.consistency import average_bounds, nees
 from estimator.models import wrap_angle
-from estimator.split_ci import SplitCIUnicycle
-from estimator.unicycle import UnicycleCL, odometry_increments
+from estimator.unicycle.ekf import UnicycleCL, odometry_increments
+from estimator.unicycle.split_ci import SplitCIUnicycle
 from sim.datasets.mrclam.calibration import NOISE, NoiseModel
 from sim.datasets.mrclam.loader import Dataset, MrclamError, Robot, load_dataset
 from sim.episode import LoopProgress
@@ -127,7 +127,7 @@ def odometry_increments_of(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """A robot's corrected odometry integrated between consecutive query times (the noise model's motion).
 
-    Returns ``delta`` (E-1, 3) and ``cov`` (E-1, 3, 3) of :func:`estimator.unicycle.odometry_increments`.
+    Returns ``delta`` (E-1, 3) and ``cov`` (E-1, 3, 3) of :func:`estimator.unicycle.ekf.odometry_increments`.
     """
     o = robot.odometry
     v = noise.v_scale * o[:, 1]
@@ -170,8 +170,8 @@ def run_mrclam(
         A dataset folder (read with :func:`load_dataset`) or a loaded dataset.
     estimator : str
         One of ``estimator.registry.pose_filter_names()``.
-        The filter kind (:mod:`estimator.unicycle`; ``decentralized`` and ``ci``: one filter per robot,
-        :class:`estimator.split_ci.SplitCIUnicycle`).
+        The filter kind (:mod:`estimator.unicycle.ekf`; ``decentralized`` and ``ci``: one filter per robot,
+        :class:`estimator.unicycle.split_ci.SplitCIUnicycle`).
     measurements : {"landmarks", "robots", "all"}
         Which range/bearing measurements are used: of landmarks, of other robots, or both.
     anchor : int, optional

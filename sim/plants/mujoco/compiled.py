@@ -10,7 +10,7 @@ clone's first run, costs more).
 
 The environment variable ``CDCL_COMPILED`` chooses: ``1`` (or unset) the kernels, ``0`` the plant's and the
 lidar's paths in numpy, which then do not import numba (the split-CI estimators' kernel,
-``estimator/split_ci_kernel.py``, is not governed by this switch: it is always compiled). Being the
+``estimator/double_integrator/split_ci_kernel.py``, is not governed by this switch: it is always compiled). Being the
 environment's, the choice reaches the local worker processes of ``cdcl tstar`` and ``cdcl montecarlo`` too,
 but not Dask workers on other machines (``--scheduler``), which read their own. Any other value is refused
 before a run starts (``check_environment``, called by ``sim.compose.check_run_size``: one line,

@@ -1,4 +1,5 @@
-"""Cooperative-localization EKFs of the followers (the paper's section "Cooperative Localization").
+"""Cooperative-localization EKFs of the double-integrator followers (the paper's section "Cooperative
+Localization").
 
 One class, three kinds, one interface (the :class:`estimator.base.Estimator` protocol):
 
@@ -8,17 +9,16 @@ One class, three kinds, one interface (the :class:`estimator.base.Estimator` pro
     ``K = P Hᵀ S⁻¹`` for every follower, so cross-covariances carry each correction to followers that are
     not in the measurement. Joseph form, symmetrized.
 ``joint_sparse``
-    Centralized computation with sparse storage (the paper's "decentralized" variant, kept and renamed:
-    its gains use every measurement of the step, so no agent could compute its own update alone; the
-    really decentralized kinds are in ``estimator/split_ci.py``): each follower stores only its own 4x4
-    covariance block and its cross-covariance blocks with its localization-graph neighbours (the followers it
-    measures or is measured
-    by, from the ``measures`` argument). It runs the joint filter's predict and update on that sparse P;
-    after each of them, every block ``C = P_ij`` of two followers i, j that are not neighbours is dropped
-    (set to zero), and the two followers' own blocks are inflated so that the truncated matrix is an upper
-    bound of the full one in the positive semidefinite order, ``P' ⪰ P`` (:func:`conservative_truncation`).
-    For each dropped pair, with ``L_i L_iᵀ = P_ii`` (Cholesky) and the SVD of the whitened block
-    ``L_i⁻¹ C L_j⁻ᵀ = U Σ Vᵀ`` (Σ: the canonical correlations of the two followers, all <= 1)::
+    Centralized computation with sparse storage (the paper's "decentralized" variant, kept and renamed: its gains
+    use every measurement of the step, so no agent could compute its own update alone; the really decentralized
+    kinds are in ``estimator/double_integrator/split_ci.py``): each follower stores only its own 4x4 covariance
+    block and its cross-covariance blocks with its localization-graph neighbours (the followers it measures or is
+    measured by, from the ``measures`` argument). It runs the joint filter's predict and update on that sparse P;
+    after each of them, every block ``C = P_ij`` of two followers i, j that are not neighbours is dropped (set to
+    zero), and the two followers' own blocks are inflated so that the truncated matrix is an upper bound of the full
+    one in the positive semidefinite order, ``P' ⪰ P`` (:func:`conservative_truncation`). For each dropped pair,
+    with ``L_i L_iᵀ = P_ii`` (Cholesky) and the SVD of the whitened block ``L_i⁻¹ C L_j⁻ᵀ = U Σ Vᵀ`` (Σ: the
+    canonical correlations of the two followers, all <= 1)::
 
         P'_ii += L_i U Σ Uᵀ L_iᵀ,    P'_jj += L_j V Σ Vᵀ L_jᵀ,    P'_ij = P'_ji = 0.
 

@@ -1,6 +1,6 @@
 """The followers' unicycle filter for differential-drive robots: wheel encoders, body-frame lidar, leaders' GPS.
 
-:class:`UnicycleEstimation` wraps :class:`estimator.unicycle.UnicycleCL` in the episode loop's
+:class:`UnicycleEstimation` wraps :class:`estimator.unicycle.ekf.UnicycleCL` in the episode loop's
 :class:`estimator.base.Estimator` interface (``estimator.motion_model = "unicycle"``, on the MuJoCo
 diffdrive plant). It sees only what its sensors deliver: the encoder readings (``EncoderReading``, in
 ``InitialState`` and in every ``Motion``), the lidar's range/bearing batches and the leaders' GPS fixes.
@@ -46,9 +46,9 @@ from estimator.diffdrive import DiffDriveGeometry, body_rates, lookahead_velocit
 from estimator.leaders import LeaderTracker
 from estimator.measurements import EncoderReading, Measurements
 from estimator.noise import NoiseModel
-from estimator.split_ci import KINDS as SPLIT_CI_KINDS
-from estimator.split_ci import SplitCIUnicycle
-from estimator.unicycle import UnicycleCL
+from estimator.split_ci_common import KINDS as SPLIT_CI_KINDS
+from estimator.unicycle.ekf import UnicycleCL
+from estimator.unicycle.split_ci import SplitCIUnicycle
 
 ODOMETRY_CALIBRATION_STEP = 0.1  # [s] the step over which the rms values of the module docstring were measured
 # [m²/s, m²/s, rad²/s] forward, lateral, heading: (0.5 mm, 2 mm, 2 mrad)² per 0.1 s (module docstring)
@@ -96,8 +96,8 @@ class UnicycleEstimation:
     Parameters
     ----------
     kind : {"joint", "decentralized", "ci", "joint_sparse", "naive"}
-        The :class:`~estimator.unicycle.UnicycleCL` kind, or a per-robot one of
-        :class:`~estimator.split_ci.SplitCIUnicycle` (``decentralized``, ``ci``).
+        The :class:`~estimator.unicycle.ekf.UnicycleCL` kind, or a per-robot one of
+        :class:`~estimator.unicycle.split_ci.SplitCIUnicycle` (``decentralized``, ``ci``).
     geometry : DiffDriveGeometry
         Wheel radius, track and look-ahead b of the robots (read from their model by the plant).
     leader_index, follower_index : sequence of int

@@ -1,10 +1,10 @@
 """The per-follower split-CI (and CI) fusion of one round of range/azimuth measurements, compiled.
 
-:class:`estimator.split_ci.SplitCIFollowers` fuses a round (no observer twice) of M measurements with
-:func:`fuse_round`. It is the same arithmetic as the numpy path of that class (``_fuse`` and
-:func:`estimator.split_ci.fuse`, kept as the reference and selected with ``compiled=False``), written as a
-loop over measurements with 2x2 and n x n algebra unrolled by numba: numpy spends about 1 µs per small
-matrix per operation on a stack of thousands, which made the fusion rounds 80% of a 1,000-follower step.
+:class:`estimator.double_integrator.split_ci.SplitCIFollowers` fuses a round (no observer twice) of M
+measurements with :func:`fuse_round`. It is the same arithmetic as the numpy path of that class (``_fuse``
+and :func:`estimator.split_ci_common.fuse`, kept as the reference and selected with ``compiled=False``),
+written as a loop over measurements with 2x2 and n x n algebra unrolled by numba: numpy spends about 1 µs per
+small matrix per operation on a stack of thousands, which made the fusion rounds 80% of a 1,000-follower step.
 ``tests/test_split_ci.py`` runs both paths on the same measurements; they agree to rounding.
 
 The kernel is compiled on first use (a few seconds) and cached next to this file, or in the user's cache
@@ -124,7 +124,7 @@ def fuse_round(
     vinv : (n, n) float
         Inverse of the Vandermonde matrix at u = 0 .. n-1 (increasing powers).
     det_s, det_r1 : (G, 8) float; pairs : (8, 2) int
-        As ``estimator.split_ci._DET_S``, ``_DET_R1`` and ``_PAIRS``.
+        As ``estimator.split_ci_common.DET_S``, ``DET_R1`` and ``PAIRS``.
     omega_out : (M,) float; accept_out : (M,) bool; nis_out : (M,) float
         Written: the ω chosen, whether the gate let the measurement in, and its NIS ``yᵀ S⁻¹ y`` (computed
         before the gate, so a rejected measurement has one too).
@@ -200,7 +200,7 @@ def fuse_round(
         elif prior_free:
             omega_out[m] = 0.0
         else:
-            # det P1 on the grid: a polynomial in u = 1/ω (estimator.split_ci._det_pencil)
+            # det P1 on the grid: a polynomial in u = 1/ω (estimator.split_ci_common._det_pencil)
             for q in range(n):
                 for i in range(n):
                     for j in range(n):
@@ -240,7 +240,7 @@ def fuse_round(
             omega_out[m] = omegas[best]
             a = U[best]
             b = V[best]
-        # the update with P1 = P_i + a P_d, R1 = R_i + b R_d (estimator.split_ci.fuse)
+        # the update with P1 = P_i + a P_d, R1 = R_i + b R_d (estimator.split_ci_common.fuse)
         for i in range(n):
             for j in range(n):
                 P1[i, j] = Pi_k[i, j] + a * Pd_k[i, j]

@@ -1,4 +1,5 @@
-"""Cooperative localization of unicycle robots driven by odometry, with range/bearing measurements.
+"""Cooperative-localization EKFs of unicycle robots driven by odometry, with range/bearing measurements, and
+the odometry and argument helpers the unicycle filters share.
 
 State: the stacked poses of N robots, ``x = [x_1, y_1, θ_1, ..., x_N, y_N, θ_N]`` [m, m, rad], covariance
 ``P`` (3N x 3N). Subjects: rows ``0..N-1`` are the robots, rows ``N..N+L-1`` the known landmarks (surveyed
@@ -23,7 +24,7 @@ Kinds
     robot ``a`` corrects both, and through the cross-covariances every robot correlated with them.
 ``joint_sparse``
     Centralized computation with sparse storage (the split-CI ``decentralized`` and ``ci`` kinds, one filter
-    per robot, are ``estimator/split_ci.SplitCIUnicycle``). Each robot keeps its own block and its
+    per robot, are ``estimator.unicycle.split_ci.SplitCIUnicycle``). Each robot keeps its own block and its
     cross-covariances with its neighbours only (``neighbors``; default: none, every robot keeps only its own
     3x3 block). The update is the joint one on the kept P;
     then every other cross-covariance block is dropped *conservatively*: for a dropped pair with
@@ -236,7 +237,7 @@ def odometry_increments(
 
 
 # ----------------------------------------------------------------------------------------------------------
-# argument checks shared by the unicycle filters (UnicycleCL here, SplitCIUnicycle in split_ci.py)
+# argument checks shared by the unicycle filters (UnicycleCL here, SplitCIUnicycle in unicycle/split_ci.py)
 
 
 def check_landmarks(landmarks: ArrayLike | None, landmark_cov: ArrayLike | None) -> tuple[NDArray, NDArray]:

@@ -1,0 +1,254 @@
+"""Split covariance intersection, shared by the per-agent filters of both motion models: the fusion step.
+
+The per-agent filters (:class:`estimator.double_integrator.split_ci.SplitCIFollowers`,
+:class:`estimator.unicycle.split_ci.SplitCIUnicycle`) keep, for every agent, only its own state and
+covariance, and at each measurement time fuse what it measured with what each measured neighbour broadcast:
+that neighbour's estimate and covariance (for split CI, the covariance split into an independent and a
+dependent part). No matrix spans more than one agent plus the one neighbour being fused, and agent i's
+update is a function of its own prior, its own measurements and its targets' broadcasts only (:func:`fuse`
+is the step one robot runs). A target broadcasts once it has fused its own measurements of the time, so the
+measurements of one time are fused in waves (:func:`waves`: first those of anchors, then those whose target
+is done; agents measuring each other in a cycle use what they have); an agent that measures several
+neighbours fuses them one after another (:func:`rounds`). Everything is vectorised over the agents that fuse
+at once, so a step costs O(measurements) and memory is O(agents).
+
+**Split covariance intersection** (kind ``decentralized``; Julier & Uhlmann 2001, Li & Nashashibi 2013).
+An estimate's covariance is ``P = P_i + P_d``: ``P_i`` holds errors known to be independent of everybody
+else's (the initial error, process noise, each measurement's own noise), ``P_d`` those that may be
+correlated with other agents' estimates in unknown ways (what was learnt from a neighbour's estimate). The
+prior ``(x, P_i + P_d)`` and the measurement, whose effective noise is ``R_i + R_d`` (``R_i``: the sensor
+noise and the neighbour's independent part through its Jacobian; ``R_d``: the neighbour's dependent part,
+and a compass error shared by the azimuths of one scan), are fused for ``ω`` in (0, 1) as a Kalman update
+with ``P1 = P_d / ω + P_i`` and ``R1 = R_d / (1 - ω) + R_i``. Whatever the correlation of the two dependent
+parts, ``P1`` and ``R1`` bound them jointly, so the result is consistent without tracking any cross-
+covariance. After the update ``P_i⁺ = (I - KH) P_i (I - KH)ᵀ + K R Kᵀ`` with R the sensor's own noise only
+(a neighbour's independent error, once fused, is shared with that neighbour) and ``P_d⁺ = P⁺ - P_i⁺``.
+
+**Covariance intersection** (kind ``ci``): the same with everything counted as dependent (``P_i = 0``,
+``R_i = 0``), the classical CI of two estimates with unknown correlation; more conservative.
+
+**ω** minimises the determinant of the posterior covariance (invariant to the units of the state, unlike
+the trace), over a grid of :data:`OMEGAS`. A measurement with no dependent part on either side (an anchor
+such as a landmark or a leader's GPS fix, before anything was learnt from a neighbour) is an exact Kalman
+update (``ω`` plays no role). In ``ci`` a measurement of an anchor is fused exactly as well: an anchor's
+error is independent of the observer's (as CoLo's LS-CI does).
+
+Gating: a measurement is rejected when its NIS ``yᵀ S⁻¹ y``, with ``S = H (P_i + P_d) Hᵀ + R_i + R_d``,
+exceeds the chi-square(2) gate (:meth:`estimator.double_integrator.split_ci.SplitCIFollowers.innovations`: the
+NIS of the last update's measurements).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+KINDS = ("decentralized", "ci")
+OMEGAS = (np.arange(40) + 0.5) / 40  # the grid ω is chosen on, in (0, 1)
+
+# On the grid, with u = 1/ω and v = 1/(1 - ω): S = u A + v R_d + C (A = H P_d Hᵀ, C = H P_i Hᵀ + R_i) and
+# R1 = v R_d + R_i. Their determinants are linear in the mixed terms m of the pairs below, with the
+# coefficients of the rows of DET_S and DET_R1 (one row per grid point).
+PAIRS = np.array([(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2), (3, 3), (1, 3)])  # of (A, R_d, C, R_i)
+U, V = 1.0 / OMEGAS, 1.0 / (1.0 - OMEGAS)
+_ZERO, _HALF = np.zeros_like(U), np.full_like(U, 0.5)
+# inverses of the Vandermonde matrices at u = 0 .. n-1 (increasing powers): _det_pencil and the compiled kernel
+VANDERMONDE_INV = {n: np.linalg.inv(np.vander(np.arange(n, dtype=np.float64), n, increasing=True)) for n in (3, 4)}
+DET_S = np.stack([U**2 / 2, V**2 / 2, _HALF, U * V, U, V, _ZERO, _ZERO], axis=1)  # (G, 8)
+DET_R1 = np.stack([_ZERO, V**2 / 2, _ZERO, _ZERO, _ZERO, _ZERO, _HALF, V], axis=1)
+
+
+def sym(P: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(P + Pᵀ) / 2`` over the last two axes."""
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+def propagate(P_i, P_d, F, Q, split: bool):
+    """``F P Fᵀ`` of both parts, the process noise Q joining the independent part (split CI) or, for CI,
+    the dependent one (everything counts as possibly correlated)."""
+    Ft = np.swapaxes(F, -1, -2)
+    if split:
+        return sym(F @ P_i @ Ft + Q), sym(F @ P_d @ Ft)
+    return sym(F @ P_i @ Ft), sym(F @ P_d @ Ft + Q)
+
+
+def fuse(
+    x: NDArray[np.float64],
+    P_i: NDArray[np.float64],
+    P_d: NDArray[np.float64],
+    H: NDArray[np.float64],
+    y: NDArray[np.float64],
+    R_i: NDArray[np.float64],
+    R_d: NDArray[np.float64],
+    R_fresh: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Split-CI update of M independent agents, each with one 2-D measurement (module docstring).
+
+    Parameters
+    ----------
+    x : (M, n) float
+        Prior states.
+    P_i, P_d : (M, n, n) float
+        Independent and dependent parts of the prior covariances.
+    H : (M, 2, n) float
+        Jacobian of each measurement with respect to its agent's state.
+    y : (M, 2) float
+        Innovations ``z - h(x)`` (angles wrapped).
+    R_i, R_d : (M, 2, 2) float
+        Independent and dependent parts of each measurement's effective noise (relative to the prior).
+    R_fresh : (M, 2, 2) float
+        The part of ``R_i`` that is independent of every other agent's estimate too (the sensor's own
+        noise): only it stays independent in the posterior. A neighbour's independent error, once fused, is
+        shared with that neighbour, so it becomes dependent.
+
+    Returns
+    -------
+    x, P_i, P_d : the posteriors, shapes as given
+    omega : (M,) float
+        The ω chosen; 1 (0) where the measurement (the prior) had no dependent part, an exact Kalman update.
+    """
+    M, n = x.shape
+    prior_free = ~P_d.reshape(M, -1).any(axis=1)  # nothing dependent in the prior: ω -> 0 is exact
+    meas_free = ~R_d.reshape(M, -1).any(axis=1)  # nothing dependent in the measurement: ω -> 1 is exact
+    search = ~(prior_free | meas_free)
+    omega = np.where(meas_free, 1.0, 0.0)
+    # P1 = P_i + a P_d and R1 = R_i + b R_d, with a = 1/ω and b = 1/(1 - ω) where ω is searched; an exact
+    # update has a = b = 1 (the side with no dependent part plays no role)
+    if search.all():  # the common case, without the masking below (the same arithmetic)
+        best = _best_omega(P_i, P_d, H, R_i, R_d)
+        omega, a, b = OMEGAS[best], U[best], V[best]
+    else:
+        a, b = np.ones(M), np.ones(M)
+        if search.any():
+            best = _best_omega(P_i[search], P_d[search], H[search], R_i[search], R_d[search])
+            omega[search], a[search], b[search] = OMEGAS[best], U[best], V[best]
+    P1 = P_i + a[:, None, None] * P_d
+    R1 = R_i + b[:, None, None] * R_d
+    PHt = P1 @ np.swapaxes(H, -1, -2)  # (M, n, 2)
+    K = PHt @ _inv_2x2(H @ PHt + R1)  # P1 Hᵀ S⁻¹
+    I_KH = np.eye(n) - K @ H
+    # Joseph form of both parts at once: the independent part keeps only the sensor's own noise, the
+    # dependent part takes the rest of P1 (P_d / ω) and of R1; their sum is the Joseph form of (P1, R1)
+    parts = np.stack([P_i, P1 - P_i], axis=1)  # (M, 2, n, n)
+    noise = np.stack([R_fresh, R1 - R_fresh], axis=1)  # (M, 2, 2, 2)
+    A, Kb = I_KH[:, None], K[:, None]
+    post = sym(A @ parts @ np.swapaxes(A, -1, -2) + Kb @ noise @ np.swapaxes(Kb, -1, -2))
+    x_post = x + np.einsum("mij,mj->mi", K, y)
+    return x_post, post[:, 0], post[:, 1], omega
+
+
+_SIGN_2x2 = np.array([[1.0, -1.0], [-1.0, 1.0]])
+
+
+def _inv_2x2(S: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Inverses of M 2x2 matrices (M, 2, 2) in closed form, ``adj(S) / det S`` (a batched solve costs more)."""
+    det = S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    return np.swapaxes(S[:, ::-1, ::-1], -1, -2) * _SIGN_2x2 / det[:, None, None]
+
+
+def _mixed_2x2(X: NDArray[np.float64], Y: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``det(X + Y) - det X - det Y`` of 2x2 matrices (..., 2, 2): the bilinear part of the determinant.
+
+    ``det(a X + b Y) = a² det X + a b m(X, Y) + b² det Y``, and ``m(X, X) = 2 det X``. For positive
+    semidefinite X and Y, m(X, Y) >= 0, so a determinant of a positive combination is a sum of terms >= 0.
+    """
+    diagonal = X[..., 0, 0] * Y[..., 1, 1] + X[..., 1, 1] * Y[..., 0, 0]
+    return diagonal - X[..., 0, 1] * Y[..., 1, 0] - X[..., 1, 0] * Y[..., 0, 1]
+
+
+def _det(A: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Determinants of 3x3 or 4x4 matrices stored entries first, (n, n, ...), in closed form (LAPACK's
+    per-matrix call costs several times more on thousands of small matrices); 4x4 by Laplace expansion along
+    the first two rows."""
+    n = A.shape[0]
+    if n == 3:
+        return (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
+                - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
+                + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]))  # fmt: skip
+    if n != 4:
+        return np.linalg.det(np.moveaxis(A, (0, 1), (-2, -1)))
+
+    def minor(r, j, k):
+        return A[r, j] * A[r + 1, k] - A[r, k] * A[r + 1, j]
+
+    top = minor(0, 0, 1) * minor(2, 2, 3) - minor(0, 0, 2) * minor(2, 1, 3) + minor(0, 0, 3) * minor(2, 1, 2)
+    return top + minor(0, 1, 2) * minor(2, 0, 3) - minor(0, 1, 3) * minor(2, 0, 2) + minor(0, 2, 3) * minor(2, 0, 1)
+
+
+def _det_pencil(P_i: NDArray[np.float64], P_d: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(G, M) ``det(P_i + P_d / ω)`` on the grid, for M pairs (M, n, n).
+
+    The determinant is a polynomial of degree n in u = 1/ω with coefficients >= 0 (for positive semidefinite
+    parts). Its leading coefficient is det P_d; the others come from its values at u = 0, 1, ..., n - 1
+    (a Vandermonde solve with a fixed matrix). Then one (G, n + 1) @ (n + 1, M) product gives every grid point.
+    """
+    n = P_i.shape[-1]
+    u = np.arange(n, dtype=np.float64)
+    Pi, Pd = np.moveaxis(P_i, 0, -1), np.moveaxis(P_d, 0, -1)  # (n, n, M) views
+    lead = _det(Pd)  # (M,)
+    values = _det(Pi[:, :, None, :] + u[:, None] * Pd[:, :, None, :])  # (n, M): at u = 0 .. n - 1
+    vinv = VANDERMONDE_INV.get(n)
+    if vinv is None:
+        vinv = np.linalg.inv(np.vander(u, n, increasing=True))
+    low = vinv @ (values - np.outer(u**n, lead))  # (n, M)
+    powers = U[:, None] ** np.arange(n + 1)[None]  # (G, n + 1)
+    return powers @ np.vstack([low, lead])
+
+
+def _best_omega(P_i, P_d, H, R_i, R_d) -> NDArray[np.int64]:
+    """Index in :data:`OMEGAS` of the ω minimising det P⁺ for each of M fusions, in closed form per ω.
+
+    The posterior of the optimal gain has ``det P⁺ = det P1 det R1 / det S`` (the matrix determinant lemma on
+    ``P⁺⁻¹ = P1⁻¹ + Hᵀ R1⁻¹ H``). ``det P1 = det(P_i + P_d / ω)`` is a polynomial in 1/ω
+    (:func:`_det_pencil`; plain CI, ``P_i = 0``: ``det P_d ω⁻ⁿ``). S and R1 are 2x2 sums of fixed matrices
+    scaled by 1/ω and 1/(1 - ω), whose determinants are quadratic in 1/ω and 1/(1 - ω) (:func:`_mixed_2x2`).
+    So a few closed-form determinants per fusion and small products with the grid serve every ω. A grid
+    point whose S or R1 is not positive definite is never chosen.
+    """
+    factor = _det_pencil(P_i, P_d)  # (G, M)
+    Ht = np.swapaxes(H, -1, -2)
+    HPH = H[:, None] @ np.stack([P_d, P_i], axis=1) @ Ht[:, None]  # (M, 2, 2, 2)
+    mats = np.stack([HPH[:, 0], R_d, HPH[:, 1] + R_i, R_i])  # (4, M, 2, 2): A, R_d, C, R_i
+    mixed = _mixed_2x2(mats[PAIRS[:, 0]], mats[PAIRS[:, 1]])  # (8, M)
+    det_S, det_R1 = DET_S @ mixed, DET_R1 @ mixed  # (G, M)
+    valid = (det_S > 0) & (det_R1 > 0)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        ratio = factor * det_R1 / det_S  # det P⁺ up to a factor of the fusion's own
+    return np.argmin(np.where(valid, ratio, np.inf), axis=0)
+
+
+def waves(
+    observer: NDArray[np.int64],
+    target: NDArray[np.int64],
+    row: NDArray[np.int64],
+    fixed: NDArray[np.bool_] | None = None,
+) -> list[NDArray[np.int64]]:
+    """Measurement indices in waves: a measurement waits until its target has fused its own measurements.
+
+    First the measurements of anchors (leaders: ``row < 0``) and those marked ``fixed`` (fused with an older
+    copy of the target, which this step's fusions do not change), then, wave after wave, those whose target
+    has nothing left to fuse, so that each observer fuses its targets' estimates of this time, as each target
+    broadcasts once it is done. Agents that measure each other in a cycle are fused together in the last wave
+    with what they had.
+    """
+    pending = np.ones(observer.size, dtype=bool)
+    found = []
+    while pending.any():
+        busy = np.zeros(row.size, dtype=bool)
+        busy[observer[pending]] = True  # agents that still have measurements to fuse
+        ready = pending & ~busy[target] if fixed is None else pending & (~busy[target] | fixed)
+        if not ready.any():  # a cycle: fuse what is left with the current broadcasts
+            ready = pending.copy()
+        found.append(np.flatnonzero(ready))
+        pending &= ~ready
+    return found
+
+
+def rounds(observer: NDArray[np.int64]) -> list[NDArray[np.int64]]:
+    """Measurement indices grouped so that no group has an observer twice: the k-th of every observer."""
+    order = np.argsort(observer, kind="stable")
+    sorted_obs = observer[order]
+    first = np.searchsorted(sorted_obs, sorted_obs, side="left")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size) - first
+    return [np.flatnonzero(rank == k) for k in range(int(rank.max(initial=-1)) + 1)]
