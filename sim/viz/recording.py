@@ -74,14 +74,14 @@ from sim.viz.recording_common import (
     ESTIMATE_ALPHA,
     ESTIMATE_RADIUS,
     VALUE_LOW_HIGH,
-    _plain,
-    _series,
-    _trail,
-    _xy_norm,
     agent_series_style,
     covariance_ellipses,
+    log_series,
     log_world_frame,
+    plain_json,
     strips_array,
+    time_trail,
+    xy_norm,
 )
 
 # colours, RGBA 0-255
@@ -212,7 +212,7 @@ def sampling(
     Returns
     -------
     Sampling
-        With ``lidar_ray_stride`` 1: that one depends on the hits, which ``_context`` counts.
+        With ``lidar_ray_stride`` 1: that one depends on the hits, which ``episode_context`` counts.
     """
     N, F, K = n_agents, n_followers, n_steps
     batched = N > BATCH_AGENTS
@@ -594,8 +594,8 @@ def log_errors(rec: rr.RecordingStream, ctx: Context) -> None:
     agent (the norm, named ``agent <id> [m]``, in the agent's colour; x and y are in ``trajectory.npz``)."""
     res, f, steps = ctx.result, ctx.setup.formation, ctx.sampling.plot_steps
     columns = ctx.columns(steps)
-    tracking = _xy_norm(res.r[steps] - res.r_ht[steps])  # (Q, N, 3)
-    estimation = _xy_norm(res.r_hat[steps] - res.r[steps])
+    tracking = xy_norm(res.r[steps] - res.r_ht[steps])  # (Q, N, 3)
+    estimation = xy_norm(res.r_hat[steps] - res.r[steps])
     if ctx.sampling.batched:
         for kind, error, rows in (
             ("tracking", tracking, np.arange(f.ids.size)),
@@ -603,15 +603,15 @@ def log_errors(rec: rr.RecordingStream, ctx: Context) -> None:
         ):
             style = rr.SeriesLines(names=[f"agent {int(i)} [m]" for i in f.ids[rows]], colors=ctx.colors[rows],
                                    widths=1.0)  # fmt: skip
-            _series(rec, columns, f"plots/{kind}_error", error[:, rows, 2], style)
+            log_series(rec, columns, f"plots/{kind}_error", error[:, rows, 2], style)
         return
     for k, i in enumerate(f.ids):
-        _series(
+        log_series(
             rec, columns, f"plots/tracking_error/{int(i)}", tracking[:, k], agent_series_style(int(i), ctx.colors[k])
         )
     for k in f.follower_index:
         i = int(f.ids[k])
-        _series(rec, columns, f"plots/estimation_error/{i}", estimation[:, k], agent_series_style(i, ctx.colors[k]))
+        log_series(rec, columns, f"plots/estimation_error/{i}", estimation[:, k], agent_series_style(i, ctx.colors[k]))
 
 
 def log_nees(rec: rr.RecordingStream, ctx: Context) -> None:
@@ -624,7 +624,7 @@ def log_nees(rec: rr.RecordingStream, ctx: Context) -> None:
     low, high = average_bounds(F.size, dof=2)
     values = np.column_stack([mean, np.full_like(mean, low), np.full_like(mean, high)])
     style = rr.SeriesLines(names=["mean NEES of followers", "95% low", "95% high"], colors=VALUE_LOW_HIGH)
-    _series(rec, ctx.index, "plots/nees", values, style)
+    log_series(rec, ctx.index, "plots/nees", values, style)
 
 
 SAFETY_COLORS = {"min_separation": (31, 119, 180), "max_deviation": (255, 127, 14), "min_containment": (44, 160, 44)}
@@ -642,7 +642,7 @@ def log_safety(rec: rr.RecordingStream, ctx: Context) -> None:
         color = SAFETY_COLORS[name]
         style = rr.SeriesLines(names=[name.replace("_", " ") + unit, label], colors=[color, color], widths=[2.0, 1.0])
         v = np.column_stack([values, np.full_like(values, threshold)])
-        _series(rec, ctx.index, f"plots/safety/{name}", v, style)
+        log_series(rec, ctx.index, f"plots/safety/{name}", v, style)
 
 
 def scenario_text(setup: Setup) -> str:
@@ -663,7 +663,7 @@ def log_documents(rec: rr.RecordingStream, ctx: Context) -> None:
                         media_type=rr.MediaType.MARKDOWN),
         static=True,
     )  # fmt: skip
-    summary = json.dumps(_plain(ctx.summary), indent=2)
+    summary = json.dumps(plain_json(ctx.summary), indent=2)
     note = ctx.sampling.describe(s.time.dt)  # what a recording at scale leaves out, before the record
     rec.log("run/summary", rr.TextDocument(f"{note}```json\n{summary}\n```\n", media_type=rr.MediaType.MARKDOWN),
             static=True)  # fmt: skip
@@ -733,7 +733,7 @@ def log_faults(rec: rr.RecordingStream, ctx: Context) -> None:
         L = ctx.setup.formation.leader_index
         sigma = np.sqrt(np.maximum(res.P[:, L, 0, 0], 0.0))
         style = rr.SeriesLines(names=[f"leader {int(i)} σ [m]" for i in ids[L]], colors=ctx.colors[L])
-        _series(rec, ctx.index, "plots/faults/leader_position_std", sigma, style)
+        log_series(rec, ctx.index, "plots/faults/leader_position_std", sigma, style)
 
 
 STREAMS: tuple[Callable[[rr.RecordingStream, Context], None], ...] = (
@@ -780,7 +780,7 @@ def default_blueprint(
     :func:`safety_axes`, from 0). With ``cameras``, a tab of the MuJoCo camera views joins the time series;
     with ``faults``, a tab of the fault log and the leaders' position uncertainty (:func:`log_faults`).
     """
-    trail = _trail("sim_time", "step")
+    trail = time_trail("sim_time", "step")
     world = rrb.Spatial2DView(
         name="world (x right, y up)",
         origin="/",  # above the mirror at `world` (WORLD_UP)
@@ -828,7 +828,7 @@ def default_blueprint(
     return rrb.Blueprint(rrb.Horizontal(world, plots, column_shares=[3, 2]), rrb.TimePanel(timeline="sim_time"))
 
 
-def _context(
+def episode_context(
     setup: Setup,
     result: EpisodeResult,
     summary: Mapping[str, Any],
@@ -857,7 +857,7 @@ def _context(
     return Context(setup, result, summary, index, measured, lidar, layout, float(ellipse_scale))
 
 
-def _log_all(rec: rr.RecordingStream, ctx: Context) -> None:
+def log_episode(rec: rr.RecordingStream, ctx: Context) -> None:
     for stream in STREAMS:
         stream(rec, ctx)
 
@@ -898,7 +898,7 @@ def record_episode(
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    ctx = _context(setup, result, summary, measured, lidar, ellipse_scale)
+    ctx = episode_context(setup, result, summary, measured, lidar, ellipse_scale)
     blueprint = default_blueprint(
         cameras=result.frames is not None, safety=safety_axes(result), faults=bool(result.faults)
     )
@@ -906,6 +906,6 @@ def record_episode(
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
         rec.save(str(tmp), default_blueprint=blueprint)
         with rec:  # leaving the block flushes and finalizes the file sink (footer written)
-            _log_all(rec, ctx)
+            log_episode(rec, ctx)
         rec.disconnect()
     return path

@@ -4,7 +4,7 @@ One job: the common vocabulary of :mod:`sim.viz.recording` (an episode) and :mod
 (an MRCLAM replay), so that both draw alike: the recording's application id, the colours and marker sizes
 both use, the 95% covariance ellipse, columnar line strips as one Arrow array (batching without the SDK's
 per-strip loop), time series named and coloured by agent, plain JSON for the summary document, the mirror at
-``world`` that shows y upwards (:data:`WORLD_UP`) and the blueprint's trails (:func:`_trail`).
+``world`` that shows y upwards (:data:`WORLD_UP`) and the blueprint's trails (:func:`time_trail`).
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def covariance_ellipses(
 
 # --- batches and series ------------------------------------------------------------------------------------
 # Arrow type of a batch of 2-D line strips, taken from the SDK itself (list of fixed-size lists of float32)
-_STRIPS_TYPE = rr.components.LineStrip2DBatch([[[0.0, 0.0], [1.0, 1.0]]]).as_arrow_array().type
+STRIPS_TYPE = rr.components.LineStrip2DBatch([[[0.0, 0.0], [1.0, 1.0]]]).as_arrow_array().type
 
 
 def strips_array(points: NDArray[np.float64]) -> pa.Array:
@@ -82,12 +82,12 @@ def strips_array(points: NDArray[np.float64]) -> pa.Array:
         S strips of n points each.
     """
     S, n = points.shape[0], points.shape[1]
-    flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).reshape(-1), type=_STRIPS_TYPE.value_type.value_type)
-    inner = pa.FixedSizeListArray.from_arrays(flat, type=_STRIPS_TYPE.value_type)
-    return pa.ListArray.from_arrays(pa.array(n * np.arange(S + 1, dtype=np.int32)), inner, type=_STRIPS_TYPE)
+    flat = pa.array(np.ascontiguousarray(points, dtype=np.float32).reshape(-1), type=STRIPS_TYPE.value_type.value_type)
+    inner = pa.FixedSizeListArray.from_arrays(flat, type=STRIPS_TYPE.value_type)
+    return pa.ListArray.from_arrays(pa.array(n * np.arange(S + 1, dtype=np.int32)), inner, type=STRIPS_TYPE)
 
 
-def _series(
+def log_series(
     rec: rr.RecordingStream, index: list[rr.TimeColumn], path: str, values: NDArray[np.float64], style: rr.SeriesLines
 ) -> None:
     # one entity, several lines: Scalars with one instance per line, named by a static SeriesLines
@@ -95,7 +95,7 @@ def _series(
     rec.send_columns(path, index, rr.Scalars.columns(scalars=values))
 
 
-def _xy_norm(e: NDArray[np.float64]) -> NDArray[np.float64]:
+def xy_norm(e: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.concatenate([e, np.linalg.norm(e, axis=-1, keepdims=True)], axis=-1)
 
 
@@ -111,11 +111,11 @@ def agent_series_style(agent_id: int, color: Any, noun: str = "agent") -> rr.Ser
     )
 
 
-def _plain(x: Any) -> Any:
+def plain_json(x: Any) -> Any:
     if isinstance(x, Mapping):
-        return {str(k): _plain(v) for k, v in x.items()}
+        return {str(k): plain_json(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
+        return [plain_json(v) for v in x]
     if isinstance(x, np.generic):
         return x.item()
     if isinstance(x, float) and not np.isfinite(x):
@@ -137,7 +137,7 @@ def log_world_frame(rec: rr.RecordingStream, ctx: Any) -> None:
     rec.log("world", WORLD_UP, static=True)
 
 
-def _trail(*timelines: str) -> rrb.VisibleTimeRanges:
+def time_trail(*timelines: str) -> rrb.VisibleTimeRanges:
     """Visible time range "from the start to the cursor" on each timeline: segments add up to a trail."""
     start, end = rrb.TimeRangeBoundary.infinite(), rrb.TimeRangeBoundary.cursor_relative()
     return rrb.VisibleTimeRanges([rrb.VisibleTimeRange(t, start=start, end=end) for t in timelines])

@@ -32,14 +32,14 @@ from sim.viz.recording_common import (
     ESTIMATE_ALPHA,
     ESTIMATE_RADIUS,
     VALUE_LOW_HIGH,
-    _plain,
-    _series,
-    _trail,
-    _xy_norm,
     agent_series_style,
     covariance_ellipses,
+    log_series,
     log_world_frame,
+    plain_json,
     strips_array,
+    time_trail,
+    xy_norm,
 )
 
 # robot k has the k-th colour of matplotlib's tab10, as in the figures
@@ -197,12 +197,12 @@ def log_mrclam_gps(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
 
 def log_mrclam_errors(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
     """``plots/position_error/<id>`` (x, y, norm [m]) and ``plots/heading_error/<id>`` ([rad], wrapped)."""
-    position = _xy_norm(ctx.a["r_hat"] - ctx.a["r"])  # (K, N, 3)
+    position = xy_norm(ctx.a["r_hat"] - ctx.a["r"])  # (K, N, 3)
     heading = wrap_angle(ctx.a["theta_hat"] - ctx.a["theta"])  # (K, N)
     for k, i in enumerate(ctx.ids):
         style = agent_series_style(int(i), _robot_color(k)[:3], noun="robot")
-        _series(rec, ctx.index, f"plots/position_error/{int(i)}", position[:, k], style)
-        _series(rec, ctx.index, f"plots/heading_error/{int(i)}", heading[:, k, None],
+        log_series(rec, ctx.index, f"plots/position_error/{int(i)}", position[:, k], style)
+        log_series(rec, ctx.index, f"plots/heading_error/{int(i)}", heading[:, k, None],
                 rr.SeriesLines(names=f"robot {int(i)} [rad]", colors=_robot_color(k)))  # fmt: skip
 
 
@@ -219,13 +219,13 @@ def log_mrclam_nees(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
         names += ["95% low", "95% high"]
         columns += [np.full_like(mean, bounds[0]), np.full_like(mean, bounds[1])]
     style = rr.SeriesLines(names=names, colors=VALUE_LOW_HIGH[: len(names)])
-    _series(rec, ctx.index, "plots/nees", np.column_stack(columns), style)
+    log_series(rec, ctx.index, "plots/nees", np.column_stack(columns), style)
 
 
 def log_mrclam_summary(rec: rr.RecordingStream, ctx: MrclamContext) -> None:
     """``run/summary``: the ``summary.json`` record as a static markdown document."""
     s = ctx.summary
-    text = json.dumps(_plain(s), indent=2)
+    text = json.dumps(plain_json(s), indent=2)
     title = f"# {s.get('dataset')}: {s.get('estimator')} filter, {s.get('measurement_set')} measurements"
     rec.log("run/summary", rr.TextDocument(f"{title}\n\n```json\n{text}\n```\n", media_type=rr.MediaType.MARKDOWN),
             static=True)  # fmt: skip
@@ -246,7 +246,7 @@ MRCLAM_STREAMS: tuple[Callable[[rr.RecordingStream, MrclamContext], None], ...] 
 
 def mrclam_blueprint(ids: NDArray[np.int64]) -> rrb.Blueprint:
     """The arena map (paths as trails) beside tabs of position error, heading error and NEES, and the summary."""
-    trail = _trail("sim_time")
+    trail = time_trail("sim_time")
     paths = [f"world/robots/{kind}/{int(i)}/path" for kind in ("true", "estimated") for i in ids]
     world = rrb.Spatial2DView(name="arena (x right, y up)", origin="/", contents=["+ /world/**"],
                               overrides=dict.fromkeys(paths, trail))  # fmt: skip

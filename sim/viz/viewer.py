@@ -26,7 +26,14 @@ from numpy.typing import NDArray
 from sim.compose import Setup
 from sim.core.errors import CdclError
 from sim.episode import EpisodeResult
-from sim.viz.recording import ELLIPSE_SCALE, _context, _log_all, default_blueprint, record_episode, safety_axes
+from sim.viz.recording import (
+    ELLIPSE_SCALE,
+    default_blueprint,
+    episode_context,
+    log_episode,
+    record_episode,
+    safety_axes,
+)
 from sim.viz.recording_common import APPLICATION_ID
 
 
@@ -85,7 +92,7 @@ def spawn_episode(
     """
     if not _display_available():
         raise RecordingError(f"--spawn: {NO_DISPLAY}; record a file instead and open it elsewhere")
-    ctx = _context(setup, result, summary, measured, lidar)
+    ctx = episode_context(setup, result, summary, measured, lidar)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
     try:
         blueprint = default_blueprint(
@@ -104,7 +111,7 @@ def spawn_episode(
         raise RecordingError(
             f"--spawn: the Rerun viewer did not start (nothing listens on port {VIEWER_PORT}; see its message above)"
         ) from None
-    _log_all(rec, ctx)
+    log_episode(rec, ctx)
     try:
         rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
     except Exception as err:
