@@ -103,6 +103,7 @@ def test_a_plugin_law_gives_the_commands_a_second_implementation_computes():
     assert np.linalg.norm(r.u[:, F], axis=-1).max() <= saturated_consensus.A_MAX * (1 + 1e-12)
 
 
+@pytest.mark.slow
 def test_the_plugin_filter_runs_through_tstar_on_two_workers(tmp_path):
     """Worker processes (spawn) import the plug-in by name: the search on 2 workers gives the T* and the
     candidates of the same search in this process."""
@@ -116,16 +117,21 @@ def test_the_plugin_filter_runs_through_tstar_on_two_workers(tmp_path):
     assert [h["travel_time"] for h in here.summary["history"]] == [h["travel_time"] for h in record["history"]]
 
 
+@pytest.mark.slow
 def test_the_plugin_law_runs_through_cdcl_run_and_tstar(tmp_path, capsys):
     """Saturated at 1 m/s^2, paper10 needs a longer travel time than the paper's 12 s (measured unsafe in 4 of
     4 runs at 12 s, safe in 4 of 4 at 24 s): the T* the law's search finds on 2 workers lies between."""
     path = scenario_with(tmp_path, law=LAW)
     assert main(["run", str(path), "--out", str(tmp_path / "run"), "--travel-time", "24", "--json", "--no-rrd"]) == 0
     assert json.loads(capsys.readouterr().out)["safe"]["all"]
-    search = sim.tstar(path, runs=4, noise=True, estimator="joint", workers=2, tol=1.0)
-    assert search.t_star is not None and 12.0 < search.t_star <= 24.0, search.summary["history"]
+    done = cdcl("tstar", str(path), "--runs", "4", "--workers", "2", "--tol", "1", "--json", "--no-progress")
+    assert done.returncode == 0, done.stderr
+    record = json.loads(done.stdout)
+    assert record["tstar"] is not None and 12.0 < record["tstar"] <= 24.0, record["history"]
+    assert sim.tstar(path, runs=4, workers=1, tol=1.0).t_star == record["tstar"]  # the API's, in this process
 
 
+@pytest.mark.slow
 def test_filters_registered_from_python_run_in_worker_processes():
     """A name registered in this process reaches spawn workers (they import the factory by module and name)
     and gives the same runs as the plug-in named by module:factory."""
