@@ -124,10 +124,10 @@ def portable(name: str) -> tuple[str, str] | None:
 def restore(entry: tuple[str, str]) -> None:
     """Register again, in a worker process, a law that :func:`portable` described (nothing if it is known)."""
     name, spec = entry
-    if name in _LAWS:
-        return
+    if name in _LAWS and plugins.importable_name(_LAWS[name]) == spec:
+        return  # registered already with this factory (a worker's second job)
     try:
-        register(name, plugins.load_object(spec, "control law"))
+        register(name, plugins.load_object(spec, "control law"), replace=True)
     except plugins.PluginError as err:
         raise ControlLawError(str(err)) from None
 

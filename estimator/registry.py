@@ -154,9 +154,10 @@ class EstimatorKind:
     def motion_models(self) -> tuple[str, ...]:
         return tuple(self.variants)
 
-    def capabilities(self, motion_model: str = "double_integrator") -> Capabilities:
-        """What the kind's filter for ``motion_model`` can do (RegistryError when it has none for that model)."""
-        return self._variant(motion_model).capabilities
+    def capabilities(self, motion_model: str | None = None) -> Capabilities:
+        """What the kind's filter for ``motion_model`` can do (None: its first model, the double integrator for
+        every built-in kind); RegistryError when it has none for that model."""
+        return self._variant(self.motion_models[0] if motion_model is None else motion_model).capabilities
 
     def make(self, context: FilterContext) -> Estimator:
         """The filter of one run; RegistryError when the kind does not run ``context.motion_model``."""
@@ -300,13 +301,14 @@ def portable(name: str) -> tuple[str, str, tuple[str, ...], Capabilities] | None
 def restore(entry: tuple[str, str, tuple[str, ...], Capabilities]) -> None:
     """Register again, in a worker process, a kind that :func:`portable` described (nothing if it is known)."""
     name, spec, models, capabilities = entry
-    if name in _REGISTRY:
-        return
+    known = _REGISTRY.get(name)
+    if known is not None and {plugins.importable_name(v.factory) for v in known.variants.values()} == {spec}:
+        return  # registered already with this factory (a worker's second job)
     try:
         factory = plugins.load_object(spec, "estimator")
     except plugins.PluginError as err:
         raise RegistryError(str(err)) from None
-    register_factory(name, factory, capabilities=capabilities, motion_models=models)
+    register_factory(name, factory, capabilities=capabilities, motion_models=models, replace=True)
 
 
 PROTOCOL_METHODS = ("reset", "predict", "update", "estimate", "stats")  # of estimator.base.Estimator
@@ -325,7 +327,7 @@ def first_of_family(family: str) -> str:
 
 def reference_name() -> str:
     """The kind that is handed the exact state (the noise-free reference of ``cdcl tstar``)."""
-    return next(n for n, k in _REGISTRY.items() if not k.capabilities(k.motion_models[0]).needs_measurements)
+    return next(n for n, k in _REGISTRY.items() if not k.capabilities().needs_measurements)
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -386,14 +388,15 @@ def _kind(name: str, family: str, double_integrator: tuple[Factory, Capabilities
 
 
 _JOINT = Capabilities(corrects_target=True, replays_late=True, exposes_innovations=True)
+_PER_AGENT = Capabilities(fuses_broadcasts=True, exposes_innovations=True)
 _REFERENCE = Capabilities(keeps_covariance=False, needs_measurements=False)
 BUILT_IN = (
     _kind("joint", "central", (_cooperative_ekf, _JOINT), (_unicycle, _UNICYCLE_BOTH_WAYS),
           "one EKF over every follower with all cross-covariances (the paper's; a central computer)"),
-    _kind("decentralized", "per_agent", (_split_ci, Capabilities(fuses_broadcasts=True)),
+    _kind("decentralized", "per_agent", (_split_ci, _PER_AGENT),
           (_unicycle, _UNICYCLE_ONE_WAY),
           "split covariance intersection: one filter per follower, fusing its neighbours' broadcasts"),
-    _kind("ci", "per_agent", (_split_ci, Capabilities(fuses_broadcasts=True)), (_unicycle, _UNICYCLE_ONE_WAY),
+    _kind("ci", "per_agent", (_split_ci, _PER_AGENT), (_unicycle, _UNICYCLE_ONE_WAY),
           "covariance intersection: one filter per follower, every part treated as dependent"),
     _kind("joint_sparse", "central", (_cooperative_ekf, _JOINT), (_unicycle, _UNICYCLE_BOTH_WAYS),
           "the joint EKF keeping only the cross-covariances of measured pairs"),

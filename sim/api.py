@@ -55,7 +55,21 @@ ScenarioLike = Scenario | str | Path
 
 
 class ApiError(CdclError, ValueError):
-    """A bad argument of a library call (one line naming it)."""
+    """A bad argument of a library call (one line naming it); ``flag`` is the same said of the command line's
+    flag, for ``cdcl`` to print (None: the message as it is)."""
+
+    def __init__(self, message: str, flag: str | None = None) -> None:
+        super().__init__(message)
+        self.flag = flag
+
+
+def _bar(progress: Any) -> tuple[Any, Callable[[], None]]:
+    """``progress`` as a bar and its closer: a tqdm-like object (the caller closes it), or a callable that makes
+    one, called only once the arguments are checked and the workers are there (so an error comes alone)."""
+    if callable(progress) and not hasattr(progress, "update"):
+        bar = progress()
+        return bar, bar.close
+    return progress, lambda: None
 
 
 def load(path: str | Path) -> Scenario:
@@ -92,6 +106,17 @@ def revise(
     if unknown:
         raise ApiError(f"revise: unknown argument(s) {', '.join(unknown)}; expected sections or fields of Scenario "
                        f"({', '.join(sorted(fields))}) or travel_time, estimator, plant, follower_law")  # fmt: skip
+    for key, value in sections.items():
+        current = getattr(s, key)
+        if key == "path" and (value is None or isinstance(value, Path)):
+            continue
+        if type(value) is not type(current) and not (key == "agents" and isinstance(value, tuple)):
+            raise ApiError(f"revise: {key}: expected a {type(current).__name__}, got {type(value).__name__}")
+    if travel_time is not None and not (_real(travel_time) and travel_time > 0):
+        raise ApiError(f"revise: travel_time: expected a number of seconds > 0, got {travel_time!r}")
+    for key, value in (("estimator", estimator), ("plant", plant), ("follower_law", follower_law)):
+        if value is not None and not isinstance(value, str):
+            raise ApiError(f"revise: {key}: expected a string, got {type(value).__name__}")
     time_section = sections.pop("time", s.time)
     if travel_time is not None:
         time_section = dataclasses.replace(time_section, travel_time=float(travel_time))
@@ -123,9 +148,9 @@ def _options(
         raise ApiError(f"seed: expected an integer or a numpy SeedSequence, got {seed!r}")
     if isinstance(seed, int | np.integer) and seed < 0:
         raise ApiError(f"seed: expected an integer >= 0, got {seed}")
-    if travel_time is not None and not (isinstance(travel_time, int | float) and travel_time > 0):
+    if travel_time is not None and not (_real(travel_time) and travel_time > 0):
         raise ApiError(f"travel_time: expected a number of seconds > 0, got {travel_time!r}")
-    if duration is not None and not (isinstance(duration, int | float) and duration > 0):
+    if duration is not None and not (_real(duration) and duration > 0):
         raise ApiError(f"duration: expected a number of seconds > 0, got {duration!r}")
     if estimator is not None:
         try:
@@ -330,7 +355,39 @@ def _workers(workers: int | None, scheduler: str | None) -> Any:
         return make_executor(workers, scheduler)
     except (OSError, ValueError) as err:
         reason = " ".join(str(err).split())
-        raise ApiError(f"scheduler {scheduler}: no Dask scheduler answered ({reason})") from None
+        raise ApiError(f"scheduler {scheduler!r}: no Dask scheduler answered ({reason})",
+                       f"--scheduler {scheduler}: no Dask scheduler answered ({reason})") from None  # fmt: skip
+
+
+def _study_seed(seed: Any) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        got = repr(seed) if isinstance(seed, int | float | np.integer) else f"a {type(seed).__name__}"
+        raise ApiError(f"seed: a study needs an integer root seed >= 0 (run m uses SeedSequence(seed).spawn(runs)[m]), "
+                       f"got {got}")  # fmt: skip
+    return int(seed)
+
+
+def _feasibility(confidence: Any, max_violation: Any) -> Any:
+    from sim.studies.montecarlo import Feasibility
+
+    if confidence is not None and not (_real(confidence) and 0 < confidence < 1):
+        raise ApiError(f"confidence: expected None or a number in (0, 1), got {confidence!r}")
+    if not (_real(max_violation) and 0 < max_violation < 1):
+        raise ApiError(f"max_violation: expected a number in (0, 1), got {max_violation!r}")
+    return Feasibility(confidence, max_violation)
+
+
+def _journal_folder(out: Any) -> Path | None:
+    if out is None:
+        return None
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ApiError(f"out {out}: is a file; expected a folder (the run journal goes there)")
+    return out
+
+
+def _real(x: Any) -> bool:
+    return isinstance(x, int | float | np.integer | np.floating) and not isinstance(x, bool) and bool(np.isfinite(x))
 
 
 def _runs(runs: Any) -> int:
@@ -377,24 +434,28 @@ def tstar(
     below ``max_violation``). ``noise`` None: noise-free with the exact state for one run and no estimator, as
     the paper's. ``out``: a folder for the resumable run journal. ``progress``: a tqdm-like bar.
     """
-    from sim.studies.montecarlo import Feasibility
     from sim.studies.tstar import MAX_TRAVEL_TIME, find_tstar
 
     s = _scenario(scenario)
     setup = Setup.from_scenario(s)
     runs = _runs(runs)
-    options = tstar_options(runs, estimator, noise, seed=seed, plant=plant, travel_time=travel_time,
+    options = tstar_options(runs, estimator, noise, seed=_study_seed(seed), plant=plant, travel_time=travel_time,
                             feedforward=feedforward)  # fmt: skip
     largest = max(float(options.resolved(s).travel_time), MAX_TRAVEL_TIME)  # the longest candidate
     check_run_size(setup, dataclasses.replace(options, travel_time=largest), size_source)
-    if not (isinstance(tol, int | float) and tol > 0):
+    if not (_real(tol) and tol > 0):
         raise ApiError(f"tol: expected a number of seconds > 0, got {tol!r}")
-    rule = Feasibility(confidence, max_violation)
+    rule = _feasibility(confidence, max_violation)
+    out = _journal_folder(out)
     start = time.perf_counter()
     executor = _workers(workers, scheduler)
     try:
-        record = find_tstar(setup, options, tol=tol, runs=runs, executor=executor, rule=rule,
-                            out=None if out is None else Path(out), progress=progress)  # fmt: skip
+        bar, close = _bar(progress)
+        try:
+            record = find_tstar(setup, options, tol=tol, runs=runs, executor=executor, rule=rule, out=out,
+                                progress=bar)  # fmt: skip
+        finally:
+            close()
     finally:
         executor.close()
     record["wall_time_s"] = time.perf_counter() - start
@@ -423,13 +484,17 @@ def montecarlo(
     s = _scenario(scenario)
     setup = Setup.from_scenario(s)
     runs = _runs(runs)
-    options = _options(seed, estimator, plant, travel_time, noise, feedforward)
+    options = _options(_study_seed(seed), estimator, plant, travel_time, noise, feedforward)
     check_run_size(setup, options.resolved(s), size_source)
     start = time.perf_counter()
     executor = _workers(workers, scheduler)
     records: list[dict[str, Any]] = []
     try:
-        summary, envelope = monte_carlo(setup, options, runs, executor, progress=progress, records=records)
+        bar, close = _bar(progress)
+        try:
+            summary, envelope = monte_carlo(setup, options, runs, executor, progress=bar, records=records)
+        finally:
+            close()
     finally:
         executor.close()
     summary["wall_time_s"] = time.perf_counter() - start

@@ -458,14 +458,13 @@ def cmd_tstar(args: argparse.Namespace) -> int:
         from sim.studies.montecarlo import CONNECT_TIMEOUT_S
 
         print(f"connecting to the Dask scheduler at {args.scheduler} (up to {CONNECT_TIMEOUT_S} s)", file=sys.stderr)
-    with _progress(args, None) as bar:
-        search = api.tstar(
-            scenario, runs=args.runs, estimator=args.estimator, plant=args.plant,
-            noise=None if args.noise is None else args.noise == "on", travel_time=args.travel_time, seed=args.seed,
-            tol=args.tol, workers=args.workers, scheduler=args.scheduler, confidence=args.confidence,
-            max_violation=args.max_violation, feedforward=args.feedforward, out=args.out, progress=bar,
-            size_source=_size_sources(args),
-        )  # fmt: skip
+    search = api.tstar(
+        scenario, runs=args.runs, estimator=args.estimator, plant=args.plant,
+        noise=None if args.noise is None else args.noise == "on", travel_time=args.travel_time, seed=args.seed,
+        tol=args.tol, workers=args.workers, scheduler=args.scheduler, confidence=args.confidence,
+        max_violation=args.max_violation, feedforward=args.feedforward, out=args.out,
+        progress=lambda: _progress(args, None), size_source=_size_sources(args),
+    )  # fmt: skip
     record = search.summary
     record["workers"] = args.workers or (None if args.scheduler else os.cpu_count())
     if args.out:
@@ -499,12 +498,11 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
 
             print(f"connecting to the Dask scheduler at {args.scheduler} (up to {CONNECT_TIMEOUT_S} s)",
                   file=sys.stderr)  # fmt: skip
-        with _progress(args, args.runs) as bar:
-            job = api.montecarlo(
-                scenario, runs=args.runs, travel_time=args.travel_time, estimator=args.estimator, plant=args.plant,
-                noise=options.noise, seed=args.seed, feedforward=args.feedforward, workers=args.workers,
-                scheduler=args.scheduler, progress=bar, size_source=_size_sources(args),
-            )  # fmt: skip
+        job = api.montecarlo(
+            scenario, runs=args.runs, travel_time=args.travel_time, estimator=args.estimator, plant=args.plant,
+            noise=options.noise, seed=args.seed, feedforward=args.feedforward, workers=args.workers,
+            scheduler=args.scheduler, progress=lambda: _progress(args, args.runs), size_source=_size_sources(args),
+        )  # fmt: skip
         job.write(staging, figures=not args.no_figures)
     summary = job.summary
     if args.json:
@@ -605,7 +603,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         return COMMANDS[args.command](args)
     except CdclError as err:  # every user error of sim derives from it: one line, exit 2
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {getattr(err, 'flag', None) or err}", file=sys.stderr)  # a library error said of its flag
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

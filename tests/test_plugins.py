@@ -155,9 +155,11 @@ def test_a_factory_defined_in_a_test_cannot_go_to_workers_and_says_so():
 
     sim.register_estimator("local_example", local, replace=True)
     try:
+        scenario = sim.revise(sim.load(PAPER10), estimator="local_example")
         with pytest.raises(sim.CdclError, match=r"local_example.*cannot be .*workers=1"):
-            sim.montecarlo(sim.revise(sim.load(PAPER10), estimator="local_example"), runs=2, workers=2)
+            sim.montecarlo(scenario, runs=2, workers=2)
         assert sim.run(sim.load(PAPER10), estimator="local_example", duration=1.0).summary["estimator"]
+        assert len(sim.montecarlo(scenario, runs=2, workers=1, travel_time=16.0).runs) == 2  # in this process
     finally:
         registry.unregister("local_example")
 

@@ -72,6 +72,18 @@ def test_an_episode_resolves_its_run_once(setup, monkeypatch):
     assert len(calls) == 1  # the schema re-validated the overrides once (it was twice: loop and components)
 
 
+def test_a_travel_time_override_keeps_the_files_fault_windows(tmp_path):
+    """A failure at 20 s in a 27-s file: a 4-s run (19 s with its settle) never reaches it, and runs (a T*
+    search halves its candidates); the failure still happens in a run that lasts long enough."""
+    s = load_scenario(PAPER10.with_name("paper10_failure.toml"))
+    failure = dataclasses.replace(s.faults.failures[0], time_s=20.0)
+    late = Setup.from_scenario(revise(s, faults=dataclasses.replace(s.faults, failures=(failure,))))
+    short = run_episode(late, RunOptions(travel_time=4.0, seed=0))
+    assert short.t[-1] < 20.0 and not short.faults.get("events")
+    long = run_episode(late, RunOptions(travel_time=12.0, seed=0))
+    assert any(e["kind"] == "failure" for e in long.faults["events"])
+
+
 def test_a_monte_carlo_job_resolves_each_candidate_once_per_process(setup, monkeypatch):
     calls = []
     real = compose_run.revise

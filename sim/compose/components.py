@@ -149,7 +149,7 @@ def make_estimator(run: ResolvedRun, plant: Plant) -> Estimator:
         estimator = registry.get(kind).make(filter_context(run, plant))
     except registry.RegistryError as err:
         raise ScenarioError(f"{run.scenario.source}: estimator.kind: {err}") from None
-    if not registry.is_plugin(kind) or kind in registry.names():
+    if kind in registry.BUILT_IN_NAMES:
         return estimator
     missing = registry.protocol_gaps(estimator)
     if missing:

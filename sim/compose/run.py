@@ -8,6 +8,7 @@ bounds checked before it starts.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass
 
@@ -223,23 +224,31 @@ def check_run_size(setup: Setup, options: RunOptions, source: str | None = None)
 
 
 def run_scenario(scenario: Scenario, options: RunOptions) -> Scenario:
-    """The scenario with the run's plant kind, estimator kind and travel time, validated again by the schema.
+    """The scenario with the run's plant kind, estimator kind and travel time.
 
-    An override must meet every rule a file would (rates that divide ``dt`` on MuJoCo, the unicycle model's
-    robot, a filter's noise model, fault times within the run), so the overrides go through the schema's
-    cross-key rules rather than being checked again here. Without an override the scenario itself is returned.
+    A ``--plant``/``--estimator`` override must meet every rule a file would (rates that divide ``dt`` on
+    MuJoCo, the unicycle model's robot, a filter's noise model), so it goes through the schema's cross-key
+    rules rather than being checked again here. A travel time only has to be a finite number of seconds > 0:
+    the file's fault windows were checked against the file's run, and at another travel time a fault scheduled
+    after the run's end simply never happens (a T* search tries many). Without an override the scenario itself
+    is returned.
     """
     plant = options.plant or scenario.plant.kind
     estimator = options.estimator or scenario.estimator.kind
     travel = float(options.travel_time or scenario.time.travel_time)
-    if (plant, estimator, travel) == (scenario.plant.kind, scenario.estimator.kind, scenario.time.travel_time):
-        return scenario
-    return revise(
-        scenario,
-        plant=dataclasses.replace(scenario.plant, kind=plant),
-        estimator=dataclasses.replace(scenario.estimator, kind=estimator),
-        time=dataclasses.replace(scenario.time, travel_time=travel),
-    )
+    out = scenario
+    if (plant, estimator) != (scenario.plant.kind, scenario.estimator.kind):
+        out = revise(
+            scenario,
+            plant=dataclasses.replace(scenario.plant, kind=plant),
+            estimator=dataclasses.replace(scenario.estimator, kind=estimator),
+        )
+    if travel != out.time.travel_time:
+        if not (math.isfinite(travel) and travel > 0):
+            detail = f"expected a finite number > 0 [s], got {travel:g}"
+            raise ScenarioError.at(scenario.source, "time.travel_time", detail)
+        out = dataclasses.replace(out, time=dataclasses.replace(out.time, travel_time=travel))
+    return out
 
 
 @dataclass(frozen=True)

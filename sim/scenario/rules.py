@@ -174,7 +174,8 @@ CROSS_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, Any], str], None],
 
 def _able(capability: str) -> list[str]:
     """The registered kinds whose double-integrator filter has ``capability``, for messages."""
-    return [n for n in registry.names() if getattr(registry.get(n).capabilities("double_integrator"), capability)]
+    kinds = (registry.get(n) for n in registry.names("double_integrator"))
+    return [k.name for k in kinds if getattr(k.capabilities("double_integrator"), capability)]
 
 
 def check_faults(

@@ -62,6 +62,9 @@ class Job:
         The estimator kind and follower law the job uses that were registered from Python (not built in, not a
         ``module:factory`` plug-in), as the registries' ``portable`` describes them: each worker process
         registers them again before its first run (``spawn`` workers and Dask start without them).
+    unportable : str or None
+        Why a factory registered from Python cannot reach other processes (a lambda, a local function): the job
+        then runs in this process only (:meth:`check_executor`).
     """
 
     scenario: dict[str, Any]
@@ -71,6 +74,7 @@ class Job:
     arrays: bool = False
     fault_marker: str | None = None
     registrations: tuple[tuple[Any, Any], ...] = ()
+    unportable: str | None = None
 
     @classmethod
     def from_scenario(
@@ -79,18 +83,29 @@ class Job:
         if not isinstance(options.seed, int):
             raise ValueError("a Monte Carlo job needs an int root seed")
         kind = options.estimator or scenario.estimator.kind
+        registrations: tuple[Any, ...] = ()
         try:
             registrations = (registry.portable(kind), control_registry.portable(scenario.control.follower_law))
         except (registry.RegistryError, control_registry.ControlLawError) as err:
-            raise ScenarioError(f"{scenario.source}: {err}") from None
-        return cls(scenario.to_dict(), scenario.source, options, int(runs), arrays, fault_marker, registrations)
+            unportable = f"{scenario.source}: {err}"  # fine in this process; refused by a pool or a cluster
+        else:
+            unportable = None
+        job = cls(scenario.to_dict(), scenario.source, options, int(runs), arrays, fault_marker, registrations)
+        return dataclasses.replace(job, unportable=unportable)
+
+    def check_executor(self, executor: Any) -> None:
+        """Refuse (one line) to send a job whose plug-in cannot be imported by name to other processes."""
+        inline = isinstance(executor, LocalExecutor) and executor.workers == 1
+        if self.unportable is not None and not inline:
+            raise ScenarioError(self.unportable)
 
     def key(self) -> str:
         """Digest of everything that determines the runs' results (for the journal)."""
         o = dataclasses.asdict(self.options)
         for name in ("travel_time", "render", "progress"):  # none of them changes a run's results
             o.pop(name)
-        text = json.dumps([self.scenario, o, self.runs], sort_keys=True, default=str)
+        plugins = [r for r in self.registrations if r is not None]  # a re-registered name runs another factory
+        text = json.dumps([self.scenario, o, self.runs, *([plugins] if plugins else [])], sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -509,6 +524,7 @@ def monte_carlo(
 
     options = options.resolved(setup.scenario)
     job = Job.from_scenario(setup.scenario, dataclasses.replace(options, travel_time=None), runs, arrays=True)
+    job.check_executor(executor)
     prime(setup, job)
     stats = RunningStats()
     tasks = [(job, float(options.travel_time), m) for m in range(runs)]

@@ -125,6 +125,7 @@ def find_tstar(
     prime(setup, job)
     journal = Journal(out, job.key())
     executor = executor or LocalExecutor(1)
+    job.check_executor(executor)
 
     def feasible(T: float) -> dict[str, Any]:
         if progress is not None:

@@ -311,7 +311,8 @@ def measurement_mask(setup: Setup, result: EpisodeResult) -> NDArray[np.bool_]:
     scenario = setup.scenario
     pairs = localization_pairs(setup)
     K, M = result.t.size, pairs.shape[0]
-    if M == 0 or not registry.get(result.options.estimator).capabilities().needs_measurements:
+    able = registry.get(result.options.estimator).capabilities(scenario.estimator.motion_model)
+    if M == 0 or not able.needs_measurements:
         return np.zeros((K, M), dtype=bool)
     period = _measurement_period(setup)
     steps = np.arange(0, K, period)  # only the steps at which measurements arrive are tested
