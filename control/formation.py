@@ -83,6 +83,8 @@ class Formation:
     follower_index: NDArray[np.int64] = field(init=False, repr=False)
     weights: Mapping[int, NDArray[np.float64]] = field(init=False, repr=False)
     W_sparse: sparse.csr_array = field(init=False, repr=False)
+    in_rows: NDArray[np.int64] = field(init=False, repr=False)
+    in_weights: NDArray[np.float64] = field(init=False, repr=False)
     transform: HomogeneousTransform = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -188,6 +190,8 @@ class Formation:
             ("follower_index", follower_index),
             ("weights", weights),
             ("W_sparse", W),
+            ("in_rows", cols[:, :3].copy()),  # (N-3, 3) rows of each follower's in-neighbours, in listed order
+            ("in_weights", vals[:, :3].copy()),  # (N-3, 3) their weights (each row sums to one)
             ("transform", transform),
         ]:
             object.__setattr__(self, name, value)

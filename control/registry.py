@@ -6,20 +6,26 @@ consensus on estimates, ``control/laws.py``), a name registered from Python with
 study too, by the same name).
 
 A factory is called once per run as ``factory(formation, g1, g2, dt)`` and returns the law, which the loop calls
-every step as ``law(formation, r_hat, v_hat)``:
+every step as ``law(formation, view)``:
 
 - ``formation`` : :class:`~control.formation.Formation`, the current one (a reconfiguration after a failure
   hands the law a new one);
-- ``r_hat``, ``v_hat`` : (N, 2) float, [m], [m/s], every agent's estimated position and velocity, rows in id
-  order (what the followers' estimators give; never the true state);
+- ``view`` : :class:`~control.views.LocalView`, what each follower knows: its own estimate (``view.r``,
+  ``view.v``, (N-3, 2)) and the last broadcasts it received from its in-neighbours, predicted to now
+  (``view.r_in``, ``view.v_in``, (N-3, 3, 2), in ``formation.in_rows`` order) with their ages ``view.age_s``
+  (never the true state, never a neighbour's filter read directly);
 - returns (N-3, 2) float, [m/s^2], the followers' commanded accelerations, rows in ``formation.follower_index``
   order.
+
+A law written for the old ``law(formation, r_hat, v_hat)`` form (every agent's estimate in one (N, 2) array) is
+refused when it is made: a follower does not hold every agent's estimate.
 
 The factory may keep state in the law it returns (an integrator, a filter of its own): one law per run.
 """
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from typing import Any
 
@@ -28,9 +34,9 @@ from numpy.typing import NDArray
 
 from control import plugins
 from control.formation import Formation
-from control.laws import follower_control
+from control.views import LocalView, local_consensus
 
-FollowerLaw = Callable[[Formation, NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]]
+FollowerLaw = Callable[[Formation, LocalView], NDArray[np.float64]]
 LawFactory = Callable[[Formation, float, float, float], FollowerLaw]
 DEFAULT_LAW = "consensus"
 
@@ -40,10 +46,11 @@ class ControlLawError(ValueError):
 
 
 def consensus(formation: Formation, g1: float, g2: float, dt: float) -> FollowerLaw:
-    """The paper's law (``control.laws.follower_control``): ``u_i = Σ_j w_ij [g1 (v̂_j - v̂_i) + g2 (r̂_j - r̂_i)]``."""
+    """The paper's law on what each follower knows (``control.views.local_consensus``):
+    ``u_i = Σ_j w_ij [g1 (v̂_j - v̂_i) + g2 (r̂_j - r̂_i)]``, ``r̂_j``, ``v̂_j`` follower i's copies of its in-neighbours."""
 
-    def law(current: Formation, r_hat: NDArray[np.float64], v_hat: NDArray[np.float64]) -> NDArray[np.float64]:
-        return follower_control(current, r_hat, v_hat, g1, g2)
+    def law(current: Formation, view: LocalView) -> NDArray[np.float64]:
+        return local_consensus(current, view, g1, g2)
 
     return law
 
@@ -103,6 +110,18 @@ def make_law(name: str, formation: Formation, g1: float, g2: float, dt: float) -
     law = get(name)(formation, g1, g2, dt)
     if not callable(law):
         raise ControlLawError(f"control law {name!r}: its factory returned a {type(law).__name__}, not a callable law")
+    try:
+        signature = inspect.signature(law)
+    except (TypeError, ValueError):  # a builtin without a signature: called as it is
+        return law
+    try:
+        signature.bind(formation, None)
+    except TypeError:
+        raise ControlLawError(
+            f"control law {name!r}: the law its factory returned takes {signature}; expected law(formation, view) "
+            "(control/registry.py: a follower knows its own estimate and its in-neighbours' broadcasts, "
+            "control.views.LocalView)"
+        ) from None
     return law
 
 

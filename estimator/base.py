@@ -32,11 +32,15 @@ class Estimate:
     P : (N, 2, 2) float, [m^2]
         Position covariance of each agent; NaN where the estimator keeps none (``truth``); 0 for a leader
         with exact GPS fixes.
+    heading : (N,) float or None, [rad]
+        Estimated headings where the estimator keeps them (the unicycle filters' followers), NaN elsewhere;
+        None: it keeps none. A robot's drive steers with this, or with its heading sensor where it is NaN.
     """
 
     r: NDArray[np.float64]
     v: NDArray[np.float64]
     P: NDArray[np.float64]
+    heading: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from control.formation import Formation
+from control.views import LocalView, local_consensus
 
 A_MAX = 1.0  # [m/s^2] largest commanded acceleration of a follower
 
@@ -18,8 +19,8 @@ A_MAX = 1.0  # [m/s^2] largest commanded acceleration of a follower
 def make(formation: Formation, g1: float, g2: float, dt: float):
     """The saturated consensus law of one run (``control/registry.py``'s factory signature)."""
 
-    def law(current: Formation, r_hat: NDArray[np.float64], v_hat: NDArray[np.float64]) -> NDArray[np.float64]:
-        u = current.consensus(g1 * v_hat + g2 * r_hat)  # (N-3, 2) [m/s^2]
+    def law(current: Formation, view: LocalView) -> NDArray[np.float64]:
+        u = local_consensus(current, view, g1, g2)  # (N-3, 2) [m/s^2], on each follower's own copies
         norm = np.linalg.norm(u, axis=1, keepdims=True)
         return u * np.minimum(1.0, A_MAX / np.maximum(norm, 1e-300))
 

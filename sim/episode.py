@@ -21,9 +21,18 @@ from numpy.typing import NDArray
 from control.laws import leader_control
 from control.safety import SafetyReport, monitor
 from estimator.base import Estimate, InitialState, Motion
-from sim.compose import ResolvedRun, RunOptions, Setup, check_run_size, make_components, resolve, step_count
+from sim.compose import (
+    ResolvedRun,
+    RunOptions,
+    Setup,
+    check_run_size,
+    localization_pairs,
+    make_components,
+    resolve,
+    step_count,
+)
 from sim.plants.protocol import Plant
-from sim.sensors.suite import Sensors
+from sim.sensors.suite import FullStateSensor, Sensors
 
 __all__ = ["EpisodeResult", "ResolvedRun", "RunOptions", "Setup", "run_episode", "step_times"]
 
@@ -61,6 +70,13 @@ class EpisodeResult:
     faults : dict
         What ``[faults]`` did (``sim/faults/``): channel counters, failures, detections, reconfigurations,
         GPS outages; empty without faults.
+    communication : dict
+        What control's communication did (``sim/faults/communication.py``): whether the controllers used
+        received broadcasts or the current estimates, and the ages of the copies they used.
+    delivered : (K, M) bool or None
+        Which localization pair (``sim.compose.localization_pairs`` rows) delivered a measurement to the
+        estimator at each step, as the loop saw it (after the sensor, the ``[faults]`` channel and the
+        association); None for the reference that reads the full state.
     """
 
     options: RunOptions
@@ -80,6 +96,8 @@ class EpisodeResult:
     lidar_hits: NDArray[np.float32] | None = None
     frames: Any = None
     faults: dict[str, Any] = dataclasses.field(default_factory=dict)
+    communication: dict[str, Any] = dataclasses.field(default_factory=dict)
+    delivered: NDArray[np.bool_] | None = None
 
 
 class LoopProgress:
@@ -194,6 +212,7 @@ def run_episode(setup: Setup | ResolvedRun, options: RunOptions | None = None) -
     # agents start on their desired state (for rest-to-rest plans: at rest on the reference positions)
     parts = make_components(run, r_ht[0], v_ht[0], rng_plant, rng_sensor)
     plant, estimator, sensors, law = parts.plant, parts.estimator, parts.sensors, parts.follower_law
+    links = parts.control_links  # what each follower's controller receives of its in-neighbours
     if not options.feedforward:
         aL_ht = None
     K, N = t.size, formation.n_agents
@@ -205,6 +224,7 @@ def run_episode(setup: Setup | ResolvedRun, options: RunOptions | None = None) -
     hits = None
     if options.record_lidar and sensors.scan_rays:
         hits = np.full((K, N, sensors.scan_rays, 2), np.nan, dtype=np.float32)
+    delivered = _Delivered(localization_pairs(run.setup), N, K) if not isinstance(sensors, FullStateSensor) else None
 
     estimator.reset(_survey(plant, sensors), rng_estimator)
     failures = parts.failures  # [faults] failures: the schedule, its detection and reconfiguration
@@ -222,18 +242,22 @@ def run_episode(setup: Setup | ResolvedRun, options: RunOptions | None = None) -
             if hits is not None and measurements.relative is not None:
                 hits[k] = sensors.world_hits()
             estimator.update(measurements)
+            if delivered is not None:
+                delivered.add(k, estimator, measurements)
             if failures is not None:
                 formation = failures.after_update(k, estimator, measurements) or formation
             est: Estimate = estimator.estimate()
             r_hat[k], v_hat[k], P[k] = est.r, est.v, est.P
             # leaders track the plan on their own estimates (from their GPS fixes), as followers act on theirs
             uk[L] = leader_control(est.r[L], est.v[L], rL_ht[k], vL_ht[k], g1, g2, None if aL_ht is None else aL_ht[k])
-            uk[F] = law(formation, est.r, est.v)  # [control] follower_law: the paper's consensus by default
+            # [control] follower_law (the paper's consensus by default) on what each follower received
+            uk[F] = law(formation, links.view(k, formation, est.r, est.v))
             if failures is not None:  # a robot excluded after its failure is told to stop
                 failures.hold(uk)
             u[k] = uk
             if k + 1 < K:
-                plant.step(uk)
+                heading = _belief(est, measurements)
+                plant.step(uk) if heading is None else plant.step(uk, heading=heading)
                 estimator.predict(Motion(uk, dt, sensors.odometry()))
         wall = time.perf_counter() - start
         progress.close()
@@ -249,8 +273,44 @@ def run_episode(setup: Setup | ResolvedRun, options: RunOptions | None = None) -
     stats = estimator.stats()
     fault_stats = _fault_stats(scenario, sensors, failures, P, formation.leader_index, t)
     return EpisodeResult(
-        options, t, r, v, r_hat, v_hat, P, r_ht, v_ht, u, safety, wall, stats, hardware, hits, frames, fault_stats
-    )
+        options, t, r, v, r_hat, v_hat, P, r_ht, v_ht, u, safety, wall, stats, hardware, hits, frames, fault_stats,
+        links.stats(), None if delivered is None else delivered.mask,
+    )  # fmt: skip
+
+
+def _belief(est: Estimate, measurements: Any) -> NDArray[np.float64] | None:
+    """Each robot's heading belief for its drive: its estimator's heading where it keeps one, else this step's
+    compass reading (``Measurements.heading``); None for point masses."""
+    compass = getattr(measurements, "heading", None)
+    if est.heading is None:
+        return compass
+    if compass is None:
+        return est.heading
+    return np.where(np.isfinite(est.heading), est.heading, compass)
+
+
+class _Delivered:
+    """(K, M) bool over the localization pairs: which delivered a measurement at each step (module-level so the
+    loop's body stays short). Pairs outside the graph (``all_detections``, a reconfiguration) are not drawn."""
+
+    def __init__(self, pairs: NDArray[np.int64], n_agents: int, n_steps: int) -> None:
+        self.n = int(n_agents)
+        self.keys = pairs[:, 0] * self.n + pairs[:, 1]
+        self.order = np.argsort(self.keys, kind="stable")
+        self.sorted = self.keys[self.order]
+        self.mask = np.zeros((n_steps, self.keys.size), dtype=bool)
+
+    def add(self, k: int, estimator: Any, measurements: Any) -> None:
+        batch = getattr(estimator, "last_labelled", None)  # an associating estimator: the labels it chose
+        if batch is None:
+            batch = getattr(measurements, "relative", None)
+        if batch is None or not len(batch) or not self.keys.size:
+            return
+        tgt = np.asarray(batch.target, np.int64)
+        key = np.asarray(batch.observer, np.int64)[tgt >= 0] * self.n + tgt[tgt >= 0]
+        at = np.minimum(np.searchsorted(self.sorted, key), self.sorted.size - 1)
+        hit = self.sorted[at] == key
+        self.mask[k, self.order[at[hit]]] = True
 
 
 def _fault_stats(scenario, sensors, failures, P, leader_index, t) -> dict[str, Any]:

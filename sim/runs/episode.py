@@ -117,6 +117,8 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
     summary.update(result.estimator_stats)
     if result.plant_stats:
         summary["plant_stats"] = result.plant_stats
+    if result.communication:
+        summary["communication"] = result.communication
     if result.faults:
         summary["faults"] = result.faults
     if result.frames is not None:  # camera views: their cost, kept apart from the loop's wall time

@@ -33,6 +33,7 @@ PLANTS = ("point", "mujoco")
 # the sections of Scenario, in its field order
 SECTIONS = ("time", "gains", "safety", "leaders", "noise", "estimator", "plant", "sensor", "faults", "control")
 FAILURE_MODES = ("stop", "freeze_sensor")  # [faults] failures[k].mode
+ASSOCIATIONS = ("gated", "oracle")  # [sensor] association
 
 NUM_LEADERS = 3  # the leading triangle
 NUM_IN_NEIGHBORS = 3  # a follower's weights are barycentric coordinates in its in-neighbours' triangle
@@ -304,6 +305,13 @@ class SensorConfig:
         Size of an injected range outlier, in metres (added to the range).
     outlier_start_s : float
         Time from which outliers are injected, in seconds.
+    association : {"gated", "oracle"} or None
+        Who says which robot a relative measurement is of. ``"gated"``: the sensor returns unlabelled
+        detections and the estimator associates them to robots by Mahalanobis gating on its predicted positions
+        and a global assignment (``estimator/association.py``), dropping ambiguous ones; ``"oracle"``: the
+        sensor labels each return with the robot it saw (the simulator's knowledge, for comparison). None (key
+        absent): ``"gated"`` on the MuJoCo plant, ``"oracle"`` on the ideal plant (the paper's sensor model).
+        Applies to the MuJoCo lidar as well as the ideal plant's sensor.
     """
 
     max_range: float | None = None
@@ -311,6 +319,13 @@ class SensorConfig:
     outlier_fraction: float = 0.0
     outlier_range_m: float = 2.0
     outlier_start_s: float = 0.0
+    association: str | None = None
+
+    def association_for(self, plant_kind: str) -> str:
+        """The association a run on ``plant_kind`` uses (the key, or its default for that plant)."""
+        if self.association is not None:
+            return self.association
+        return "gated" if plant_kind == "mujoco" else "oracle"
 
 
 @dataclass(frozen=True)
@@ -364,6 +379,15 @@ class FaultsConfig:
     reconfigure : bool
         When a failed agent is detected, exclude it: every follower that listened to it takes a new
         in-neighbour triple from its Delaunay link, and measurements of or by it are no longer fused.
+    detection : bool or None
+        Run the failure detectors (``estimator/fault_detection.py``) whether or not a failure is scheduled, so
+        that a fault-free run counts its false alarms. None (key absent): on when ``failures`` schedules one.
+    broadcasts_reach_control : bool
+        For the central kinds (one computer holds every estimate): the copies each robot's controller uses
+        reach it by the same broadcasts as the per-agent kinds', with ``broadcast_loss_probability``,
+        ``broadcast_delay_s`` and ``communication_range_m``. False (the default): the central computer's
+        current estimates reach every controller at once. The per-agent kinds always control on the
+        broadcasts they received.
     """
 
     dropout_probability: float = 0.0
@@ -377,6 +401,13 @@ class FaultsConfig:
     gps_outages: tuple[GpsOutage, ...] = ()
     failures: tuple[Failure, ...] = ()
     reconfigure: bool = False
+    detection: bool | None = None
+    broadcasts_reach_control: bool = False
+
+    @property
+    def detects(self) -> bool:
+        """Whether the failure detectors run (``detection``, or its default: a failure is scheduled)."""
+        return bool(self.failures) if self.detection is None else bool(self.detection)
 
     @property
     def active(self) -> bool:

@@ -27,6 +27,7 @@ from typing import Any
 from estimator import registry
 from sim.plants.mujoco.config import ARENAS, ROBOTS
 from sim.scenario.config import (
+    ASSOCIATIONS,
     FAILURE_MODES,
     MIN_AGENTS,
     NUM_IN_NEIGHBORS,
@@ -186,6 +187,7 @@ SECTION_ROWS: dict[str, Section] = {
             "outlier_fraction": Key(Number(at_least=0.0, below=1.0)),
             "outlier_range_m": Key(Number(unit="m")),
             "outlier_start_s": Key(Number(at_least=0.0, unit="s")),
+            "association": Key(Text(ASSOCIATIONS)),
         },
         required=False,
     ),
@@ -221,6 +223,8 @@ SECTION_ROWS: dict[str, Section] = {
                 )
             ),
             "reconfigure": Key(Bool()),
+            "detection": Key(Bool()),
+            "broadcasts_reach_control": Key(Bool()),
         },
         required=False,
     ),

@@ -222,12 +222,19 @@ def check_faults(
             f'estimator.kind = "{kind}"',
         )  # fmt: skip
     for key in ("broadcast_loss_probability", "broadcast_delay_s", "communication_range_m"):
-        if getattr(faults, key) and not able.fuses_broadcasts:  # 0 and None inject nothing
+        # 0 and None inject nothing; the central kinds' controllers listen to broadcasts when asked to
+        if getattr(faults, key) and not (able.fuses_broadcasts or faults.broadcasts_reach_control):
             raise ScenarioError.at(
                 source, f"faults.{key}",
                 f"broadcasts are fused by the {', '.join(_able('fuses_broadcasts'))} filters only; got "
-                f'estimator.kind = "{kind}"',
+                f'estimator.kind = "{kind}" (set faults.broadcasts_reach_control = true to have its '
+                "controllers receive the central estimates by broadcast)",
             )  # fmt: skip
+    if faults.broadcasts_reach_control and not able.needs_measurements:
+        raise ScenarioError.at(
+            source, "faults.broadcasts_reach_control",
+            f'the {kind} reference is handed the full state and has no [faults] channel; expected a filter',
+        )  # fmt: skip
     for k, outage in enumerate(faults.gps_outages):
         at = f"faults.gps_outages[{k}]"
         if role.get(outage.agent) != "leader":

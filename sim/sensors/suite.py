@@ -81,6 +81,8 @@ class SensorSuite:
     encoders : Encoders or None
     faults : sim.faults.channels.FaultChannel or None
         What ``[faults]`` does to the measurements on their way to the filter (None: nothing).
+    compass : sim.sensors.compass.Compass or None
+        The robots' heading sensor (MuJoCo robots): read every step into ``Measurements.heading``.
     """
 
     def __init__(
@@ -90,6 +92,7 @@ class SensorSuite:
         period_steps: int,
         encoders: Encoders | None,
         faults: Any = None,
+        compass: Any = None,
     ) -> None:
         if period_steps < 1:
             raise ValueError(f"period_steps must be >= 1, got {period_steps}")
@@ -98,6 +101,7 @@ class SensorSuite:
         self.period_steps = int(period_steps)
         self.encoders = encoders
         self.faults = faults
+        self.compass = compass
         self.scan_rays = int(relative.rays)
 
     def measure(self, k: int, r: NDArray[np.float64], v: NDArray[np.float64]) -> Measurements:
@@ -105,7 +109,8 @@ class SensorSuite:
         relative = self.relative.relative(r, k) if k % self.period_steps == 0 else None
         if self.faults is not None:  # late measurements arrive between scans too
             gps_r, relative = self.faults.gps(k, gps_r), self.faults.relative(k, relative, r)
-        return Measurements(gps_r=gps_r, relative=relative, step=k)
+        heading = None if self.compass is None else self.compass.read(k)
+        return Measurements(gps_r=gps_r, relative=relative, step=k, heading=heading)
 
     def odometry(self) -> EncoderReading | None:
         return None if self.encoders is None else self.encoders.read()

@@ -838,8 +838,8 @@ def episode_context(
     ellipse_scale: float = ELLIPSE_SCALE,
 ) -> Context:
     K = result.t.size
-    if measured is None:
-        measured = measurement_mask(setup, result)
+    if measured is None:  # what the loop recorded as delivered; reconstructed for a result that has none
+        measured = result.delivered if result.delivered is not None else measurement_mask(setup, result)
     measured = np.asarray(measured, dtype=bool)
     M = localization_pairs(setup).shape[0]
     if measured.shape != (K, M):
@@ -885,7 +885,8 @@ def record_episode(
         The run's ``summary.json`` record (``sim.runs.episode.summarize``).
     measured : (K, M) bool, optional
         Which localization pair (``sim.compose.localization_pairs`` rows) delivered a measurement at each
-        step; reconstructed from the scenario when None (:func:`measurement_mask`).
+        step; when None, what the loop recorded (``result.delivered``), or for a result without that record,
+        reconstructed from the scenario (:func:`measurement_mask`: an ideal fault-free sensor's).
     lidar : mapping agent id -> (K, R, 2) float, [m], optional
         World-frame lidar hit points, NaN rows where a ray hit nothing.
     ellipse_scale : float
