@@ -21,7 +21,8 @@ class RangeAzimuth:
     observer : (M,) int
         Row index (id order) of the observing agent.
     target : (M,) int
-        Row index of the measured agent.
+        Row index of the measured agent; -1 for an unlabelled detection (see ``tag``), which only
+        ``estimator/association.py`` reads: a filter is always handed labelled measurements.
     z : (M, 2) float, [m, rad]
         Range and azimuth, the azimuth wrapped to [-π, π).
     taken : (M,) int or None
@@ -31,6 +32,12 @@ class RangeAzimuth:
         For the decentralized filters under ``[faults] broadcast_*``: how many steps old the newest copy of
         the target's broadcast is that the observer holds when the measurement is fused (0: this step's, as
         without faults; -1: the observer has never received one). None: every copy is current.
+    tag : (M,) int or None
+        A running number the sensor gives each detection it delivers when it does not say which robot it saw
+        (``[sensor] association = "gated"``: ``target`` is then -1 and the estimator associates,
+        ``estimator/association.py``); what lines a detection up with the simulator's record of what it
+        really was (``sim/sensors/association_score.py``) through drops and delays. None: not numbered
+        (labelled returns).
     """
 
     observer: NDArray[np.int64]
@@ -38,6 +45,7 @@ class RangeAzimuth:
     z: NDArray[np.float64]
     taken: NDArray[np.int64] | None = None
     copy_age: NDArray[np.int64] | None = None
+    tag: NDArray[np.int64] | None = None
 
     def __post_init__(self) -> None:
         m = np.asarray(self.observer).shape
@@ -46,7 +54,7 @@ class RangeAzimuth:
                 f"observer (M,), target (M,), z (M, 2) expected, got {np.shape(self.observer)}, "
                 f"{np.shape(self.target)}, {np.shape(self.z)}"
             )
-        for name in ("taken", "copy_age"):
+        for name in ("taken", "copy_age", "tag"):
             a = getattr(self, name)
             if a is not None and np.shape(a) != m:
                 raise ValueError(f"{name}: (M,) = {m} expected, got {np.shape(a)}")
@@ -71,11 +79,15 @@ class Measurements:
     step : int or None
         The control step of this delivery (the episode loop sets it; a filter that re-runs late measurements
         from the step they were taken needs it). None outside the loop.
+    heading : (N,) float or None, [rad]
+        Every robot's heading-sensor (compass) reading at this step, with its noise (``sim/sensors/compass.py``);
+        None for point masses. The lidar's world-frame azimuths and the drives use this same reading.
     """
 
     gps_r: NDArray[np.float64]
     relative: RangeAzimuth | None = None
     step: int | None = None
+    heading: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)

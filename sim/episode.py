@@ -32,6 +32,7 @@ from sim.compose import (
     step_count,
 )
 from sim.plants.protocol import Plant
+from sim.sensors.association_score import score_run
 from sim.sensors.suite import FullStateSensor, Sensors
 
 __all__ = ["EpisodeResult", "ResolvedRun", "RunOptions", "Setup", "run_episode", "step_times"]
@@ -256,8 +257,7 @@ def run_episode(setup: Setup | ResolvedRun, options: RunOptions | None = None) -
                 failures.hold(uk)
             u[k] = uk
             if k + 1 < K:
-                heading = _belief(est, measurements)
-                plant.step(uk) if heading is None else plant.step(uk, heading=heading)
+                plant.step(uk, heading=_belief(est, measurements))  # a drive steers with its robot's belief
                 estimator.predict(Motion(uk, dt, sensors.odometry()))
         wall = time.perf_counter() - start
         progress.close()
@@ -271,6 +271,9 @@ def run_episode(setup: Setup | ResolvedRun, options: RunOptions | None = None) -
     safety = monitor(formation, r, r_ht, scenario.safety.epsilon, scenario.safety.delta, exempt)
     hardware = {**plant.stats(), **sensors.stats()}
     stats = estimator.stats()
+    scored = score_run(sensors, estimator)  # the simulator scores the association after the run, with the truth
+    if scored is not None:
+        stats["association"] = {**stats.get("association", {}), "scored": scored}
     fault_stats = _fault_stats(scenario, sensors, failures, P, formation.leader_index, t)
     return EpisodeResult(
         options, t, r, v, r_hat, v_hat, P, r_ht, v_ht, u, safety, wall, stats, hardware, hits, frames, fault_stats,

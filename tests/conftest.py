@@ -45,15 +45,19 @@ def paper10_setup():
 
 
 def lidar_sensor(physics, pairs, range_std=0.0, azimuth_std=0.0, rng=None, **overrides):
-    """A LidarSensor with the scenario's ``[plant]`` defaults (sim/scenario/config.py) unless overridden."""
+    """A LidarSensor with the scenario's ``[plant]`` defaults (sim/scenario/config.py) unless overridden
+    (``compass_std`` makes its heading sensor; labelled returns unless ``association`` says otherwise)."""
     from sim.scenario import PlantConfig
+    from sim.sensors.compass import Compass
     from sim.sensors.lidar import LidarSensor
 
     p = PlantConfig()
-    kw = dict(rays=p.lidar_rays, max_range=p.lidar_max_range, min_hits=p.lidar_min_hits,
-              all_detections=p.all_detections, compass_std=p.compass_std, frame="world")  # fmt: skip
-    kw.update(overrides)
+    compass_std = overrides.pop("compass_std", p.compass_std)
     rng = np.random.default_rng(0) if rng is None else rng
+    kw = dict(rays=p.lidar_rays, max_range=p.lidar_max_range, min_hits=p.lidar_min_hits,
+              all_detections=p.all_detections, frame="world", association="oracle",
+              compass=Compass(physics, compass_std, rng.spawn(1)[0]))  # fmt: skip
+    kw.update(overrides)
     return LidarSensor(physics, pairs, range_std=range_std, azimuth_std=azimuth_std, rng=rng, **kw)
 
 

@@ -2,7 +2,8 @@
 are not, wheels are never seen, the vectorised scan and detector agree with a slow reference (one
 ``mj_ray`` per ray in Python, one scipy least-squares fit per pair), and at scale the culled scan (k-d tree,
 nearby scenes) is the full ring's bit for bit on crowds, and the graph pairs' scan gives the full scan's
-hits, detections and measurements of those pairs."""
+hits, detections and measurements of those pairs. Unlabelled returns (``association="gated"``) are in
+``tests/test_association.py``."""
 
 from __future__ import annotations
 
@@ -23,18 +24,32 @@ from sim.plants.mujoco.physics import Physics
 from sim.plants.mujoco.plant import MujocoPlant
 from sim.scenario import PlantConfig, load_scenario
 from sim.scenario.schema import revise
+from sim.sensors.compass import Compass
 from sim.sensors.gps import LeaderGps
 from sim.sensors.lidar import LidarSensor
 from sim.sensors.lidar_detection import detect_robots
 from sim.sensors.lidar_rays import LIDAR_GROUPS, Lidar, visible_groups
 from sim.sensors.suite import SensorSuite
-from tests.conftest import PAPER10_REFERENCE, SCENARIOS, lidar_sensor, mujoco_plant
+from tests.conftest import PAPER10_REFERENCE, SCENARIOS, mujoco_plant
 
 RAYS, MAX_RANGE = PlantConfig().lidar_rays, PlantConfig().lidar_max_range  # the scenario's defaults
 
 DT = 0.1  # [s]
 LEADERS = np.array([0, 1, 2])
 PAPER10_PAIRS = np.array([[3, 0], [4, 1], [5, 2], [6, 3], [7, 8], [8, 4], [9, 5], [9, 6], [9, 7]])  # rows
+
+
+def lidar_sensor(physics, pairs, range_std=0.0, azimuth_std=0.0, rng=None, compass_std=None, **overrides):
+    """A LidarSensor with the scenario's ``[plant]`` defaults unless overridden; its compass has a generator of
+    its own (as ``make_sensors`` gives it), σ ``compass_std`` (the scenario's default: exact)."""
+    p = PlantConfig()
+    std = p.compass_std if compass_std is None else compass_std
+    kw = dict(rays=p.lidar_rays, max_range=p.lidar_max_range, min_hits=p.lidar_min_hits,
+              all_detections=p.all_detections, compass=Compass(physics, std, np.random.default_rng(99)),
+              frame="world")  # fmt: skip
+    kw.update(overrides)
+    rng = np.random.default_rng(0) if rng is None else rng
+    return LidarSensor(physics, pairs, range_std=range_std, azimuth_std=azimuth_std, rng=rng, **kw)
 
 
 def plant(r0, robot="diffdrive", heading=0.0, arena="floor") -> MujocoPlant:
@@ -229,11 +244,16 @@ def test_the_build_seam_reads_the_noise_and_plant_sections() -> None:
     lidar = s.relative
     assert (s.period_steps, lidar.lidar.rays, lidar.lidar.max_range, lidar.min_hits, lidar.all_detections) == (
         2, 720, 12.0, 3, True)  # fmt: skip
-    assert_allclose(lidar.std, [0.03, 0.01]) and s.gps.gps_std == 0.2 and lidar.compass_std == 0.002
+    assert_allclose(lidar.std, [0.03, 0.01]) and s.gps.gps_std == 0.2 and lidar.compass.std == 0.002
+    assert lidar.association == "gated" and lidar.truth_log is not None  # the MuJoCo default (no [sensor] key)
     assert s.encoders is None and lidar.frame == "world"  # the double-integrator model
     assert_array_equal(np.argwhere(lidar._wanted.reshape(10, 10)), sorted(map(tuple, localization_pairs(setup))))
     quiet = make_sensors(resolve(setup, RunOptions(noise=False)), p, np.random.default_rng(0))
-    assert_array_equal(quiet.relative.std, 0.0) and quiet.gps.gps_std == 0.0 and quiet.relative.compass_std == 0.0
+    assert_array_equal(quiet.relative.std, 0.0) and quiet.gps.gps_std == 0.0 and quiet.relative.compass.std == 0.0
+    sensor_section = dataclasses.replace(scenario.sensor, association="oracle")
+    oracle = make_sensors(resolve(Setup.from_scenario(revise(scenario, sensor=sensor_section))), p,
+                          np.random.default_rng(0))  # fmt: skip
+    assert oracle.relative.association == "oracle" and oracle.relative.truth_log is None
 
 
 def crowded_plant(robot: str, arena: str, n: int = 120, seed: int = 3) -> MujocoPlant:
@@ -317,6 +337,5 @@ def test_noise_above_64_robots_is_one_draw_per_graph_pair_with_the_stated_std() 
     assert_allclose(residual.std(axis=0), [0.03, 0.01], rtol=0.15)
     # the stream holds one row per graph pair (not per ordered pair of robots): the next draw is aligned
     rng = np.random.default_rng(4)
-    rng.normal(size=(len({tuple(q) for q in pairs.tolist()}), 2))
-    rng.normal(size=p.n_robots)  # the compass draw
+    rng.normal(size=(len({tuple(q) for q in pairs.tolist()}), 2))  # (the compass draws from its own)
     assert noisy._rng.normal() == rng.normal()

@@ -66,7 +66,8 @@ def test_first_five_seconds_closed_loop_is_safe_and_deterministic(unicycle10):
 
 def test_covariance_stays_symmetric_positive_definite(unicycle10):
     plant, estimator, sensor = _plant_and_estimation(unicycle10)
-    assert isinstance(estimator, UnicycleEstimation) and sensor.relative.frame == "body"
+    inner = getattr(estimator, "inner", estimator)  # MuJoCo's gated association wraps the filter
+    assert isinstance(inner, UnicycleEstimation) and sensor.relative.frame == "body"
     estimator.reset(_initial(plant, sensor), np.random.default_rng(0))
     F = unicycle10.formation.follower_index
     u = np.zeros((10, 2))

@@ -230,7 +230,8 @@ class UnicycleEstimation:
         self.filter.update(self._subject[obs[keep]], self._subject[tgt], z, self.R)
 
     def estimate(self) -> Estimate:
-        """Control points, their velocities from the encoder speeds and the estimated headings, 2x2 covariances.
+        """Control points, their velocities from the encoder speeds and the estimated headings, 2x2 covariances,
+        and the followers' estimated headings (what their drives steer with).
 
         Followers: ``ṗ = v e1(θ̂) + b ω e2(θ̂)`` with ``(v, ω)`` from the last encoder rates. Leaders: their
         own filters of their GPS fixes (``estimator/leaders.py``).
@@ -246,7 +247,9 @@ class UnicycleEstimation:
         P[F] = self.filter.position_covariances()
         r[self.leader_index], vel[self.leader_index] = self.leaders.r, self.leaders.v
         P[self.leader_index] = self.leaders.position_covariances()
-        return Estimate(r, vel, P)
+        heading = np.full(N, np.nan)  # the leaders keep none: their drives steer with the compass
+        heading[F] = poses[:, 2]
+        return Estimate(r, vel, P, heading)
 
     def pose_covariances(self) -> NDArray[np.float64]:
         """Marginal pose covariance (n_followers, 3, 3) of each follower, in ``follower_index`` order."""

@@ -53,7 +53,9 @@ def make_plant(run: ResolvedRun, r0: NDArray[np.float64], v0: NDArray[np.float64
         leader = np.isin(np.arange(formation.n_agents), formation.leader_index)
         try:
             return MujocoPlant(
-                r0, v0, scenario.time.dt, sigma, rng, scenario.plant, formation.ids, rgba=role_rgba(leader)
+                r0, v0, scenario.time.dt, sigma, rng, scenario.plant, formation.ids, rgba=role_rgba(leader),
+                # a drive steers with its robot's belief; only the full-state reference reads the exact heading
+                heading_required=capabilities(scenario).needs_measurements,
             )
         except ValueError as err:  # overlapping robots
             raise ScenarioError(f"{scenario.source}: plant: {err}") from None
@@ -64,6 +66,9 @@ def make_sensors(run: ResolvedRun, plant: Plant, rng: np.random.Generator) -> Se
     """The sensor suite of the run's plant and estimator: full state, range/azimuth or lidar.
 
     ``run.options.noise`` False makes every simulated sensor exact (the filters keep the scenario's noise model).
+    ``[sensor] association`` (``Scenario.sensor.association_for``) says whether the relative sensor labels its
+    returns (``"oracle"``) or delivers them unlabelled for the estimator to associate (``"gated"``,
+    :func:`add_association`).
     """
     scenario = run.scenario
     if not capabilities(scenario).needs_measurements:  # the reference is handed the full state
@@ -72,6 +77,7 @@ def make_sensors(run: ResolvedRun, plant: Plant, rng: np.random.Generator) -> Se
     on = run.options.noise
     pairs = localization_pairs(run.setup)
     gps = LeaderGps(formation.leader_index, gps_std=noise.gps_std if on else 0.0, rng=rng)
+    association = scenario.sensor.association_for(scenario.plant.kind)
     if scenario.plant.kind == "mujoco":
         from sim.plants.mujoco.plant import MujocoPlant
         from sim.sensors.encoders import WheelEncoders
@@ -79,18 +85,21 @@ def make_sensors(run: ResolvedRun, plant: Plant, rng: np.random.Generator) -> Se
 
         if not isinstance(plant, MujocoPlant):
             raise TypeError(f"the lidar casts rays in a MuJoCo plant, got {type(plant).__name__}")
+        from sim.sensors.compass import Compass
+
         p = scenario.plant
         unicycle = scenario.estimator.motion_model == "unicycle"
+        compass = Compass(plant.physics, p.compass_std if on else 0.0, rng.spawn(1)[0])
         lidar = LidarSensor(
             plant.physics, pairs,
             range_std=noise.range_std if on else 0.0, azimuth_std=noise.azimuth_std if on else 0.0, rng=rng,
             rays=p.lidar_rays, max_range=p.lidar_max_range, min_hits=p.lidar_min_hits,
-            all_detections=p.all_detections, compass_std=p.compass_std if on else 0.0,
-            frame="body" if unicycle else "world",
+            all_detections=p.all_detections, compass=compass,
+            frame="body" if unicycle else "world", association=association,
         )  # fmt: skip
         period = int(round(1.0 / (p.lidar_rate_hz * scenario.time.dt)))
         encoders = WheelEncoders(plant.physics) if unicycle else None
-        return SensorSuite(gps, lidar, period, encoders)
+        return SensorSuite(gps, lidar, period, encoders, compass=compass)
     sensor = scenario.sensor
     relative = RangeAzimuthSensor(
         pairs,
@@ -102,6 +111,7 @@ def make_sensors(run: ResolvedRun, plant: Plant, rng: np.random.Generator) -> Se
         outlier_fraction=sensor.outlier_fraction,
         outlier_range=sensor.outlier_range_m,
         outlier_start_step=int(np.ceil(sensor.outlier_start_s / scenario.time.dt - 1e-9)),
+        association=association,
     )
     return SensorSuite(gps, relative, int(round(noise.measurement_period / scenario.time.dt)), None)
 
@@ -204,7 +214,8 @@ class Components:
     sensors: Sensors
     film: Any = None  # sim.plants.mujoco.camera.Film when the run renders
     failures: Any = None  # sim.faults.schedule.FailureSchedule when [faults] fails an agent
-    follower_law: Any = None  # control.registry.FollowerLaw: law(formation, r_hat, v_hat) -> (N-3, 2)
+    follower_law: Any = None  # control.registry.FollowerLaw: law(formation, view) -> (N-3, 2)
+    control_links: Any = None  # sim.faults.communication.ControlLinks: what each controller receives
 
 
 def make_film(run: ResolvedRun, plant: Plant) -> Any:
@@ -257,9 +268,21 @@ def make_components(
     failures = None
     if scenario.faults.active:  # nothing below runs without [faults]: such runs keep their bits
         estimator, failures = add_faults(run, plant, estimator, sensors, rng_sensors)
+    estimator = add_association(run, estimator, sensors)
     law = make_follower_law(run)
+    links = make_control_links(run, sensors)
     film = make_film(run, plant)
-    return Components(scenario, plant, estimator, sensors, film, failures, law)
+    return Components(scenario, plant, estimator, sensors, film, failures, law, links)
+
+
+def make_control_links(run: ResolvedRun, sensors: Sensors) -> Any:
+    """The copies of its in-neighbours each follower's controller holds (``sim/faults/communication.py``):
+    carried by the ``[faults]`` channel's broadcasts for the per-agent kinds (and the central ones with
+    ``broadcasts_reach_control``), current otherwise."""
+    from sim.faults.communication import ControlLinks
+
+    channel = getattr(sensors, "faults", None)
+    return ControlLinks(run.formation.n_agents, run.scenario.time.dt, channel)
 
 
 def make_follower_law(run: ResolvedRun) -> control_registry.FollowerLaw:
@@ -273,41 +296,98 @@ def make_follower_law(run: ResolvedRun) -> control_registry.FollowerLaw:
         raise ScenarioError(f"{scenario.source}: control.follower_law: {err}") from None
 
 
+def add_association(run: ResolvedRun, estimator: Estimator, sensors: Sensors) -> Estimator:
+    """``estimator`` wrapped to associate the sensor's unlabelled returns (``[sensor] association = "gated"``,
+    ``estimator/association.py``); ``estimator`` itself with labelled returns or no relative sensor (``truth``).
+
+    The association models the noise the filter models (the scenario's, as :func:`noise_model`), gates at
+    ``[estimator] gate_probability`` (whether or not the filter itself gates), keeps the localization graph's
+    pairs (every robot with ``[plant] all_detections``), and, under ``[faults] latency_s``, the priors of
+    the steps a late detection may have been taken at. On the unicycle model (body-frame bearings) it turns
+    bearings into world azimuths with the filter's heading where the filter reports one with its variance
+    (``pose_covariances``), else with the compass reading.
+    """
+    scenario = run.scenario
+    if scenario.sensor.association_for(scenario.plant.kind) != "gated" or not isinstance(sensors, SensorSuite):
+        return estimator
+    from estimator.association import AssociatingEstimator
+
+    noise, est, faults = scenario.noise, scenario.estimator, scenario.faults
+    mujoco = scenario.plant.kind == "mujoco"
+    history = 0
+    if faults.active and faults.latency_s[1] > 0:
+        from estimator.replay import horizon_for_latency
+
+        history = horizon_for_latency(faults.latency_s[1], scenario.time.dt)
+    unicycle = est.motion_model == "unicycle"
+    heading_variance = None
+    follower_index = getattr(estimator, "follower_index", None)
+    if unicycle and callable(getattr(estimator, "pose_covariances", None)) and follower_index is not None:
+        n, rows = run.formation.n_agents, np.asarray(follower_index, dtype=np.int64)
+
+        def heading_variance() -> NDArray[np.float64]:
+            out = np.full(n, np.nan)
+            out[rows] = estimator.pose_covariances()[:, 2, 2]
+            return out
+
+    return AssociatingEstimator(
+        estimator, n_agents=run.formation.n_agents, pairs=localization_pairs(run.setup),
+        range_std=noise.range_std, azimuth_std=noise.azimuth_std, gate_probability=est.gate_probability,
+        frame="body" if unicycle else "world", heading_std=scenario.plant.compass_std if mujoco else 0.0,
+        all_detections=bool(mujoco and scenario.plant.all_detections), history_steps=history,
+        heading_variance=heading_variance,
+    )  # fmt: skip
+
+
 def add_faults(
     run: ResolvedRun, plant: Plant, estimator: Estimator, sensors: Sensors, rng: np.random.Generator
 ) -> tuple[Estimator, Any]:
     """Put the ``[faults]`` channel between sensors and estimator, wrap the estimator to re-run late
-    measurements, and make the failure schedule (None without failures); a frozen sensor is named by its
-    repeated readings only when the sensors are noisy (``run.options.noise``)."""
+    measurements, and make the failure schedule: None when no failure is scheduled and detection is off
+    (``FaultsConfig.detects``).
+
+    With detection on, the NIS detector (``estimator/fault_detection.py``, at its module's ``FALSE_ALARM``
+    and ``WINDOW_UPDATES``) watches the filter's innovations whether or not anything fails, so that a
+    fault-free run counts its false alarms; a filter that exposes no innovations gets none, and the summary
+    says detection is unavailable. A frozen sensor's stale readings get fresh noise of the sensor's σ (none
+    with exact sensors, ``--noise off``), drawn from a generator spawned after the channel's own: the other
+    faults' draws do not change.
+    """
     from sim.faults.channels import FaultChannel
-    from sim.faults.schedule import FailureSchedule
+    from sim.faults.schedule import DETECTION_OFF, NO_INNOVATIONS, FailureSchedule
 
     scenario = run.scenario
     faults, formation, dt = scenario.faults, run.formation, scenario.time.dt
     able = capabilities(scenario)
     if isinstance(sensors, SensorSuite):
-        sensors.faults = FaultChannel(
+        parent = rng.spawn(1)[0]
+        channel = FaultChannel(
             faults, n_agents=formation.n_agents, leader_index=formation.leader_index, ids=formation.ids,
-            pairs=localization_pairs(run.setup), dt=dt, rng=rng.spawn(1)[0], broadcasts=able.fuses_broadcasts,
+            pairs=localization_pairs(run.setup), dt=dt, rng=parent, broadcasts=able.fuses_broadcasts,
         )  # fmt: skip
+        if any(f.mode == "freeze_sensor" for f in faults.failures):
+            on, noise = run.options.noise, scenario.noise
+            channel.freeze_std = (noise.range_std, noise.azimuth_std) if on else (0.0, 0.0)
+            channel.freeze_gps_std = noise.gps_std if on else 0.0
+            channel.freeze_rng = parent.spawn(1)[0]  # after the channel's own four: their draws are unchanged
+        sensors.faults = channel
         if faults.latency_s[1] > 0:
             from estimator.replay import LateMeasurementBuffer, horizon_for_latency
 
             estimator = LateMeasurementBuffer(estimator, horizon_for_latency(faults.latency_s[1], dt))
-    if not faults.failures:
+    if not faults.failures and not faults.detects:
         return estimator, None
     detector = None
-    if able.exposes_innovations:
-        from estimator.fault_detection import NisDetector
+    if faults.detects and able.exposes_innovations:
+        from estimator import fault_detection as fd
 
-        detector = NisDetector(formation.n_agents, exempt=formation.leader_index)  # leaders: GPS anchors
-    repeats = None
-    if run.options.noise and isinstance(sensors, SensorSuite):
-        from estimator.fault_detection import RepeatDetector
-
-        repeats = RepeatDetector(formation.n_agents)
+        detector = fd.NisDetector(
+            formation.n_agents, window_updates=fd.WINDOW_UPDATES, false_alarm=fd.FALSE_ALARM,
+            exempt=formation.leader_index,  # leaders: GPS anchors
+        )  # fmt: skip
     schedule = FailureSchedule(
         faults, agents=scenario.agents, formation=formation, kind=scenario.estimator.kind, dt=dt, plant=plant,
-        sensors=sensors, detector=detector, repeats=repeats, source=scenario.source,
+        sensors=sensors, detector=detector, unavailable=NO_INNOVATIONS if faults.detects else DETECTION_OFF,
+        source=scenario.source,
     )  # fmt: skip
     return estimator, schedule

@@ -52,8 +52,9 @@ class PointPlant:
         self._halted[np.asarray(rows, dtype=np.int64)] = True
         self.v = np.where(self._halted[:, None], 0.0, self.v)
 
-    def step(self, u: NDArray[np.float64]) -> None:
-        """Advance one sample time with commanded accelerations ``u`` (N, 2) [m/s²]."""
+    def step(self, u: NDArray[np.float64], heading: NDArray[np.float64] | None = None) -> None:
+        """Advance one sample time with commanded accelerations ``u`` (N, 2) [m/s²]; ``heading`` (the robots'
+        heading belief, :class:`sim.plants.protocol.Plant`) is ignored: point masses have none."""
         a = u if self.process_accel_std == 0.0 else u + self._rng.normal(0.0, self.process_accel_std, u.shape)
         if self._halted.any():  # the draw above is made for every agent: the noise stream stays aligned
             a = np.where(self._halted[:, None], 0.0, a)

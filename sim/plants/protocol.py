@@ -36,8 +36,14 @@ class Plant(Protocol):
     @property
     def heading(self) -> NDArray[np.float64] | None: ...
 
-    def step(self, u: NDArray[np.float64]) -> None:
-        """Advance one sample time ``dt`` with commanded accelerations ``u`` (N, 2) [m/s²]."""
+    def step(self, u: NDArray[np.float64], heading: NDArray[np.float64] | None = None) -> None:
+        """Advance one sample time ``dt`` with commanded accelerations ``u`` (N, 2) [m/s²].
+
+        ``heading`` (N,) [rad]: each robot's heading *belief* at this step (the episode loop hands in the
+        estimator's heading where it keeps one, else the compass reading of this step), what a wheeled robot
+        steers with; the plant's own drive never reads the true heading or velocity when it is given. The point
+        plant ignores it; the MuJoCo plant's ``step`` says what None means there.
+        """
 
     def halt(self, rows: NDArray[np.int64]) -> None:
         """Fail the agents of ``rows`` (``[faults]`` mode ``"stop"``): they come to rest and stay there."""
@@ -57,3 +63,13 @@ def check_initial_state(
     if dt <= 0 or process_accel_std < 0:
         raise ValueError(f"dt must be > 0 and process_accel_std >= 0, got {dt} and {process_accel_std}")
     return r0, v0
+
+
+def check_heading(heading: ArrayLike, n: int) -> NDArray[np.float64]:
+    """A heading belief (``Plant.step``) as an (n,) float array; ValueError unless it is (n,) and finite."""
+    out = np.asarray(heading, dtype=np.float64)
+    if out.shape != (n,) or not np.isfinite(out).all():
+        bad = int(np.count_nonzero(~np.isfinite(out))) if out.shape == (n,) else None
+        got = f"{bad} not finite" if bad is not None else f"shape {out.shape}"
+        raise ValueError(f"heading: expected ({n},) finite heading beliefs [rad], got {got}")
+    return out

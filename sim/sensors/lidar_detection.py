@@ -164,3 +164,131 @@ def detect_robots(scan: Scan, geom_robot: NDArray[np.int64], radius: float, min_
     target = np.append(geom_robot, -1)[scan.geom]  # a miss (geom -1) reads the appended -1
     obs, ray = np.nonzero(target >= 0)
     return detect_hits(obs, ray, target[obs, ray], scan.dist[obs, ray], n, scan.directions, radius, min_hits)[0]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# unlabelled returns: blobs of adjacent rays, one circle each ([sensor] association = "gated")
+
+FIT_TOLERANCE = 0.01  # [m] largest |distance to the fitted centre - radius| of a blob's hits that is one robot
+
+
+@dataclass(frozen=True)
+class Blobs:
+    """Robots found in a scan without knowing which: blobs of adjacent hit rays, each fitted with one circle.
+
+    Attributes
+    ----------
+    observer : (B,) int
+        Observing robot row of each delivered blob, sorted by observer, then by the blob's lowest ray index.
+    centre : (B, 2) float, [m]
+        Fitted chassis centre in the observer's sensor frame (x forward).
+    hits : (B,) int
+        Rays in the blob.
+    member : (H,) int
+        For each hit given to :func:`segment_blobs`, the delivered blob it belongs to, -1 for none (a blob of
+        fewer than ``min_hits`` rays, or one the circle does not fit).
+    rejected : int
+        Blobs of at least ``min_hits`` rays left out because one circle of the chassis radius does not fit them
+        to ``tolerance`` (two robots seen as one, typically).
+    """
+
+    observer: NDArray[np.int64]
+    centre: NDArray[np.float64]
+    hits: NDArray[np.int64]
+    member: NDArray[np.int64]
+    rejected: int
+
+    def __len__(self) -> int:
+        return int(self.observer.size)
+
+
+def segment_blobs(
+    obs: NDArray[np.int64], ray: NDArray[np.int64], dist: NDArray[np.float64], rays: int,
+    directions: NDArray[np.float64], radius: float, min_hits: int, jump: float | None = None,
+    tolerance: float = FIT_TOLERANCE,
+) -> Blobs:  # fmt: skip
+    """Unlabelled detections of a scan: its robot-surface hits cut into blobs and one circle fitted to each.
+
+    What a real lidar's detector can do: it knows where each ray stopped and whether the surface looks like a
+    robot's chassis (a class, not an identity). A **blob** is a maximal run of hits of one observer on
+    consecutive rays (the ring is cyclic: ray ``rays - 1`` is next to ray 0) in which neighbouring hits differ
+    in range by at most ``jump``. A ray that hit nothing, or something that is not a robot (an obstacle), is
+    not among the hits and so ends a blob. Every hit of one circle of radius R lies between ``ρ_c - R`` and
+    ``sqrt(ρ_c² - R²) < ρ_c`` from the sensor (ρ_c the centre's range), so the default ``jump = radius`` never
+    splits one robot's hits; two robots whose near sides differ by more are cut apart. A blob of at least
+    ``min_hits`` rays gets the least-squares circle of ``radius`` (:func:`fit_circle_centres`, the kernel of
+    the labelled detector); it is delivered when every hit lies within ``tolerance`` of that circle, and
+    rejected (counted, never reported) otherwise: two robots side by side with no ray between them make one
+    blob that no single chassis circle fits. The hits are exact (the measurement noise is added to the fitted
+    centre's range and azimuth, ``sim/sensors/lidar.py``), so ``tolerance`` only has to cover the chassis'
+    tilt.
+
+    Parameters
+    ----------
+    obs, ray : (H,) int
+        Observer row and ray index of each robot-surface hit, sorted by observer, then ray.
+    dist : (H,) float, [m]
+        Distance along the ray to the hit.
+    rays : int
+        Rays per ring.
+    directions : (rays, 3) float
+        Sensor-frame ray directions (``Scan.directions``).
+    radius : float, [m]
+        Chassis radius.
+    min_hits : int
+        Smallest blob that is fitted (>= 2).
+    jump : float or None, [m]
+        Largest range difference of neighbouring rays within a blob; None: ``radius``.
+    tolerance : float, [m]
+        Largest ``| |p - c| - radius |`` of a hit of a delivered blob.
+
+    Returns
+    -------
+    Blobs
+    """
+    if min_hits < 2:
+        raise ValueError(f"min_hits must be >= 2, got {min_hits}")
+    jump = float(radius) if jump is None else float(jump)
+    obs, ray = np.asarray(obs, dtype=np.int64), np.asarray(ray, dtype=np.int64)
+    dist = np.asarray(dist, dtype=np.float64)
+    h = obs.size
+    member = np.full(h, -1, dtype=np.int64)
+    if h == 0:
+        return Blobs(EMPTY_ROWS, np.empty((0, 2)), EMPTY_ROWS, member, 0)
+    close = np.abs(np.diff(dist)) <= jump
+    joined = np.zeros(h, dtype=bool)  # hit i continues the blob of hit i - 1
+    joined[1:] = (obs[1:] == obs[:-1]) & (ray[1:] == ray[:-1] + 1) & close
+    label = np.cumsum(~joined) - 1  # (H,) blob of each hit, in hit order
+    # the ring is cyclic: an observer's blob through ray 0 continues its blob that ends at ray rays - 1
+    first = np.flatnonzero(~np.concatenate([[False], obs[1:] == obs[:-1]]))  # each observer's first hit
+    last = np.append(first[1:] - 1, h - 1)
+    wrap = (ray[first] == 0) & (ray[last] == rays - 1) & (label[first] != label[last])
+    wrap &= np.abs(dist[first] - dist[last]) <= jump
+    if np.count_nonzero(wrap):
+        rename = np.arange(label[-1] + 1)
+        rename[label[first[wrap]]] = label[last[wrap]]
+        label = rename[label]
+    order = np.argsort(label, kind="stable")  # each blob's hits together (a wrapped blob: rays 0.. first)
+    sorted_label = label[order]
+    starts = np.flatnonzero(np.concatenate([[True], sorted_label[1:] != sorted_label[:-1]]))
+    counts = np.diff(np.append(starts, h))
+    big = counts >= min_hits
+    if not np.count_nonzero(big):
+        return Blobs(EMPTY_ROWS, np.empty((0, 2)), EMPTY_ROWS, member, 0)
+    kept = np.repeat(big, counts)
+    order, counts = order[kept], counts[big]
+    starts = np.cumsum(counts) - counts
+    points = dist[order, None] * directions[ray[order], :2]  # sensor frame, (H', 2)
+    centre = _fit_circles(points, counts, starts, radius, FIT_ITERATIONS)
+    gap = points - np.repeat(centre, counts, axis=0)
+    misfit = np.maximum.reduceat(np.abs(np.hypot(gap[:, 0], gap[:, 1]) - radius), starts)
+    good = misfit <= tolerance  # False for NaN too
+    rejected = int(good.size - np.count_nonzero(good))
+    owner = obs[order[starts]]
+    head = np.minimum.reduceat(order, starts)  # each blob's lowest ray (a blob through ray 0: ray 0)
+    rows = np.flatnonzero(good)
+    rows = rows[np.lexsort((head[rows], owner[rows]))]
+    blob_of = np.full(good.size, -1, dtype=np.int64)
+    blob_of[rows] = np.arange(rows.size)
+    member[order] = np.repeat(blob_of, counts)
+    return Blobs(owner[rows], centre[rows], counts[rows], member, rejected)

@@ -5,6 +5,11 @@ time (the sensor suite's period, ``sim/sensors/suite.py``) the sensor returns, f
 sight is clear and within range,
 ``z = [|Δ|, atan2(Δy, Δx)] + ν`` with ``Δ = p_target - p_observer`` in the world frame and
 ``ν ~ N(0, diag(σ_ρ², σ_θ²))``, the azimuth wrapped to [-π, π). Everything is vectorised over pairs.
+
+With ``association="gated"`` the same measurements are delivered without saying whom they are of
+(``target = -1``, each numbered in ``tag``): the estimator associates them (``estimator/association.py``),
+and what each really was is kept aside in :attr:`RangeAzimuthSensor.truth_log` for scoring after the run
+(``sim/sensors/association_score.py``), never read by the estimator.
 """
 
 from __future__ import annotations
@@ -16,6 +21,9 @@ from numpy.typing import NDArray
 
 from estimator.measurements import RangeAzimuth
 from estimator.models import wrap_angle
+from sim.sensors.association_score import TruthLog
+
+ASSOCIATIONS = ("oracle", "gated")  # who labels a return: the sensor (the simulator's knowledge), or the estimator
 
 
 def segment_blocked(
@@ -64,6 +72,16 @@ class RangeAzimuthSensor:
         Size of an injected range outlier [m].
     outlier_start_step : int
         First step at which outliers are injected.
+    association : {"oracle", "gated"}
+        ``"oracle"``: each measurement names its target; ``"gated"``: ``target = -1``, the truth kept in
+        ``truth_log`` (module docstring).
+
+    Attributes
+    ----------
+    truth_log : TruthLog or None
+        With ``association="gated"``, what each delivered measurement was (the simulator's, for scoring).
+    last_truth : (M,) int or None
+        The true target rows of the last batch (gated).
     """
 
     def __init__(
@@ -78,7 +96,13 @@ class RangeAzimuthSensor:
         outlier_fraction: float,
         outlier_range: float,
         outlier_start_step: int,
+        association: str = "oracle",
     ) -> None:
+        if association not in ASSOCIATIONS:
+            raise ValueError(f"association: expected one of {', '.join(ASSOCIATIONS)}, got {association!r}")
+        self.association = association
+        self.truth_log = TruthLog() if association == "gated" else None
+        self.last_truth: NDArray[np.int64] | None = None
         pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
         self.observer, self.target = pairs[:, 0].copy(), pairs[:, 1].copy()
         self.std = np.array([range_std, azimuth_std], dtype=np.float64)
@@ -130,7 +154,12 @@ class RangeAzimuthSensor:
         if self.outlier_fraction > 0 and k >= self.outlier_start_step:
             z[:, 0] += self.outlier_range * (self._rng.random(z.shape[0]) < self.outlier_fraction)
         z[:, 1] = wrap_angle(z[:, 1])
-        return RangeAzimuth(self.observer[visible], self.target[visible], z[visible])
+        if self.truth_log is None:
+            return RangeAzimuth(self.observer[visible], self.target[visible], z[visible])
+        observer, truth = self.observer[visible], self.target[visible]
+        tag = self.truth_log.issue(k, observer, truth, np.ones(truth.size, dtype=bool))  # only graph pairs
+        self.last_truth = truth
+        return RangeAzimuth(observer, np.full(truth.size, -1, dtype=np.int64), z[visible], tag=tag)
 
     def world_hits(self) -> NDArray[np.float32]:
         raise RuntimeError("the range/azimuth sensor casts no rays")

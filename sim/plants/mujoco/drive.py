@@ -24,6 +24,22 @@ have at its measured heading, ``[v; b ω] = R(θ)ᵀ ṗ_des``, are reached by t
 correction is added to the wheel accelerations). Without that anchor the wheels' lag in turning (the servo
 time constant ``τ = J_eff / k_v``, about 7 ms) would leave a heading offset that rotates the realised
 velocity for good; with it the point follows ``∫∫ a`` delayed by about τ.
+
+**The heading the drive steers with is the robot's belief, not the physics' yaw** (issue 26). At the start of
+every control step the plant hands the drive each robot's belief ``θ̂`` (the estimator's heading, or this
+step's compass reading, ``sim/sensors/compass.py``: :meth:`DiffDriveDrive.begin_step`); between the drive's
+ticks of that step the belief is propagated with the robot's gyro, by the trapezoidal rule on the readings at
+consecutive ticks, ``θ̂ ← θ̂ + (h/2)(ω_gyro,prev + ω_gyro,now)`` (:meth:`DiffDriveDrive.heading_for_tick`, and
+the compiled ``drive_kernel.physics_tick``, the same bits). The drive's other inputs are the wheel encoders
+(wheel speeds) and its own state (``ṗ_des`` and the wheel servos' setpoints, which it commands); nothing of
+the physics' pose or velocity reaches the law.
+
+A belief error ``Δ = θ̂ - θ`` makes the drive resolve ``a`` (and ``ṗ_des``) along ``e1(θ + Δ)``, ``e2(θ + Δ)``
+while the wheels act along the true ``e1(θ)``, ``e2(θ)``: the point realises
+
+    p̈ = [e1(θ) e2(θ)] [e1(θ+Δ) e2(θ+Δ)]ᵀ a = R(θ) R(θ+Δ)ᵀ a = R(-Δ) a,
+
+and its velocity settles on ``R(-Δ) ṗ_des``: commands rotated by -Δ (``tests/test_drive_heading.py``).
 """
 
 from __future__ import annotations
@@ -36,6 +52,11 @@ from numpy.typing import NDArray
 from estimator.diffdrive import SIDES, DiffDriveGeometry, body_rates, to_body, wheel_speeds
 from estimator.models import wrap_angle
 from sim.plants.mujoco import compiled as compiled_kernels
+from sim.plants.protocol import check_heading
+
+# where ``drive_kernel.physics_tick`` takes a tick's heading from: the heading sensor's exact yaw; the belief
+# as it stands; the belief propagated one tick on with the gyros (DiffDriveDrive.heading_for_tick)
+HEADING_EXACT, HEADING_BELIEF, HEADING_PROPAGATE = 0, 1, 2
 
 
 def lookahead_rates(
@@ -157,6 +178,12 @@ class DiffDriveDrive:
     last_torque_limited : (N,) bool
         Which robots the torque limit cut at the last tick; the read-only ``no_cut`` (all False) itself
         when none.
+    belief : (N,) float, [rad]
+        The heading the drive steers with at the current tick: the step's belief (:meth:`begin_step`)
+        propagated with the gyro (module docstring). NaN until the first :meth:`begin_step` with a heading.
+    exact_heading : bool
+        Whether this step reads the heading sensor's exact yaw at every tick instead (``begin_step(None)``:
+        the full-state reference and tests of the plant alone).
     """
 
     def __init__(
@@ -187,6 +214,13 @@ class DiffDriveDrive:
         self._half_rw = 0.5 * geometry.wheel_radius
         self.compiled = compiled_kernels.ENABLED if compiled is None else bool(compiled)
         self._band = np.ascontiguousarray(np.broadcast_to(np.asarray(torque_band, dtype=np.float64), (n, 2)))
+        # the heading belief (module docstring): propagated to tick `_belief_tick` of the step; `_tick_in_step`
+        # ticks of the step are done
+        self.belief = np.full(n, np.nan)
+        self._yaw_prev = np.zeros(n)
+        self._half_h = 0.5 * self.control_dt
+        self.exact_heading = True
+        self._tick_in_step = self._belief_tick = 0
         if self.compiled:  # compile (or load from the cache) now rather than in the loop's first tick
             from sim.plants.mujoco import drive_kernel
 
@@ -228,43 +262,88 @@ class DiffDriveDrive:
             )  # fmt: skip
             if cut >= 0:
                 self.last_torque_limited = torque if cut else self.no_cut
+                self._tick_in_step += 1
                 return accel
-        return self._tick_numpy(a, heading, setpoints, wheel_speeds_now)
+        accel = self._tick_numpy(a, heading, setpoints, wheel_speeds_now)
+        self._tick_in_step += 1
+        return accel
+
+    def begin_step(self, heading: NDArray[np.float64] | None, yaw_rate: NDArray[np.float64] | None = None) -> None:
+        """Start a control step with each robot's heading belief (module docstring).
+
+        Parameters
+        ----------
+        heading : (N,) float or None, [rad]
+            The robots' heading belief now (finite), which the following ticks propagate with the gyro; None:
+            the ticks of this step read the heading sensor's exact yaw instead (:attr:`exact_heading`).
+        yaw_rate : (N,) float, [rad/s]
+            The gyros' yaw rates now (needed with a heading): the first reading the propagation averages.
+        """
+        self._tick_in_step = self._belief_tick = 0
+        self.exact_heading = heading is None
+        if heading is None:
+            return
+        self.belief[:] = check_heading(heading, self.belief.shape[0])
+        self._yaw_prev[:] = yaw_rate
+
+    def heading_for_tick(self, physics: Any) -> NDArray[np.float64]:
+        """(N,) the heading [rad] this tick steers with: the belief propagated to it with ``physics``' gyros
+        (``Physics.yaw_rates``, read once per tick), or in an :attr:`exact_heading` step the heading sensor's
+        yaw (``Physics.headings``)."""
+        if self.exact_heading:
+            return physics.headings()
+        if self._belief_tick < self._tick_in_step:  # one tick on: the trapezoid over it
+            now = physics.yaw_rates()
+            self.belief += self._half_h * (self._yaw_prev + now)
+            self._yaw_prev[:] = now
+            self._belief_tick = self._tick_in_step
+        return self.belief
 
     def tick_physics(self, a: NDArray[np.float64], physics: Any) -> bool:
-        """:meth:`tick` on ``physics`` (a diffdrive ``Physics``): headings, setpoints and wheel speeds read from
-        its arrays and the wheel accelerations written to its controls, in one compiled call
-        (``drive_kernel.physics_tick``, the same bits as reading them, :meth:`tick` and ``set_controls``).
+        """:meth:`tick` on ``physics`` (a diffdrive ``Physics``): the heading (:meth:`heading_for_tick`: the
+        belief propagated with the gyros, or the exact yaw), setpoints and wheel speeds read from its arrays and
+        the wheel accelerations written to its controls, in one compiled call (``drive_kernel.physics_tick``,
+        the same bits as :meth:`heading_for_tick`, reading them, :meth:`tick` and ``set_controls``).
 
-        Returns False, having changed nothing, when the drive is not compiled, numpy's trigonometry is not the
-        C library's here (``compiled.numpy_math_is_libm``) or a wheel speed target is beyond the limit: the
-        caller then takes the tick the long way.
+        Returns False when the drive is not compiled or numpy's trigonometry is not the C library's here
+        (``compiled.numpy_math_is_libm``), having changed nothing, or when a wheel speed target is beyond the
+        limit, having changed nothing but the belief's propagation to this tick (which
+        :meth:`heading_for_tick` then returns as it is): the caller then takes the tick the long way.
         """
         if not self.compiled or not compiled_kernels.numpy_math_is_libm():
             return False
-        sd, left, right, act, setpoint_col, speed_col, ctrl, ctrl_col = physics.drive_layout()
+        sd, left, right, gyro_col, act, setpoint_col, speed_col, ctrl, ctrl_col = physics.drive_layout()
         n, g = self.pdot_des.shape[0], self.geometry
         torque = np.empty(n, dtype=bool)
         scratch = self._scratch
+        if self.exact_heading:
+            mode = HEADING_EXACT
+        elif self._belief_tick < self._tick_in_step:
+            mode = HEADING_PROPAGATE
+        else:
+            mode = HEADING_BELIEF
         cut = self._physics_kernel(
-            sd, left, right, act, setpoint_col, speed_col, ctrl, ctrl_col, self.pdot_des,
-            np.asarray(a, dtype=np.float64), self._band, self._rw, self._half_track, self._half_rw, g.track,
-            g.lookahead, self.control_dt, g.max_wheel_speed, scratch[0], scratch[1], scratch[2], scratch[3],
-            scratch[4], torque, self.torque_saturated_ticks,
+            sd, left, right, gyro_col, mode, self.belief, self._yaw_prev, self._half_h, act, setpoint_col,
+            speed_col, ctrl, ctrl_col, self.pdot_des, np.asarray(a, dtype=np.float64), self._band, self._rw,
+            self._half_track, self._half_rw, g.track, g.lookahead, self.control_dt, g.max_wheel_speed, scratch[0],
+            scratch[1], scratch[2], scratch[3], scratch[4], torque, self.torque_saturated_ticks,
         )  # fmt: skip
+        self._belief_tick = self._tick_in_step
         if cut < 0:
             return False
         self.last_torque_limited = torque if cut else self.no_cut
+        self._tick_in_step += 1
         return True
 
     def prepare(self, physics: Any) -> None:
         """Compile (or load from the cache) :meth:`tick_physics` for ``physics``' array types now, on copies,
         rather than in the loop's first tick."""
         if self.compiled and compiled_kernels.numpy_math_is_libm():
-            layout = [np.copy(x) for x in physics.drive_layout()]
+            sd, left, right, gyro_col, *rest = [np.copy(x) for x in physics.drive_layout()]
             n = self.pdot_des.shape[0]
-            self._physics_kernel(*layout, self.pdot_des.copy(), np.zeros((n, 2)), self._band, 1.0, 1.0, 1.0, 1.0,
-                                 1.0, 1.0, 1.0, *(np.empty_like(x) for x in self._scratch), np.empty(n, dtype=bool),
+            self._physics_kernel(sd, left, right, gyro_col, HEADING_EXACT, np.zeros(n), np.zeros(n), 1.0,
+                                 *rest, self.pdot_des.copy(), np.zeros((n, 2)), self._band, 1.0, 1.0, 1.0, 1.0, 1.0,
+                                 1.0, 1.0, *(np.empty_like(x) for x in self._scratch), np.empty(n, dtype=bool),
                                  np.zeros(n, dtype=np.int64))  # fmt: skip
 
     def _tick_numpy(

@@ -8,8 +8,10 @@ tick at the wheel speed limit), so the results are the same bits: numba compiles
 operations numpy performs (no fast-math, no fused multiply-add) and the cosines and sines of the headings
 are numpy's, passed in (``DiffDriveDrive(compiled=False)`` ticks in numpy; ``tests/test_golden.py`` pins
 the paper10_mujoco run, which ticks through both paths). :func:`physics_tick` wraps it with the reads and
-the write around it (headings, wheel setpoints and speeds from MjData, the controls into it), which were
-another dozen calls per tick; its headings' arctan2, cosines and sines are the C library's.
+the write around it (the tick's heading, wheel setpoints and speeds from MjData, the controls into it), which
+were another dozen calls per tick; its arctan2, cosines and sines are the C library's. The tick's heading is
+the robot's belief propagated with its gyro (``DiffDriveDrive.heading_for_tick``'s trapezoid, the same
+arithmetic), or in an exact-heading step the heading sensor's yaw from its quaternion.
 
 Compiled on first use and cached next to this file (or in the user's cache folder); where neither can be
 written, each process compiles it again (about a second).
@@ -102,27 +104,42 @@ def heading_arguments(sensordata, left, right, y, x):
 
 
 @_jit
-def physics_tick(sensordata, left, right, act, setpoint_col, speed_col, ctrl, ctrl_col, pdot, a, band, rw,
-                 half_track, half_rw, track, b, h, max_speed, c, s, setpoints, speeds, accel, torque,
-                 torque_ticks):  # fmt: skip
+def physics_tick(sensordata, left, right, gyro_col, mode, belief, yaw_prev, half_h, act, setpoint_col, speed_col,
+                 ctrl, ctrl_col, pdot, a, band, rw, half_track, half_rw, track, b, h, max_speed, c, s, setpoints,
+                 speeds, accel, torque, torque_ticks):  # fmt: skip
     """One drive tick read from and written to the physics' arrays: what ``MujocoPlant.step`` does per tick
-    with ``Physics.headings``, ``wheel_setpoints``, ``wheel_speeds``, :func:`tick` and ``set_controls``.
+    with ``DiffDriveDrive.heading_for_tick``, ``Physics.wheel_setpoints``, ``wheel_speeds``, :func:`tick` and
+    ``set_controls``.
 
-    ``sensordata``, ``act`` and ``ctrl`` are MjData's arrays; ``left``, ``right`` (4, N) as in
-    :func:`heading_arguments`; ``setpoint_col``, ``speed_col`` and ``ctrl_col`` (N, 2) the activation,
-    sensordata and actuator columns of each robot's (left, right) wheel. ``c``, ``s`` (N,) and ``setpoints``,
-    ``speeds`` (N, 2) are scratch; the rest as :func:`tick`. The heading is ``arctan2`` of the quaternion
-    arguments, and it, its cosine and its sine are the C library's: numpy's where numpy does not bring its own
-    SIMD versions, which ``DiffDriveDrive.tick_physics`` checks before it calls this
-    (``compiled.numpy_math_is_libm``).
+    ``sensordata``, ``act`` and ``ctrl`` are MjData's arrays; ``setpoint_col``, ``speed_col`` and ``ctrl_col``
+    (N, 2) the activation, sensordata and actuator columns of each robot's (left, right) wheel. The tick's
+    heading, by ``mode`` (``drive.HEADING_EXACT``, ``HEADING_BELIEF``, ``HEADING_PROPAGATE``):
 
-    Returns :func:`tick`'s value; at -1 (the wheel speed limit) nothing but scratch has been written, so the
-    numpy path can take the tick.
+    - 0, exact: the heading sensor's yaw, ``arctan2`` of the quaternion arguments (``left``, ``right`` (4, N)
+      as in :func:`heading_arguments`); ``belief``, ``yaw_prev`` are not read;
+    - 1, belief: ``belief`` (N,) as it is;
+    - 2, propagate: ``belief += half_h * (yaw_prev + ω)``, ``yaw_prev = ω``, in place, with ``ω`` the gyros'
+      yaw rates (sensordata columns ``gyro_col`` (N,)).
+
+    The heading, its cosine and its sine are the C library's: numpy's where numpy does not bring its own SIMD
+    versions, which ``DiffDriveDrive.tick_physics`` checks before it calls this (``compiled.numpy_math_is_libm``).
+    ``c``, ``s`` (N,) and ``setpoints``, ``speeds`` (N, 2) are scratch; the rest as :func:`tick`.
+
+    Returns :func:`tick`'s value; at -1 (the wheel speed limit) nothing but scratch and the propagation of
+    mode 2 has been written, so the numpy path can take the tick.
     """
     n = pdot.shape[0]
-    heading_arguments(sensordata, left, right, s, c)
+    if mode == 0:
+        heading_arguments(sensordata, left, right, s, c)
     for i in range(n):
-        heading = np.arctan2(s[i], c[i])
+        if mode == 0:
+            heading = np.arctan2(s[i], c[i])
+        else:
+            if mode == 2:
+                w = sensordata[gyro_col[i]]
+                belief[i] = belief[i] + half_h * (yaw_prev[i] + w)
+                yaw_prev[i] = w
+            heading = belief[i]
         c[i] = np.cos(heading)
         s[i] = np.sin(heading)
         for j in range(2):

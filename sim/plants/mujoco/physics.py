@@ -97,6 +97,7 @@ class Physics:
 
             self._heading_kernel = drive_kernel.heading_arguments
         self._gyro = sensor_columns(("gyro",))  # (N, 3) body frame
+        self._gyro_z = self._gyro[:, 2].copy()  # (N,) the yaw rates' columns
         self._cp_pos = sensor_columns(("control_point_pos",))  # (N, 3)
         self._cp_vel = sensor_columns(("control_point_vel",))  # (N, 3) world frame
         self.geom_robot = np.full(model.ngeom, -1, dtype=np.int64)
@@ -215,7 +216,7 @@ class Physics:
 
     def yaw_rates(self) -> NDArray[np.float64]:
         """Body-frame z angular velocity from each gyro (N,) [rad/s]."""
-        return self._sensordata[self._gyro[:, 2]]
+        return self._sensordata[self._gyro_z]
 
     def robot_pose(self, i: int) -> NDArray[np.float64]:
         """(x, y, θ) [m, m, rad] of robot row ``i``'s control point and heading."""
@@ -245,12 +246,12 @@ class Physics:
         return self._act[self._wheel_setpoint]
 
     def drive_layout(self) -> tuple[NDArray[Any], ...]:
-        """Where a compiled drive tick reads and writes (``drive_kernel.physics_tick``): sensordata and the
-        heading quaternions' (4, N) columns as ``headings`` multiplies them, the activations and the wheel
-        setpoints' (N, 2) columns, the wheel speeds' sensordata columns, the controls and the wheel actuators'
-        (N, 2) columns; diffdrive only."""
-        return (self._sensordata, self._heading_left, self._heading_right, self._act, self._wheel_setpoint,
-                self._wheel_speed, self._ctrl, self.actuators)  # fmt: skip
+        """Where a compiled drive tick reads and writes (``drive_kernel.physics_tick``): sensordata, the
+        heading quaternions' (4, N) columns as ``headings`` multiplies them and the gyros' yaw-rate (N,)
+        columns (``yaw_rates``), the activations and the wheel setpoints' (N, 2) columns, the wheel speeds'
+        sensordata columns, the controls and the wheel actuators' (N, 2) columns; diffdrive only."""
+        return (self._sensordata, self._heading_left, self._heading_right, self._gyro_z, self._act,
+                self._wheel_setpoint, self._wheel_speed, self._ctrl, self.actuators)  # fmt: skip
 
     def set_wheel_setpoints(self, setpoints: NDArray[np.float64]) -> None:
         """Overwrite the wheel servos' speed setpoints (N, 2) [rad/s]; diffdrive only."""

@@ -20,6 +20,19 @@ plant) is held over the whole ``dt``. The stepping is split (``mj_step2`` ... ``
 positions, sensors and kinematics read at a tick are those of the current state (after a plain ``mj_step``
 they lag one physics step); the result is bitwise that of ``mj_step``.
 
+**What the drive knows** (issue 26): what a robot could know, never the physics' pose or velocity.
+``step(u, heading)`` hands in each robot's heading *belief* at the step's start (the episode loop: the
+estimator's heading where it keeps one, else this step's compass reading). The diffdrive drive steers with it,
+propagated between its ticks with the robot's gyro (``Physics.yaw_rates``, trapezoidal rule), and takes its
+wheel-speed feedback from the wheel encoders; the wheel servos' setpoints are its own state
+(``sim/plants/mujoco/drive.py``). The omni drive compensates its slides' damping at the velocity of its own
+model, ``v̂ ← v̂ + h â`` from the known initial velocity, with ``â`` the commanded acceleration (the drive's
+internal reference) or, on a tick where a push limit scaled the force down, the acceleration ``(F - c v̂) / m``
+that force gives the model; any velocity error then decays with the slides' own time constant ``m / c``. The
+omni's pushes act along world-fixed slides and its yaw is servo-held, so it needs no heading. ``step(u)``
+without a belief (the full-state reference ``truth``, and tests of the plant alone) makes the diffdrive drive
+read the heading sensor's exact yaw at every tick, as before issue 26; ``heading_required`` refuses it.
+
 Only ``sim/plants/mujoco/`` and ``sim/sensors/lidar.py`` import ``mujoco`` (DESIGN.md section 1).
 """
 
@@ -36,7 +49,7 @@ from sim.plants.mujoco.config import PlantConfig
 from sim.plants.mujoco.drive import DiffDriveDrive, Odometry
 from sim.plants.mujoco.physics import Physics
 from sim.plants.mujoco.scene import compose_scene
-from sim.plants.protocol import check_initial_state
+from sim.plants.protocol import check_heading, check_initial_state
 
 SETTLE_TIME = 0.1  # [s] simulated at construction so the wheels are seated on the floor at t = 0
 
@@ -91,6 +104,10 @@ class MujocoPlant:
         Agent ids (name prefixes ``agent<id>/``); 1..N when None.
     rgba : (N, 4) float, optional
         Chassis colours (the build colours robots by role, as the map does); the model's when None.
+    heading_required : bool
+        Refuse ``step(u)`` without a heading belief (what an episode's build should ask for whenever its
+        estimator works from sensor readings: a loop that forgets the belief then fails loudly); False: such a
+        step reads the exact yaw (:meth:`step`).
 
     Attributes
     ----------
@@ -109,6 +126,10 @@ class MujocoPlant:
         Drive ticks at which a robot's actuators were at their force limit (omni: the commanded planar
         force was scaled down to a push limit; diffdrive: a wheel speed setpoint was pulled back to what the
         servo's torque limit can reach).
+    omni_velocity : (N, 2) float or None, [m/s]
+        omni only: the robots' model of their planar velocities, which the damping compensation uses.
+    exact_heading_steps : int
+        diffdrive: steps taken without a heading belief, on the exact yaw (:meth:`step`).
     """
 
     kind = "mujoco"
@@ -123,8 +144,11 @@ class MujocoPlant:
         config: PlantConfig,
         ids: NDArray[np.int64] | None = None,
         rgba: Sequence[Sequence[float]] | None = None,
+        heading_required: bool = False,
     ) -> None:
         r0, v0 = check_initial_state(r0, v0, dt, process_accel_std)
+        self.heading_required = bool(heading_required)
+        self.exact_heading_steps = 0
         n = r0.shape[0]
         robot = config.robot
         self.dt = float(dt)
@@ -180,6 +204,8 @@ class MujocoPlant:
             d.qvel[p._planar_dof] = p.planar_forces_to_joints(v0)  # the same rotation takes velocities
             self._omni_ctrl = np.zeros((n, 3))  # force_x, force_y [N]; yaw 0: the attachment heading
             p.set_controls(self._omni_ctrl)
+        # omni: the robot's model of its planar velocity, from the known v0 (module docstring)
+        self.omni_velocity: NDArray[np.float64] | None = None if self.robot == "diffdrive" else v0.copy()
         p.forward()
         if not np.any(speed > 0):
             # seat the wheels (free bodies start touching the floor, not pressed into it)
@@ -198,20 +224,38 @@ class MujocoPlant:
     def n_robots(self) -> int:
         return self.physics.n_robots
 
-    def step(self, u: NDArray[np.float64]) -> None:
-        """Advance one sample time ``dt`` with commanded control-point accelerations ``u`` (N, 2) [m/s²]."""
+    def step(self, u: NDArray[np.float64], heading: NDArray[np.float64] | None = None) -> None:
+        """Advance one sample time ``dt`` with commanded control-point accelerations ``u`` (N, 2) [m/s²].
+
+        ``heading`` (N,) [rad] is each robot's heading belief now (module docstring, *What the drive
+        knows*): the diffdrive drive steers with it, propagated with the gyros between its ticks; the omni
+        drive needs none (its pushes are along world-fixed slides), but a given one must be (N,) and finite.
+        None (allowed unless ``heading_required``): the diffdrive drive reads the heading sensor's exact yaw
+        at every tick, for the full-state reference (``truth``) and tests of the plant alone; such diffdrive
+        steps are counted in ``stats()["exact_heading_steps"]``.
+        """
         u = np.asarray(u, dtype=np.float64)
         if u.shape != self.r.shape:
             raise ValueError(f"u: expected {self.r.shape}, got {u.shape}")
+        p, sub, drive = self.physics, self.rates.physics_per_tick, self.drive
+        if heading is None and self.heading_required:
+            raise ValueError(
+                "MujocoPlant.step: heading= is required (this plant was built with heading_required=True): pass "
+                "each robot's heading belief, the estimator's or the compass reading"
+            )
+        if drive is not None:
+            drive.begin_step(heading, None if heading is None else p.yaw_rates())
+            self.exact_heading_steps += heading is None
+        elif heading is not None:
+            check_heading(heading, self.n_robots)  # the omni drive needs none, but a wrong one is an error
         if self.process_accel_std > 0:
             u = u + self._rng.normal(0.0, self.process_accel_std, u.shape)
-        p, sub, drive = self.physics, self.rates.physics_per_tick, self.drive
         halted = self._halted if np.count_nonzero(self._halted) else None
         for _ in range(self.rates.ticks_per_step):
             if drive is not None:
                 # compiled on the physics' arrays, or the long way (the speed limit, halted robots, numpy)
                 if halted is not None or not drive.tick_physics(u, p):
-                    ctrl = drive.tick(u, p.headings(), p.wheel_setpoints(), p.wheel_speeds())
+                    ctrl = drive.tick(u, drive.heading_for_tick(p), p.wheel_setpoints(), p.wheel_speeds())
                     if halted is not None:  # a failed robot's wheels are locked: servos held at zero speed
                         ctrl = np.where(halted[:, None], 0.0, ctrl)
                         p.set_wheel_setpoints(np.where(halted[:, None], 0.0, p.wheel_setpoints()))
@@ -220,15 +264,7 @@ class MujocoPlant:
                 if drive.last_torque_limited is not drive.no_cut:
                     self.force_saturated_ticks += drive.last_torque_limited
             else:
-                # omni: F = m u plus what the planar joints' damping takes away, along the slide axes; a
-                # failed base brakes (the force that stops it within a tick, within the push limits)
-                a = u if halted is None else np.where(halted[:, None], -p.planar_velocities() / self._tick_s, u)
-                force = p.planar_forces_to_joints(p.mass[:, None] * a + p.planar_damping * p.planar_velocities())
-                # beyond the push limits, scale the force (its direction is the command's)
-                over = np.max(np.abs(force) / p.ctrl_limit[:, :2], axis=1)
-                self.force_saturated_ticks += over > 1.0
-                self._omni_ctrl[:, :2] = force / np.maximum(over, 1.0)[:, None]
-                p.set_controls(self._omni_ctrl)
+                self._omni_tick(u, halted)
             p.advance(sub)
         self._ticks += self.rates.ticks_per_step
         if self.odometry is not None:
@@ -236,6 +272,25 @@ class MujocoPlant:
             self.odometry.update(p.wheel_angles(), p.headings())
         self.r = p.control_points()  # fancy indexing: new arrays
         self.v = p.control_point_velocities()
+
+    def _omni_tick(self, u: NDArray[np.float64], halted: NDArray[np.bool_] | None) -> None:
+        """One omni drive tick: ``F = m a`` plus what the planar joints' damping takes away at the velocity
+        the robot's model gives (``omni_velocity``, module docstring), along the slide axes; a failed base
+        brakes (the force that stops the model within a tick, within the push limits)."""
+        p, h, v = self.physics, self._tick_s, self.omni_velocity
+        a = u if halted is None else np.where(halted[:, None], -v / h, u)
+        world = p.mass[:, None] * a + p.planar_damping * v
+        force = p.planar_forces_to_joints(world)
+        # beyond the push limits, scale the force (its direction is the command's)
+        over = np.max(np.abs(force) / p.ctrl_limit[:, :2], axis=1)
+        cut = over > 1.0
+        self.force_saturated_ticks += cut
+        scale = np.maximum(over, 1.0)
+        self._omni_ctrl[:, :2] = force / scale[:, None]
+        p.set_controls(self._omni_ctrl)
+        if np.count_nonzero(cut):  # the model's acceleration under the force it applies: m v̇ = F - c v
+            a = np.where(cut[:, None], (world / scale[:, None] - p.planar_damping * v) / p.mass[:, None], a)
+        self.omni_velocity = v + h * a
 
     def halt(self, rows: NDArray[np.int64]) -> None:
         """Fail the robots of ``rows`` (``[faults]`` mode ``"stop"``): diffdrive wheels lock, omni bases brake."""
@@ -246,7 +301,8 @@ class MujocoPlant:
 
         Fractions are of drive ticks, lists in id order: ``force_saturation_fraction`` (a force or torque
         limit cut the commanded motion) and, for diffdrive, ``speed_saturation_fraction`` (the wheel speed
-        limit did). ``mujoco_warnings``: non-zero warning counters by name.
+        limit did). ``mujoco_warnings``: non-zero warning counters by name. ``exact_heading_steps``, when
+        any: steps taken without a heading belief (the diffdrive drive read the exact yaw).
         """
         ticks = max(self._ticks, 1)
         out: dict[str, Any] = {
@@ -257,4 +313,6 @@ class MujocoPlant:
         }
         if self.drive is not None:
             out["speed_saturation_fraction"] = (self.drive.speed_saturated_ticks / ticks).tolist()
+        if self.exact_heading_steps:
+            out["exact_heading_steps"] = self.exact_heading_steps
         return out
