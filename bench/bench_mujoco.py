@@ -34,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 from sim.compose import Setup  # noqa: E402
 from sim.plants.mujoco.plant import MujocoPlant  # noqa: E402
 from sim.scenario import PlantConfig, load_scenario  # noqa: E402
+from sim.sensors.compass import Compass  # noqa: E402
 from sim.sensors.lidar import LidarSensor  # noqa: E402
 from sim.sensors.lidar_detection import detect_robots  # noqa: E402
 from sim.sensors.lidar_rays import Lidar  # noqa: E402
@@ -53,7 +54,8 @@ def lidar_sensor(plant: MujocoPlant) -> LidarSensor:
     return LidarSensor(
         plant.physics, PAIRS, range_std=0.03, azimuth_std=0.01, rng=np.random.default_rng(1), rays=RAYS,
         max_range=MAX_RANGE, min_hits=LIDAR.lidar_min_hits, all_detections=LIDAR.all_detections,
-        compass_std=LIDAR.compass_std, frame="world",
+        compass=Compass(plant.physics, LIDAR.compass_std, np.random.default_rng(2)), frame="world",
+        association="gated",  # the MuJoCo default: unlabelled returns, as the estimator gets them
     )  # fmt: skip
 
 
