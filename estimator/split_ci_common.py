@@ -10,7 +10,9 @@ is the step one robot runs). A target broadcasts once it has fused its own measu
 measurements of one time are fused in waves (:func:`waves`: first those of anchors, then those whose target
 is done; agents measuring each other in a cycle use what they have); an agent that measures several
 neighbours fuses them one after another (:func:`rounds`). Everything is vectorised over the agents that fuse
-at once, so a step costs O(measurements) and memory is O(agents).
+at once, so a step costs O(measurements) and memory is O(agents), but for split CI's one bit per pair of
+agents that says whose independent part each estimate carries (:class:`Holdings`, "Cycles" below: n²/8
+bytes, 3 MB at 5,000 agents; a robot would broadcast its row, n/8 bytes, with its estimate).
 
 **Split covariance intersection** (kind ``decentralized``; Julier & Uhlmann 2001, Li & Nashashibi 2013).
 An estimate's covariance is ``P = P_i + P_d``: ``P_i`` holds errors known to be independent of everybody
@@ -23,6 +25,25 @@ with ``P1 = P_d / ω + P_i`` and ``R1 = R_d / (1 - ω) + R_i``. Whatever the cor
 parts, ``P1`` and ``R1`` bound them jointly, so the result is consistent without tracking any cross-
 covariance. After the update ``P_i⁺ = (I - KH) P_i (I - KH)ᵀ + K R Kᵀ`` with R the sensor's own noise only
 (a neighbour's independent error, once fused, is shared with that neighbour) and ``P_d⁺ = P⁺ - P_i⁺``.
+
+**Cycles: an agent's own independent part coming back to it.** ``P_i`` may count as independent only of
+estimates that do not carry it. Once agent i's broadcast has been fused by j, j's estimate carries i's
+independent error of that time (``P_i`` of i propagated since), and so does every estimate that later fuses
+j's. When the measurement graph has a cycle (j measures i and i measures j, or a longer loop, possibly over
+several steps) i eventually fuses a copy that carries its own independent error; counting that error as
+independent of the copy's lets ω weigh it as new information, and i becomes overconfident. So the split
+that must change is the *observer's*, at the fusion of such a copy: **before agent i fuses a copy that may
+carry i's current independent part, i moves that part into its dependent part** (``P_d += P_i``, ``P_i = 0``;
+the sum is unchanged, the gate is not affected), and the fusion's ω then bounds the correlation as CI does.
+The errors i takes on after that (process noise, its own later sensor noise) are independent of everything
+sent before, and form the next independent part. Moving at that fusion rather than when the broadcast is
+fused elsewhere changes nothing on graphs whose information never comes back to its sender (an acyclic graph
+never moves anything), and moves what is needed where it does. Which estimates carry which agents' current
+independent parts is bookkept exactly by :class:`Holdings`: a fusion gives the observer its target's bit and
+every bit the target's copy holds, and a move clears the mover's bit in every row. The same rule bounds the
+*neighbour's* independent part: it may count as independent of the observer's prior only when that prior
+does not carry it (:meth:`Holdings.holding`; the double-integrator filters count a neighbour's whole error
+as dependent in any case, which is more conservative and needs no check).
 
 **Covariance intersection** (kind ``ci``): the same with everything counted as dependent (``P_i = 0``,
 ``R_i = 0``), the classical CI of two estimates with unknown correlation; more conservative.
@@ -81,6 +102,7 @@ def fuse(
     R_i: NDArray[np.float64],
     R_d: NDArray[np.float64],
     R_fresh: NDArray[np.float64],
+    shared: NDArray[np.bool_] | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Split-CI update of M independent agents, each with one 2-D measurement (module docstring).
 
@@ -100,6 +122,10 @@ def fuse(
         The part of ``R_i`` that is independent of every other agent's estimate too (the sensor's own
         noise): only it stays independent in the posterior. A neighbour's independent error, once fused, is
         shared with that neighbour, so it becomes dependent.
+    shared : (M,) bool, optional
+        Fusions whose target's copy may carry the agent's own current independent part
+        (:meth:`Holdings.holds`): that part joins the dependent one before the update (module docstring,
+        "Cycles"). None: none does.
 
     Returns
     -------
@@ -108,6 +134,9 @@ def fuse(
         The ω chosen; 1 (0) where the measurement (the prior) had no dependent part, an exact Kalman update.
     """
     M, n = x.shape
+    if shared is not None and shared.any():  # the agent's own independent part came back: it is dependent now
+        s = shared[:, None, None]
+        P_i, P_d = np.where(s, 0.0, P_i), np.where(s, P_d + P_i, P_d)
     prior_free = ~P_d.reshape(M, -1).any(axis=1)  # nothing dependent in the prior: ω -> 0 is exact
     meas_free = ~R_d.reshape(M, -1).any(axis=1)  # nothing dependent in the measurement: ω -> 1 is exact
     search = ~(prior_free | meas_free)
@@ -215,6 +244,115 @@ def _best_omega(P_i, P_d, H, R_i, R_d) -> NDArray[np.int64]:
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         ratio = factor * det_R1 / det_S  # det P⁺ up to a factor of the fusion's own
     return np.argmin(np.where(valid, ratio, np.inf), axis=0)
+
+
+BITS = (128 >> np.arange(8)).astype(np.uint8)  # the bit of agent b in byte b // 8 of a row (np.packbits' order)
+
+
+def _kernels():
+    """The compiled Holdings kernels (imported on first use: numba compiles or loads them then)."""
+    from estimator.double_integrator import split_ci_kernel
+
+    return split_ci_kernel
+
+
+class Holdings:
+    """Which agents' current independent parts each agent's estimate may carry (module docstring, "Cycles").
+
+    Row a of :attr:`bits` holds one bit per agent b (packed, ``np.packbits`` order): set when a's estimate may
+    carry b's current independent part, i.e. a fused, directly or through a chain of fusions, a copy of b's
+    estimate made since b last moved its independent part into its dependent part. Memory n²/8 bytes (rows
+    padded to 64-bit words, which the row-wide operations use, and a zero row for the anchors, which carry
+    nothing).
+
+    Used step by step and wave by wave: :meth:`start_step` takes a step's measurements (observers, targets),
+    :meth:`start_wave` the copies of a wave's targets (made at its start: a copy carries what its sender's
+    row says and its sender's own current part), then each round asks :meth:`holds` (and :meth:`holding`)
+    of some of the measurements and records what it fused with :meth:`fused`. Within a wave a copy's bits of
+    an agent that has moved since the copy was made (:attr:`moved`) are of an older independent part, which is
+    dependent now, and are not passed on. Everything is vectorised over the measurements of a wave or round,
+    a few numpy calls each where nothing moves; with ``compiled``, :meth:`start_wave` and :meth:`fused` run the
+    kernels of ``estimator/double_integrator/split_ci_kernel.py`` instead (one call each, the same bits:
+    ``tests/test_split_ci_cycles.py``): numpy's per-call overhead made the bookkeeping add 13-28% to a
+    double-integrator filter step at 10-1,000 followers, the kernels 4-10%.
+    """
+
+    def __init__(self, n: int, compiled: bool = False) -> None:
+        self.n = int(n)
+        self.compiled = bool(compiled)
+        self._words = np.zeros((self.n + 1, (self.n + 63) // 64), dtype=np.uint64)  # row n: anchors
+        self.bits = self._words.view(np.uint8)  # the same memory, byte b // 8 holding agent b's bit
+        self.moved = np.zeros(self.n, dtype=bool)  # moved their independent part since the wave's copies were made
+        self._any_moved = False
+        self.start_step(np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64))
+
+    def start_step(self, observers: NDArray[np.int64], targets: NDArray[np.int64]) -> None:
+        """A step's measurements: ``observers`` (M,) measure ``targets`` (M,; ``-1``: an anchor)."""
+        self._observers, self._raw_targets = observers, targets
+        self._rows = np.zeros((observers.size, self._words.shape[1]), dtype=np.uint64)
+        self._carried = np.zeros(observers.size, dtype=bool)
+        if not self.compiled:  # the kernels work these out themselves
+            anchor = targets < 0
+            self._targets = np.where(anchor, self.n, targets)  # anchors: the zero row
+            self._tgt_byte = np.where(anchor, 0, targets >> 3)
+            self._tgt_bit = np.where(anchor, 0, BITS[targets & 7]).astype(np.uint8)
+
+    def start_wave(self, wave: NDArray[np.int64]) -> None:
+        """The copies of the targets of the step's measurements ``wave``, made now."""
+        if self._any_moved:
+            self.moved[:] = False
+            self._any_moved = False
+        if self.compiled:
+            _kernels().holdings_wave(self.bits, self._observers, self._raw_targets, wave, self._rows.view(np.uint8),
+                                     self._carried)  # fmt: skip
+            return
+        rows, m, o = self._words[self._targets[wave]], np.arange(wave.size), self._observers[wave]
+        row_bytes = rows.view(np.uint8)
+        row_bytes[m, self._tgt_byte[wave]] |= self._tgt_bit[wave]  # a copy carries its sender's own current part
+        self._rows[wave] = rows
+        self._carried[wave] = (row_bytes[m, o >> 3] & BITS[o & 7]) != 0
+
+    def holds(self, members: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """Whether the copy of each of the measurements ``members`` (of the current wave) may carry its
+        observer's current independent part (an observer that has moved it since the copy was made has a new
+        one, which no copy carries)."""
+        carried = self._carried[members]
+        return carried & ~self.moved[self._observers[members]] if self._any_moved else carried
+
+    def holding(self, members: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """Whether each observer's estimate (now) may carry the independent part of its target's copy: the
+        target's current one, or, if the target moved since the copy was made, the copy's older one (which the
+        observer may have fused: counted as carried). Nobody carries an anchor's."""
+        t = self._raw_targets[members]
+        robot = t >= 0
+        carried = robot & ((self.bits[self._observers[members], np.where(robot, t >> 3, 0)] & BITS[t & 7]) != 0)
+        if self._any_moved:
+            carried |= robot & self.moved[t]
+        return carried
+
+    def fused(self, members: NDArray[np.int64], accept: NDArray[np.bool_], shared: NDArray[np.bool_]) -> int:
+        """Record a round of fusions (observers distinct): of the measurements ``members`` (of the current
+        wave), those ``accept`` flags were fused, after the observers of those also flagged ``shared`` moved
+        their independent parts (:meth:`holds`). Returns the number of moves."""
+        if self.compiled:
+            moves = _kernels().holdings_fused(self.bits, self._rows.view(np.uint8), self._observers, members, accept,
+                                              shared, self.moved, self._any_moved)  # fmt: skip
+            self._any_moved = self._any_moved or moves > 0
+            return int(moves)
+        members, moved = members[accept], shared[accept]
+        o, rows = self._observers[members], self._rows[members]
+        if moved.any():
+            movers = o[moved]
+            self.moved[movers] = self._any_moved = True
+            cleared = np.zeros(self.bits.shape[1], dtype=np.uint8)
+            np.bitwise_or.at(cleared, movers >> 3, BITS[movers & 7])
+            self._words &= ~cleared.view(np.uint64)
+        if self._any_moved:  # leave out the bits of older independent parts
+            stale = np.zeros(self.bits.shape[1], dtype=np.uint8)
+            stale[: (self.n + 7) // 8] = np.packbits(self.moved)
+            rows &= ~stale.view(np.uint64)
+        self._words[o] |= rows
+        return int(np.count_nonzero(moved))
 
 
 def waves(

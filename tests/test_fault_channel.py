@@ -122,6 +122,41 @@ def test_a_frozen_sensor_repeats_its_last_values_and_others_are_untouched():
         assert np.all(out.z[~mine, 0] == k)
 
 
+def test_a_frozen_sensor_reports_its_stale_readings_with_fresh_noise():
+    """With the sensor's σ given (``freeze_std``, as ``sim.compose.add_faults`` does), a frozen reading is the
+    last one taken before the failure plus a fresh N(0, diag(σ_ρ², σ_θ²)) draw at every delivery: centred on the
+    stale reading, of σ per coordinate, independent from scan to scan and never a repeat; the azimuth stays
+    wrapped; the other observers are untouched."""
+    from sim.scenario.config import Failure
+
+    sigma = np.array([0.03, 0.01])
+    c = channel(failures=(Failure(agent=10, time_s=0.5, mode="freeze_sensor"),))
+    c.freeze_std, c.freeze_rng = tuple(sigma), np.random.default_rng(7)
+    steps = 4000
+    got = []
+    for k in range(steps):
+        b = batch(k)
+        b.z[:, 1] = np.pi - 1e-3  # near the wrap: fresh noise must not push an azimuth out of [-π, π)
+        out = c.relative(k, b, R)
+        mine = out.observer == 9
+        assert np.all(out.z[~mine, 0] == k)
+        if k >= 5:
+            got.append(out.z[mine])
+    z = np.array(got)  # (K, 3, 2): row 9's three pairs
+    assert np.all((z[..., 1] >= -np.pi) & (z[..., 1] < np.pi))
+    stale = np.array([4.0, np.pi - 1e-3])  # step 4's reading: the last before t = 0.5 s
+    n = z.shape[0]
+    err = z - stale
+    err[..., 1] = (err[..., 1] + np.pi) % (2 * np.pi) - np.pi  # across the wrap
+    assert np.all(np.abs(err.mean(axis=0)) < Z * sigma / np.sqrt(n)), err.mean(axis=0)
+    sd = err.std(axis=0)
+    assert np.all(np.abs(sd / sigma - 1) < Z / np.sqrt(2 * n)), sd / sigma
+    lag = np.mean(err[1:] * err[:-1], axis=0) / sigma**2  # independent from one scan to the next
+    assert np.all(np.abs(lag) < Z / np.sqrt(n)), lag
+    assert np.all(np.diff(z, axis=0) != 0)
+    assert c.stats()["frozen"] == 3 * (steps - 5)
+
+
 def test_broadcast_copies_age_by_the_delay_plus_a_geometric_run_of_losses():
     """Age = D + G, G the losses in a row before the newest delivered copy: mean D + p / (1 - p)."""
     p, dt = 0.3, 0.1

@@ -1,5 +1,6 @@
-"""The NIS detector (``estimator/fault_detection.py``): its false-alarm rate against the chi-square bound, and
-naming a stopped follower of paper10 with the delay measured.
+"""The NIS detector (``estimator/fault_detection.py``): its false-alarm rate against the chi-square bound, the
+attribution to a failed robot or a frozen sensor, and naming a stopped follower of paper10 with the delay
+measured. (Whole runs through the ``[faults]`` layer, frozen sensors among them: ``tests/test_false_alarms.py``.)
 
 Synthetic NIS streams test the statistics and the attribution rule; paper10 runs (joint filter, point plant,
 fixed seeds) test them on what a filter actually delivers. The runs are the loop of ``sim/episode.py``
@@ -121,29 +122,64 @@ def test_the_agent_all_of_whose_pairs_turn_anomalous_is_named_and_not_its_neighb
 
 def test_a_neighbour_whose_only_pair_is_with_the_failed_agent_is_not_named_before_it():
     """Rows 3 and 4 share the only pair of row 4; row 3 also measures leader 0. Row 3 fails, but its pair with
-    the leader turns anomalous 5 updates after the shared one: until then the two are tied (one anomalous
-    pair each) and neither is named; then row 3 is, never row 4."""
+    the leader turns anomalous 3 updates after the shared one (fewer than ``patience``, 5; a stopped robot's
+    pairs turn within one update of each other on paper10): until then the two are tied (one anomalous pair
+    each) and neither is named; then row 3 is, never row 4."""
     pairs = np.array([(3, 4), (3, 0), (5, 1)])
     detector = NisDetector(6, exempt=LEADERS)
+    assert detector.patience == 5
     rng = np.random.default_rng(1)
     named = []
     for k in range(60):
         x = rng.chisquare(2, 3)
-        x[0] *= 100.0 if k >= 30 else 1.0
-        x[1] *= 100.0 if k >= 35 else 1.0
+        x[0] *= 1e4 if k >= 30 else 1.0
+        x[1] *= 1e4 if k >= 33 else 1.0
         named += [(int(j), k) for j in detector.observe(pairs[:, 0], pairs[:, 1], x, 0.1 * k)]
-    assert named == [(3, 35)]
+    assert named == [(3, 33)]
+    assert detector.detections[0][3] == "robot"
 
 
-def test_a_follower_with_one_normal_pair_is_never_named_and_leaders_never_are():
-    """A frozen sensor's signature under the joint filter (measured: its observed pairs anomalous, the pair in
-    which it is measured not yet): the NIS test names nobody, since the agent still has a normal pair."""
+def test_a_tie_that_lasts_patience_updates_names_the_suspect():
+    """The same pairs, but row 3's pair with the leader stays normal: row 4 (all of whose pairs are anomalous)
+    is tied with row 3 (no suspect: it has a normal observed pair) and is named once the tie has lasted
+    ``patience`` updates. Before that change of rule, a tie blocked for ever."""
+    pairs = np.array([(3, 4), (3, 0), (5, 1)])
+    detector = NisDetector(6, exempt=LEADERS, patience=4)
+    rng = np.random.default_rng(1)
+    named = []
+    for k in range(60):
+        x = rng.chisquare(2, 3)
+        x[0] *= 1e4 if k >= 30 else 1.0
+        named += [(int(j), k) for j in detector.observe(pairs[:, 0], pairs[:, 1], x, 0.1 * k)]
+    assert named == [(4, 33)]  # suspect at 30, 31, 32, 33: the fourth update
+
+
+def test_a_follower_whose_observed_pairs_all_turn_anomalous_is_named_a_sensor_after_patience_updates():
+    """A frozen sensor's signature (its observed pairs anomalous, the pair in which it is measured not): rows 3
+    and 4 observe leaders 0 and 1, and are measured (normally) by rows 6 and 8. Each is a sensor suspect from
+    the onset and is named ``patience`` (5) updates later, as a sensor; the leaders never are."""
     spoiled = np.zeros(len(PAIRS), dtype=bool)
-    spoiled[[0, 1]] = True  # (3, 0) and (4, 1): followers 4 and 5 each have a normal pair, (6, 3) and (8, 4)
+    spoiled[[0, 1]] = True  # (3, 0) and (4, 1); (6, 3) and (8, 4) stay normal
     detector = NisDetector(10, exempt=LEADERS)
-    for k, x in enumerate(inflated(200, 50, spoiled)):
-        detector.observe(PAIRS[:, 0], PAIRS[:, 1], x, 0.1 * k)
-    assert detector.detections == []
+    named = []
+    for k, x in enumerate(inflated(200, 50, spoiled, seed=2)):
+        named += [(int(j), k) for j in detector.observe(PAIRS[:, 0], PAIRS[:, 1], x, 0.1 * k)]
+    assert sorted(j for j, _ in named) == [3, 4]
+    # the window turns anomalous at the onset or an update later (100 times a chi-square(2) draw may be small)
+    assert all(50 + detector.patience - 1 <= k <= 50 + detector.patience for _, k in named), named
+    assert [d[3] for d in detector.detections] == ["sensor", "sensor"]
+
+
+def test_a_sensor_suspect_is_not_named_when_a_neighbour_explains_more():
+    """Row 8 observes row 4 only ((8, 4)); row 4 fails as a robot, so (4, 1) and (8, 4) turn anomalous: row 8 is
+    a sensor suspect at once but waits, and row 4 (two anomalous pairs) is named first, at the onset; then
+    (8, 4) counts for nobody and row 8 is never named."""
+    spoiled = (PAIRS == 4).any(axis=1)
+    detector = NisDetector(10, exempt=LEADERS)
+    named = []
+    for k, x in enumerate(inflated(200, 50, spoiled, seed=4)):
+        named += [(int(j), k) for j in detector.observe(PAIRS[:, 0], PAIRS[:, 1], x, 0.1 * k)]
+    assert [j for j, _ in named] == [4] and named[0][1] <= 52, named
 
 
 def test_nan_is_ignored_and_named_or_excluded_agents_no_longer_count():
@@ -180,7 +216,8 @@ def test_no_false_alarm_over_fixed_seed_paper10_runs_and_the_bound_from_the_wind
     """Ten no-fault runs (271 updates each): with the default 1e-6 per agent and update, the expected false
     detections are at most 1e-6 times the agent tests (18,970: 0.019); measured: none. The same NIS at 1e-2
     test the chi-square calibration of the filter's NIS: the pair exceedance rate is 0.87% (nominal 1%,
-    bounds a factor 1.5 either way), and 1 agent named out of 18,927 tests (bound 189)."""
+    bounds a factor 1.5 either way), and 11 agents named out of 17,637 tests (bound 176; 1 before sensor
+    suspects were named, a frozen sensor's signature: an agent whose one observed pair is anomalous)."""
     tests, loose_tests, named, loose_named, exceed, pair_tests = 0, 0, 0, 0, 0, 0
     for seed in range(RUNS):
         detector = NisDetector(10, exempt=LEADERS)
@@ -243,50 +280,3 @@ def test_excluding_stopped_follower_5_keeps_the_healthy_followers_within_delta(p
     assert nominal < delta and stopped > 2 * delta and excluded < delta
     assert excluded - nominal < 0.1
     assert min(gap_stopped, gap_excluded) > 2 * paper10_setup.scenario.safety.epsilon
-
-
-# ----------------------------------------------------------------------------------------------------------
-# RepeatDetector: a frozen sensor repeats its readings bit for bit
-
-
-def test_noisy_readings_never_look_frozen():
-    from estimator.fault_detection import RepeatDetector
-
-    rng = np.random.default_rng(0)
-    d = RepeatDetector(10)
-    o, t = np.array([3, 4, 9, 9]), np.array([0, 1, 6, 7])
-    for k in range(2000):
-        assert d.observe(o, t, rng.normal(size=(4, 2)) * [0.03, 0.01] + 5.0, 0.1 * k).size == 0
-
-
-def test_an_observer_whose_every_reading_repeats_is_named_after_the_repeats():
-    from estimator.fault_detection import RepeatDetector
-
-    rng = np.random.default_rng(1)
-    d = RepeatDetector(10, repeats=2)
-    o, t = np.array([3, 9, 9]), np.array([0, 6, 7])
-    z = rng.normal(size=(3, 2))
-    named = []
-    for k in range(6):
-        if k < 3:
-            z = rng.normal(size=(3, 2))  # fresh readings
-        else:  # from scan 3 on, observer 9's readings freeze; observer 3's stay fresh
-            z = np.vstack([rng.normal(size=(1, 2)), z[1:]])
-        named.append(d.observe(o, t, z, 0.1 * k).tolist())
-    assert named == [[], [], [], [], [9], []]  # scan 3 repeats scan 2's (a streak of 1), scan 4 makes it 2
-    assert d.detections == [(9, pytest.approx(0.4))]
-
-
-def test_one_fresh_reading_clears_the_streak():
-    from estimator.fault_detection import RepeatDetector
-
-    d = RepeatDetector(10, repeats=2)
-    o, t = np.array([9, 9]), np.array([6, 7])
-    z = np.array([[1.0, 0.1], [2.0, 0.2]])
-    d.observe(o, t, z, 0.0)
-    d.observe(o, t, z, 0.1)  # both repeat: streak 1
-    half = z.copy()
-    half[1, 0] += 1e-9  # one pair fresh
-    assert d.observe(o, t, half, 0.2).size == 0
-    assert d.observe(o, t, half, 0.3).size == 0  # streak 1 again
-    assert d.observe(o, t, half, 0.4).tolist() == [9]

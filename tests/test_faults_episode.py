@@ -184,10 +184,11 @@ def test_the_decentralized_filters_are_never_overconfident_with_lost_and_late_br
     assert np.all(above <= 0.05), above
 
 
-def test_a_frozen_sensor_repeats_its_readings_and_a_healthy_agent_named_is_reported_a_false_alarm():
-    """Follower 10's sensor freezes at 6 s. Its robot keeps moving (it counts in full: it is not halted) and its
-    readings repeat (counted). The joint filter spreads them over every estimate, so the NIS test may later
-    name a healthy agent too: reported as a false alarm, never as the failure."""
+def test_a_frozen_sensor_spreads_through_the_joint_filter_and_the_healthy_agents_named_are_false_alarms():
+    """Follower 10's sensor freezes at 6 s: stale readings with fresh noise. Its robot keeps moving (it counts
+    in full: it is not halted). The joint filter fits the stale readings partly by moving 6, 7 and 8, so their
+    pairs with the leaders turn anomalous too: 10 is named from its innovations (1.5 s later on seed 0, 1.5-3.1 s
+    on seeds 0-2) and so are healthy followers, each reported a false alarm, never as the failure."""
     setup = paper10(failures=[{"agent": 10, "time_s": 6.0, "mode": "freeze_sensor"}])
     result = run_episode(setup, RunOptions(seed=0, travel_time=12.0))
     assert np.any(np.diff(result.r[61:, 9], axis=0) != 0)  # the robot still moves
@@ -195,20 +196,32 @@ def test_a_frozen_sensor_repeats_its_readings_and_a_healthy_agent_named_is_repor
     assert summary["faults"]["channel"]["frozen"] > 0
     events = summary["faults"]["events"]
     assert events[0] == {"kind": "failure", "time_s": 6.0, "step": 60, "agent": 10, "mode": "freeze_sensor"}
-    # named by its repeated readings at the second frozen scan (the NIS test could not: see the docstring)
-    assert (events[1]["agent"], events[1]["by"], events[1]["delay_s"]) == (10, "repeated readings", pytest.approx(0.1))
-    for e in events[1:]:
-        assert e["kind"] == "detection" and e["false_alarm"] == (e["agent"] != 10)
+    detections = [e for e in events[1:] if e["kind"] == "detection"]
+    assert len(detections) == len(events) - 1 and any(e["agent"] == 10 for e in detections)
+    for e in detections:
+        assert e["by"] == "nis" and e["false_alarm"] == (e["agent"] != 10)
+    found = next(e for e in detections if e["agent"] == 10)
+    assert 0 < found["delay_s"] <= 3.5
+    d = summary["faults"]["detection"]
+    assert d["false_alarms"] == len(detections) - 1 and (d["detected"], d["missed"]) == (1, 0)
 
 
-def test_a_frozen_sensor_reconfigured_around_leaves_the_formation_safe_and_exact_sensors_switch_it_off():
-    setup = paper10(failures=[{"agent": 10, "time_s": 6.0, "mode": "freeze_sensor"}], reconfigure=True)
+def test_a_frozen_sensor_reconfigured_around_leaves_the_formation_safe_and_exact_sensors_freeze_exactly():
+    """Follower 5's sensor freezes at 6 s: named as a sensor from its innovations (1.2 s later on seed 0),
+    excluded, told to stop; the formation stays safe. With exact sensors (``noise=False``) the stale readings
+    repeat bit for bit, and the same innovation test finds them."""
+    setup = paper10(failures=[{"agent": 5, "time_s": 6.0, "mode": "freeze_sensor"}], reconfigure=True)
     result = run_episode(setup, RunOptions(seed=0))
     summary = summarize(setup, result)
-    kinds = [(e["kind"], e["agent"]) for e in summary["faults"]["events"]]
-    assert kinds == [("failure", 10), ("detection", 10), ("reconfiguration", 10)]
+    events = summary["faults"]["events"]
+    assert [(e["kind"], e["agent"]) for e in events] == [("failure", 5), ("detection", 5), ("reconfiguration", 5)]
+    assert events[1]["hypothesis"] == "sensor" and not events[1]["false_alarm"] and events[1]["delay_s"] <= 2.5
+    assert events[2]["on_false_alarm"] is False
     assert summary["safe"]["all"], summary["first_violation"]
-    assert np.all(np.diff(result.r[63:, 9], axis=0) == 0)  # excluded, it was told to stop
+    k = events[2]["step"]
+    assert np.all(np.diff(result.r[k + 2 :, 4], axis=0) == 0)  # excluded, it was told to stop
     assert summary["max_estimation_error_m"] < 0.5  # an excluded robot's estimate no longer counts
     exact = summarize(setup, run_episode(setup, RunOptions(seed=0, noise=False)))
-    assert exact["faults"]["repeat_detector"].startswith("off")
+    assert "repeat_detector" not in exact["faults"]
+    named = [(e["agent"], e["false_alarm"]) for e in exact["faults"]["events"] if e["kind"] == "detection"]
+    assert named == [(5, False)], named

@@ -228,10 +228,11 @@ def test_decentralized_is_conservative_and_naive_overconfident(runs):
     joint, sparse, naive = runs("joint", "all"), runs("joint_sparse", "all"), runs("naive", "all")
     assert sparse["mean_rmse_m"] <= 0.12
     assert sparse["anees"] < joint["anees"]
-    # one filter per robot (estimator/unicycle/split_ci.py; measured: 0.117 m / 2.34 split CI, 0.135 m / 1.63 CI)
+    # one filter per robot (estimator/unicycle/split_ci.py; measured: 0.120 m / 1.57 split CI, 0.135 m / 1.63 CI;
+    # split CI no longer re-fuses a neighbour's error it already carries, so it is the more accurate of the two)
     dec, ci = runs("decentralized", "all"), runs("ci", "all")
     assert dec["mean_rmse_m"] <= 0.15 and dec["anees"] <= 3.0
-    assert ci["anees"] < dec["anees"] and ci["mean_rmse_m"] <= 0.15
+    assert ci["mean_rmse_m"] > dec["mean_rmse_m"] and ci["mean_rmse_m"] <= 0.15 and ci["anees"] <= 3.0
     assert naive["anees"] > 1.5 * joint["anees"] and naive["mean_rmse_m"] > joint["mean_rmse_m"]
     # Without landmarks the robots measure each other over and over: naive counts it again every time.
     assert runs("naive", "robots")["anees"] > 5 * runs("joint", "robots")["anees"]

@@ -80,7 +80,8 @@ def test_covariance_stays_symmetric_positive_definite(unicycle10):
         est = estimator.estimate()
         assert np.all(np.linalg.eigvalsh(est.P[F]) > 0)
         assert np.all(est.P[unicycle10.formation.leader_index] == 0.0)  # exact GPS: positions known exactly
-        plant.step(u)
+        compass = sensor.measure(k, plant.r, plant.v).heading  # the leaders keep no heading: their compass
+        plant.step(u, heading=np.where(np.isfinite(est.heading), est.heading, compass))
         estimator.predict(Motion(u, 0.1, sensor.odometry()))
     assert estimator.used > 0
 
@@ -98,7 +99,7 @@ def test_control_point_increment_of_a_turn_in_place():
 
 def test_body_frame_bearing_is_world_azimuth_minus_heading(unicycle10):
     plant, _, _ = _plant_and_estimation(unicycle10)
-    plant.step(np.tile([0.5, 1.0], (10, 1)))  # headings move off zero
+    plant.step(np.tile([0.5, 1.0], (10, 1)), heading=plant.physics.headings())  # headings move off zero
     pairs = localization_pairs(unicycle10)
     world, body = (
         lidar_sensor(plant.physics, pairs, 0.03, 0.01, np.random.default_rng(5), frame=frame).relative()

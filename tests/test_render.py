@@ -84,11 +84,15 @@ def test_the_top_view_shows_every_robot_where_the_map_does_in_its_role_colour(re
         points = np.column_stack([result.r[k], np.full(setup.formation.n_agents, CHASSIS_TOP)])
         uv = frames.poses["top"][f].project(points, W, H, 45.0)
         for row, centre in enumerate(uv):
-            r, g, b = np.median(patch(image, centre), axis=0)
+            # the 7x7 pixels around the centre: a neighbour's id label may cover part of a robot (it did robot
+            # 8 at the end of this run, under 9's label), never all of it; the floor has none of these colours
+            u, v = (int(round(c)) for c in centre)
+            near = image[v - 3 : v + 4, u - 3 : u + 4].reshape(-1, 3)
+            r, g, b = near[:, 0], near[:, 1], near[:, 2]
             if row in leaders:  # rendered about (245, 85, 90); the floor's red never exceeds 90
-                assert r > 200 and g < 130, (f, row, (r, g, b))
+                assert np.count_nonzero((r > 200) & (g < 130)) >= 3, (f, row, np.median(near, axis=0))
             else:  # rendered about (60-120, 160-220, 195-245); the floor's green never exceeds 130
-                assert g > 145 and b > 180, (f, row, (r, g, b))
+                assert np.count_nonzero((g > 145) & (b > 180)) >= 3, (f, row, np.median(near, axis=0))
         floor = np.median(patch(image, uv[0] + [0, 12]), axis=0)  # 12 px below leader 1: floor
         assert floor[0] < 120 and floor[1] < 140, floor
 

@@ -41,6 +41,12 @@ the horizon is not fused, and is counted (:meth:`SplitCIFollowers.stats`, ``broa
 a fix this step (a NaN row of ``gps_r``) broadcasts its GPS filter's prediction, all of it dependent; a
 measurement of it that would use this step's copy has no fix to be anchored on and is left out (counted,
 ``measurements.unanchored``).
+
+**Cycles.** Before a follower fuses a copy that may carry its own current independent part (it measures a
+neighbour that has fused its earlier broadcasts, directly or through others), that part joins its dependent
+part (:mod:`estimator.split_ci_common`, "Cycles"; :class:`estimator.split_ci_common.Holdings` keeps which
+estimates carry which followers' parts). A predicted copy is taken to carry what its sender's estimate
+carries now (at least what it carried when it was sent: conservative). Nothing moves on an acyclic graph.
 """
 
 from __future__ import annotations
@@ -63,6 +69,7 @@ from estimator.split_ci_common import (
     OMEGAS,
     PAIRS,
     VANDERMONDE_INV,
+    Holdings,
     U,
     V,
     fuse,
@@ -138,6 +145,11 @@ class SplitCIFollowers:
         Each follower's ``[x, y, vx, vy]``, in ``follower_index`` order.
     P_i, P_d : (n_f, 4, 4) float
         The independent and dependent parts of each follower's covariance.
+    holdings : Holdings or None
+        Which followers' estimates may carry which followers' current independent parts (``decentralized``;
+        follower positions, ``follower_index`` order).
+    moved : int
+        Fusions before which the observer moved its independent part into its dependent part (cycles).
     used, gated : int
         Measurements fused, and rejected by the gate.
     unanchored, no_copy, expired, stale_fused : int
@@ -212,6 +224,9 @@ class SplitCIFollowers:
         zero = np.zeros_like(P0)
         # the initial errors are independent; CI counts every error as possibly correlated
         self.P_i, self.P_d = (P0, zero) if self.name == "decentralized" else (zero, P0)
+        # CI counts everything as dependent already: nothing to move, nothing to keep
+        self.holdings = Holdings(F.size, compiled=self.compiled) if self.name == "decentralized" else None
+        self.moved = 0
         self.leaders.reset(r0[self.leader_index], v0[self.leader_index], rng)
         self._fix = self.leaders.r.copy()
         self.used = self.gated = 0
@@ -365,9 +380,14 @@ class SplitCIFollowers:
             copy_p, copy_C = np.zeros((age.size, 2)), np.zeros((age.size, 2, 2))
             copy_p[aged], copy_C[aged] = copy_x[:, :2], copy_P[:, :2, :2]
         fuse_group = self._fuse_compiled if self.compiled else self._fuse
+        holdings = self.holdings
+        if holdings is not None:  # follower positions of observers and targets (-1: a leader)
+            holdings.start_step(self._row[obs], self._row[tgt])
         for wave in waves(obs, tgt, self._row, aged if aged.any() else None):
             p_b, Ci_b, Cd_b = self.broadcasts()  # the targets' current estimates
             t = tgt[wave]
+            if holdings is not None:  # what the copies carry (a predicted one: what its sender carries now)
+                holdings.start_wave(wave)
             p, Ci, Cd = p_b[t], Ci_b[t], Cd_b[t]
             # a leader's fix is an anchor, independent of the observer; a neighbour's estimate and any
             # predicted copy are not (module docstring)
@@ -380,7 +400,12 @@ class SplitCIFollowers:
                 neighbour = neighbour | old
             for group in rounds(obs[wave]):
                 g = wave[group]
-                nis_all[keep[g]] = fuse_group(obs[g], z[g], p[group], Ci[group], Cd[group], neighbour[group])
+                # the copies that may carry their observer's own current independent part (a cycle)
+                shared = np.zeros(g.size, dtype=bool) if holdings is None else holdings.holds(g)
+                nis, accept = fuse_group(obs[g], z[g], p[group], Ci[group], Cd[group], neighbour[group], shared)
+                nis_all[keep[g]] = nis
+                if holdings is not None:
+                    self.moved += holdings.fused(g, accept, shared)
         if aged.any():
             with np.errstate(invalid="ignore"):
                 self.stale_fused += int((nis_all[keep[aged]] <= self.gate_threshold).sum())
@@ -402,7 +427,7 @@ class SplitCIFollowers:
         observer, target, nis = self._innovations
         return observer.copy(), target.copy(), nis.copy()
 
-    def _fuse_compiled(self, obs, z, p, Ci, Cd, neighbour) -> NDArray[np.float64]:
+    def _fuse_compiled(self, obs, z, p, Ci, Cd, neighbour, shared) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
         """:meth:`_fuse` by the compiled kernel (``estimator/double_integrator/split_ci_kernel.py``), the same
         arithmetic."""
         from estimator.double_integrator.split_ci_kernel import fuse_round
@@ -411,7 +436,8 @@ class SplitCIFollowers:
         omega, accept, nis = np.empty(M), np.empty(M, dtype=np.bool_), np.empty(M)
         fuse_round(
             self.x, self.P_i, self.P_d, self._row[obs], np.ascontiguousarray(p), np.ascontiguousarray(Ci),
-            np.ascontiguousarray(Cd), np.ascontiguousarray(neighbour), np.ascontiguousarray(z), self.R,
+            np.ascontiguousarray(Cd), np.ascontiguousarray(neighbour), np.ascontiguousarray(shared),
+            np.ascontiguousarray(z), self.R,
             self._compass, self.name == "ci", self.gate_threshold, OMEGAS, U, V, VANDERMONDE_INV[self.x.shape[1]],
             DET_S, DET_R1, PAIRS, omega, accept, nis,
         )  # fmt: skip
@@ -420,9 +446,9 @@ class SplitCIFollowers:
         self.gated += M - used
         if used:
             self.omega.append(omega[accept])
-        return nis
+        return nis, accept
 
-    def _fuse(self, obs, z, p, Ci, Cd, neighbour) -> NDArray[np.float64]:
+    def _fuse(self, obs, z, p, Ci, Cd, neighbour, shared) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
         """Fuse a round of M measurements (no observer twice) of targets whose copies are given.
 
         Parameters
@@ -434,11 +460,16 @@ class SplitCIFollowers:
             The copy of each target's broadcast: position and covariance split.
         neighbour : (M,) bool
             The copy's error may be correlated with the observer's (False: an anchor, this step's fix).
+        shared : (M,) bool
+            The copy may carry the observer's own current independent part, which then joins its dependent
+            part before the update (:func:`estimator.split_ci_common.fuse`).
 
         Returns
         -------
-        (M,) float
+        nis : (M,) float
             The NIS of each measurement.
+        accept : (M,) bool
+            Which passed the gate and were fused.
         """
         k = self._row[obs]
         M = k.size
@@ -467,14 +498,15 @@ class SplitCIFollowers:
         self.used += int(accept.sum())
         self.gated += int(M - accept.sum())
         if not accept.any():
-            return nis
+            return nis, accept
         if not accept.all():
             a = np.flatnonzero(accept)
             k, P_i, P_d, H, y, R_i, R_d, R_fresh = k[a], P_i[a], P_d[a], H[a], y[a], R_i[a], R_d[a], R_fresh[a]
-        x, P_i_post, P_d_post, omega = fuse(self.x[k], P_i, P_d, H, y, R_i, R_d, R_fresh)
+            shared = shared[a]
+        x, P_i_post, P_d_post, omega = fuse(self.x[k], P_i, P_d, H, y, R_i, R_d, R_fresh, shared)
         self.x[k], self.P_i[k], self.P_d[k] = x, P_i_post, P_d_post
         self.omega.append(omega)
-        return nis
+        return nis, accept
 
     def estimate(self) -> Estimate:
         """Every follower's own estimate and position covariance; the leaders' from their GPS filters."""

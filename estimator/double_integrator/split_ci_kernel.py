@@ -7,6 +7,10 @@ written as a loop over measurements with 2x2 and n x n algebra unrolled by numba
 small matrix per operation on a stack of thousands, which made the fusion rounds 80% of a 1,000-follower step.
 ``tests/test_split_ci.py`` runs both paths on the same measurements; they agree to rounding.
 
+:func:`holdings_wave` and :func:`holdings_fused` are the compiled bookkeeping of
+:class:`estimator.split_ci_common.Holdings` (whose estimates carry whose independent parts, for cycles): integer
+work, the same bits as its numpy path (``tests/test_split_ci_cycles.py``).
+
 The kernel is compiled on first use (a few seconds) and cached next to this file, or in the user's cache
 folder (``cache=True``); where neither can be written (a read-only install run by a user without a home),
 numba refuses to cache and each process compiles it again instead.
@@ -94,8 +98,8 @@ def _joseph(A, P, K, R, tmp, out, n):
 
 @_jit
 def fuse_round(
-    x, P_i, P_d, rows, p_b, Ci_b, Cd_b, neighbour, z, R, compass, ci, gate, omegas, U, V, vinv, det_s, det_r1,
-    pairs, omega_out, accept_out, nis_out,
+    x, P_i, P_d, rows, p_b, Ci_b, Cd_b, neighbour, shared, z, R, compass, ci, gate, omegas, U, V, vinv, det_s,
+    det_r1, pairs, omega_out, accept_out, nis_out,
 ):  # fmt: skip
     """Fuse M measurements (observers all distinct) into ``x``, ``P_i``, ``P_d`` in place.
 
@@ -111,6 +115,9 @@ def fuse_round(
     neighbour : (M,) bool
         The copy's error may be correlated with the observer's (a follower's estimate, or any predicted older
         copy); False: an anchor, a leader's fix of this step.
+    shared : (M,) bool
+        The copy may carry the observer's own current independent part: once the gate lets the measurement
+        in, that part joins the dependent one before the update (``estimator.split_ci_common``, "Cycles").
     z : (M, 2) float
         Range [m] and world-frame azimuth [rad].
     R, compass : (2, 2) float
@@ -187,6 +194,13 @@ def fuse_round(
             omega_out[m] = np.nan
             continue
         accept_out[m] = True
+        if shared[m]:  # the observer's own independent part came back with the copy: it is dependent now
+            for i in range(n):
+                for j in range(n):
+                    Pd_k[i, j] = Pd_k[i, j] + Pi_k[i, j]
+                    Pi_k[i, j] = 0.0
+            _sandwich(Ha, Pd_k, A)
+            _sandwich(Ha, Pi_k, C)
         prior_free = True
         for i in range(n):
             for j in range(n):
@@ -275,3 +289,54 @@ def fuse_round(
             for j in range(n):
                 P_i[k, i, j] = new_i[i, j]
                 P_d[k, i, j] = new_d[i, j]
+
+
+@_jit
+def holdings_wave(bits, observers, targets, wave, rows, carried):
+    """:meth:`estimator.split_ci_common.Holdings.start_wave` compiled: the copies' rows of the measurements
+    ``wave`` (a copy carries its sender's row and its own bit; an anchor, target -1, the zero row n) into
+    ``rows``, and whether each copy carries its observer's bit into ``carried``. ``bits`` (n + 1, B) and
+    ``rows`` (M, B) are uint8 views."""
+    B = bits.shape[1]
+    anchors = bits.shape[0] - 1
+    for q in range(wave.size):
+        m = wave[q]
+        t = targets[m]
+        src = anchors if t < 0 else t
+        for b in range(B):
+            rows[m, b] = bits[src, b]
+        if t >= 0:
+            rows[m, t >> 3] |= np.uint8(128 >> (t & 7))
+        o = observers[m]
+        carried[m] = (rows[m, o >> 3] & np.uint8(128 >> (o & 7))) != 0
+
+
+@_jit
+def holdings_fused(bits, rows, observers, members, accept, shared, moved, any_moved):
+    """:meth:`estimator.split_ci_common.Holdings.fused` compiled (the same bits): the observers of the accepted
+    and shared ``members`` move (their bit leaves every row), then every accepted observer's row takes its
+    copy's, less the bits of agents that moved since the copies were made. Returns the number of moves."""
+    B = bits.shape[1]
+    moves = 0
+    for q in range(members.size):
+        if accept[q] and shared[q]:
+            k = observers[members[q]]
+            moved[k] = True
+            moves += 1
+            byte, keep = k >> 3, np.uint8(255 - (128 >> (k & 7)))
+            for r in range(bits.shape[0]):
+                bits[r, byte] &= keep
+    if moves:
+        any_moved = True
+    stale = np.zeros(B, dtype=np.uint8)
+    if any_moved:
+        for a in range(moved.size):
+            if moved[a]:
+                stale[a >> 3] |= np.uint8(128 >> (a & 7))
+    for q in range(members.size):
+        if accept[q]:
+            m = members[q]
+            o = observers[m]
+            for b in range(B):
+                bits[o, b] |= rows[m, b] & ~stale[b]
+    return moves

@@ -3,6 +3,13 @@
 :class:`SplitCIUnicycle` keeps one pose filter per robot, with the interface of
 :class:`estimator.unicycle.ekf.UnicycleCL` (the MRCLAM replay and the episode adapter use either), and fuses
 its measurements of robots and landmarks by the step of :mod:`estimator.split_ci_common`.
+
+Robots measure each other both ways (the MRCLAM team does), so a robot's estimate comes back to it through
+its neighbours; :class:`estimator.split_ci_common.Holdings` keeps which robots' estimates carry which robots'
+current independent parts (module docstring there, "Cycles"). Before a robot fuses a copy that carries its own
+current independent part, that part joins its dependent part; a robot neighbour's independent part counts as
+independent only while the observer's estimate does not carry it (it does from the first fusion of that
+neighbour on, until the neighbour moves its own); a landmark's survey error is always an anchor's.
 """
 
 from __future__ import annotations
@@ -12,7 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from estimator import models
 from estimator.covariance import gate_threshold, nis_2d
-from estimator.split_ci_common import KINDS, fuse, propagate, rounds, waves
+from estimator.split_ci_common import KINDS, Holdings, fuse, propagate, rounds, waves
 from estimator.unicycle.ekf import (
     check_fixes,
     check_landmarks,
@@ -66,6 +73,9 @@ class SplitCIUnicycle:
         self.X, P0 = check_start(x0, P0, self.n_robots)
         zero = np.zeros_like(P0)
         self.P_i, self.P_d = (P0, zero) if self.name == "decentralized" else (zero, P0)
+        # which robots' estimates carry which robots' current independent parts (CI: everything is dependent)
+        self.holdings = Holdings(self.n_robots) if self.name == "decentralized" else None
+        self.moved = 0  # fusions before which the observer moved its independent part (cycles)
         self.used = self.gated = 0
         self.omega: list[NDArray[np.float64]] = []
 
@@ -119,22 +129,39 @@ class SplitCIUnicycle:
         accepted = np.zeros(M, dtype=bool)
         L = self.landmarks.shape[0]
         subjects = np.concatenate([np.arange(N), np.full(L, -1)])  # landmarks are anchors
+        holdings = self.holdings
+        if holdings is not None:  # landmarks are anchors (-1)
+            holdings.start_step(obs, subjects[tgt])
         for wave in waves(obs, tgt, subjects):
             # what the targets broadcast now: robots' positions and covariance splits, landmarks' surveys
             p_b = np.concatenate([self.X[:, :2], self.landmarks])
             Ci_b = np.concatenate([self.P_i[:, :2, :2], self.landmark_cov])
             Cd_b = np.concatenate([self.P_d[:, :2, :2], np.zeros((L, 2, 2))])
+            if holdings is not None:  # what the copies carry
+                holdings.start_wave(wave)
             for group in rounds(obs[wave]):
                 g = wave[group]
-                accepted[g] = self._fuse(obs[g], tgt[g], z[g], R[g], p_b, Ci_b, Cd_b)
+                o = obs[g]
+                if holdings is None:
+                    shared = held = np.zeros(g.size, dtype=bool)
+                else:
+                    shared = holdings.holds(g)  # the copy carries o's own independent part
+                    held = holdings.holding(g)  # o's estimate carries the copy's
+                accept = self._fuse(o, tgt[g], z[g], R[g], p_b, Ci_b, Cd_b, shared, held)
+                accepted[g] = accept
+                if holdings is not None:
+                    self.moved += holdings.fused(g, accept, shared)
         return accepted
 
-    def _fuse(self, o, t, z, R, p_b, Ci_b, Cd_b) -> NDArray[np.bool_]:
+    def _fuse(self, o, t, z, R, p_b, Ci_b, Cd_b, shared, held) -> NDArray[np.bool_]:
         h = models.range_bearing(self.X[o], p_b[t])
         H, H_b = models.range_bearing_jacobians(self.X[o], p_b[t])
         y = models.range_azimuth_residual(z, h)
         Hbt = np.swapaxes(H_b, -1, -2)
-        R_i, R_d, R_fresh = R + H_b @ Ci_b[t] @ Hbt, H_b @ Cd_b[t] @ Hbt, np.array(R)
+        # a robot neighbour's independent part is independent of the observer's prior unless the prior carries it
+        spread_i, held = H_b @ Ci_b[t] @ Hbt, held[:, None, None]
+        R_i, R_d = R + np.where(held, 0.0, spread_i), H_b @ Cd_b[t] @ Hbt + np.where(held, spread_i, 0.0)
+        R_fresh = np.array(R)
         if self.name == "ci":  # a robot neighbour's estimate counts as possibly correlated; landmarks do not
             robot = t < self.n_robots
             R_d = np.where(robot[:, None, None], R_i + R_d, R_d)
@@ -142,7 +169,7 @@ class SplitCIUnicycle:
             R_fresh = np.zeros_like(R_fresh)
         accept = self._gate(H, y, o, R_i, R_d)
         if accept.any():
-            self._apply(o, accept, H, y, R_i, R_d, R_fresh)
+            self._apply(o, accept, H, y, R_i, R_d, R_fresh, shared)
         return accept
 
     def update_position(self, robot: ArrayLike, z: ArrayLike, R: ArrayLike) -> NDArray[np.bool_]:
@@ -173,10 +200,11 @@ class SplitCIUnicycle:
         self.gated += int(accept.size - accept.sum())
         return accept
 
-    def _apply(self, o, accept, H, y, R_i, R_d, R_fresh) -> None:
+    def _apply(self, o, accept, H, y, R_i, R_d, R_fresh, shared=None) -> None:
         a = np.flatnonzero(accept)
         k = o[a]
-        x, P_i, P_d, omega = fuse(self.X[k], self.P_i[k], self.P_d[k], H[a], y[a], R_i[a], R_d[a], R_fresh[a])
+        s = None if shared is None else shared[a]
+        x, P_i, P_d, omega = fuse(self.X[k], self.P_i[k], self.P_d[k], H[a], y[a], R_i[a], R_d[a], R_fresh[a], s)
         x[:, 2] = models.wrap_angle(x[:, 2])
         self.X[k], self.P_i[k], self.P_d[k] = x, P_i, P_d
         self.omega.append(omega)

@@ -4,9 +4,11 @@
 the relative batch the sensor produced (if any), and returns what the filter receives at that step:
 
 - **GPS outages** (``gps_outages``): the leader's row of fixes is NaN while ``start_s <= t < end_s``.
-- **Frozen sensors** (``failures``, mode ``"freeze_sensor"``): from the failure time an observer's
-  measurements repeat, pair by pair, the last value it delivered before (a pair it had not measured is no
-  longer reported); a leader's GPS repeats its last fix.
+- **Frozen sensors** (``failures``, mode ``"freeze_sensor"``): a stale reading with fresh noise. From the
+  failure time an observer's reading of each pair is the last one it took before, plus a fresh draw of the
+  sensor's noise ``N(0, diag(σ_ρ², σ_θ²))`` at each delivery (``_freeze_sensor``: ``2R`` about the stale
+  truth; exact sensors repeat it bit for bit); a pair it had not measured is no longer reported. A leader's
+  GPS reports its last fix plus fresh N(0, gps_std² I).
 - **Dropouts**: each measurement is lost with ``dropout_probability``, and each measured pair has a
   Gilbert–Elliott link that goes bad with ``burst_enter_probability`` and recovers with
   ``burst_exit_probability`` at each measurement time; while bad, every measurement of the pair is lost.
@@ -138,10 +140,14 @@ class FaultChannel:
         self._held: list[tuple[NDArray[np.int64], ...]] = []  # (due, taken, observer, target) + z per batch
         self._held_z: list[NDArray[np.float64]] = []
         # broadcasts
-        self.broadcasts = bool(broadcasts) and (
+        imperfect = bool(
             faults.broadcast_loss_probability > 0 or faults.broadcast_delay_s > 0 or faults.communication_range_m
         )
+        self.broadcasts = bool(broadcasts) and imperfect  # copy_age filled for the filter
+        # broadcasts cast (the filter's, or the controllers' copies: sim/faults/communication.py)
+        self.casting = imperfect and (bool(broadcasts) or faults.broadcasts_reach_control)
         self._cast_delay = steps_of(faults.broadcast_delay_s, dt)
+        self.cast_delay_steps = self._cast_delay
         self._in_flight: list[NDArray[np.bool_]] = []  # per send step still in the air: delivered per pair
         # scheduled faults, in rows
         self._outages = [(row[o.agent], o.start_s, o.end_s) for o in faults.gps_outages]
@@ -166,24 +172,31 @@ class FaultChannel:
             if start <= t + 1e-9 * self.dt < end:
                 out[self._lead_pos[row]] = np.nan
                 self.counts["gps_missed"] += 1
+        frozen = np.zeros(self.leader_index.size, dtype=bool)
         for row, time_s in self._freeze:
             if row in self._lead_pos:
                 j = self._lead_pos[row]
                 if t + 1e-9 * self.dt >= time_s and not np.isnan(self._last_fix[j]).any():
                     out[j] = self._last_fix[j]
-        has = ~np.isnan(out).any(axis=1)
+                    std = getattr(self, "freeze_gps_std", 0.0)
+                    if std > 0:  # the stale fix with fresh noise (the stale one is kept: no random walk)
+                        out[j] = out[j] + self.freeze_rng.normal(0.0, std, 2)
+                    frozen[j] = True
+        has = ~np.isnan(out).any(axis=1) & ~frozen
         self._last_fix[has] = out[has]
         return out
 
     def relative(self, k: int, batch: RangeAzimuth | None, r: NDArray[np.float64]) -> RangeAzimuth | None:
         """What is delivered at step ``k`` of the sensor's ``batch`` of this step (None: no scan) and of the
         measurements held back before; ``r`` (N, 2) true positions decide which broadcasts are in range."""
-        if self.broadcasts:
+        if self.casting:
             self._cast(k, r)
         fresh = None
         if batch is not None and len(batch):
             obs, tgt = np.asarray(batch.observer, np.int64), np.asarray(batch.target, np.int64)
             z = np.asarray(batch.z, np.float64)
+            if batch.tag is not None:  # unlabelled returns' numbers ride along as a third column (exact below 2^53)
+                z = np.column_stack([z, np.asarray(batch.tag, np.float64)])
             self.counts["produced"] += obs.size
             obs, tgt, z = self._freeze_sensor(k, obs, tgt, z)
             obs, tgt, z = self._drop(obs, tgt, z)
@@ -191,7 +204,8 @@ class FaultChannel:
         if batch is None and not self._held:
             return None
         obs, tgt, z, taken = self._delay(k, fresh)
-        keep = ~(self.excluded[obs] | self.excluded[tgt])
+        # an unlabelled return (target -1) is kept from an excluded observer only: whom it saw is not known here
+        keep = ~(self.excluded[obs] | ((tgt >= 0) & self.excluded[np.maximum(tgt, 0)]))
         self.counts["excluded"] += int((~keep).sum())
         obs, tgt, z, taken = obs[keep], tgt[keep], z[keep], taken[keep]
         self.counts["delivered"] += obs.size
@@ -203,7 +217,8 @@ class FaultChannel:
             newest = self.links.columns["newest"][rows]
             age = np.where(newest >= 0, k - newest, -1)
             self._copy_ages.append(age)
-        return RangeAzimuth(obs, tgt, z, taken=taken if late.any() else None, copy_age=age)
+        tag = z[:, 2].astype(np.int64) if z.shape[1] > 2 else None
+        return RangeAzimuth(obs, tgt, z[:, :2], taken=taken if late.any() else None, copy_age=age, tag=tag)
 
     def exclude(self, rows: NDArray[np.int64]) -> None:
         """Deliver nothing of or by these agents from now on (reconfiguration around a failed agent)."""
@@ -212,11 +227,24 @@ class FaultChannel:
     # ------------------------------------------------------------------------------------------------------
 
     def _freeze_sensor(self, k, obs, tgt, z):
+        """A frozen observer's readings from its failure on: each pair's stale reading plus fresh noise.
+
+        Before the failure time the sensor's readings are remembered pair by pair (the last one taken, before
+        dropouts). From it on, an observer's reading of a pair is that stale reading ``z_s`` plus a fresh
+        ``ν_k ~ N(0, diag(σ_ρ², σ_θ²))`` drawn at each delivery (the azimuth wrapped): ``z_s`` is the pair's
+        true value at the last scan plus its own noise ``ν_s``, so a frozen reading is ``h(stale) + ν_s + ν_k``,
+        of covariance ``2R`` about the stale truth and ``R`` between two frozen readings of the pair. The σ
+        are ``freeze_std`` (the sensor's, set by ``sim.compose.add_faults``; absent or 0, an exact sensor:
+        the stale reading repeats bit for bit), drawn from ``freeze_rng``, a generator of its own.
+        """
         if not self._freeze:
             return obs, tgt, z
+        from estimator.models import wrap_angle
+
         t = k * self.dt + 1e-9 * self.dt
         at = self.links.index(obs, tgt)
         cols = self.links.columns
+        std = np.asarray(getattr(self, "freeze_std", (0.0, 0.0)), dtype=np.float64)
         for row, time_s in self._freeze:
             mine = obs == row
             if t < time_s:  # remember what it reports
@@ -224,7 +252,11 @@ class FaultChannel:
                 continue
             z = z.copy()
             z[mine, 0], z[mine, 1] = cols["frozen_r"][at[mine]], cols["frozen_a"][at[mine]]
-            self.counts["frozen"] += int(mine.sum())
+            n = int(mine.sum())
+            if n and std.any():  # fresh noise on the stale reading, never the sensor's own draws
+                z[mine, :2] += self.freeze_rng.normal(size=(n, 2)) * std
+                z[mine, 1] = wrap_angle(z[mine, 1])
+            self.counts["frozen"] += n
         keep = ~np.isnan(z[:, 0])  # a pair first seen after the freeze has no value to repeat
         return obs[keep], tgt[keep], z[keep]
 
@@ -260,7 +292,7 @@ class FaultChannel:
                 return obs, tgt, z, np.full(obs.size, k, np.int64)
         if not self._held:
             e = np.empty(0, np.int64)
-            return e, e, np.empty((0, 2)), e
+            return e, e, np.empty((0, 2 if fresh is None else fresh[2].shape[1])), e
         due, taken, obs, tgt = (np.concatenate(c) for c in zip(*self._held, strict=True))
         z = np.concatenate(self._held_z)
         now = due <= k

@@ -202,8 +202,38 @@ def check_faults(
             '"double_integrator" model',
         )  # fmt: skip
     able = _capabilities(sections)
+    what = f'estimator.kind = "{kind}"' if not unicycle else 'estimator.motion_model = "unicycle"'
+    if faults.detection and not able.exposes_innovations:
+        raise ScenarioError.at(
+            source, "faults.detection",
+            f"detection reads a filter's innovations, and {what} reports none: nothing would be detected; "
+            f"expected a filter that reports them ({', '.join(_able('exposes_innovations'))}, double-integrator "
+            "model), or detection = false",
+        )  # fmt: skip
+    if faults.reconfigure and faults.detection is False:
+        raise ScenarioError.at(
+            source, "faults.reconfigure",
+            "reconfiguration acts on detections, and faults.detection = false: nothing would be reconfigured; "
+            "expected detection = true (or absent), or reconfigure = false",
+        )  # fmt: skip
+    gated = sections["sensor"].association_for(sections["plant"].kind) == "gated"
+    if gated and able.needs_measurements:
+        # these faults act per measured pair, and an unlabelled return names no pair until it is associated
+        per_pair = [
+            ("burst_enter_probability", faults.burst_enter_probability > 0),
+            ("failures", any(f.mode == "freeze_sensor" and role.get(f.agent) != "leader" for f in faults.failures)),
+            ("reconfigure", faults.reconfigure),
+            ("broadcast_*", broadcasting and able.fuses_broadcasts),
+        ]
+        for key, on in per_pair:
+            if on:
+                raise ScenarioError.at(
+                    source, f"faults.{key}",
+                    "acts on each measured pair, and with unlabelled returns (sensor.association = \"gated\", "
+                    "the MuJoCo default) the channel does not know which robot a return is of; expected "
+                    'sensor.association = "oracle" for this fault',
+                )  # fmt: skip
     if faults.failures and faults.reconfigure and not able.exposes_innovations:
-        what = f'estimator.kind = "{kind}"' if not unicycle else 'estimator.motion_model = "unicycle"'
         raise ScenarioError.at(
             source, "faults.reconfigure",
             f"detection reads a filter's innovations, and {what} reports none: nothing would be detected or "
