@@ -96,7 +96,7 @@ def test_the_consensus_on_a_view_is_the_paper_law(paper10_formation):
 
 
 def test_a_law_of_every_agents_estimates_is_refused(paper10_formation):
-    register("global_view", lambda formation, g1, g2, dt: (lambda current, r_hat, v_hat: r_hat))
+    register("global_view", lambda formation, g1, g2, dt: lambda current, r_hat, v_hat: r_hat)
     try:
         with pytest.raises(ControlLawError, match=r"expected law\(formation, view\)"):
             make_law("global_view", paper10_formation, 6.0, 9.0, 0.1)

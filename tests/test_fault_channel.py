@@ -217,7 +217,7 @@ def paper10(**faults):
         ({"latency_s": -1}, "faults.latency_s: expected a number >= 0"),
         ({"dropout_probability": 1.0}, "faults.dropout_probability: expected a finite number >= 0 and < 1"),
         ({"burst_enter_probability": 0.1}, "faults.burst_exit_probability: missing"),
-        ({"broadcast_delay_s": 0.2}, 'faults.broadcast_delay_s: broadcasts are fused by the decentralized, ci'),
+        ({"broadcast_delay_s": 0.2}, "faults.broadcast_delay_s: broadcasts are fused by the decentralized, ci"),
         ({"gps_outages": [{"agent": 5, "start_s": 1, "end_s": 2}]}, "faults.gps_outages[0].agent: expected a leader"),
         ({"gps_outages": [{"agent": 2, "start_s": 3, "end_s": 2}]}, "faults.gps_outages[0].end_s: expected > start_s"),
         ({"gps_outages": [{"agent": 2, "start": 3, "end_s": 2}]}, "faults.gps_outages[0].start: unknown key"),
@@ -278,7 +278,7 @@ def test_the_unicycle_filters_refuse_latency_and_broadcast_faults():
     for faults in ({"broadcast_loss_probability": 0.1}, {"latency_s": 0.1}):
         s["estimator"]["kind"] = "decentralized" if "broadcast_loss_probability" in faults else "joint"
         s["faults"] = faults
-        with pytest.raises(ScenarioError, match='not modelled by the unicycle filters'):
+        with pytest.raises(ScenarioError, match="not modelled by the unicycle filters"):
             parse_scenario(s, "paper10_mujoco.toml")
 
 
