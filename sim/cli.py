@@ -23,7 +23,6 @@ import argparse  # noqa: E402  (after the environment above)
 import dataclasses
 import math
 import re
-import signal
 import sys
 import tempfile
 from pathlib import Path
@@ -32,6 +31,7 @@ from typing import Any, NoReturn
 import sim.api as api
 from estimator import registry
 from sim.compose import RenderOptions, RunOptions, Setup, check_run_size, resolve
+from sim.core import interrupts
 from sim.core.atomic import to_json, write_json
 from sim.core.errors import CdclError
 from sim.runs.folder import RunFolder
@@ -588,20 +588,18 @@ COMMANDS = {
 }
 
 
-def _terminated(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``cdcl`` console script; returns the exit code."""
-    signal.signal(signal.SIGTERM, _terminated)  # a polite kill cleans up like Ctrl-C (exit 130)
+    interrupts.install()  # a polite kill cleans up like Ctrl-C (exit 130), even when a C callback drops it
     # A plug-in "package.module:factory" is imported as Python finds modules, and from the current folder as
     # `python -m` would (the console script's own folder is not the user's); last, so it shadows nothing.
     if os.getcwd() not in sys.path:
         sys.path.append(os.getcwd())
     try:
         args = build_parser().parse_args(argv)
-        return COMMANDS[args.command](args)
+        code = COMMANDS[args.command](args)
+        interrupts.check()  # one that arrived where its exception was dropped, after the last check
+        return code
     except CdclError as err:  # every user error of sim derives from it: one line, exit 2
         print(f"error: {getattr(err, 'flag', None) or err}", file=sys.stderr)  # a library error said of its flag
         return EXIT_BAD_INPUT

@@ -31,6 +31,7 @@ from sim.compose import (
     resolve,
     step_count,
 )
+from sim.core import interrupts
 from sim.plants.protocol import Plant
 from sim.sensors.association_score import score_run
 from sim.sensors.suite import FullStateSensor, Sensors
@@ -234,6 +235,7 @@ def run_episode(setup: Setup | ResolvedRun, options: RunOptions | None = None) -
     progress = LoopProgress(K, options.progress, desc=f"{scenario.name} ({formation.n_agents} agents)")
     try:
         for k in range(K):
+            interrupts.check()  # an interrupt whose exception a C callback dropped still stops the run
             progress.update(k)
             if failures is not None:
                 failures.before_measure(k)

@@ -25,6 +25,7 @@ import threading
 from pathlib import Path
 from types import TracebackType
 
+from sim.core import interrupts
 from sim.runs import RunFolderError
 
 RUN_MARKERS = ("summary.json", "montecarlo.json")  # a folder holding one of these is a cdcl run's
@@ -174,6 +175,9 @@ class RunFolder:
             raise RuntimeError("commit() before open()")
         try:
             with _SignalsDeferred():  # a Ctrl-C waits until the names are consistent again
+                if interrupts.pending():  # one whose exception was dropped on the way: the run is not whole
+                    self.abort()
+                    raise KeyboardInterrupt
                 self._swap(staging, out)
         except OSError as err:
             self.abort()

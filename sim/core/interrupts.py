@@ -1,0 +1,54 @@
+"""Ctrl-C and SIGTERM that cannot be lost: a process-wide flag behind the ``KeyboardInterrupt``.
+
+Python delivers a signal by raising in whatever code runs at that moment. When that code is a callback called
+from C (numba's JIT compiler calls ctypes callbacks while it compiles the lidar's kernels, for example), the
+exception is printed as "Exception ignored" and dropped, and the run goes on as if nothing happened. So the
+handlers :func:`install` sets also raise a flag that stays up: the episode loop (:func:`check` each step) and
+a run folder's commit look at it, so an interrupt that was swallowed still stops the run and nothing is
+written. The unraisable hook stays quiet about a dropped ``KeyboardInterrupt`` (the flag carries it) and,
+once the flag is up, about the destructors of objects the interrupt left half built (llvmlite's, at exit):
+the user asked to stop and is told "interrupted", not a page of other people's tracebacks.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from typing import Any
+
+_raised = threading.Event()
+
+
+def _handler(signum: int, frame: Any) -> None:
+    _raised.set()
+    raise KeyboardInterrupt
+
+
+def _quiet_about_interrupts(info: Any) -> None:
+    if isinstance(info.exc_value, KeyboardInterrupt) or _raised.is_set():
+        return  # the flag carries the interrupt; what follows it is the fallout of half-built objects
+    sys.__unraisablehook__(info)
+
+
+def install() -> None:
+    """SIGINT and SIGTERM raise ``KeyboardInterrupt`` and leave the flag up (call from the main thread)."""
+    signal.signal(signal.SIGINT, _handler)
+    signal.signal(signal.SIGTERM, _handler)
+    sys.unraisablehook = _quiet_about_interrupts
+
+
+def pending() -> bool:
+    """Whether an interrupt arrived since :func:`install` (or the last :func:`clear`)."""
+    return _raised.is_set()
+
+
+def check() -> None:
+    """Raise ``KeyboardInterrupt`` when an interrupt arrived, even one whose exception was dropped."""
+    if _raised.is_set():
+        raise KeyboardInterrupt
+
+
+def clear() -> None:
+    """Lower the flag (for a library caller that handled the interrupt and goes on)."""
+    _raised.clear()
