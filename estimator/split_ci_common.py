@@ -10,9 +10,9 @@ is the step one robot runs). A target broadcasts once it has fused its own measu
 measurements of one time are fused in waves (:func:`waves`: first those of anchors, then those whose target
 is done; agents measuring each other in a cycle use what they have); an agent that measures several
 neighbours fuses them one after another (:func:`rounds`). Everything is vectorised over the agents that fuse
-at once, so a step costs O(measurements) and memory is O(agents), but for split CI's one bit per pair of
-agents that says whose independent part each estimate carries (:class:`Holdings`, "Cycles" below: n²/8
-bytes, 3 MB at 5,000 agents; a robot would broadcast its row, n/8 bytes, with its estimate).
+at once, so a step costs O(measurements) and memory is O(agents): split CI's record of whose independent part
+each estimate may carry (:class:`Holdings`, "Cycles" below) is a fixed row of clock stamps per agent, which a
+robot would broadcast with its estimate.
 
 **Split covariance intersection** (kind ``decentralized``; Julier & Uhlmann 2001, Li & Nashashibi 2013).
 An estimate's covariance is ``P = P_i + P_d``: ``P_i`` holds errors known to be independent of everybody
@@ -39,8 +39,10 @@ The errors i takes on after that (process noise, its own later sensor noise) are
 sent before, and form the next independent part. Moving at that fusion rather than when the broadcast is
 fused elsewhere changes nothing on graphs whose information never comes back to its sender (an acyclic graph
 never moves anything), and moves what is needed where it does. Which estimates carry which agents' current
-independent parts is bookkept exactly by :class:`Holdings`: a fusion gives the observer its target's bit and
-every bit the target's copy holds, and a move clears the mover's bit in every row. The same rule bounds the
+independent parts is bookkept by :class:`Holdings` with clock stamps: a fusion gives the observer the
+stamps of its target's copy, a move starts a new part that no earlier stamp reaches; exact up to
+:data:`SLOTS` agents and conservative beyond (agents share slots, so "may carry" can err only towards
+carried). The same rule bounds the
 *neighbour's* independent part: it may count as independent of the observer's prior only when that prior
 does not carry it (:meth:`Holdings.holding`; the double-integrator filters count a neighbour's whole error
 as dependent in any case, which is more conservative and needs no check).
@@ -246,7 +248,7 @@ def _best_omega(P_i, P_d, H, R_i, R_d) -> NDArray[np.int64]:
     return np.argmin(np.where(valid, ratio, np.inf), axis=0)
 
 
-BITS = (128 >> np.arange(8)).astype(np.uint8)  # the bit of agent b in byte b // 8 of a row (np.packbits' order)
+SLOTS = 128  # Holdings' slots per estimate: exact up to this many agents, conservative beyond
 
 
 def _kernels():
@@ -259,65 +261,72 @@ def _kernels():
 class Holdings:
     """Which agents' current independent parts each agent's estimate may carry (module docstring, "Cycles").
 
-    Row a of :attr:`bits` holds one bit per agent b (packed, ``np.packbits`` order): set when a's estimate may
-    carry b's current independent part, i.e. a fused, directly or through a chain of fusions, a copy of b's
-    estimate made since b last moved its independent part into its dependent part. Memory n²/8 bytes (rows
-    padded to 64-bit words, which the row-wide operations use, and a zero row for the anchors, which carry
-    nothing).
+    Kept with stamps of a logical clock that ticks at every wave's copies and every round's moves. Agent b's
+    current independent part began at its last move, :attr:`last_move` ``[b]`` (0: its initial part). Row a
+    of :attr:`stamps` holds, in slot ``b % slots``, the latest clock at which information left b on its way
+    into a's estimate (a copy of b made at clock c carries b's part of clock c, and every stamp b's row holds
+    then). So a's estimate may carry b's *current* part exactly when ``stamps[a, b % slots] > last_move[b]``:
+    a move is one stamp (nothing to clear; the older stamps simply stop counting) and a fusion an element-wise
+    maximum of two rows.
+
+    With at least as many slots as agents (``slots = min(n, SLOTS)`` by default) every agent has its own slot
+    and the answers are exact. With more agents, the agents ``b, b + slots, ...`` share a slot, which keeps
+    the largest of their stamps: the answer "may carry" can then be true when only another agent of the slot
+    is carried, never false when b is. Every wrong answer is a conservative one (an observer moves its
+    independent part into its dependent part once more than needed; a neighbour's part is counted as
+    dependent), so the filter stays consistent and memory stays ``8 slots`` bytes per agent (1 KB; the exact
+    bit matrix this replaces needed n²/8 bytes). Row n is the anchors' (leaders, landmarks): it carries nothing.
 
     Used step by step and wave by wave: :meth:`start_step` takes a step's measurements (observers, targets),
-    :meth:`start_wave` the copies of a wave's targets (made at its start: a copy carries what its sender's
-    row says and its sender's own current part), then each round asks :meth:`holds` (and :meth:`holding`)
-    of some of the measurements and records what it fused with :meth:`fused`. Within a wave a copy's bits of
-    an agent that has moved since the copy was made (:attr:`moved`) are of an older independent part, which is
-    dependent now, and are not passed on. Everything is vectorised over the measurements of a wave or round,
-    a few numpy calls each where nothing moves; with ``compiled``, :meth:`start_wave` and :meth:`fused` run the
-    kernels of ``estimator/double_integrator/split_ci_kernel.py`` instead (one call each, the same bits:
-    ``tests/test_split_ci_cycles.py``): numpy's per-call overhead made the bookkeeping add 13-28% to a
-    double-integrator filter step at 10-1,000 followers, the kernels 4-10%.
+    :meth:`start_wave` the copies of a wave's targets (made at its start), then each round asks :meth:`holds`
+    (and :meth:`holding`) of some of the measurements and records what it fused with :meth:`fused`.
+    Everything is vectorised over the measurements of a wave or round; with ``compiled``, :meth:`start_wave`
+    and :meth:`fused` run the kernels of ``estimator/double_integrator/split_ci_kernel.py`` instead (one call
+    each, the same stamps: ``tests/test_split_ci_cycles.py``), as numpy's per-call overhead is most of the
+    cost of this integer work on a filter step.
     """
 
-    def __init__(self, n: int, compiled: bool = False) -> None:
+    def __init__(self, n: int, compiled: bool = False, slots: int | None = None) -> None:
         self.n = int(n)
         self.compiled = bool(compiled)
-        self._words = np.zeros((self.n + 1, (self.n + 63) // 64), dtype=np.uint64)  # row n: anchors
-        self.bits = self._words.view(np.uint8)  # the same memory, byte b // 8 holding agent b's bit
-        self.moved = np.zeros(self.n, dtype=bool)  # moved their independent part since the wave's copies were made
-        self._any_moved = False
+        self.slots = max(1, min(self.n, SLOTS) if slots is None else int(slots))
+        self.stamps = np.zeros((self.n + 1, self.slots), dtype=np.int64)  # row n: the anchors, all zero
+        self.last_move = np.zeros(self.n, dtype=np.int64)
+        self.clock = 0
         self.start_step(np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64))
+
+    @property
+    def exact(self) -> bool:
+        """Whether every agent has a slot of its own (every answer exact)."""
+        return self.slots >= self.n
 
     def start_step(self, observers: NDArray[np.int64], targets: NDArray[np.int64]) -> None:
         """A step's measurements: ``observers`` (M,) measure ``targets`` (M,; ``-1``: an anchor)."""
-        self._observers, self._raw_targets = observers, targets
-        self._rows = np.zeros((observers.size, self._words.shape[1]), dtype=np.uint64)
-        self._carried = np.zeros(observers.size, dtype=bool)
-        if not self.compiled:  # the kernels work these out themselves
-            anchor = targets < 0
-            self._targets = np.where(anchor, self.n, targets)  # anchors: the zero row
-            self._tgt_byte = np.where(anchor, 0, targets >> 3)
-            self._tgt_bit = np.where(anchor, 0, BITS[targets & 7]).astype(np.uint8)
+        self._observers = np.ascontiguousarray(observers, dtype=np.int64)
+        self._raw_targets = np.ascontiguousarray(targets, dtype=np.int64)
+        self._targets = np.where(self._raw_targets < 0, self.n, self._raw_targets)  # anchors: the zero row
+        self._rows = np.zeros((observers.size, self.slots), dtype=np.int64)  # the copies' stamps
+        self._made = np.zeros(observers.size, dtype=np.int64)  # the clock at which each copy was made
 
     def start_wave(self, wave: NDArray[np.int64]) -> None:
         """The copies of the targets of the step's measurements ``wave``, made now."""
-        if self._any_moved:
-            self.moved[:] = False
-            self._any_moved = False
+        self.clock += 1
         if self.compiled:
-            _kernels().holdings_wave(self.bits, self._observers, self._raw_targets, wave, self._rows.view(np.uint8),
-                                     self._carried)  # fmt: skip
+            _kernels().holdings_wave(self.stamps, self._raw_targets, wave, self._rows, self._made, self.clock)
             return
-        rows, m, o = self._words[self._targets[wave]], np.arange(wave.size), self._observers[wave]
-        row_bytes = rows.view(np.uint8)
-        row_bytes[m, self._tgt_byte[wave]] |= self._tgt_bit[wave]  # a copy carries its sender's own current part
+        t = self._raw_targets[wave]
+        rows = self.stamps[self._targets[wave]]
+        robot = np.flatnonzero(t >= 0)
+        rows[robot, t[robot] % self.slots] = self.clock  # a copy carries its sender's own current part
         self._rows[wave] = rows
-        self._carried[wave] = (row_bytes[m, o >> 3] & BITS[o & 7]) != 0
+        self._made[wave] = self.clock
 
     def holds(self, members: NDArray[np.int64]) -> NDArray[np.bool_]:
         """Whether the copy of each of the measurements ``members`` (of the current wave) may carry its
         observer's current independent part (an observer that has moved it since the copy was made has a new
         one, which no copy carries)."""
-        carried = self._carried[members]
-        return carried & ~self.moved[self._observers[members]] if self._any_moved else carried
+        o = self._observers[members]
+        return self._rows[members, o % self.slots] > self.last_move[o]
 
     def holding(self, members: NDArray[np.int64]) -> NDArray[np.bool_]:
         """Whether each observer's estimate (now) may carry the independent part of its target's copy: the
@@ -325,34 +334,28 @@ class Holdings:
         observer may have fused: counted as carried). Nobody carries an anchor's."""
         t = self._raw_targets[members]
         robot = t >= 0
-        carried = robot & ((self.bits[self._observers[members], np.where(robot, t >> 3, 0)] & BITS[t & 7]) != 0)
-        if self._any_moved:
-            carried |= robot & self.moved[t]
-        return carried
+        b = np.where(robot, t, 0)
+        since = self.last_move[b]
+        carried = (self.stamps[self._observers[members], b % self.slots] > since) | (since > self._made[members])
+        return robot & carried
 
     def fused(self, members: NDArray[np.int64], accept: NDArray[np.bool_], shared: NDArray[np.bool_]) -> int:
         """Record a round of fusions (observers distinct): of the measurements ``members`` (of the current
         wave), those ``accept`` flags were fused, after the observers of those also flagged ``shared`` moved
         their independent parts (:meth:`holds`). Returns the number of moves."""
+        moves = int(np.count_nonzero(accept & shared))
+        if moves:
+            self.clock += 1
         if self.compiled:
-            moves = _kernels().holdings_fused(self.bits, self._rows.view(np.uint8), self._observers, members, accept,
-                                              shared, self.moved, self._any_moved)  # fmt: skip
-            self._any_moved = self._any_moved or moves > 0
-            return int(moves)
-        members, moved = members[accept], shared[accept]
-        o, rows = self._observers[members], self._rows[members]
-        if moved.any():
-            movers = o[moved]
-            self.moved[movers] = self._any_moved = True
-            cleared = np.zeros(self.bits.shape[1], dtype=np.uint8)
-            np.bitwise_or.at(cleared, movers >> 3, BITS[movers & 7])
-            self._words &= ~cleared.view(np.uint64)
-        if self._any_moved:  # leave out the bits of older independent parts
-            stale = np.zeros(self.bits.shape[1], dtype=np.uint8)
-            stale[: (self.n + 7) // 8] = np.packbits(self.moved)
-            rows &= ~stale.view(np.uint64)
-        self._words[o] |= rows
-        return int(np.count_nonzero(moved))
+            _kernels().holdings_fused(self.stamps, self._rows, self._observers, members, accept, shared,
+                                      self.last_move, self.clock)  # fmt: skip
+            return moves
+        members = members[accept]
+        o = self._observers[members]
+        if moves:
+            self.last_move[o[shared[accept]]] = self.clock
+        self.stamps[o] = np.maximum(self.stamps[o], self._rows[members])
+        return moves
 
 
 def waves(

@@ -190,21 +190,18 @@ def test_the_unicycle_filter_dominates_the_true_error_covariance(scene):
 # --- the bookkeeping against a second implementation ---------------------------------------------------------
 
 
-def test_holdings_agree_with_explicit_epoch_bookkeeping():
-    """Random steps of random fusions among 11 agents (anchors too), each step in up to three waves of rounds:
-    Holdings' answers against a reference that keeps, for every estimate, the epoch of every agent's
-    independent part it carries (a dict per agent; an epoch ends when its agent moves). The rule for the
-    observer's own part is exact; for the neighbour's part Holdings may answer "carried" where the reference
-    does not, only for a target that moved within the wave. The compiled kernels run alongside the numpy path:
-    the same answers and the same bits after every round."""
-    rng = np.random.default_rng(4)
-    n = 11
-    h, hc = Holdings(n), Holdings(n, compiled=True)
+def _epoch_reference_run(n: int, slots: int | None, seed: int, steps: int = 200):
+    """Random steps of random fusions among ``n`` agents (anchors too), each step in up to three waves of rounds,
+    answered by Holdings (numpy and compiled) and by a reference that keeps, for every estimate, the epoch of
+    every agent's independent part it carries (a dict per agent; an epoch ends when its agent moves). The
+    reference's answers drive the moves. Yields, per round, (holds, holding) of both paths and the reference's
+    (shared, held, moved-within-the-wave)."""
+    rng = np.random.default_rng(seed)
+    h, hc = Holdings(n, slots=slots), Holdings(n, compiled=True, slots=slots)
     epoch = np.zeros(n, dtype=int)
     carry: list[dict[int, int]] = [{} for _ in range(n)]
-    moves = 0
-    for _ in range(200):
-        m = int(rng.integers(1, 20))
+    for _ in range(steps):
+        m = int(rng.integers(1, 2 * n))
         obs, tgt = rng.integers(0, n, m), rng.integers(-1, n, m)
         tgt[tgt == obs] = -1
         h.start_step(obs, tgt)
@@ -223,25 +220,49 @@ def test_holdings_agree_with_explicit_epoch_bookkeeping():
                 want_shared = np.array([copies[j].get(int(obs[j]), -1) == epoch[obs[j]] for j in g])
                 want_held = np.array([tgt[j] >= 0 and carry[obs[j]].get(int(tgt[j]), -1) == copies[j][int(tgt[j])]
                                       for j in g])  # fmt: skip
-                assert_array_equal(h.holds(g), want_shared)
-                assert_array_equal(hc.holds(g), want_shared)
-                got_held = h.holding(g)
-                assert_array_equal(hc.holding(g), got_held)
-                assert (got_held >= want_held).all()
                 moved_in_wave = np.array([tgt[j] >= 0 and epoch[tgt[j]] != copies[j][int(tgt[j])] for j in g])
-                assert_array_equal(got_held[~moved_in_wave], want_held[~moved_in_wave])
+                yield (h.holds(g), hc.holds(g), h.holding(g), hc.holding(g)), (want_shared, want_held, moved_in_wave)
                 accept = rng.random(g.size) < 0.8
                 for j, a, shared in zip(g, accept, want_shared, strict=True):
                     if a:
                         i = obs[j]
                         epoch[i] += shared
-                        moves += shared
                         for b, e in copies[j].items():
                             carry[i][b] = max(carry[i].get(b, -1), e)
                 assert h.fused(g, accept, want_shared) == np.count_nonzero(accept & want_shared)
                 assert hc.fused(g, accept, want_shared) == np.count_nonzero(accept & want_shared)
-                assert_array_equal(hc.bits, h.bits)
+                assert_array_equal(hc.stamps, h.stamps)
+                assert_array_equal(hc.last_move, h.last_move)
+
+
+def test_holdings_agree_with_explicit_epoch_bookkeeping():
+    """With a slot per agent (11 agents): the rule for the observer's own part is exact; for the neighbour's
+    part Holdings may answer "carried" where the reference does not, only for a target that moved within the
+    wave. The compiled kernels run alongside the numpy path: the same answers and the same stamps after every
+    round."""
+    moves = 0
+    for (holds, holds_c, held, held_c), (want_shared, want_held, moved_in_wave) in _epoch_reference_run(11, None, 4):
+        assert_array_equal(holds, want_shared)
+        assert_array_equal(holds_c, want_shared)
+        assert_array_equal(held_c, held)
+        assert (held >= want_held).all()
+        assert_array_equal(held[~moved_in_wave], want_held[~moved_in_wave])
+        moves += np.count_nonzero(want_shared)
     assert moves > 50
+
+
+def test_holdings_with_shared_slots_err_only_towards_carried():
+    """40 agents in 7 slots (agents b, b + 7, ... share one): every answer the reference gives "carried" is
+    "carried" (never a missed cycle, so never overconfident); collisions do happen (on this dense random graph,
+    seed 6: 1,488 of 4,714 own-part answers are extra "carried"; the bound is that plus 10%)."""
+    extra = total = 0
+    for (holds, holds_c, held, held_c), (want_shared, want_held, _) in _epoch_reference_run(40, 7, 6, steps=120):
+        assert_array_equal(holds_c, holds)
+        assert_array_equal(held_c, held)
+        assert (holds >= want_shared).all() and (held >= want_held).all()
+        extra += np.count_nonzero(holds & ~want_shared)
+        total += holds.size
+    assert 0 < extra < 1.1 * 1488 and total == 4714, (extra, total)
 
 
 # --- the two fusion paths, and graphs without cycles --------------------------------------------------------
@@ -283,7 +304,7 @@ def test_the_compiled_fusion_equals_the_numpy_reference_on_a_cyclic_graph():
         assert_allclose(a.P_i, b.P_i, rtol=0, atol=3e-14 * np.abs(b.P_i).max())
         assert_allclose(a.P_d, b.P_d, rtol=0, atol=3e-14 * np.abs(b.P_d).max())
     assert a.moved == b.moved > 0 and (a.used, a.gated) == (b.used, b.gated)
-    assert_array_equal(a.holdings.bits, b.holdings.bits)
+    assert_array_equal(a.holdings.stamps, b.holdings.stamps)
     assert_array_equal(np.concatenate(a.omega), np.concatenate(b.omega))
 
 
@@ -296,7 +317,7 @@ def test_paper10s_acyclic_graph_moves_nothing():
     for step in steps:
         f.update(step.measurements)
         f.predict(Motion(step.u, DT))
-    assert f.moved == 0 and f.used + f.gated == 60 * 9 and f.holdings.bits.any()
+    assert f.moved == 0 and f.used + f.gated == 60 * 9 and f.holdings.stamps.any()
 
 
 # --- Monte Carlo ---------------------------------------------------------------------------------------------

@@ -525,10 +525,16 @@ class SplitCIFollowers:
         and ``expired`` (left out: no copy of the target's broadcast, or only one older than the horizon),
         ``stale_fused`` (fused with a predicted older copy), ``mean_age`` and ``max_age`` [steps] of the
         copies of the measurements offered to the gate (None before any). Every follower's measurement is in
-        exactly one of used, gated, unanchored, no_copy and expired.
+        exactly one of used, gated, unanchored, no_copy and expired. Split CI adds ``cycles``: ``moves`` (how
+        often an observer moved its independent part into its dependent part before fusing a copy that may
+        carry it), ``slots`` and ``exact`` (whether every agent had a slot of its own in
+        :class:`estimator.split_ci_common.Holdings`, so that no move was a conservative extra).
         """
         omega = np.concatenate(self.omega) if self.omega else np.empty(0)
-        return {
+        cycles = {} if self.holdings is None else {"cycles": {
+            "moves": int(self.moved), "slots": self.holdings.slots, "exact": self.holdings.exact,
+        }}  # fmt: skip
+        return cycles | {
             "measurements": {
                 "used": int(self.used), "gated": int(self.gated), "indefinite": 0, "unanchored": int(self.unanchored),
             },

@@ -9,7 +9,7 @@ small matrix per operation on a stack of thousands, which made the fusion rounds
 
 :func:`holdings_wave` and :func:`holdings_fused` are the compiled bookkeeping of
 :class:`estimator.split_ci_common.Holdings` (whose estimates carry whose independent parts, for cycles): integer
-work, the same bits as its numpy path (``tests/test_split_ci_cycles.py``).
+work, the same stamps as its numpy path (``tests/test_split_ci_cycles.py``).
 
 The kernel is compiled on first use (a few seconds) and cached next to this file, or in the user's cache
 folder (``cache=True``); where neither can be written (a read-only install run by a user without a home),
@@ -292,51 +292,35 @@ def fuse_round(
 
 
 @_jit
-def holdings_wave(bits, observers, targets, wave, rows, carried):
-    """:meth:`estimator.split_ci_common.Holdings.start_wave` compiled: the copies' rows of the measurements
-    ``wave`` (a copy carries its sender's row and its own bit; an anchor, target -1, the zero row n) into
-    ``rows``, and whether each copy carries its observer's bit into ``carried``. ``bits`` (n + 1, B) and
-    ``rows`` (M, B) are uint8 views."""
-    B = bits.shape[1]
-    anchors = bits.shape[0] - 1
+def holdings_wave(stamps, targets, wave, rows, made, clock):
+    """:meth:`estimator.split_ci_common.Holdings.start_wave` compiled: the copies' stamps of the measurements
+    ``wave`` into ``rows`` (a copy carries its sender's row, and its own part stamped ``clock``; an anchor,
+    target -1, the zero row), the clock into ``made``."""
+    W = stamps.shape[1]
+    anchors = stamps.shape[0] - 1
     for q in range(wave.size):
         m = wave[q]
         t = targets[m]
         src = anchors if t < 0 else t
-        for b in range(B):
-            rows[m, b] = bits[src, b]
+        for b in range(W):
+            rows[m, b] = stamps[src, b]
         if t >= 0:
-            rows[m, t >> 3] |= np.uint8(128 >> (t & 7))
-        o = observers[m]
-        carried[m] = (rows[m, o >> 3] & np.uint8(128 >> (o & 7))) != 0
+            rows[m, t % W] = clock
+        made[m] = clock
 
 
 @_jit
-def holdings_fused(bits, rows, observers, members, accept, shared, moved, any_moved):
-    """:meth:`estimator.split_ci_common.Holdings.fused` compiled (the same bits): the observers of the accepted
-    and shared ``members`` move (their bit leaves every row), then every accepted observer's row takes its
-    copy's, less the bits of agents that moved since the copies were made. Returns the number of moves."""
-    B = bits.shape[1]
-    moves = 0
-    for q in range(members.size):
-        if accept[q] and shared[q]:
-            k = observers[members[q]]
-            moved[k] = True
-            moves += 1
-            byte, keep = k >> 3, np.uint8(255 - (128 >> (k & 7)))
-            for r in range(bits.shape[0]):
-                bits[r, byte] &= keep
-    if moves:
-        any_moved = True
-    stale = np.zeros(B, dtype=np.uint8)
-    if any_moved:
-        for a in range(moved.size):
-            if moved[a]:
-                stale[a >> 3] |= np.uint8(128 >> (a & 7))
+def holdings_fused(stamps, rows, observers, members, accept, shared, last_move, clock):
+    """:meth:`estimator.split_ci_common.Holdings.fused` compiled (the same stamps): the observers of the accepted
+    and shared ``members`` move (their part starts at ``clock``), then every accepted observer's row takes the
+    element-wise maximum with its copy's."""
+    W = stamps.shape[1]
     for q in range(members.size):
         if accept[q]:
             m = members[q]
             o = observers[m]
-            for b in range(B):
-                bits[o, b] |= rows[m, b] & ~stale[b]
-    return moves
+            if shared[q]:
+                last_move[o] = clock
+            for b in range(W):
+                if rows[m, b] > stamps[o, b]:
+                    stamps[o, b] = rows[m, b]
