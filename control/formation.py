@@ -32,6 +32,8 @@ from control.geometry import DEGENERACY, HomogeneousTransform, barycentric, dege
 
 # A weight (barycentric coordinate) at or below this is "on the edge", not strictly inside.
 INSIDE_TOL = 1e-9
+# candidate triangles (followers x triples of link vertices) weighed at once by best_link_triples
+LINK_CANDIDATES = 2**19
 DENSE_BELOW = 256  # agents: below, Formation.consensus multiplies by the dense W; at and above, by the sparse one
 
 
@@ -484,6 +486,21 @@ def best_link_triples(
     valid = np.arange(D)[None] < degree[:, None]
     link[valid] = indices[offsets[valid]]
     combos = np.array(list(itertools.combinations(range(D), 3)), dtype=np.int64)  # (C, 3): triples of slots
+    # a chunk of followers at a time: the arrays below are (F, C, ...), some 300 bytes per candidate triangle,
+    # so all at once took 1.9 GB for 30,000 followers (C = 220 at degree 12); a chunk keeps them near 150 MB
+    chunk = max(1, LINK_CANDIDATES // combos.shape[0])
+    triples, smallest = np.empty((followers.size, 3), dtype=np.int64), np.empty(followers.size)
+    for start in range(0, followers.size, chunk):
+        part = slice(start, start + chunk)
+        triples[part], smallest[part] = _best_of_link(points, followers[part], link[part], combos)
+    return triples, smallest
+
+
+def _best_of_link(
+    points: NDArray[np.float64], followers: NDArray[np.int64], link: NDArray[np.int64], combos: NDArray[np.int64]
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """:func:`best_link_triples` for ``followers`` (F,) with their padded Delaunay links ``link`` (F, D) (-1:
+    no vertex) and the (C, 3) triples of link slots ``combos``."""
     cand = link[:, combos]  # (F, C, 3)
     ok = (cand >= 0).all(axis=-1)
     a, b, c = (points[np.where(ok, cand[..., k], 0)] for k in range(3))  # (F, C, 2)

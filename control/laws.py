@@ -108,6 +108,15 @@ def follower_loop_matrix(formation: Formation, g1: float, g2: float, dt: float) 
     return np.block([[eye, dt * eye], [dt * g2 * A, eye + dt * g1 * A]])
 
 
-def spectral_radius(formation: Formation, g1: float, g2: float, dt: float) -> float:
-    """Spectral radius of the discrete follower loop; below one means the followers' errors decay."""
-    return float(np.max(np.abs(np.linalg.eigvals(follower_loop_matrix(formation, g1, g2, dt)))))
+def spectral_radius(
+    formation: Formation, g1: float, g2: float, dt: float, eigenvalues: NDArray[np.complex128] | None = None
+) -> float:
+    """Spectral radius of the discrete follower loop; below one means the followers' errors decay.
+
+    From the eigenvalues λ of ``A`` (``eigenvalues``, else ``formation.eig_A()``), one 2x2 mode each
+    (:func:`loop_matrix`): in a Schur basis of ``A`` the loop matrix of :func:`follower_loop_matrix` is block
+    triangular with those modes on its diagonal, so its eigenvalues are theirs. The same number without the
+    (2(N-3))² matrix: a quarter of the memory and an eighth of the time of its dense eigenvalues.
+    """
+    lam = formation.eig_A() if eigenvalues is None else np.asarray(eigenvalues)
+    return float(np.max(np.abs(np.linalg.eigvals(loop_matrix(lam, g1, g2, dt)))))

@@ -30,11 +30,13 @@ import numpy as np
 from control import registry as control_registry
 from estimator import registry
 from sim.compose import ResolvedRun, RunOptions, Setup, check_run_size, resolve
+from sim.compose.run import MAX_RUNS
 from sim.core.atomic import write_json
 from sim.core.errors import CdclError
 from sim.episode import EpisodeResult, run_episode
 from sim.runs.episode import summarize, write_trajectory
 from sim.runs.folder import RunFolder
+from sim.runs.writes import Source, Target, check_writes
 from sim.scenario import Scenario, load_scenario, schema
 from sim.scenario.config import ELLIPSE_SCALE
 
@@ -253,8 +255,11 @@ class Run:
         ellipse_scale: float = ELLIPSE_SCALE,
     ) -> Path:  # fmt: skip
         """Write the run folder ``cdcl run`` writes into ``out``, whole or not at all (``sim/runs/folder.py``):
-        ``out`` must be new, empty or a previous run's, unless ``force``. Returns ``out``."""
+        ``out`` must be new, empty or a previous run's (with ``force``, one holding other files too), and may not
+        hold the scenario's file (``sim/runs/writes.py``). Returns ``out``."""
         out = Path(out)
+        sources = [] if self.scenario.path is None else [Source("the scenario file", Path(self.scenario.path))]
+        check_writes([Target("out", out, folder=True, whole=True, force=force)], sources)
         with RunFolder(out, force=force) as staging:
             self.write(staging, rrd=rrd, figures=figures, ellipse_scale=ellipse_scale)
         return out
@@ -393,15 +398,18 @@ def _real(x: Any) -> bool:
 def _runs(runs: Any) -> int:
     if isinstance(runs, bool) or not isinstance(runs, int | np.integer) or runs < 1:
         raise ApiError(f"runs: expected an integer >= 1, got {runs!r}")
+    if runs > MAX_RUNS:  # the bound and why: sim/compose/run.py
+        raise ApiError(f"runs: expected at most {MAX_RUNS}, got {runs!r}", flag=f"--runs: expected at most {MAX_RUNS}")
     return int(runs)
 
 
-def tstar_options(runs: int, estimator: str | None, noise: bool | None, **choices: Any) -> RunOptions:
+def tstar_options(runs: int | None, estimator: str | None, noise: bool | None, **choices: Any) -> RunOptions:
     """The options of a T* search: without ``noise`` it is the paper's noise-free search with the exact state
-    unless several runs or an estimator are asked for (``cdcl tstar``'s rule)."""
+    unless runs (any number, one included) or an estimator are asked for (``cdcl tstar``'s rule): whoever asks
+    for seeded runs asks for noise to seed, and gets the scenario's filter."""
     reference = registry.reference_name()
     if noise is None:
-        noise = runs > 1 or estimator not in (None, reference)
+        noise = runs is not None or estimator not in (None, reference)
     options = _options(estimator=estimator, noise=noise, **choices)
     if options.estimator is None and not options.noise:
         options = dataclasses.replace(options, estimator=reference)
@@ -411,7 +419,7 @@ def tstar_options(runs: int, estimator: str | None, noise: bool | None, **choice
 def tstar(
     scenario: ScenarioLike,
     *,
-    runs: int = 1,
+    runs: int | None = None,
     estimator: str | None = None,
     plant: str | None = None,
     noise: bool | None = None,
@@ -426,19 +434,22 @@ def tstar(
     out: str | Path | None = None,
     progress: Any = None,
     size_source: str | None = None,
+    notify: Callable[[str], None] | None = None,
 ) -> TStar:
     """The smallest safe travel time T* of ``scenario`` by bisection from its travel time (or ``travel_time``).
 
     ``runs`` Monte Carlo runs per candidate on ``workers`` processes (or the Dask ``scheduler``); a candidate is
     safe when every run is (or, with ``confidence``, when the Wilson bound of its violation probability is
-    below ``max_violation``). ``noise`` None: noise-free with the exact state for one run and no estimator, as
-    the paper's. ``out``: a folder for the resumable run journal. ``progress``: a tqdm-like bar.
+    below ``max_violation``). ``noise`` None: noise-free with the exact state when neither ``runs`` nor an
+    ``estimator`` is given, as the paper's; given either (``runs=1`` too), the scenario's filter with noise.
+    ``out``: a folder for the resumable run journal. ``progress``: a tqdm-like bar. ``notify``: called once
+    before the first run with one line, the search's mode and the journal it resumes (``summary["mode"]``).
     """
     from sim.studies.tstar import MAX_TRAVEL_TIME, find_tstar
 
     s = _scenario(scenario)
     setup = Setup.from_scenario(s)
-    runs = _runs(runs)
+    count = 1 if runs is None else _runs(runs)
     options = tstar_options(runs, estimator, noise, seed=_study_seed(seed), plant=plant, travel_time=travel_time,
                             feedforward=feedforward)  # fmt: skip
     largest = max(float(options.resolved(s).travel_time), MAX_TRAVEL_TIME)  # the longest candidate
@@ -452,8 +463,8 @@ def tstar(
     try:
         bar, close = _bar(progress)
         try:
-            record = find_tstar(setup, options, tol=tol, runs=runs, executor=executor, rule=rule, out=out,
-                                progress=bar)  # fmt: skip
+            record = find_tstar(setup, options, tol=tol, runs=count, executor=executor, rule=rule, out=out,
+                                progress=bar, notify=notify)  # fmt: skip
         finally:
             close()
     finally:

@@ -1,8 +1,9 @@
 """The ``cdcl`` command line (DESIGN.md section 6): argument parsing and exit codes only.
 
 Exit codes: 0 done (an unsafe run is still done; ``--strict`` makes it 3), 2 bad input (one line on
-stderr, no traceback: any :class:`sim.CdclError`, mapped in :func:`main` alone), 1 internal error,
-130 interrupted.
+stderr, no traceback: any :class:`sim.CdclError`, mapped in :func:`main` alone), also for what the machine
+cannot give (out of memory, disk full or over quota, no permission, a file vanished during the run: a run
+folder being written is removed, the old run kept), 1 internal error, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -21,21 +22,25 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import argparse  # noqa: E402  (after the environment above)
 import dataclasses
+import errno
 import math
 import re
 import sys
-import tempfile
 from pathlib import Path
 from typing import Any, NoReturn
 
 import sim.api as api
 from estimator import registry
 from sim.compose import RenderOptions, RunOptions, Setup, check_run_size, resolve
+from sim.compose.components import check_render
+from sim.compose.run import MAX_RUNS
+from sim.compose.speed import speed_warning
 from sim.core import interrupts
 from sim.core.atomic import to_json, write_json
 from sim.core.errors import CdclError
 from sim.runs.folder import RunFolder
 from sim.runs.mrclam import MEASUREMENT_SETS
+from sim.runs.writes import Source, Target, check_writes, default_run_folder
 from sim.scenario import load_scenario
 from sim.scenario.config import (
     ELLIPSE_SCALE,
@@ -48,6 +53,7 @@ from sim.scenario.config import (
 EXIT_BAD_INPUT = 2
 EXIT_UNSAFE = 3
 EXIT_INTERRUPTED = 130
+FORCE_HELP = "replace --out when it is a cdcl run that also holds other files (never a folder that is no cdcl run)"
 
 
 class BadInput(CdclError):
@@ -106,11 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="simulate one episode and write summary.json and trajectory.npz")
     p.add_argument("scenario", type=Path)
     p.add_argument("--out", type=Path, help="output folder (default runs/<scenario name>)")
-    p.add_argument("--force", action="store_true", help="replace --out even if it holds something other than a run")
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--strict", action="store_true", help="exit 3 when the run violated safety")
     rec = p.add_mutually_exclusive_group()
-    rec.add_argument("--rrd", type=Path, metavar="FILE", help="Rerun recording file (default DIR/run.rrd)")
+    rec.add_argument("--rrd", type=Path, metavar="FILE", help="Rerun recording, outside --out (default DIR/run.rrd)")
     rec.add_argument("--no-rrd", action="store_true", help="no Rerun recording")
     rec.add_argument("--spawn", action="store_true", help="stream to a live Rerun viewer instead of a file")
     p.add_argument("--no-figures", action="store_true", help="no PNG figures")
@@ -178,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"estimator kind (default {registry.first_of_family('per_agent')})")  # fmt: skip
     p.add_argument("--delta", type=float, metavar="D", help="deviation bound δ [m] (default paper10's 0.5)")
     p.add_argument("--epsilon", type=float, metavar="E", help="agent radius ε [m] (default paper10's 0.5)")
-    p.add_argument("--force", action="store_true", help="overwrite OUT.toml if it exists")
+    p.add_argument("--force", action="store_true", help="overwrite OUT.toml if cdcl generate wrote it")
 
     p = sub.add_parser("render", help="render a still of a scenario's MuJoCo scene at a time of its run (PNG)")
     p.add_argument("scenario", type=Path)
@@ -202,7 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=_positive(float), metavar="S", help="replay only the first S seconds")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", type=Path, help="write summary.json, trajectory.npz, run.rrd and figures/ here")
-    p.add_argument("--force", action="store_true", help="replace --out even if it holds something other than a run")
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.add_argument("--no-rrd", action="store_true", help="with --out: no Rerun recording")
     p.add_argument("--no-figures", action="store_true", help="with --out: no PNG figures")
 
@@ -214,7 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("tstar", help="find the minimum safe travel time T* by bisection")
     p.add_argument("scenario", type=Path)
-    p.add_argument("--runs", type=_positive(int), default=1, help="seeded runs per candidate (all must be safe)")
+    p.add_argument("--runs", type=_runs, metavar="M",
+                   help="seeded runs per candidate, all must be safe (given, even 1: the scenario's filter with noise; "
+                   "default: one noise-free run with the true state)")  # fmt: skip
     p.add_argument("--tol", type=_positive(float), default=0.05, help="bisection tolerance [s] (default 0.05)")
     p.add_argument(
         "--confidence",
@@ -229,10 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("montecarlo", help="statistics of seeded runs at one travel time")
     p.add_argument("scenario", type=Path)
-    p.add_argument("--runs", type=_positive(int), required=True, help="number of seeded runs")
+    p.add_argument("--runs", type=_runs, required=True, help="number of seeded runs")
     p.add_argument("--no-figures", action="store_true", help="no histogram and envelope PNGs")
     p.add_argument("--out", type=Path, help="output folder (default runs/<scenario name>-montecarlo)")
-    p.add_argument("--force", action="store_true", help="replace --out even if it holds something other than a run")
+    p.add_argument("--force", action="store_true", help=FORCE_HELP)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     _add_run_flags(p)
     _add_execution_flags(p)
@@ -264,32 +272,13 @@ def _bounded(kind: type, low: float, high: float, expected: str) -> Any:
 _scale = _bounded(float, 0.0, 1e6, "a factor in [0, 1e6]")
 # numpy's SeedSequence takes no negative entropy
 _seed = _bounded(int, 0, 2**128 - 1, "an integer >= 0")
+# seeded runs of a tstar candidate or a montecarlo job (the bound and why: sim/compose/run.py)
+_runs = _bounded(int, 1, MAX_RUNS, f"an integer in [1, {MAX_RUNS}]")
 
 
 def _size_sources(args: argparse.Namespace) -> str | None:
     """Where a run's travel time came from, for the size check's message."""
     return "--travel-time" if getattr(args, "travel_time", None) is not None else None
-
-
-def _check_writable_file(path: Path, flag: str) -> None:
-    """Refuse (exit 2) an output file that is a folder or whose folder cannot be written, before any work.
-
-    Nothing is created: the deepest folder of ``path`` that exists is probed with a temporary file.
-    """
-    try:
-        if path.is_dir():
-            raise BadInput(f"{flag} {path}: is a folder; expected a file name")
-        base = Path(os.path.abspath(path)).parent
-        while not base.exists():
-            base = base.parent
-        if not base.is_dir():
-            raise BadInput(f"{flag} {path}: {base} is a file, not a folder")
-        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=base)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as err:
-        where = err.filename or path.parent
-        raise BadInput(f"{flag} {path}: cannot write in {where} ({err.strerror or err})") from None
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -340,6 +329,13 @@ def _progress(args: argparse.Namespace, total: int | None, unit: str = "run") ->
     return tqdm(total=total, unit=unit, disable=True if args.no_progress else None, file=sys.stderr)
 
 
+def _notice(line: str) -> None:
+    """One line on stderr that is not an error (a warning, what a study is about to do), clear of a progress bar."""
+    from tqdm import tqdm
+
+    tqdm.write(line, file=sys.stderr)
+
+
 def _options(args: argparse.Namespace, noise_default: bool = True) -> RunOptions:
     noise = noise_default if args.noise is None else args.noise == "on"
     return RunOptions(
@@ -359,7 +355,22 @@ def cmd_check(args: argparse.Namespace) -> int:
     check_run_size(setup, RunOptions())  # a valid file must also make a run that fits (steps, agents, memory)
     report = check_report(setup)
     print(to_json(report) if args.json else describe_check(report))
+    if (warning := speed_warning(resolve(setup, RunOptions()))) is not None:
+        print(warning, file=sys.stderr)
     return 0
+
+
+def _shown(value: float | None, spec: str) -> str:
+    """A summary number for the terminal; None (no finite value: a diverged run) as "undefined"."""
+    return "undefined" if value is None else format(value, spec)
+
+
+def _non_finite_line(summary: dict[str, Any]) -> str:
+    """The line that says a run's states went non-finite (``summary.json``'s ``non_finite``), else nothing."""
+    bad = summary.get("non_finite")
+    if bad is None:
+        return ""
+    return f"  non-finite states at {bad['steps']} steps from t = {bad['first_time_s']:g} s: {bad['note']}\n"
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -377,16 +388,19 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise BadInput("cdcl run: --render records into run.rrd: it cannot go with --no-rrd or --spawn")
     options = dataclasses.replace(options, record_lidar=not args.no_rrd, render=render, progress=True)
     check_run_size(setup, options, _size_sources(args))
-    out = args.out or Path("runs") / scenario.name
-    inside = args.rrd is not None and Path(os.path.abspath(args.rrd)).is_relative_to(Path(os.path.abspath(out)))
+    resolved = resolve(setup, options)  # the overrides, and --render's flags, refused before anything is built
+    check_render(resolved)
+    out = args.out or default_run_folder(scenario.name)
+    targets = [Target("--out", out, folder=True, whole=True, force=args.force)]
     if args.rrd is not None:
-        _check_writable_file(args.rrd, "--rrd")
+        targets.append(Target("--rrd", args.rrd))
+    check_writes(targets, [Source("the scenario file", args.scenario)])  # before any work (sim/runs/writes.py)
+    if (warning := speed_warning(resolved, _size_sources(args))) is not None:
+        print(warning, file=sys.stderr)
     with RunFolder(out, force=args.force) as staging:  # the run appears in `out` whole, or not at all
-        run = api.run_resolved(resolve(setup, options))
+        run = api.run_resolved(resolved)
         rrd: bool | Path = not (args.no_rrd or args.spawn)
-        if rrd and args.rrd is not None and inside:  # its place in the staging folder
-            rrd = staging / Path(os.path.abspath(args.rrd)).relative_to(Path(os.path.abspath(out)))
-        elif rrd and args.rrd is not None:
+        if rrd and args.rrd is not None:  # outside `out` (the policy refuses a path inside it)
             rrd = args.rrd
         written = run.write(staging, rrd=rrd, figures=not args.no_figures, ellipse_scale=args.ellipse_scale,
                             spawn=args.spawn)  # fmt: skip
@@ -395,26 +409,33 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(to_json(summary))
     else:
         safe = summary["safe"]
-        verdict = "SAFE" if safe["all"] else "UNSAFE (" + ", ".join(k for k, v in safe.items() if not v) + ")"
+        failed = [k for k, v in safe.items() if k != "all" and not v]  # "all" is their aggregate, not a condition
+        verdict = "SAFE" if safe["all"] else "UNSAFE (" + ", ".join(failed) + ")"
         print(
             f"{scenario.name}: T = {summary['travel_time']:g} s, {summary['plant']} plant, "
             f"{summary['estimator']} estimator, noise {summary['noise']}: {verdict}\n"
-            f"  max tracking error {summary['max_tracking_error_m']:.4f} m, "
-            f"min separation {summary['min_separation_m']:.3f} m, min containment {summary['min_containment']:.4f}\n"
-            f"  wrote in {out}: {', '.join(written)}"
+            f"  max tracking error {_shown(summary['max_tracking_error_m'], '.4f')} m, "
+            f"min separation {_shown(summary['min_separation_m'], '.3f')} m, "
+            f"min containment {_shown(summary['min_containment'], '.4f')}\n"
+            + _non_finite_line(summary)
+            + f"  wrote in {out}: {', '.join(written)}"
         )
     return EXIT_UNSAFE if args.strict and not summary["safe"]["all"] else 0
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
-    from sim.scenario.generate import GenerateOptions, write_generated
+    from sim.scenario.generate import GENERATED_HEADER, GenerateOptions, is_generated, write_generated
 
     if args.out.suffix.lower() != ".toml":
         raise BadInput(f"cdcl generate: OUT: expected a .toml file, got {str(args.out)!r}")
     if args.out.is_dir():
         raise BadInput(f"cdcl generate: OUT: {args.out} is a folder; expected a .toml file")
+    check_writes([Target("OUT", args.out)])  # a regular file or none, in a folder that takes one
     if args.out.exists() and not args.force:
         raise BadInput(f"cdcl generate: OUT: {args.out} exists; pass --force to overwrite it")
+    if args.out.exists() and not is_generated(args.out):
+        raise BadInput(f"cdcl generate: OUT: {args.out} was not written by cdcl generate (its first line is not "
+                       f"{GENERATED_HEADER!r}); --force replaces only such a file; choose another name")  # fmt: skip
     options = GenerateOptions(
         followers=args.followers, layout=args.layout, spacing=args.spacing, seed=args.seed, rotation=args.rotation,
         stretch=args.stretch, shift=None if args.shift is None else tuple(args.shift), travel_time=args.travel_time,
@@ -422,7 +443,6 @@ def cmd_generate(args: argparse.Namespace) -> int:
         plant=args.plant,
         estimator=args.estimator, delta=args.delta, epsilon=args.epsilon,
     )  # fmt: skip
-    _check_writable_file(args.out, "OUT")
     data = write_generated(args.out, options)
     edges = sum(len(a.get("measures", [])) for a in data["agents"])
     print(f"{data['name']}: wrote {args.out} ({len(data['agents'])} agents, {edges} localization pairs, "
@@ -433,11 +453,14 @@ def cmd_generate(args: argparse.Namespace) -> int:
 def cmd_render(args: argparse.Namespace) -> int:
     from sim.studies.still import STILL_SIZE, render_still
 
+    if args.plant is not None and args.plant != "mujoco":  # the still is MuJoCo's camera view of its scene
+        raise BadInput(f"cdcl render: --plant {args.plant}: a still is rendered from the MuJoCo scene, so it always "
+                       "runs on the MuJoCo plant; drop --plant (or pass --plant mujoco)")  # fmt: skip
     if args.out.suffix.lower() != ".png":
         raise BadInput(f"cdcl render: OUT: expected a .png file, got {str(args.out)!r}")
     if args.out.is_dir():
         raise BadInput(f"cdcl render: OUT: {args.out} is a folder; expected a .png file")
-    _check_writable_file(args.out, "OUT")
+    check_writes([Target("OUT", args.out)], [Source("the scenario file", args.scenario)])
     setup = Setup.from_scenario(load_scenario(args.scenario))
     w, h = args.size or STILL_SIZE
     options = _options(args)
@@ -450,10 +473,9 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 def cmd_tstar(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
-    if args.out is not None:
-        if args.out.exists() and not args.out.is_dir():
-            raise BadInput(f"--out {args.out}: is a file; expected a folder (tstar.json and the run journal go there)")
-        _check_writable_file(args.out / "tstar.json", "--out")
+    if args.out is not None:  # a folder written into: tstar.json and the run journal, never the scenario
+        check_writes([Target("--out", args.out, folder=True, files=("tstar.json", "runs-*.jsonl"))],
+                     [Source("the scenario file", args.scenario)])  # fmt: skip
     if args.scheduler and sys.stderr.isatty():  # a wait worth announcing (errors alone stay one line)
         from sim.studies.montecarlo import CONNECT_TIMEOUT_S
 
@@ -464,6 +486,7 @@ def cmd_tstar(args: argparse.Namespace) -> int:
         tol=args.tol, workers=args.workers, scheduler=args.scheduler, confidence=args.confidence,
         max_violation=args.max_violation, feedforward=args.feedforward, out=args.out,
         progress=lambda: _progress(args, None), size_source=_size_sources(args),
+        notify=_notice,  # the mode, and a resumed journal, before any run
     )  # fmt: skip
     record = search.summary
     record["workers"] = args.workers or (None if args.scheduler else os.cpu_count())
@@ -475,13 +498,13 @@ def cmd_tstar(args: argparse.Namespace) -> int:
         last = record["history"][-1]["first_violation"]
         print(
             f"{record['scenario']}: no safe travel time up to {record['history'][-1]['travel_time']:g} s "
-            f"(at the longest, {last['condition']} fails first, at t = {last['time_s']:.1f} s)"
+            f"({record['mode']}; at the longest, {last['condition']} fails first, at t = {last['time_s']:.1f} s)"
         )
     else:
+        resumed = f", {record['resumed_runs']} run(s) resumed from the journal" if record["resumed_runs"] else ""
         print(
-            f"{record['scenario']}: T* = {record['tstar']:.3f} s (tolerance {args.tol:g} s, "
-            f"{len(record['history'])} candidates, {record['runs_per_candidate']} run(s) each, "
-            f"{record['wall_time_s']:.1f} s)"
+            f"{record['scenario']}: T* = {record['tstar']:.3f} s ({record['mode']}; tolerance {args.tol:g} s, "
+            f"{len(record['history'])} candidates, {record['wall_time_s']:.1f} s{resumed})"
         )
     return 0
 
@@ -491,7 +514,9 @@ def cmd_montecarlo(args: argparse.Namespace) -> int:
     setup = Setup.from_scenario(scenario)
     options = _options(args)
     check_run_size(setup, options.resolved(scenario), _size_sources(args))
-    out = args.out or Path("runs") / f"{scenario.name}-montecarlo"
+    out = args.out or default_run_folder(scenario.name, "-montecarlo")
+    check_writes([Target("--out", out, folder=True, whole=True, force=args.force)],
+                 [Source("the scenario file", args.scenario)])  # fmt: skip
     with RunFolder(out, force=args.force) as staging:  # the job appears in `out` whole, or not at all
         if args.scheduler and sys.stderr.isatty():
             from sim.studies.montecarlo import CONNECT_TIMEOUT_S
@@ -527,6 +552,9 @@ def cmd_mrclam(args: argparse.Namespace) -> int:
     from sim.datasets.mrclam.replay import run_mrclam
     from sim.runs.mrclam import write_mrclam_run
 
+    if args.out:
+        check_writes([Target("--out", args.out, folder=True, whole=True, force=args.force)],
+                     [Source("the dataset folder", args.dataset_dir, folder=True)])  # fmt: skip
     folder = RunFolder(args.out, force=args.force) if args.out else None
     staging = folder.open() if folder else None  # a bad --out is refused before the replay
     try:
@@ -560,11 +588,10 @@ def cmd_mrclam(args: argparse.Namespace) -> int:
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
-    from sim.runs.mrclam import is_mrclam_folder
-    from sim.viz.figures import draw_figures, draw_mrclam_figures
+    from sim.viz.figures import draw_run_figures
 
-    draw = draw_mrclam_figures if is_mrclam_folder(args.run_dir) else draw_figures
-    paths = draw(args.run_dir)
+    check_writes([Target("RUN_DIR", args.run_dir / "figures", folder=True, files=("*.png",))])
+    paths = draw_run_figures(args.run_dir)  # checks the folder first; figures/ is swapped in whole
     print(f"wrote {len(paths)} figures in {paths[0].parent if paths else args.run_dir}")
     return 0
 
@@ -588,6 +615,36 @@ COMMANDS = {
 }
 
 
+# What a resource error is, said to the user (exit 2, one line): the machine ran out of something the run needs,
+# or a file was taken away under it. Any other OSError is a bug of ours and keeps its traceback (exit 1).
+RESOURCE_ERRORS = {
+    errno.ENOSPC: "disk full",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EACCES: "permission denied",
+    errno.EPERM: "operation not permitted",
+    errno.EROFS: "read-only file system",
+    errno.ENOENT: "a file vanished during the run",
+    errno.EMFILE: "too many open files",
+    errno.ENFILE: "too many open files",
+    errno.ENOMEM: "out of memory",
+}
+
+
+def _resource_error(err: OSError) -> str | None:
+    """The one line of a resource error, ``error: <what> (<strerror>): <path>``; None for any other OSError.
+
+    The path is the file the system call named (``err.filename``, and ``filename2`` for a rename), left out
+    where the call had none (a write to an open file). A run folder being written is removed before this is
+    printed (``RunFolder.__exit__``), so what the line names inside a staging folder no longer exists.
+    """
+    what = RESOURCE_ERRORS.get(err.errno)
+    if what is None:
+        return None
+    line = f"error: {what} ({err.strerror or os.strerror(err.errno)})"
+    names = [str(n) for n in (err.filename, err.filename2) if n is not None]
+    return line + (f": {' -> '.join(names)}" if names else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``cdcl`` console script; returns the exit code."""
     interrupts.install()  # a polite kill cleans up like Ctrl-C (exit 130), even when a C callback drops it
@@ -604,11 +661,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {getattr(err, 'flag', None) or err}", file=sys.stderr)  # a library error said of its flag
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
+        interrupts.handled()  # else an interrupt met inside numba's generated code makes the exit -2 (SIGINT)
         print("interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except BrokenPipeError:  # the reader of our output went away (`cdcl check FILE | head`): not an error
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except MemoryError:  # an allocation the machine cannot give (numpy's _ArrayMemoryError is one): exit 2
+        print("error: out of memory (the run needs more than this machine or its limits allow; "
+              "try a shorter run or fewer agents)", file=sys.stderr)  # fmt: skip
+        return EXIT_BAD_INPUT
+    except OSError as err:  # disk full, no permission, a file vanished: one line, exit 2; anything else raises
+        line = _resource_error(err)
+        if line is None:
+            raise
+        print(line, file=sys.stderr)
+        return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

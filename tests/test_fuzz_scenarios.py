@@ -16,6 +16,14 @@ two graphs (wrong lengths, self-loops, unknown ids, duplicated agents, followers
 triangle), TOML literals written into the text (``nan``, ``inf``, integers beyond 64 bits or beyond
 Python's 4300-digit limit) and byte-level corruption (invalid UTF-8, truncation, stray bytes).
 
+Runs: ``[plant]``, ``[faults]`` and ``[sensor]`` (and the estimator kind and motion model they meet) set to
+values the schema may well accept, from :data:`RUN_POOLS`. ``cdcl check`` (``sim.cli.main``, in process) must
+exit 0, or 2 with one line on stderr; what it accepts is simulated for a few seconds (``sim.run(...,
+duration=...)``) and must give a summary of finite figures that is strict JSON. One case of each kind of
+fault and of refusal, 12 random point-plant cases and 4 MuJoCo ones run by default (about 10 s; the leaders'
+plan is solved once, as these mutations leave it alone); 300 and 150 more, and every pool value alone, are
+``slow`` (about a minute together).
+
 Runs are deterministic (``derandomize=True``, no example database), so CI sees the same cases every time.
 """
 
@@ -42,6 +50,7 @@ from hypothesis import strategies as st
 
 from sim import CdclError
 from sim.cli import build_parser, cmd_check
+from sim.core.atomic import to_json
 from sim.scenario import ScenarioError, load_scenario
 from sim.scenario.keys import AGENT_KEYS, SECTION_ROWS, TOP_KEYS
 
@@ -818,6 +827,239 @@ def test_fuzz_cli_exits_2_with_one_line(tmp_path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------------------------------------
+# Runs: [plant], [faults] and [sensor] mutated with values the schema may accept, and what `cdcl check` accepts
+# simulated. The property: `cdcl check` exits 0, or 2 with one line on stderr; a scenario it accepts runs (a
+# short episode, ``sim.run(..., duration=...)``) to a summary of finite figures that is strict JSON, with no
+# exception; a run that refuses it all the same must do so with one line (a CdclError), and is reported as a
+# check that missed a rule. Mostly on the point plant; MuJoCo for a few cases (a scene costs about a second).
+
+RUN_POOLS: dict[tuple[str, str], list[Any]] = {
+    ("plant", "kind"): ["point", "mujoco", "Mujoco"],
+    ("plant", "robot"): ["diffdrive", "omni", "tank"],
+    ("plant", "arena"): ["floor", "walled"],
+    ("plant", "physics_rate_hz"): [500.0, 1000, 250.0, 100.0, 333.3, 0.0],
+    ("plant", "control_rate_hz"): [50.0, 10.0, 100.0, 30.0, 500.0, 1000.0],
+    ("plant", "lidar_rate_hz"): [10.0, 5.0, 1.0, 2.5, 20.0, 3.0],
+    ("plant", "lidar_rays"): [3, 4, 36, 720, 2],
+    ("plant", "lidar_max_range"): [0.5, 5.0, 20.0, 1e6, -1.0],
+    ("plant", "lidar_min_hits"): [2, 3, 50, 1000, 1],
+    ("plant", "all_detections"): [True, False],
+    ("plant", "initial_heading"): [0.0, math.pi, -math.pi / 2, 100.0],
+    ("plant", "compass_std"): [0.0, 0.01, 0.5, 10.0, -0.1],
+    ("sensor", "max_range"): [0.1, 5.0, 12.0, 30.0, 1e6, 0.0],
+    ("sensor", "occlusion"): [True, False],
+    ("sensor", "outlier_fraction"): [0.0, 0.1, 0.5, 0.99, 1.0],
+    ("sensor", "outlier_range_m"): [2.0, -5.0, 0.0, 100.0, 1e6],
+    ("sensor", "outlier_start_s"): [0.0, 2.0, 1e6, 1e308, -1.0],
+    ("sensor", "association"): ["gated", "oracle", "magic"],
+    ("faults", "dropout_probability"): [0.0, 0.1, 0.5, 0.9, 0.999, 1.0],
+    ("faults", "burst_enter_probability"): [0.0, 0.1, 0.5, 0.99],
+    ("faults", "burst_exit_probability"): [0.01, 0.5, 1.0, 0.0],
+    ("faults", "latency_s"): [0.0, 0.05, 0.1, 0.35, 3.0, [0.0, 0.3], [0.3, 0.1], [-0.1, 0.2]],
+    ("faults", "broadcast_loss_probability"): [0.0, 0.5, 0.9, 0.999],
+    ("faults", "broadcast_delay_s"): [0.0, 0.1, 0.35, 5.0],
+    ("faults", "communication_range_m"): [1.0, 10.0, 1e6, 1e308],
+    ("faults", "broadcast_input_change_std"): [0.0, 1.0, 100.0],
+    ("faults", "gps_outages"): [
+        [{"agent": 1, "start_s": 0.0, "end_s": 2.0}],
+        [{"agent": 2, "start_s": 1.0, "end_s": 1e6}, {"agent": 3, "start_s": 0.5, "end_s": 3.0}],
+        [{"agent": 1, "start_s": 1.0, "end_s": 2.0}, {"agent": 1, "start_s": 1.5, "end_s": 2.5}],  # overlapping
+        [{"agent": 5, "start_s": 0.0, "end_s": 2.0}],  # a follower has no GPS
+        [{"agent": 1, "start_s": 3.0, "end_s": 1.0}],  # ends before it starts
+    ],
+    ("faults", "failures"): [
+        [{"agent": 5, "time_s": 1.0, "mode": "stop"}],
+        [{"agent": 10, "time_s": 0.0, "mode": "freeze_sensor"}],
+        [{"agent": 2, "time_s": 1.5, "mode": "stop"}],  # a leader
+        [{"agent": 1, "time_s": 0.5, "mode": "freeze_sensor"}],  # a leader's GPS
+        [{"agent": 4, "time_s": 1.0, "mode": "stop"}, {"agent": 9, "time_s": 2.0, "mode": "stop"}],
+        [{"agent": 4, "time_s": 1.0, "mode": "stop"}, {"agent": 4, "time_s": 2.0, "mode": "freeze_sensor"}],
+        [{"agent": 6, "time_s": 1.0, "mode": "explode"}],
+    ],
+    ("faults", "reconfigure"): [True, False],
+    ("faults", "detection"): [True, False],
+    ("faults", "broadcasts_reach_control"): [True, False],
+    ("estimator", "kind"): ["joint", "decentralized", "ci", "joint_sparse", "naive", "truth"],  # what faults meet
+    ("estimator", "motion_model"): ["double_integrator", "unicycle"],  # unicycle: MuJoCo's diffdrive only
+}
+POINT_KEYS = sorted(k for k in RUN_POOLS if k != ("plant", "kind"))  # the point-plant cases stay on it
+RUN_S = {"point": 4.0, "mujoco": 0.3}  # [s] of simulated time per case: faults above start within it
+FIGURES = ("max_tracking_error_m", "max_estimation_error_m", "min_separation_m", "min_containment")
+
+
+@pytest.fixture(scope="module")
+def solved_once() -> Any:
+    """The leaders' plan solved once per (kind, start, final, T): these mutations never touch it, and the SLSQP
+    solve (0.1-1 s) would otherwise be most of a case's cost."""
+    import sim.compose.run as compose_run
+
+    cache: dict[Any, Any] = {}
+    real = compose_run.make_plan
+
+    def make_plan(kind: str, start: Any, final: Any, travel_time: float) -> Any:
+        key = (kind, repr(start.tolist() if hasattr(start, "tolist") else start), repr(final), travel_time)
+        if key not in cache:
+            cache[key] = real(kind, start, final, travel_time)
+        return cache[key]
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(compose_run, "make_plan", make_plan)
+        yield
+
+
+@st.composite
+def run_mutation(draw: st.DrawFn, d: dict[str, Any], keys: list[tuple[str, str]]) -> str:
+    section, key = draw(st.sampled_from(keys))
+    value = copy.deepcopy(draw(st.sampled_from(RUN_POOLS[(section, key)])))
+    d.setdefault(section, {})[key] = value
+    return f"[{section}] {key} = {value!r}"
+
+
+def cli_check(path: Path) -> tuple[int, str]:
+    """``cdcl check FILE`` in process: its exit code and stderr (errors and warnings)."""
+    from sim.cli import main
+
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        code = main(["check", str(path)])
+    return code, err.getvalue()
+
+
+def check_then_run(workdir: Path, text: str, case: str, plant: str) -> str:
+    """The property above for one case: "refused by check", "refused by run" (a finding) or "ran"."""
+    import sim
+
+    path = workdir / CASE_NAME
+    path.write_text(text, encoding="utf-8")
+    try:
+        code, err = cli_check(path)
+    except Exception as err:  # main() maps every CdclError: anything else is a traceback for the user
+        raise AssertionError(f"cdcl check raised {type(err).__name__}: {err}\n--- case: {case}") from err
+    errors = [line for line in err.splitlines() if not line.startswith("warning: ")]
+    if code == 2:
+        assert len(errors) == 1 and errors[0].startswith(f"error: {CASE_NAME}: "), f"{err!r}\n--- case: {case}"
+        return "refused by check"
+    assert code == 0 and not errors, f"exit {code}, stderr {err!r}\n--- case: {case}"
+    try:
+        run = sim.run(path, duration=RUN_S[plant], seed=0)
+    except CdclError as err:
+        message = str(err)
+        assert message.splitlines() == [message], f"not one line: {message!r}\n--- case: {case}"
+        return f"refused by run: {message}"
+    except Exception as err:
+        raise AssertionError(f"the run raised {type(err).__name__}: {err}\n--- case: {case}") from err
+    summary = run.summary
+    bad = {k: summary[k] for k in FIGURES if not math.isfinite(summary[k])}
+    assert not bad, f"not finite: {bad}\n--- case: {case}"
+    to_json(summary)  # strict: a NaN or an infinity anywhere in summary.json would make `cdcl run` fail there
+    return "ran"
+
+
+def fuzz_runs(workdir: Path, data: st.DataObject, base: str, keys: list[tuple[str, str]]) -> None:
+    d = copy.deepcopy(BASE_DATA[base])
+    done = [base] + [data.draw(run_mutation(d, keys)) for _ in range(data.draw(st.integers(1, 4)))]
+    case = "; ".join(done)
+    outcome = check_then_run(workdir, toml_dumps(d), case, d.get("plant", {}).get("kind", "point"))
+    event(outcome.split(":")[0])
+    assert not outcome.startswith("refused by run"), f"check accepted what the run refused: {outcome}\n--- {case}"
+
+
+# One case of each kind of fault and sensor effect, so the default run meets every one whatever the random
+# cases draw (each a short point-plant episode, about 0.1 s).
+EACH_KIND: list[dict[tuple[str, str], Any]] = [
+    {("faults", "failures"): RUN_POOLS[("faults", "failures")][4], ("faults", "reconfigure"): True},
+    {("faults", "failures"): RUN_POOLS[("faults", "failures")][3], ("faults", "detection"): True},
+    {("faults", "failures"): RUN_POOLS[("faults", "failures")][2]},
+    {("faults", "gps_outages"): RUN_POOLS[("faults", "gps_outages")][1]},
+    {("faults", "latency_s"): [0.0, 0.3], ("faults", "dropout_probability"): 0.5},
+    {("faults", "burst_enter_probability"): 0.5, ("faults", "burst_exit_probability"): 0.5},
+    {("estimator", "kind"): "decentralized", ("faults", "broadcast_loss_probability"): 0.9,
+     ("faults", "broadcast_delay_s"): 0.35, ("faults", "communication_range_m"): 10.0},
+    {("faults", "broadcasts_reach_control"): True, ("faults", "broadcast_loss_probability"): 0.5},
+    {("sensor", "occlusion"): True, ("sensor", "max_range"): 12.0, ("sensor", "association"): "gated"},
+    {("sensor", "outlier_fraction"): 0.5, ("sensor", "outlier_range_m"): 100.0, ("estimator", "kind"): "ci"},
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("mutations", EACH_KIND, ids=lambda m: "+".join(k for _, k in m))
+def test_each_kind_of_fault_runs(workdir: Path, solved_once: Any, mutations: dict[tuple[str, str], Any]) -> None:
+    d = copy.deepcopy(BASE_DATA["paper10.toml"])
+    for (section, key), value in mutations.items():
+        d.setdefault(section, {})[key] = copy.deepcopy(value)
+    assert check_then_run(workdir, toml_dumps(d), f"paper10.toml: {mutations}", "point") == "ran"
+
+
+# And one of each kind of refusal of these sections, with the key its one line must name.
+EACH_REFUSAL: list[tuple[dict[tuple[str, str], Any], str]] = [
+    ({("estimator", "kind"): "decentralized", ("faults", "latency_s"): 0.2}, "faults.latency_s"),
+    ({("faults", "gps_outages"): RUN_POOLS[("faults", "gps_outages")][3]}, "faults.gps_outages[0].agent"),
+    ({("faults", "failures"): [{"agent": 1, "time_s": 0.5, "mode": "stop"}], ("faults", "reconfigure"): True},
+     "faults.failures[0].agent"),
+    ({("faults", "burst_enter_probability"): 0.5}, "faults.burst_exit_probability"),
+    ({("estimator", "motion_model"): "unicycle"}, "estimator.motion_model"),
+    ({("plant", "lidar_min_hits"): 1}, "plant.lidar_min_hits"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("mutations", "key"), EACH_REFUSAL, ids=[key for _, key in EACH_REFUSAL])
+def test_each_kind_of_refusal_is_one_line(workdir: Path, mutations: dict[tuple[str, str], Any], key: str) -> None:
+    d = copy.deepcopy(BASE_DATA["paper10.toml"])
+    for (section, name), value in mutations.items():
+        d.setdefault(section, {})[name] = copy.deepcopy(value)
+    path = workdir / CASE_NAME
+    path.write_text(toml_dumps(d), encoding="utf-8")
+    code, err = cli_check(path)
+    assert code == 2 and err.startswith(f"error: {CASE_NAME}: {key}: ") and err.count("\n") == 1, err
+
+
+@fuzz_settings(12)
+@given(st.data())
+def test_fuzz_runs_on_the_point_plant(workdir: Path, solved_once: Any, data: st.DataObject) -> None:
+    fuzz_runs(workdir, data, "paper10.toml", POINT_KEYS)
+
+
+@fuzz_settings(4)
+@given(st.data())
+def test_fuzz_runs_on_mujoco(workdir: Path, solved_once: Any, data: st.DataObject) -> None:
+    fuzz_runs(workdir, data, "paper10_mujoco.toml", sorted(RUN_POOLS))
+
+
+@pytest.mark.slow
+@fuzz_settings(300)
+@given(st.data())
+def test_fuzz_runs_on_the_point_plant_at_length(workdir: Path, solved_once: Any, data: st.DataObject) -> None:
+    fuzz_runs(workdir, data, "paper10.toml", POINT_KEYS)
+
+
+@pytest.mark.slow
+@fuzz_settings(150)
+@given(st.data())
+def test_fuzz_runs_on_mujoco_at_length(workdir: Path, solved_once: Any, data: st.DataObject) -> None:
+    fuzz_runs(workdir, data, "paper10_mujoco.toml", sorted(RUN_POOLS))
+
+
+@pytest.mark.slow
+def test_sweep_run_keys_one_value_at_a_time(workdir: Path, solved_once: Any) -> None:
+    """Every value of :data:`RUN_POOLS` alone: each key on the point plant, the plant's and the motion model's on
+    MuJoCo (about 300 cases, a minute)."""
+    mujoco_keys = [k for k in RUN_POOLS if k[0] == "plant" or k == ("estimator", "motion_model")]
+    failures = []
+    for base, keys in (("paper10.toml", POINT_KEYS), ("paper10_mujoco.toml", mujoco_keys)):
+        for section, key in keys:
+            for value in RUN_POOLS[(section, key)]:
+                d = copy.deepcopy(BASE_DATA[base])
+                d.setdefault(section, {})[key] = copy.deepcopy(value)
+                case = f"{base}: [{section}] {key} = {value!r}"
+                try:
+                    outcome = check_then_run(workdir, toml_dumps(d), case, d.get("plant", {}).get("kind", "point"))
+                except AssertionError as err:
+                    outcome = str(err).splitlines()[0]
+                if outcome not in ("ran", "refused by check"):
+                    failures.append(f"{outcome} ({case})")
+    assert not failures, f"{len(failures)} failures:\n" + "\n".join(failures)
+
+
+# ----------------------------------------------------------------------------------------------------------
 # Regressions: what the fuzzer found, one case each.
 
 
@@ -923,3 +1165,23 @@ def test_a_huge_travel_time_loads_and_check_refuses_the_run(tmp_path: Path, trav
     with pytest.raises(CdclError) as info:
         cdcl_check(path, json=False)
     assert_one_line(info.value, "huge.toml", f"travel_time = {travel_time:g}")
+
+
+@pytest.mark.parametrize(
+    "mutations",
+    [
+        # outlier_start_s / dt is inf: int() raised OverflowError while the sensors were made
+        {("sensor", "outlier_start_s"): 1e308, ("sensor", "outlier_fraction"): 0.5},
+        # the squared range overflowed a Python float (OverflowError) in the broadcast channel's range test
+        {("estimator", "kind"): "decentralized", ("faults", "broadcast_loss_probability"): 0.5,
+         ("faults", "communication_range_m"): 1e160},
+    ],
+    ids=["outlier_start_s", "communication_range_m"],
+)  # fmt: skip
+def test_found_by_the_run_fuzzer_a_time_or_range_beyond_any_run(
+    workdir: Path, solved_once: Any, mutations: dict[tuple[str, str], Any]
+) -> None:
+    d = copy.deepcopy(BASE_DATA["paper10.toml"])
+    for (section, key), value in mutations.items():
+        d.setdefault(section, {})[key] = value
+    assert check_then_run(workdir, toml_dumps(d), f"paper10.toml: {mutations}", "point") == "ran"

@@ -2,7 +2,9 @@
 one whole run; workers die with their parent; interruptions leave the old run or the new one, whole.
 
 The commands run as subprocesses (``python -m sim.cli``), as a user runs them. Read-only folders are tested
-as the unprivileged user ``nobody`` (``setpriv``): the tests run as root here, and root writes anywhere.
+as the unprivileged user ``nobody`` (``setpriv``): the tests run as root here, and root writes anywhere. Those
+runs start from a copy of the packages and the scenario in a world-readable temporary folder, so that they
+hold wherever the repository is cloned (a checkout under a private folder, mode 700, is out of nobody's reach).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -32,7 +35,8 @@ NOBODY = ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups"]
 def cdcl(*args: str, as_nobody: bool = False, timeout: float = 300, **popen) -> subprocess.CompletedProcess:
     env = {**os.environ, "MPLCONFIGDIR": "/tmp/cdcl-mpl", **popen.pop("env", {})}
     command = [*(NOBODY if as_nobody else []), sys.executable, "-m", "sim.cli", *map(str, args)]
-    return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env, **popen)
+    cwd = popen.pop("cwd", ROOT)
+    return subprocess.run(command, cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env, **popen)
 
 
 def one_line_exit_2(done: subprocess.CompletedProcess, needle: str) -> None:
@@ -143,30 +147,63 @@ def test_rrd_naming_a_folder_writes_nothing(tmp_path):
     assert listing(tmp_path) == ["rrd_folder"]
 
 
-@pytest.fixture
-def readonly(tmp_path) -> Path:
-    """A folder (root's, mode 755) that ``nobody`` can read but not write."""
+@pytest.fixture(scope="module")
+def nobody_tree():
+    """What the commands below need, copied where ``nobody`` can reach it wherever the checkout lies.
+
+    A world-readable temporary folder (mode 755, under the system's temporary folder) holding copies of the
+    three packages and the scenario, files 644 and folders 755 whatever the clone's modes, and an empty
+    dataset folder (``cdcl mrclam`` reads nothing before it refuses ``--out``). Commands run there as
+    ``nobody`` with this Python (the virtual environment's, which must be reachable by ``nobody``: skipped,
+    with the reason, when it is not); ``python -m sim.cli`` imports the copy, the current folder coming
+    first on the path. Removed at the end of the module; the user's folders are left as they are.
+    """
     if shutil.which("setpriv") is None or os.geteuid() != 0:
         pytest.skip("needs root and setpriv to act as an unprivileged user")
-    tmp_path.chmod(0o755)
-    folder = tmp_path / "ro"
-    folder.mkdir(mode=0o755)
+    tree = Path(tempfile.mkdtemp(prefix="cdcl-nobody-"))
+    try:
+        for package in ("control", "estimator", "sim"):
+            shutil.copytree(ROOT / package, tree / package, ignore=shutil.ignore_patterns("__pycache__"))
+        (tree / "scenarios").mkdir()
+        shutil.copy(PAPER10, tree / "scenarios" / PAPER10.name)
+        (tree / "MRCLAM_Dataset7").mkdir()
+        for path in [tree, *tree.rglob("*")]:
+            path.chmod(0o755 if path.is_dir() else 0o644)
+        probe = subprocess.run([*NOBODY, sys.executable, "-c", "import sim.cli; print(sim.cli.__file__)"], cwd=tree,
+                               capture_output=True, text=True, timeout=120)  # fmt: skip
+        if probe.returncode != 0 or not probe.stdout.strip().startswith(str(tree)):
+            why = (probe.stderr.strip().splitlines() or [f"imported {probe.stdout.strip()}"])[-1]
+            pytest.skip(f"nobody cannot run {sys.executable} on a copy of the packages in {tree}: {why}")
+        yield tree
+    finally:
+        shutil.rmtree(tree, ignore_errors=True)
+
+
+@pytest.fixture
+def readonly(nobody_tree) -> Path:
+    """A folder (root's, mode 755) that ``nobody`` can reach and read but not write."""
+    folder = Path(tempfile.mkdtemp(prefix="ro-", dir=nobody_tree))
+    folder.chmod(0o755)
     return folder
 
 
 @pytest.mark.parametrize(
     "command",
     [
-        ["run", PAPER10, "--no-figures"],
-        ["montecarlo", PAPER10, "--runs", "2", "--workers", "1"],
-        ["mrclam", MRCLAM7, "--duration", "5"],
+        ["run", "scenarios/paper10.toml", "--no-figures"],
+        ["montecarlo", "scenarios/paper10.toml", "--runs", "2", "--workers", "1"],
+        ["mrclam", "MRCLAM_Dataset7", "--duration", "5"],
     ],
-)
+)  # paths relative to the copy in nobody_tree, the commands' current folder
 @pytest.mark.parametrize("inside", [True, False])
-def test_out_under_or_at_a_read_only_folder(readonly, command, inside):
+def test_out_under_or_at_a_read_only_folder(nobody_tree, readonly, command, inside):
     out = readonly / "sub" if inside else readonly
-    done = cdcl(*command, "--out", out, as_nobody=True)
+    done = cdcl(*command, "--out", out, as_nobody=True, cwd=nobody_tree)
     one_line_exit_2(done, "--out")
+    # refused because the folder is read-only: not because nobody cannot reach it ("cannot use"), or the inputs
+    line = done.stderr.strip()
+    assert line.startswith(f"error: --out {out}: "), line
+    assert ("is not writable" if not inside else f"cannot write in {readonly}/") in line, line
     assert listing(readonly) == []
 
 
@@ -189,9 +226,10 @@ def test_the_output_line_names_files_inside_the_folder_once(tmp_path):
 
 def test_the_readme_lists_every_exit_code():
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    line = next(ln for ln in readme.splitlines() if ln.startswith("Exit codes:"))
+    start = readme.index("\nExit codes:") + 1
+    paragraph = " ".join(readme[start : readme.index("\n\n", start)].split())  # up to the blank line
     for code in ("0 done", "2 bad input", "3 unsafe", "130 interrupted", "1 internal"):
-        assert code in line or code in readme[readme.index(line) : readme.index(line) + 400], code
+        assert code in paragraph, code
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -208,12 +246,17 @@ def test_a_rerun_replaces_the_whole_folder(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no staging folder left
 
 
-def test_a_folder_with_foreign_files_is_refused_unless_forced(tmp_path):
+def test_a_folder_with_foreign_files_is_refused_even_forced(tmp_path):
+    # --force replaces a cdcl run that holds other files too, never a folder that is no run (issue 29;
+    # tests/test_write_policy.py has the other cases)
     out = tmp_path / "notes"
     out.mkdir()
     (out / "thesis.tex").write_text("precious\n")
+    one_line_exit_2(cdcl("run", PAPER10, "--out", out, "--no-rrd", "--no-figures"), "not a cdcl run")
+    one_line_exit_2(cdcl("run", PAPER10, "--out", out, "--no-rrd", "--no-figures", "--force"), "not a cdcl run")
+    assert listing(out) == ["thesis.tex"] and (out / "thesis.tex").read_text() == "precious\n"
+    (out / "summary.json").write_text("{}\n")  # now a cdcl run's folder, with a file of the user's
     one_line_exit_2(cdcl("run", PAPER10, "--out", out, "--no-rrd", "--no-figures"), "--force")
-    assert listing(out) == ["thesis.tex"]
     assert cdcl("run", PAPER10, "--out", out, "--no-rrd", "--no-figures", "--force").returncode == 0
     assert listing(out) == ["summary.json", "trajectory.npz"]
 

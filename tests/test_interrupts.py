@@ -11,6 +11,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 from tests.conftest import ROOT
 
 # A SIGTERM (or SIGINT) delivered inside a ctypes callback, the way numba's compiler meets it.
@@ -97,3 +99,35 @@ ctypes.CFUNCTYPE(None)(bad)()
 """
     done = _run(body, tmp_path)
     assert "half built" not in done.stderr and "Exception ignored" not in done.stderr, done.stderr
+
+
+def _has_the_3_11_mark() -> bool:
+    import ctypes
+
+    try:
+        ctypes.c_int.in_dll(ctypes.pythonapi, "_Py_UnhandledKeyboardInterrupt")
+    except ValueError:
+        return False
+    return True
+
+
+@pytest.mark.skipif(not _has_the_3_11_mark(), reason="the interpreter keeps no _Py_UnhandledKeyboardInterrupt")
+def test_an_interrupt_met_inside_exec_of_a_string_still_exits_130(tmp_path):
+    """CPython 3.11 kills a ``python -m`` process with SIGINT (exit -2) when a KeyboardInterrupt ever left an
+    ``exec`` of a string, even one caught later; numba compiles its generated functions that way, and CI met
+    it (SIGTERM while the lidar kernels compiled). ``main`` tells the interpreter the interrupt was handled."""
+    package = tmp_path / "fake_command"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "__main__.py").write_text(textwrap.dedent("""
+        import sys
+        from sim import cli
+        def interrupted_in_generated_code(args):
+            exec("raise KeyboardInterrupt")  # what numba's exec of generated source meets
+        cli.COMMANDS["check"] = interrupted_in_generated_code
+        sys.exit(cli.main(["check", "x.toml"]))
+    """))
+    env_path = f"{tmp_path}:{ROOT}"
+    done = subprocess.run([sys.executable, "-m", "fake_command"], cwd=ROOT, capture_output=True, text=True,
+                          env={"PYTHONPATH": env_path, "PATH": "/usr/bin:/bin"}, timeout=120)  # fmt: skip
+    assert (done.returncode, done.stderr) == (130, "interrupted\n")

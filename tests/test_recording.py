@@ -347,12 +347,12 @@ def test_covariance_ellipses_closed_form():
 def test_view_errors_are_one_line(tmp_path, monkeypatch):
     with pytest.raises(RecordingError, match="no recording"):
         viewer.view(tmp_path)
-    (tmp_path / "run.rrd").write_bytes(b"")
+    (tmp_path / "alone.rrd").write_bytes(viewer.RRD_MAGIC + b"2")  # a recording given alone: its header is checked
     monkeypatch.setattr(sys, "platform", "linux")
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(RecordingError, match="no display") as err:
-        viewer.view(tmp_path)
+        viewer.view(tmp_path / "alone.rrd")
     assert "\n" not in str(err.value)
 
 

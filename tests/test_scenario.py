@@ -351,10 +351,10 @@ CASES = [
     (put("safety", "delta", value=-0.5), rf"safety\.delta: {NUM} > 0 \[m\], got -0\.5$"),
     (
         put("noise", "process_accel_std", value=-0.5),
-        rf"noise\.process_accel_std: {NUM} >= 0 \[m/s\^2\], got -0\.5",
+        rf"noise\.process_accel_std: {NUM} >= 0 and <= 1e\+06 \[m/s\^2\], got -0\.5",
     ),
-    (put("noise", "range_std", value=-0.03), rf"noise\.range_std: {NUM} >= 0 \[m\], got -0\.03$"),
-    (put("noise", "azimuth_std", value=-0.01), rf"noise\.azimuth_std: {NUM} >= 0 \[rad\], got -0\.01$"),
+    (put("noise", "range_std", value=-0.03), rf"noise\.range_std: {NUM} >= 0 and <= 1e\+06 \[m\], got -0\.03$"),
+    (put("noise", "azimuth_std", value=-0.01), rf"noise\.azimuth_std: {NUM} >= 0 and <= 3\.14159 \[rad\], got -0\.01$"),
     # a filter models the lidar noise: exact sensors are --noise off, not a zero in its model
     (put("noise", "range_std", value=0.0), r"noise\.range_std: the joint filter models this noise: expected > 0"),
     (put("noise", "azimuth_std", value=0), r"noise\.azimuth_std: the joint filter models this noise: expected > 0"),
@@ -379,10 +379,11 @@ CASES = [
         r"set measurement_period in \[noise\]$",
     ),
     # estimator, GPS and sensor options
-    (put("noise", "gps_std", value=-1.0), rf"noise\.gps_std: {NUM} >= 0 \[m\], got -1\.0$"),
+    (put("noise", "gps_std", value=-1.0), rf"noise\.gps_std: {NUM} >= 0 and <= 1e\+06 \[m\], got -1\.0$"),
     (put("estimator", "gate_probability", value=1.0), rf"estimator\.gate_probability: {NUM} > 0 and < 1, got 1\.0$"),
     (put("estimator", "gating", value=1), r"estimator\.gating: expected true or false, got integer 1$"),
-    (put("estimator", "initial_position_std", value=0), rf"estimator\.initial_position_std: {NUM} > 0 \[m\]"),
+    (put("estimator", "initial_position_std", value=0),
+     rf"estimator\.initial_position_std: {NUM} > 0 and <= 1e\+06 \[m\]"),
     (put("sensor", "max_range", value=-5.0), rf"sensor\.max_range: {NUM} > 0 \[m\], got -5\.0$"),
     (put("sensor", "occlusion", value="yes"), r'sensor\.occlusion: expected true or false, got string "yes"$'),
     (put("sensor", "fov", value=1.0), r"sensor\.fov: unknown key 'fov' \(expected one of: max_range, occlusion"),
@@ -423,7 +424,7 @@ CASES = [
     (put("plant", "lidar_min_hits", value=True), r"plant\.lidar_min_hits: expected an integer >= 2, got boolean"),
     (put("plant", "lidar_max_range", value=-1.0), rf"plant\.lidar_max_range: {NUM} > 0 \[m\], got -1\.0$"),
     (put("plant", "all_detections", value=1), r"plant\.all_detections: expected true or false, got integer 1$"),
-    (put("plant", "compass_std", value=-0.1), rf"plant\.compass_std: {NUM} >= 0 \[rad\], got -0\.1$"),
+    (put("plant", "compass_std", value=-0.1), rf"plant\.compass_std: {NUM} >= 0 and <= 3\.14159 \[rad\], got -0\.1$"),
     (put("plant", "initial_heading", value="north"), rf"plant\.initial_heading: {NUM} \[rad\], got string"),
     (
         both(put("plant", "kind", value="mujoco"), put("plant", "control_rate_hz", value=25.0)),

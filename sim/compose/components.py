@@ -110,7 +110,8 @@ def make_sensors(run: ResolvedRun, plant: Plant, rng: np.random.Generator) -> Se
         occlusion_radius=scenario.safety.epsilon if sensor.occlusion else None,
         outlier_fraction=sensor.outlier_fraction,
         outlier_range=sensor.outlier_range_m,
-        outlier_start_step=int(np.ceil(sensor.outlier_start_s / scenario.time.dt - 1e-9)),
+        # a start after the run's last step never comes (1e308 s over dt is inf, which int() refuses)
+        outlier_start_step=int(min(np.ceil(sensor.outlier_start_s / scenario.time.dt - 1e-9), run.steps)),
         association=association,
     )
     return SensorSuite(gps, relative, int(round(noise.measurement_period / scenario.time.dt)), None)
@@ -218,11 +219,14 @@ class Components:
     control_links: Any = None  # sim.faults.communication.ControlLinks: what each controller receives
 
 
-def make_film(run: ResolvedRun, plant: Plant) -> Any:
-    """The cameras of a ``--render`` run (a GL context is made here, before the loop), or None."""
+def check_render(run: ResolvedRun) -> None:
+    """Refuse (ScenarioError, one line naming the flag) a ``--render`` request the run cannot honour: another
+    plant than MuJoCo, a rate above a frame per step, an unknown agent to follow. It reads only the resolved
+    run, so the command line calls it before anything is built (the MuJoCo scene of a large formation takes
+    tens of seconds); :func:`make_film` calls it again for a caller that did not."""
     scenario, render = run.scenario, run.options.render
     if render is None:
-        return None
+        return
     if scenario.plant.kind != "mujoco":
         raise ScenarioError(
             f"{scenario.source}: --render needs the MuJoCo plant (--plant mujoco), not {scenario.plant.kind!r}"
@@ -238,6 +242,18 @@ def make_film(run: ResolvedRun, plant: Plant) -> Any:
     if follow not in ids:
         listed = ", ".join(map(str, ids))
         raise ScenarioError(f"--render-follow: expected an agent id of the scenario ({listed}), got {follow}")
+
+
+def make_film(run: ResolvedRun, plant: Plant) -> Any:
+    """The cameras of a ``--render`` run (a GL context is made here, before the loop), or None."""
+    render = run.options.render
+    if render is None:
+        return None
+    check_render(run)
+    formation, dt = run.formation, run.scenario.time.dt
+    ids = [int(i) for i in formation.ids]
+    first_follower = int(formation.ids[formation.follower_index[0]])
+    follow = first_follower if render.follow_id is None else int(render.follow_id)
     from sim.plants.mujoco.camera import Film  # imports mujoco's renderer: only when asked for
 
     stride = max(1, int(round(1.0 / (render.rate_hz * dt))))

@@ -143,6 +143,11 @@ class RunOptions:
 # with its environment variable.
 RUN_LIMITS = {"steps": ("CDCL_MAX_STEPS", 10_000_000), "agents": ("CDCL_MAX_AGENTS", 5_000),
               "memory_gb": ("CDCL_MAX_MEMORY_GB", 8.0)}  # fmt: skip
+# Seeded runs of one `tstar` candidate or one `montecarlo` job (--runs, runs=). Their futures are submitted a
+# bounded window at a time (sim/studies/montecarlo.py), so what grows with the runs is one small record each
+# (verdict, largest errors, ANEES: a few KB, an estimate), a few hundred MB at this bound: 28 hours of 1-s runs
+# on 1 core, far beyond the few hundred runs a violation probability of a few percent needs.
+MAX_RUNS = 100_000
 BYTES_PER_AGENT_STEP = 8 * (7 * 2 + 4)  # r, v, r_hat, v_hat, r_ht, v_ht, u (2 floats each) and P (4)
 LIDAR_BYTES_PER_RAY = 4 * 2  # float32 (x, y) hit points, when a recording keeps the scans
 

@@ -40,11 +40,20 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 
 def atomic_write(path: str | Path, write: Callable[[IO[bytes]], None]) -> Path:
-    """Write a file through ``write(fileobj)`` into a temporary sibling, then rename it into place."""
-    with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        write(f)
-        f.flush()
-        os.fsync(f.fileno())
+    """Write a file through ``write(fileobj)`` into a temporary sibling, then rename it into place.
+
+    An OSError of a write to the open file (a full disk) names no file; it is given ``path`` as its
+    ``filename``, so that the command line's one line says which output could not be written.
+    """
+    try:
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as err:
+        if err.filename is None:
+            err.filename = str(path)
+        raise
     return Path(path)
 
 

@@ -12,6 +12,7 @@ the user asked to stop and is told "interrupted", not a page of other people's t
 
 from __future__ import annotations
 
+import ctypes
 import signal
 import sys
 import threading
@@ -47,6 +48,21 @@ def check() -> None:
     """Raise ``KeyboardInterrupt`` when an interrupt arrived, even one whose exception was dropped."""
     if _raised.is_set():
         raise KeyboardInterrupt
+
+
+def handled() -> None:
+    """Tell the interpreter the interrupt was handled, so the process exits with the code it returns (130).
+
+    CPython 3.11 marks an interrupt "unhandled" when a ``KeyboardInterrupt`` leaves any ``exec`` or ``eval`` of
+    a string (numba compiles the functions it generates that way) and, at the end of ``python -m``, kills
+    itself with SIGINT (exit -2 to its parent) whatever the program did with the exception afterwards (the
+    exit-on-uncaught-Ctrl-C rule of bpo-1054041, meant for interrupts nobody caught). The mark is a C global
+    of 3.11; where it is not there (another version), nothing is done.
+    """
+    try:
+        ctypes.c_int.in_dll(ctypes.pythonapi, "_Py_UnhandledKeyboardInterrupt").value = 0
+    except (ValueError, AttributeError):
+        pass
 
 
 def clear() -> None:

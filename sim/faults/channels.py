@@ -314,7 +314,10 @@ class FaultChannel:
             ok &= ~lost
         if f.communication_range_m is not None:
             obs, tgt = np.divmod(self.links.keys, self.n)
-            far = np.sum((r[obs] - r[tgt]) ** 2, axis=1) > f.communication_range_m**2
+            # squared distances against the squared range; a range beyond 1e154 m squares past the largest float
+            # (an OverflowError for a Python float) and reaches every agent
+            reach = f.communication_range_m**2 if f.communication_range_m < 1e154 else np.inf
+            far = np.sum((r[obs] - r[tgt]) ** 2, axis=1) > reach
             self.counts["broadcasts_out_of_range"] += int((far & ok).sum())
             ok &= ~far
         self._in_flight.append(ok)  # a copy in the air for each link, delivered or not

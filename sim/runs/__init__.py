@@ -2,7 +2,8 @@
 
 ``episode`` (``cdcl run``: summary.json, trajectory.npz), ``montecarlo`` (montecarlo.json, envelope.npz),
 ``mrclam`` (``cdcl mrclam``: summary.json, trajectory.npz), ``journal`` (the resumable run journal of
-``tstar``/``montecarlo``) and ``atomic`` (the write-then-rename helpers all of them use).
+``tstar``/``montecarlo``) and ``atomic`` (the write-then-rename helpers all of them use); ``folder`` (a run
+folder appears whole) and ``writes`` (the write policy: which paths a command may write, checked before it works).
 """
 
 from __future__ import annotations

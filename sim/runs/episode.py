@@ -2,6 +2,11 @@
 
 :func:`summarize` and :func:`write_trajectory` write them (atomically, ``sim/core/atomic.py``);
 :func:`read_run` reads them back as an :class:`EpisodeRun`, which the figures and ``cdcl plot`` use.
+
+The summary is NaN-safe: a run whose states went non-finite (gains the check would refuse, run through the
+library) still gets one, its errors and margins over the finite values only and a ``non_finite`` record
+(steps, first time) saying so; a covariance that is not finite and positive definite gives no NEES at its
+step (``nees_invalid_steps``) instead of a singular solve; a run with no follower left gives no ANEES.
 """
 
 from __future__ import annotations
@@ -26,12 +31,28 @@ def path_lengths(r: np.ndarray) -> np.ndarray:
 
 
 def position_nees(result: EpisodeResult, follower_index: np.ndarray) -> np.ndarray | None:
-    """(K, N-3) NEES of each follower's 2-D position estimate, or None without covariances (truth)."""
+    """(K, F) NEES of each follower's 2-D position estimate, or None without covariances (truth: all NaN).
+
+    NaN where the error is not finite or the block is not a finite positive definite matrix (a filter whose
+    covariance lost its definiteness, a diverged run): ``eᵀ P⁻¹ e`` has no meaning there.
+    """
     P = result.P[:, follower_index]
-    if np.isnan(P).any():
+    if np.isnan(P).all():
         return None
-    error = result.r_hat[:, follower_index] - result.r[:, follower_index]
-    return nees(error, P)
+    return defined_nees(result.r_hat[:, follower_index] - result.r[:, follower_index], P)
+
+
+def defined_nees(error: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """``eᵀ P⁻¹ e`` of (..., 2) errors and (..., 2, 2) covariances; NaN where ``e`` is not finite or ``P`` is not
+    a finite positive definite matrix (where the solve would fail as singular or mean nothing)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        det = P[..., 0, 0] * P[..., 1, 1] - P[..., 0, 1] * P[..., 1, 0]
+        valid = np.isfinite(P).all(axis=(-1, -2)) & np.isfinite(error).all(axis=-1) & (P[..., 0, 0] > 0) & (det > 0)
+    if valid.all():
+        return nees(error, P)
+    out = np.full(valid.shape, np.nan)
+    out[valid] = nees(error[valid], P[valid])
+    return out
 
 
 def consistency(result: EpisodeResult, follower_index: np.ndarray) -> dict[str, Any]:
@@ -44,16 +65,47 @@ def consistency(result: EpisodeResult, follower_index: np.ndarray) -> dict[str, 
     over independent runs instead.
     """
     e = position_nees(result, follower_index)
-    if e is None:
+    if e is None or e.shape[1] == 0:  # no covariances, or no follower left localised (all excluded)
         return {"anees": None, "nees_in_bounds_fraction": None, "nees_bounds": None}
     low, high = average_bounds(e.shape[1], dof=2)
-    per_step = e.mean(axis=1)
-    return {
-        "anees": float(per_step.mean() / 2.0),
-        "nees_in_bounds_fraction": float(np.mean((per_step >= low) & (per_step <= high))),
-        "nees_above_bounds_fraction": float(np.mean(per_step > high)),
+    valid = np.isfinite(e).all(axis=1)  # steps where every follower's NEES is defined
+    per_step = e.mean(axis=1) if valid.all() else e[valid].mean(axis=1)
+    out: dict[str, Any] = {
+        "anees": float(per_step.mean() / 2.0) if per_step.size else None,
+        "nees_in_bounds_fraction": float(np.mean((per_step >= low) & (per_step <= high))) if per_step.size else None,
+        "nees_above_bounds_fraction": float(np.mean(per_step > high)) if per_step.size else None,
         "nees_bounds": [low, high],
     }
+    if not valid.all():  # said only when it happens (the pinned summaries have no such key)
+        out["nees_invalid_steps"] = int((~valid).sum())
+    return out
+
+
+def _largest(x: np.ndarray) -> float | None:
+    """The largest finite value of ``x``; None when it has none (a run that diverged from its first step)."""
+    finite = x[np.isfinite(x)]
+    return float(finite.max()) if finite.size else None
+
+
+def _smallest(x: np.ndarray) -> float | None:
+    """The smallest finite value of ``x``; None when it has none."""
+    finite = x[np.isfinite(x)]
+    return float(finite.min()) if finite.size else None
+
+
+def non_finite(result: EpisodeResult) -> dict[str, Any] | None:
+    """``{"steps", "first_time_s", "note"}``: the steps at which a state, estimate or command is inf or NaN (None
+    if there are none), and the first of their times [s].
+
+    Covariances are left out (NaN by design without a filter): their trouble is ``nees_invalid_steps``.
+    """
+    bad = np.zeros(result.t.size, dtype=bool)
+    for x in (result.r, result.v, result.r_hat, result.v_hat, result.u, result.r_ht, result.v_ht):
+        bad |= ~np.isfinite(x.reshape(x.shape[0], -1)).all(axis=1)
+    if not bad.any():
+        return None
+    return {"steps": int(bad.sum()), "first_time_s": float(result.t[np.argmax(bad)]),
+            "note": "errors and margins are over the finite values only"}  # fmt: skip
 
 
 def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
@@ -72,11 +124,16 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
     localised = np.setdiff1d(F, sorted(excluded))  # the consistency figures are of these followers
     lengths = path_lengths(result.r_ht)
 
-    def fraction_of_distance(error: np.ndarray, rows: np.ndarray) -> float:
-        # each agent's largest error over the length of its own desired path; the worst agent
+    def fraction_of_distance(error: np.ndarray, rows: np.ndarray) -> float | None:
+        # each agent's largest error over the length of its own desired path; the worst agent. Over the finite
+        # errors and path lengths only (a diverged run's NaN would make it NaN); None when there are none.
+        worst = np.where(np.isfinite(error[:, rows]), error[:, rows], -np.inf).max(axis=0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            f = np.where(lengths[rows] > 0, error[:, rows].max(axis=0) / lengths[rows], np.inf)
-        return float(f.max())
+            f = np.where(lengths[rows] > 0, worst / lengths[rows], np.inf)
+        f = f[np.isfinite(worst) & np.isfinite(lengths[rows])]
+        return float(f.max()) if f.size else None
+
+    diverged = non_finite(result)
 
     every = np.arange(formation.n_agents)
     tracking_fraction = fraction_of_distance(tracking, every)
@@ -91,13 +148,14 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
         "noise": "on" if o.noise else "off",
         "travel_time": o.travel_time,
         "dt": scenario.time.dt,
-        "max_tracking_error_m": float(tracking.max()),
-        "max_estimation_error_m": float(estimation[:, F].max()),
-        "min_separation_m": float(s.min_separation.min()),
-        "min_containment": float(s.min_containment.min()),
+        "max_tracking_error_m": _largest(tracking),
+        "max_estimation_error_m": _largest(estimation[:, F]),
+        "min_separation_m": _smallest(s.min_separation),
+        "min_containment": _smallest(s.min_containment),
         "safe": s.verdict(),
         # the paper's figure of merit lumps two things; the two parts follow, separately
-        "max_error_fraction_of_distance": max(tracking_fraction, estimation_fraction),
+        "max_error_fraction_of_distance": max((f for f in (tracking_fraction, estimation_fraction) if f is not None),
+                                              default=None),
         "anees": None,  # filled in below
         "wall_time_s": result.wall_time_s,
         "real_time_factor": simulated / result.wall_time_s if result.wall_time_s > 0 else None,
@@ -107,13 +165,15 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
         "settle_time": scenario.time.settle_time,
         "steps": int(result.t.size),
         "first_violation": s.first_violation(result.t, formation.ids),
-        "max_deviation_m": float(s.max_deviation.max()),
+        "max_deviation_m": _largest(s.max_deviation),
         "thresholds": {"collision_m": 2 * s.epsilon, "delta_m": s.delta},
         "feedforward": o.feedforward,
         "leader_trajectory": setup.plan.kind,
         "path_length_m": {int(i): float(x) for i, x in zip(formation.ids, lengths, strict=True)},
     }
     summary.update(consistency(result, localised))
+    if diverged is not None:
+        summary["non_finite"] = diverged
     summary.update(result.estimator_stats)
     if result.plant_stats:
         summary["plant_stats"] = result.plant_stats

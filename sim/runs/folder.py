@@ -10,7 +10,9 @@ it was and removes its staging folder. A killed run (SIGKILL) leaves its staging
 into the same ``--out`` removes the staging and old folders of processes that no longer exist.
 
 ``--out`` must be a new folder, an empty one or a previous run's (a folder holding one of
-:data:`RUN_MARKERS`); anything else is refused unless ``force`` (``--force``), which replaces it whole.
+:data:`RUN_MARKERS`); one that also holds files no cdcl command writes is replaced only with ``force``
+(``--force``), and a folder that is no cdcl run never is: the rule is ``sim/runs/writes.py``'s
+(:func:`~sim.runs.writes.check_replaceable`), which the commands also check before any work starts.
 """
 
 from __future__ import annotations
@@ -27,8 +29,9 @@ from types import TracebackType
 
 from sim.core import interrupts
 from sim.runs import RunFolderError
+from sim.runs.writes import RUN_MARKERS, check_replaceable
 
-RUN_MARKERS = ("summary.json", "montecarlo.json")  # a folder holding one of these is a cdcl run's
+__all__ = ["RUN_MARKERS", "RunFolder", "clean_stale"]
 _AT_FDCWD, _RENAME_EXCHANGE = -100, 2
 
 
@@ -104,7 +107,8 @@ class RunFolder:
     out : path
         The run folder.
     force : bool
-        Replace ``out`` even when it holds something other than a cdcl run.
+        Replace ``out`` when it is a cdcl run that also holds files no cdcl command writes (never a folder
+        that is no cdcl run: ``sim/runs/writes.py``).
     flag : str
         How the user named ``out``, for messages (``--out``).
 
@@ -142,17 +146,7 @@ class RunFolder:
             raise self._refuse("is the current folder or one above it; give a folder below it")
         if out.exists() and not out.is_dir():
             raise self._refuse("is a file; expected a folder (new, empty, or a previous run's)")
-        if out.is_dir() and not self.force:
-            try:
-                names = sorted(p.name for p in out.iterdir())
-            except OSError as err:
-                raise self._refuse(f"cannot be read ({err.strerror})") from None
-            if names and not any((out / m).is_file() for m in RUN_MARKERS):
-                shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
-                raise self._refuse(
-                    f"holds files that are not a cdcl run ({shown}); choose another folder or pass --force to "
-                    "replace it"
-                )
+        check_replaceable(self.given, force=self.force, flag=self.flag)
         if out.is_dir() and not os.access(out, os.W_OK | os.X_OK):
             raise self._refuse("is not writable")
         try:
@@ -225,5 +219,28 @@ class RunFolder:
     def __exit__(self, kind: type[BaseException] | None, value: BaseException | None, tb: TracebackType | None) -> None:
         if kind is None:
             self.commit()
-        else:
-            self.abort()
+            return
+        if isinstance(value, OSError) and self.staging is not None:  # name the output, not its staging copy
+            value.filename, value.filename2 = (self._outside(n) for n in (value.filename, value.filename2))
+        self.abort()
+
+    def _outside(self, name: object) -> object:
+        """A path inside the staging folder said as the same path inside ``out``; anything else as it is."""
+        if self.staging is None or not isinstance(name, str | os.PathLike):
+            return name
+        path = Path(os.path.abspath(name))
+        if not path.is_relative_to(self.staging):
+            return name
+        return str(self.given / path.relative_to(self.staging))
+
+
+def swap_in(staging: str | Path, out: str | Path) -> None:
+    """Put the folder ``staging`` in place of ``out`` (whose old contents are removed), as a run's commit does.
+
+    An atomic exchange where the system has one, else two renames (never neither folder); SIGINT and SIGTERM
+    wait until the names are consistent again. For a folder inside a run that is re-made whole on its own
+    (``cdcl plot`` re-draws ``figures/``, ``sim/viz/figures.py``), where ``staging`` is a sibling of ``out``
+    named ``.<name>.staging-<pid>-<token>`` so that :func:`clean_stale` removes it after a kill.
+    """
+    with _SignalsDeferred():
+        RunFolder._swap(Path(staging), Path(out))

@@ -44,6 +44,10 @@ PERIOD_RTOL = 1e-9
 # plan's Gram matrices), and beyond sqrt(float max) ~ 1.3e154 those overflow to inf and the solvers fail.
 COORDINATE_LIMIT = 1e150
 
+# [bytes] largest scenario file read: a 5,000-agent generated scenario (the run limit, CDCL_MAX_AGENTS) is
+# about 0.9 MB, and tomllib, pure Python, takes some 20 s and 150 MB per 5 MB; larger is refused before reading.
+MAX_SCENARIO_BYTES = 8 * 2**20
+
 # Camera views of a MuJoCo run (``cdcl run --render``, ``cdcl render``): defaults and bounds
 RENDER_RATE_HZ = 5.0  # frames per second of simulated time, per camera
 RENDER_SIZE = (640, 480)  # [px] width, height

@@ -20,6 +20,7 @@ type and range and returns the value. A new section ([lidar], [montecarlo], ...)
 from __future__ import annotations
 
 import difflib
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -72,6 +73,10 @@ from sim.scenario.readers import (
     render,
 )
 
+# A standard deviation's square (a variance) must stay far from overflow in every filter and sensor: 1e6 of its
+# unit (a thousand km, or km/s) is beyond any robot's noise; an angle's is at most π (beyond, it is uniform).
+STD_MAX = 1e6
+
 __all__ = [
     "AGENTS_EXPECTS",
     "AGENT_KEYS",
@@ -99,7 +104,7 @@ class Section:
 # The schema. Units in the rows appear in messages.
 
 TOP_KEYS: dict[str, Key] = {
-    "name": Key(Text(nonempty=True), required=True),
+    "name": Key(Text(nonempty=True, segment=True), required=True),
     "description": Key(Text()),
 }
 
@@ -140,11 +145,11 @@ SECTION_ROWS: dict[str, Section] = {
     "noise": Section(
         NoiseConfig,
         {
-            "process_accel_std": Key(Number(at_least=0.0, unit="m/s^2")),
-            "range_std": Key(Number(at_least=0.0, unit="m")),
-            "azimuth_std": Key(Number(at_least=0.0, unit="rad")),
+            "process_accel_std": Key(Number(at_least=0.0, at_most=STD_MAX, unit="m/s^2")),
+            "range_std": Key(Number(at_least=0.0, at_most=STD_MAX, unit="m")),
+            "azimuth_std": Key(Number(at_least=0.0, at_most=math.pi, unit="rad")),
             "measurement_period": Key(Number(above=0.0, unit="s")),
-            "gps_std": Key(Number(at_least=0.0, unit="m")),
+            "gps_std": Key(Number(at_least=0.0, at_most=STD_MAX, unit="m")),
         },
         required=False,
     ),
@@ -152,12 +157,12 @@ SECTION_ROWS: dict[str, Section] = {
         EstimatorConfig,
         {
             "kind": Key(EstimatorKind()),
-            "initial_position_std": Key(Number(above=0.0, unit="m")),
-            "initial_velocity_std": Key(Number(above=0.0, unit="m/s")),
+            "initial_position_std": Key(Number(above=0.0, at_most=STD_MAX, unit="m")),
+            "initial_velocity_std": Key(Number(above=0.0, at_most=STD_MAX, unit="m/s")),
             "gating": Key(Bool()),
             "gate_probability": Key(Number(above=0.0, below=1.0)),
             "motion_model": Key(Text(registry.MOTION_MODELS)),
-            "initial_heading_std": Key(Number(above=0.0, unit="rad")),
+            "initial_heading_std": Key(Number(above=0.0, at_most=math.pi, unit="rad")),
         },
         required=False,
     ),
@@ -175,7 +180,7 @@ SECTION_ROWS: dict[str, Section] = {
             "lidar_min_hits": Key(Integer(at_least=2)),
             "all_detections": Key(Bool()),
             "initial_heading": Key(Number(unit="rad")),
-            "compass_std": Key(Number(at_least=0.0, unit="rad")),
+            "compass_std": Key(Number(at_least=0.0, at_most=math.pi, unit="rad")),
         },
         required=False,
     ),
@@ -201,7 +206,7 @@ SECTION_ROWS: dict[str, Section] = {
             "broadcast_loss_probability": Key(Number(at_least=0.0, below=1.0)),
             "broadcast_delay_s": Key(Number(at_least=0.0, unit="s")),
             "communication_range_m": Key(Number(above=0.0, unit="m")),
-            "broadcast_input_change_std": Key(Number(at_least=0.0, unit="m/s^2")),
+            "broadcast_input_change_std": Key(Number(at_least=0.0, at_most=STD_MAX, unit="m/s^2")),
             "gps_outages": Key(
                 Records(
                     GpsOutage,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -36,11 +37,14 @@ __all__ = [
     "Number",
     "Points",
     "Records",
+    "SAFE_NAME",
+    "SAFE_NAME_EXPECTS",
     "Text",
     "describe",
     "is_array",
     "is_integer",
     "render",
+    "safe_name",
 ]
 
 
@@ -165,12 +169,29 @@ class Number:
         return x
 
 
+# A name that becomes one folder name (a scenario's ``name`` is its default run folder ``runs/<name>``): ASCII
+# letters, digits, '_', '-', '.', not starting with '.' (hidden, "." and "..") or '-' (read as a flag). At most
+# 100 characters, so that the staging folder ``.<name>-montecarlo.staging-<pid>-<token>`` beside it stays
+# within the 255 bytes a file name may have.
+SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,99}")
+SAFE_NAME_EXPECTS = (
+    "one folder name of at most 100 letters, digits, '_', '-' or '.', not starting with '.' or '-' "
+    "(it names the run folder runs/<name>)"
+)
+
+
+def safe_name(text: str) -> bool:
+    """Whether ``text`` is one path segment of :data:`SAFE_NAME`'s characters (no '/', no '..', not absolute)."""
+    return isinstance(text, str) and SAFE_NAME.fullmatch(text) is not None
+
+
 @dataclass(frozen=True)
 class Text:
-    """A string, optionally non-empty or one of a fixed set of choices."""
+    """A string, optionally non-empty, one of a fixed set of choices, or a :func:`safe_name` (``segment``)."""
 
     choices: tuple[str, ...] = ()
     nonempty: bool = False
+    segment: bool = False
 
     @property
     def expects(self) -> str:
@@ -184,6 +205,8 @@ class Text:
             raise Invalid(f"expected {prefix}{self.expects}, got {describe(v)}")
         if (self.choices and v not in self.choices) or (self.nonempty and not v.strip()):
             raise Invalid(f"expected {self.expects}, got {render(v)}")
+        if self.segment and not safe_name(v):
+            raise Invalid(f"expected {SAFE_NAME_EXPECTS}, got {render(v)}")
         return v
 
 

@@ -3,8 +3,8 @@
 A rule across keys (``measurement_period`` a multiple of ``dt``, the unicycle model needing the diffdrive
 robot, ...) is a function of :data:`CROSS_CHECKS`, and lives nowhere else; so do the rules over the agents
 and the sections: every follower localisable by the filter (:func:`check_localization`) and the [faults]
-schedule (:func:`check_faults`). Geometric conditions (triangles, containment, M-matrix) belong to
-``control/``.
+schedule (:func:`check_faults`), and a tracking loop that converges at dt (:func:`check_follower_loop`).
+Geometric conditions (triangles, containment, M-matrix) belong to ``control/``.
 """
 
 from __future__ import annotations
@@ -16,11 +16,23 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from control.formation import Formation, FormationError
 from control.graphs import chained_to_leaders
+from control.laws import loop_matrix
 from estimator import registry
+from sim.plants.mujoco.config import (
+    LIDAR_BYTES_PER_RAY_SCANNED,
+    LIDAR_SCAN_BYTES,
+    MAX_LIDAR_RAYS,
+    MAX_PHYSICS_STEPS_PER_STEP,
+    SETTLE_TIME,
+)
 from sim.scenario.config import PERIOD_RTOL, AgentSpec, ScenarioError
 
-__all__ = ["CROSS_CHECKS", "check_faults", "check_localization", "localizable"]
+__all__ = [
+    "CROSS_CHECKS", "check_faults", "check_follower_loop", "check_localization", "check_plant_size", "localizable",
+    "loop_radius",
+]
 
 
 def _whole(ratio: float) -> bool:
@@ -79,6 +91,54 @@ def _check_plant_rates(data: Mapping[str, Any], sections: Mapping[str, Any], sou
         origin = "" if key in given else "the default "
         raise ScenarioError.at(
             source, f"plant.{key}", f"expected {what} to be a positive integer, got {ratio:.6g} ({origin}{value:g} Hz)"
+        )
+
+
+def _check_physics_steps(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
+    """The MuJoCo plant's longest C call stays short: physics steps per control step (and in the settle).
+
+    A drive tick runs its ``physics_rate_hz / control_rate_hz`` steps in one ``mj_step`` call, and the plant's
+    construction the ``SETTLE_TIME`` settle in one; Ctrl-C is seen only between calls. Bounding
+    ``physics_rate_hz * max(time.dt, SETTLE_TIME)`` by :data:`MAX_PHYSICS_STEPS_PER_STEP` bounds both
+    (``sim/plants/mujoco/config.py`` gives the bound and its timing).
+    """
+    plant, dt = sections["plant"], sections["time"].dt
+    if plant.kind != "mujoco":
+        return
+    span = max(dt, SETTLE_TIME)
+    steps = plant.physics_rate_hz * span
+    if steps <= MAX_PHYSICS_STEPS_PER_STEP:
+        return
+    what = f"time.dt = {dt:g} s" if dt >= SETTLE_TIME else f"the plant's {SETTLE_TIME:g} s settle"
+    origin = "" if "physics_rate_hz" in data.get("plant", {}) else "the default "
+    raise ScenarioError.at(
+        source,
+        "plant.physics_rate_hz",
+        f"expected at most {MAX_PHYSICS_STEPS_PER_STEP} physics steps per control step ({what}), i.e. "
+        f"physics_rate_hz <= {MAX_PHYSICS_STEPS_PER_STEP / span:g} Hz, got {origin}{plant.physics_rate_hz:g} Hz "
+        f"({steps:.3g} steps; Ctrl-C is only seen between mj_step calls)",
+    )
+
+
+def check_plant_size(agents: tuple[AgentSpec, ...], sections: Mapping[str, Any], source: str) -> None:
+    """The MuJoCo lidar's rays: at most :data:`MAX_LIDAR_RAYS` per scan, and a scan's arrays (rays x robots x
+    :data:`LIDAR_BYTES_PER_RAY_SCANNED`) within :data:`LIDAR_SCAN_BYTES` (``sim/plants/mujoco/config.py``)."""
+    plant = sections["plant"]
+    if plant.kind != "mujoco":
+        return
+    rays = plant.lidar_rays
+    if rays > MAX_LIDAR_RAYS:
+        raise ScenarioError.at(
+            source, "plant.lidar_rays", f"expected at most {MAX_LIDAR_RAYS} rays per scan (0.01 deg), got {rays}"
+        )
+    size = rays * len(agents) * LIDAR_BYTES_PER_RAY_SCANNED
+    if size > LIDAR_SCAN_BYTES:
+        most = LIDAR_SCAN_BYTES // (LIDAR_BYTES_PER_RAY_SCANNED * len(agents))
+        raise ScenarioError.at(
+            source,
+            "plant.lidar_rays",
+            f"expected at most {most} rays for {len(agents)} robots, got {rays}: a scan would take about "
+            f"{size / 2**20:.4g} MiB, over the limit of {LIDAR_SCAN_BYTES / 2**20:g} MiB",
         )
 
 
@@ -162,13 +222,47 @@ def _check_estimator_model(data: Mapping[str, Any], sections: Mapping[str, Any],
         )  # fmt: skip
 
 
+# Largest ratio of the position uncertainty the process noise adds over one measurement period to the range
+# noise, (process_accel_std * measurement_period**2 / 2) / range_std. A filter's update brings a prior
+# variance P down to about R by subtracting numbers of size P: it loses log10(P / R) of float64's 16 digits.
+# At a std ratio of 1e4 (P / R = 1e8) half remain; paper10 has 0.083. With process_accel_std = 1e9 (a ratio of
+# 1.7e8) the filters' covariances come out indefinite (negative determinants) and the NEES is undefined.
+NOISE_RATIO_LIMIT = 1e4
+# Followers up to which every load checks the tracking loop's spectral radius (:func:`check_follower_loop`):
+# an eigen-decomposition of A costs (N-3)^3, about a second at a thousand followers, a minute at five thousand.
+# Beyond, ``cdcl check`` still prints the radius, and a run that diverges says so (``non_finite``).
+LOOP_RULE_MAX_FOLLOWERS = 1000
+
+
+def _check_noise_scale(data: Mapping[str, Any], sections: Mapping[str, Any], source: str) -> None:
+    """The filter can represent its noise model: the process noise over one measurement period stays within
+    :data:`NOISE_RATIO_LIMIT` of the range noise (else its covariances lose their digits and their
+    definiteness in the update). ``truth`` runs no filter; a zero range_std is refused by the rule above."""
+    noise = sections["noise"]
+    if not (_capabilities(sections).needs_measurements and noise.range_std > 0):
+        return
+    spread = noise.process_accel_std * noise.measurement_period**2 / 2.0  # [m] over one period
+    if spread / noise.range_std <= NOISE_RATIO_LIMIT:
+        return
+    most = NOISE_RATIO_LIMIT * noise.range_std * 2.0 / noise.measurement_period**2
+    raise ScenarioError.at(
+        source, "noise.process_accel_std",
+        f"expected at most {most:.3g} [m/s^2] with range_std = {noise.range_std:g} [m] and measurement_period = "
+        f"{noise.measurement_period:g} [s] (the position it spreads over one period, {spread:.3g} m, within "
+        f"{NOISE_RATIO_LIMIT:g} times the range noise: beyond, the filter's covariances lose their digits), got "
+        f"{noise.process_accel_std:g}",
+    )  # fmt: skip
+
+
 # Rules that involve more than one section; a later section adds its own here.
 CROSS_CHECKS: tuple[Callable[[Mapping[str, Any], Mapping[str, Any], str], None], ...] = (
     _check_measurement_period,
     _check_plant_rates,
+    _check_physics_steps,
     _check_motion_model,
     _check_estimator_model,
     _check_filter_noise,
+    _check_noise_scale,
 )
 
 
@@ -306,3 +400,58 @@ def check_faults(
                 f"reconfigure = true excludes failed followers only; agent {failure.agent} is a leader (the "
                 "leading triangle has no replacement)",
             )  # fmt: skip
+    followers = [a.id for a in agents if a.role == "follower"]
+    if faults.reconfigure and followers and set(followers) <= set(failed):
+        raise ScenarioError.at(
+            source, "faults.failures",
+            f"every follower ({len(followers)}) fails and reconfigure = true excludes each once detected: no "
+            "follower would be left to form or to summarise; expected at least one follower that does not fail "
+            "(or reconfigure = false)",
+        )  # fmt: skip
+
+
+def loop_radius(eigenvalues: NDArray[np.complex128], g1: float, g2: float, dt: float) -> float:
+    """Spectral radius of the discrete tracking loop over the modes ``eigenvalues`` of A and the leaders' mode
+    λ = -1 (``control.laws.loop_matrix``); inf when a gain times dt overflows (the states would too)."""
+    modes = np.append(np.asarray(eigenvalues, dtype=np.complex128), -1.0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        phi = loop_matrix(modes, g1, g2, dt)
+    if not np.isfinite(phi).all():
+        return math.inf
+    return float(np.max(np.abs(np.linalg.eigvals(phi))))
+
+
+def check_follower_loop(agents: tuple[AgentSpec, ...], sections: Mapping[str, Any], source: str) -> None:
+    """The gains make a loop whose errors decay at dt: spectral radius below one (README, "The model").
+
+    At or above one the tracking errors grow step by step, the states overflow to inf and NaN, and nothing a
+    run reports means anything. The radius is over the eigenvalues of the followers' A and the leaders' own
+    mode; it costs one eigen-decomposition of A, so it is checked up to :data:`LOOP_RULE_MAX_FOLLOWERS`. A
+    formation that breaks the paper's assumptions is left to ``sim/compose/`` to refuse, with its own key.
+    """
+    if sum(a.role == "follower" for a in agents) > LOOP_RULE_MAX_FOLLOWERS:
+        return
+    try:
+        formation = Formation(
+            ids=np.array([a.id for a in agents], dtype=np.int64),
+            reference=np.array([a.position for a in agents], dtype=np.float64).reshape(-1, 2),
+            leader_ids=tuple(a.id for a in agents if a.role == "leader"),
+            in_neighbors={a.id: a.in_neighbors for a in agents if a.role == "follower"},
+        )
+        eigenvalues = formation.eig_A()
+    except (FormationError, ValueError, np.linalg.LinAlgError):
+        return
+    gains, dt = sections["gains"], sections["time"].dt
+    rho = loop_radius(eigenvalues, gains.g1, gains.g2, dt)
+    if rho < 1.0:
+        return
+    # the slow modes (λ near 0) decay only while g1 > dt g2; otherwise the fast ones overshoot: g1 dt too large
+    if dt * gains.g2 >= gains.g1:
+        key, fix = "gains.g2", f"expected a smaller g2 (at least below g1 / dt = {gains.g1 / dt:g})"
+    else:
+        key, fix = "gains.g1", "expected a smaller g1 or time.dt"
+    raise ScenarioError.at(
+        source, key,
+        f"the tracking loop's spectral radius at time.dt = {dt:g} [s] with g1 = {gains.g1:g}, g2 = {gains.g2:g} is "
+        f"{rho:.10g}, at or above 1: the errors grow each step and the states overflow; {fix}",
+    )  # fmt: skip

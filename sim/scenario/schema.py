@@ -18,7 +18,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from sim.scenario.config import Scenario, ScenarioError
+from sim.core.files import read_regular
+from sim.scenario.config import MAX_SCENARIO_BYTES, Scenario, ScenarioError
 from sim.scenario.keys import (
     AGENTS_EXPECTS,
     ALL_TOP,
@@ -30,7 +31,7 @@ from sim.scenario.keys import (
     unknown,
 )
 from sim.scenario.readers import describe
-from sim.scenario.rules import CROSS_CHECKS, check_faults, check_localization
+from sim.scenario.rules import CROSS_CHECKS, check_faults, check_follower_loop, check_localization, check_plant_size
 
 __all__ = ["load_scenario", "parse_scenario"]
 
@@ -49,7 +50,9 @@ def _parse(data: Any, source: str, path: Path | None, label: str = "<scenario>")
     for check in CROSS_CHECKS:
         check(data, sections, source)
     check_localization(agents, sections, source)
+    check_plant_size(agents, sections, source)
     check_faults(data, agents, sections, source)
+    check_follower_loop(agents, sections, source)
     return Scenario(
         path=path,
         name=top["name"],
@@ -119,18 +122,13 @@ def load_scenario(path: str | Path) -> Scenario:
     Raises
     ------
     ScenarioError
-        If the file is missing or unreadable (message starts with ``path``), is not valid TOML (starts
+        If the file is missing or unreadable, is not a regular file (a folder, a FIFO, a device: refused
+        without opening it, so nothing blocks) or is over :data:`MAX_SCENARIO_BYTES` (message starts with
+        ``path``), is not valid TOML (starts
         with the file name and ``line N``), or violates the contract (file name and key).
     """
     p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such scenario file", source=str(path)) from None
-    except IsADirectoryError:
-        raise ScenarioError(f"{path}: is a directory, not a scenario file", source=str(path)) from None
-    except OSError as e:
-        raise ScenarioError(f"{path}: cannot read scenario file ({e.strerror})", source=str(path)) from None
+    raw = read_regular(p, MAX_SCENARIO_BYTES, "scenario file", lambda message: ScenarioError(message, source=str(path)))
     source = p.name
     try:
         text = raw.decode("utf-8")

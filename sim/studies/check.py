@@ -17,18 +17,42 @@ from control.laws import spectral_radius
 from control.safety import SIDES, certificate
 from estimator import registry
 from sim.compose import Setup, localization_pairs
+from sim.compose.run import RUN_LIMITS, run_limit
+from sim.core.blocking import interruptible
+from sim.scenario import ScenarioError
 
 PLAN_SAMPLES = 1001  # times over [0, T] at which Q(t) and the certificate are evaluated
 
 
+# [bytes per agent²] what the dense eigenvalues of A hold: W (N-3, N), A taken from it, LAPACK's copy and its
+# Hessenberg workspace, and the certificate's temporaries, as measured: `cdcl check` of a 5,000-agent generated
+# scenario (the run limit, CDCL_MAX_AGENTS) peaks at 1.15 GB and takes 8 minutes on a loaded 2-core machine,
+# most of it in LAPACK (O(N³)), interruptible. Over CDCL_MAX_MEMORY_GB (8 GB: about 14,000 agents) it is refused.
+DENSE_BYTES_PER_AGENT2 = 5 * 8
+
+
 def check_report(setup: Setup) -> dict[str, Any]:
-    """The ``cdcl check --json`` record."""
+    """The ``cdcl check --json`` record.
+
+    Raises
+    ------
+    ScenarioError
+        When the dense eigenvalues of ``A`` would need more than the ``CDCL_MAX_MEMORY_GB`` limit
+        (``DENSE_BYTES_PER_AGENT2`` N² bytes), before any of it is allocated.
+    """
     s, f = setup.scenario, setup.formation
+    need = DENSE_BYTES_PER_AGENT2 * float(f.n_agents) ** 2
+    if need > run_limit("memory_gb") * 1e9:
+        var = RUN_LIMITS["memory_gb"][0]
+        raise ScenarioError(
+            f"{s.source}: agents: the eigenvalues of A for {f.n_agents} agents need about {need / 1e9:.3g} GB, over "
+            f"the limit of {run_limit('memory_gb'):g} GB (set {var} to raise it)"
+        )
     plan = setup.plan
     t = np.linspace(0.0, plan.travel_time, PLAN_SAMPLES)
     Q, _ = f.transform.solve(plan.state(t)[0])
     cert = certificate(f, Q, s.safety.epsilon, s.safety.delta)
-    eig = f.eig_A()
+    eig = interruptible(f.eig_A)  # minutes of LAPACK for thousands of agents: Ctrl-C still stops it
     row, side, k = cert.worst
     a, b = SIDES[side]
     leaders = [int(i) for i in f.leader_ids]
@@ -50,7 +74,7 @@ def check_report(setup: Setup) -> dict[str, Any]:
         "followers": [int(i) for i in f.follower_ids],
         "weights": {int(i): w.tolist() for i, w in f.weights.items()},
         "eig_A": [[float(z.real), float(z.imag)] for z in eig],
-        "spectral_radius": spectral_radius(f, s.gains.g1, s.gains.g2, s.time.dt),
+        "spectral_radius": spectral_radius(f, s.gains.g1, s.gains.g2, s.time.dt, eig),
         "lambda_min_UD": cert.lambda_min,
         "certificate": {"collision": cert.collision, "containment": cert.containment},
         "d_min_m": cert.d_min,
@@ -83,16 +107,25 @@ def describe_check(report: dict[str, Any]) -> str:
             f"{report['scenario']}: {report['agents']} agents, leaders {report['leaders']}: valid",
             f"  follower loop spectral radius at dt: {report['spectral_radius']:.4f} (< 1 is stable)",
             f"  lambda_min(U_D) over the {report['leader_trajectory']} plan: {report['lambda_min_UD']:.4f}",
-            f"  a-priori certificate, provided every agent stays within delta = {report['delta_m']:g} m of its "
-            "desired position:",
-            f"    collision {'holds' if c['collision'] else 'not shown'}: every pair stays at least "
-            f"{report['collision_distance_bound_m']:.3f} m apart (needs > 2 epsilon = {2 * report['epsilon_m']:g} m)",
-            f"    containment {'holds' if c['containment'] else 'not shown'}: every follower stays at least "
-            f"{report['containment_distance_bound_m']:.3f} m inside the actual leading triangle (needs > 0; "
-            f"closest: follower {w['follower']} to side {w['side'][0]}-{w['side'][1]} at t = {w['time_s']:.2f} s)",
+            f"  a-priori certificate (bounds from the plan, not measured), provided every agent stays within "
+            f"delta = {report['delta_m']:g} m of its desired position:",
+            _bound_line("collision", c["collision"], f"{report['collision_distance_bound_m']:.3f} m apart",
+                        "every pair", f"needs > 2 epsilon = {2 * report['epsilon_m']:g} m"),
+            _bound_line("containment", c["containment"],
+                        f"{report['containment_distance_bound_m']:.3f} m inside the actual leading triangle",
+                        "every follower", f"needs > 0; tightest: follower {w['follower']} to side "
+                        f"{w['side'][0]}-{w['side'][1]} at t = {w['time_s']:.2f} s"),
             _sight_line(report),
         ]
     )
+
+
+def _bound_line(condition: str, holds: bool, bound: str, who: str, needs: str) -> str:
+    """One certificate line, worded as the bound it is (a guarantee computed from the plan), never as a
+    measurement: a run's measured separation and containment are in its summary, and are larger."""
+    if holds:
+        return f"    {condition} holds: {who} is guaranteed to stay at least {bound} (a bound; {needs})"
+    return f"    {condition} not shown: the bound, {bound} for {who}, falls short ({needs})"
 
 
 def _sight_line(report: dict[str, Any]) -> str:

@@ -6,7 +6,10 @@ the worker count, the backend or the order in which runs finish. Verdicts are ta
 order, so early stopping is deterministic too: a candidate stops at its first unsafe run *in seed order*
 (runs after it are cancelled, runs before it are still awaited).
 
-Workers receive the scenario as plain data and rebuild (and cache) the solved plan once per process.
+Workers receive the scenario as plain data and rebuild (and cache) the solved plan once per process. Runs are
+submitted lazily, at most ``IN_FLIGHT_PER_WORKER`` per worker in flight, and a candidate's results are dropped
+once folded into its verdict, so memory does not grow with the number of runs beyond one small record each
+(``MAX_RUNS``, ``sim/compose/run.py``).
 """
 
 from __future__ import annotations
@@ -208,6 +211,12 @@ def die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
+# Runs submitted and not yet collected, per worker (process, or Dask thread): enough to keep every worker busy
+# while results are collected, few enough that the futures' memory does not grow with the number of runs.
+IN_FLIGHT_PER_WORKER = 4
+DASK_MIN_WINDOW = 16
+
+
 class LocalExecutor:
     """Runs tasks in this process (``workers == 1``) or on a process pool that is rebuilt when a worker dies.
 
@@ -225,6 +234,7 @@ class LocalExecutor:
         self.workers = int(workers)
         self.max_retries = int(max_retries)
         self.retried = 0
+        self.window = IN_FLIGHT_PER_WORKER * self.workers  # runs submitted and not yet collected, at most
         self._pool: cf.ProcessPoolExecutor | None = None
 
     def _new_pool(self) -> cf.ProcessPoolExecutor:
@@ -234,38 +244,58 @@ class LocalExecutor:
             initargs=(os.getpid(),),
         )  # fmt: skip
 
-    def run(self, fn: Callable[..., Any], tasks: list[tuple], stop: Callable[[], bool]) -> Iterator[tuple[int, Any]]:
+    def run(
+        self, fn: Callable[..., Any], tasks: Iterable[tuple], stop: Callable[[], bool]
+    ) -> Iterator[tuple[int, Any]]:
+        """``(i, fn(*tasks[i]))`` as runs finish; ``tasks`` is read lazily, at most :attr:`window` in flight.
+
+        A pool's futures hold their arguments and results until collected, so submitting every task at once
+        takes memory in the number of runs (a billion runs took 23.7 GB before the kernel killed it); with a
+        window the memory is flat in it. Stops (cancelling what is in flight) once ``stop()`` is true.
+        """
         if self.workers == 1:
             for i, args in enumerate(tasks):
                 if stop():
                     return
                 yield i, fn(*args)
             return
-        pending = dict(enumerate(tasks))
-        attempts = dict.fromkeys(pending, 0)
-        while pending:
-            if self._pool is None:
-                self._pool = self._new_pool()
-            futures = {self._pool.submit(fn, *args): i for i, args in pending.items()}
-            try:
-                for fut in cf.as_completed(futures):
-                    i = futures[fut]
-                    result = fut.result()
-                    del pending[i]
-                    yield i, result
-                    if stop():
-                        for f in futures:
-                            f.cancel()
+        source = enumerate(tasks)
+        retry: list[tuple[int, tuple]] = []  # the tasks of a broken pool, submitted again first
+        attempts: dict[int, int] = {}
+        in_flight: dict[cf.Future, tuple[int, tuple]] = {}
+        try:
+            while True:
+                if self._pool is None:
+                    self._pool = self._new_pool()
+                try:
+                    while len(in_flight) < self.window:
+                        task = retry.pop() if retry else next(source, None)
+                        if task is None:
+                            break
+                        in_flight[self._pool.submit(fn, *task[1])] = task
+                    if not in_flight:
                         return
-            except cf.process.BrokenProcessPool:
-                # a worker died: every unfinished task of the broken pool goes to a new pool
-                self._pool.shutdown(wait=False, cancel_futures=True)
-                self._pool = None
-                for i in pending:
-                    attempts[i] += 1
-                    if attempts[i] > self.max_retries:
-                        raise RuntimeError(f"a Monte Carlo run failed {attempts[i]} times (worker died)") from None
-                self.retried += 1
+                    done, _ = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
+                    for fut in done:
+                        result = fut.result()
+                        i, _ = in_flight.pop(fut)
+                        yield i, result
+                        if stop():
+                            return
+                except cf.process.BrokenProcessPool:
+                    # a worker died: every unfinished task of the broken pool goes to a new pool
+                    self._pool.shutdown(wait=False, cancel_futures=True)
+                    self._pool = None
+                    for i, args in in_flight.values():
+                        attempts[i] = attempts.get(i, 0) + 1
+                        if attempts[i] > self.max_retries:
+                            raise RuntimeError(f"a Monte Carlo run failed {attempts[i]} times (worker died)") from None
+                        retry.append((i, args))
+                    in_flight.clear()
+                    self.retried += 1
+        finally:  # stopped, interrupted or failed: nothing left in flight runs on
+            for f in in_flight:
+                f.cancel()
 
     def close(self) -> None:
         if self._pool is not None:
@@ -296,15 +326,35 @@ class DaskExecutor:
         self.retries = int(retries)
         self.retried = 0
 
-    def run(self, fn: Callable[..., Any], tasks: list[tuple], stop: Callable[[], bool]) -> Iterator[tuple[int, Any]]:
+    def run(
+        self, fn: Callable[..., Any], tasks: Iterable[tuple], stop: Callable[[], bool]
+    ) -> Iterator[tuple[int, Any]]:
+        """As :meth:`LocalExecutor.run`: ``tasks`` read lazily, at most ``IN_FLIGHT_PER_WORKER`` per worker
+        thread of the cluster (when it starts; at least ``DASK_MIN_WINDOW``) submitted and not collected."""
         from distributed import as_completed
 
-        futures = {self.client.submit(fn, *args, pure=False, retries=self.retries): i for i, args in enumerate(tasks)}
+        window = max(DASK_MIN_WINDOW, IN_FLIGHT_PER_WORKER * sum(self.client.nthreads().values()))
+        source = enumerate(tasks)
+        futures: dict[Any, int] = {}
+
+        def submit() -> bool:
+            task = next(source, None)
+            if task is None:
+                return False
+            futures[self.client.submit(fn, *task[1], pure=False, retries=self.retries)] = task[0]
+            return True
+
+        while len(futures) < window and submit():
+            pass
         try:
-            for fut in as_completed(list(futures)):
-                yield futures[fut], fut.result()
+            queue = as_completed(list(futures))
+            for fut in queue:
+                i = futures.pop(fut)
+                yield i, fut.result()
                 if stop():
                     return
+                if submit():
+                    queue.add(next(reversed(futures)))
         finally:  # stopped, interrupted (Ctrl-C) or failed: the cluster drops what is left of the job
             self.client.cancel([f for f in futures if not f.done()])
 
@@ -385,7 +435,7 @@ def evaluate_candidate(
     def advance() -> None:
         # fold in results in seed order until the verdict is certain
         while verdict[0] is None and state["seen"] in results:
-            rec = results[state["seen"]]
+            rec = results.pop(state["seen"])  # folded in: kept no longer (memory flat in the runs)
             if not rec["safe"]["all"]:
                 state["violations"] += 1
                 if state["first"] is None:
@@ -393,18 +443,19 @@ def evaluate_candidate(
             state["seen"] += 1
             verdict[0] = rule.decided(state["violations"], state["seen"], M)
 
-    todo = []
+    todo = []  # the runs not in the journal
     for m in range(M):
         rec = journal.get(travel_time, m)
         if rec is None:
-            todo.append((job, travel_time, m))
+            todo.append(m)
         else:
             results[m] = rec
     advance()
     executed = 0
     if verdict[0] is None and todo:
-        index = [args[2] for args in todo]
-        for i, rec in executor.run(run_one, todo, stop=lambda: verdict[0] is not None):
+        index = todo
+        tasks = ((job, travel_time, m) for m in todo)  # submitted lazily, a window at a time
+        for i, rec in executor.run(run_one, tasks, stop=lambda: verdict[0] is not None):
             executed += 1
             results[index[i]] = rec
             journal.add(rec)
@@ -527,7 +578,7 @@ def monte_carlo(
     job.check_executor(executor)
     prime(setup, job)
     stats = RunningStats()
-    tasks = [(job, float(options.travel_time), m) for m in range(runs)]
+    tasks = ((job, float(options.travel_time), m) for m in range(runs))  # submitted lazily, a window at a time
     for _, rec in executor.run(run_one, tasks, stop=lambda: False):
         stats.add(rec)
         if progress is not None:

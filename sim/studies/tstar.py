@@ -4,6 +4,10 @@ A candidate T is feasible when its episode is safe at every step from 0 to T + s
 section 3; feasibility is monotone in T in every case we tried, which bisection relies on). With M Monte
 Carlo runs a candidate is feasible when all M runs are safe, or, with a confidence level, when the upper
 Wilson bound of the violation probability is below a stated level (``sim.studies.montecarlo.Feasibility``).
+
+A search says what it simulates (:func:`search_mode`: noise-free with the true state, the paper's case, or
+which filter with how many runs per candidate) in its record and, through ``notify``, before its first run,
+together with the journal it resumes, so a user knows what the answer is of before waiting for it.
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from estimator import registry
 from sim.compose import RunOptions, Setup
 from sim.runs.journal import Journal
 from sim.studies.montecarlo import Feasibility, Job, LocalExecutor, evaluate_candidate, prime
@@ -81,6 +86,25 @@ def bisect_travel_time(
     return hi, history
 
 
+def search_mode(options: RunOptions, runs: int, rule: Feasibility) -> str:
+    """What a T* search simulates, in words: ``options`` resolved (plant and estimator named), ``runs`` per
+    candidate, and the feasibility rule when it matters (more than one run, or a confidence level).
+
+    E.g. ``"noise-free with the true state on the point plant, 1 run per candidate"`` (the paper's T*) or
+    ``"joint estimator with noise on the point plant, 20 runs per candidate, feasible when all are safe"``.
+    """
+    noise = "with noise" if options.noise else "noise-free"
+    if options.estimator == registry.reference_name():
+        what = f"{noise} with the true state"
+    else:
+        what = f"{options.estimator} estimator {noise}"
+    text = f"{what} on the {options.plant} plant, {runs} run{'' if runs == 1 else 's'} per candidate"
+    if rule.confidence is not None:
+        return text + (f", feasible when the upper {rule.confidence:g} Wilson bound of the violation probability "
+                       f"< {rule.max_violation:g}")  # fmt: skip
+    return text + (", feasible when all are safe" if runs > 1 else "")
+
+
 def find_tstar(
     setup: Setup,
     options: RunOptions,
@@ -90,6 +114,7 @@ def find_tstar(
     rule: Feasibility | None = None,
     out: Path | None = None,
     progress: Any = None,
+    notify: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """T* search from the scenario's travel time; the ``tstar.json`` record.
 
@@ -110,6 +135,9 @@ def find_tstar(
         Folder of the run journal: finished runs are kept there and not redone when the search is resumed.
     progress : tqdm-like, optional
         Updated once per finished run; its description names the candidate.
+    notify : callable, optional
+        Called once, before the first run, with one line: the search's mode (:func:`search_mode`), its first
+        candidate and, when ``out`` holds a journal of this search, that it resumes it (how many runs are done).
 
     Returns
     -------
@@ -126,6 +154,12 @@ def find_tstar(
     journal = Journal(out, job.key())
     executor = executor or LocalExecutor(1)
     job.check_executor(executor)
+    mode = search_mode(options, runs, rule)
+    if notify is not None:
+        line = f"{setup.scenario.name}: searching T* from T = {float(options.travel_time):g} s, {mode}"
+        if journal.resumed:
+            line += f"; resuming {journal.path}: {journal.resumed} finished run(s) are not redone"
+        notify(line)
 
     def feasible(T: float) -> dict[str, Any]:
         if progress is not None:
@@ -154,6 +188,7 @@ def find_tstar(
         "noise": "on" if options.noise else "off",
         "seed": options.seed,
         "leader_trajectory": setup.plan.kind,
+        "mode": mode,
         "history": history,
         "resumed_runs": journal.resumed,
     }

@@ -12,13 +12,26 @@ the NEES interval and the titles) and writes PNGs into ``run_dir/figures/``:
 ``draw_mrclam_figures(run_dir)`` draws ``paths.png``, ``position_error.png``, ``heading_error.png`` and
 ``nees.png`` of a ``cdcl mrclam`` output folder (``summary.json`` and ``trajectory.npz``).
 
-Nothing is re-simulated, so ``cdcl plot RUN_DIR`` re-draws a finished run. Figures use matplotlib's
-object API with the Agg canvas (no pyplot, no global backend switch).
+A run whose states went inf or NaN (its summary says ``non_finite``) is drawn from its finite values only:
+the other samples are gaps, a panel with none says so, and a covariance that is not positive definite gives
+no NEES at its step.
+
+Nothing is re-simulated, so ``cdcl plot RUN_DIR`` re-draws a finished run (:func:`draw_run_figures`, either
+kind). Each draw first checks the folder (``sim/runs/verify.py``: a damaged one is refused with one line,
+before anything is drawn), then draws every figure into a staging folder beside ``figures/`` and swaps it in
+whole (``sim/runs/folder.py``), as a run's folder is: afterwards every figure is the new one, or, when a
+figure fails or the command is interrupted, ``figures/`` is as it was. ``figures/`` is replaced whole, so a
+file in it that is not one of the kind's figures is refused rather than lost. Figures use matplotlib's object
+API with the Agg canvas (no pyplot, no global backend switch).
 """
 
 from __future__ import annotations
 
 import io
+import os
+import secrets
+import shutil
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -34,13 +47,16 @@ from scipy.ndimage import uniform_filter1d
 
 from control.geometry import barycentric
 from control.safety import min_separation
-from estimator.consistency import average_bounds, nees
+from estimator.consistency import average_bounds
 from estimator.models import wrap_angle
 from sim.core.atomic import atomic_write
 from sim.core.colors import agent_colors
-from sim.runs.episode import EpisodeRun, read_run
+from sim.runs import RunFolderError
+from sim.runs.episode import EpisodeRun, defined_nees
+from sim.runs.folder import clean_stale, swap_in
 from sim.runs.montecarlo import read_montecarlo_run
-from sim.runs.mrclam import MrclamRun, read_mrclam_run
+from sim.runs.mrclam import MrclamRun
+from sim.runs.verify import verify_run_folder
 
 FIGSIZE = (8.0, 6.0)  # [in]
 DPI = 120  # so every figure is 960 x 720 pixels
@@ -144,6 +160,7 @@ def _zoom_inset(ax: Axes, run: EpisodeRun) -> None:
     k = int(rows[col])
     window = slice(max(0, step - 15), step + 16)
     pts = np.concatenate([run.r[window, k], run.r_ht[window, k], run.r_hat[window, k]])
+    pts = pts[np.isfinite(pts).all(axis=1)]  # the gap itself is finite at (step, k), so one row is left
     centre, half = pts.mean(axis=0), max(0.25, 0.6 * float(np.ptp(pts, axis=0).max()))
     inset = ax.inset_axes((0.62, 0.04, 0.36, 0.36))
     c = _color(k)
@@ -166,12 +183,17 @@ def _envelope_figure(
     (largest norm over the run) highlighted in its colour; below, that agent's x and y components."""
     fig, axes = _new_figure(2)
     norm = np.linalg.norm(error[:, rows], axis=-1)  # (K, R)
-    worst = int(rows[int(np.nanargmax(np.nanmax(norm, axis=0)))])
+    if not np.isfinite(norm).any():  # a run that diverged at once: nothing to draw
+        axes[0].text(0.5, 0.5, "no finite values", ha="center", va="center", transform=axes[0].transAxes)
+        _time_axes(axes, run)
+        return fig
+    with warnings.catch_warnings():  # steps (or agents) with no finite value are gaps, not news
+        warnings.simplefilter("ignore", RuntimeWarning)
+        worst = int(rows[int(np.nanargmax(np.nanmax(norm, axis=0)))])
+        low, high, median = np.nanmin(norm, axis=1), np.nanmax(norm, axis=1), np.nanmedian(norm, axis=1)
     ax = axes[0]
-    ax.fill_between(
-        run.t, np.nanmin(norm, axis=1), np.nanmax(norm, axis=1), color="0.8", label=f"all {rows.size}: min to max"
-    )
-    ax.plot(run.t, np.nanmedian(norm, axis=1), color="0.45", linewidth=1.0, label="median")
+    ax.fill_between(run.t, low, high, color="0.8", label=f"all {rows.size}: min to max")
+    ax.plot(run.t, median, color="0.45", linewidth=1.0, label="median")
     ax.plot(run.t, np.linalg.norm(error[:, worst], axis=-1), color=_color(worst), linewidth=1.4,
             label=f"worst: agent {int(run.ids[worst])}")  # fmt: skip
     if bound is not None:
@@ -218,10 +240,12 @@ def figure_nees(run: EpisodeRun) -> Figure | None:
     """The followers' NEES (each, faint; and their mean) with the 95% interval; None without covariances."""
     F = run.followers
     P = run.P[:, F]
-    if np.isnan(P).any():
+    if np.isnan(P).all():
         return None
-    e = nees(run.r_hat[:, F] - run.r[:, F], P)  # (K, F)
-    mean = e.mean(axis=1)
+    e = defined_nees(run.r_hat[:, F] - run.r[:, F], P)  # (K, F), NaN where a covariance is not positive definite
+    defined = np.isfinite(e).all(axis=1)
+    mean = np.full(e.shape[0], np.nan)
+    mean[defined] = e[defined].mean(axis=1)
     low, high = nees_bounds(run)
     fig, (ax,) = _new_figure()
     for c, k in enumerate(F):
@@ -231,10 +255,10 @@ def figure_nees(run: EpisodeRun) -> Figure | None:
     ax.axhline(high, **THRESHOLD)
     ax.axhline(2.0, color="0.4", linestyle=":", linewidth=1.0)
     # single followers' NEES (χ²₂ samples) spike far above the mean; clip them so the mean stays readable
-    ax.set_ylim(0.0, 1.15 * max(2.0 * high, float(mean.max())))
+    ax.set_ylim(0.0, 1.15 * max(2.0 * high, float(np.max(mean, initial=0.0, where=defined))))
     ax.set_ylabel("position NEES  eᵀ P⁻¹ e  [-]")
     _time_axes([ax], run)
-    inside = np.mean((mean >= low) & (mean <= high))
+    inside = np.mean((mean[defined] >= low) & (mean[defined] <= high)) if defined.any() else 0.0
     fig.suptitle(run.title(f"Followers' position NEES (mean inside its 95% interval at {100 * inside:.0f}% of steps)"),
                  fontsize=10)  # fmt: skip
     extra = [
@@ -291,8 +315,63 @@ FIGURES: dict[str, Callable[[EpisodeRun], Figure | None]] = {
 }
 
 
+def _draw_staged(table: dict[str, Callable[[Any], Figure | None]], run: Any, out: Path) -> list[Path]:
+    """Draw every figure of ``table`` into a staging folder beside ``out``, then swap it in as ``out``.
+
+    All or nothing: a figure that raises (or Ctrl-C) removes the staging folder and leaves ``out`` as it was.
+    ``out`` may hold only the table's figures (and temporary files of an interrupted write), since it is
+    replaced whole: anything else is refused, naming it, before a figure is drawn.
+    """
+    if out.is_dir():
+        ours = {f"{name}.png" for name in table}
+        try:
+            other = sorted(p.name for p in out.iterdir() if p.name not in ours and not
+                           (p.name.startswith(".") and p.name.endswith(".tmp") and p.is_file()))  # fmt: skip
+        except OSError as err:
+            raise RunFolderError(f"{out}: cannot be read ({err.strerror or err})") from None
+        if other:
+            shown = ", ".join(other[:3]) + (", ..." if len(other) > 3 else "")
+            raise RunFolderError(f"{out}: holds files that are not figures of this run ({shown}); the folder is "
+                                 "replaced whole when the figures are drawn: move them away first")  # fmt: skip
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        clean_stale(out)  # staging folders of killed draws
+        staging = out.parent / f".{out.name}.staging-{os.getpid()}-{secrets.token_hex(4)}"
+        staging.mkdir()
+    except OSError as err:
+        raise RunFolderError(f"{out}: cannot write in {err.filename or out.parent} ({err.strerror or err})") from None
+    drawn = []
+    try:
+        for name, draw in table.items():
+            fig = draw(run)
+            if fig is not None:
+                _write_png(fig, staging / f"{name}.png")
+                drawn.append(out / f"{name}.png")
+        try:
+            swap_in(staging, out)
+        except OSError as err:
+            raise RunFolderError(f"{out}: cannot replace it ({err.strerror or err})") from None
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return drawn
+
+
+def draw_run_figures(run_dir: str | Path) -> list[Path]:
+    """``cdcl plot``: check the folder of ``cdcl run`` or ``cdcl mrclam``, then re-draw its ``figures/`` whole.
+
+    Raises
+    ------
+    RunFolderError
+        One line naming what is wrong with the folder (``sim/runs/verify.py``); nothing is drawn then.
+    """
+    run = verify_run_folder(run_dir)
+    table = MRCLAM_FIGURES if isinstance(run, MrclamRun) else FIGURES
+    return _draw_staged(table, run, Path(run_dir) / "figures")
+
+
 def draw_figures(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
-    """Draw every figure of a finished run from its files; each PNG is written atomically.
+    """Draw every figure of a finished run from its files, checked first, swapped in all together.
 
     Parameters
     ----------
@@ -309,17 +388,13 @@ def draw_figures(run_dir: str | Path, out_dir: str | Path | None = None) -> list
     Raises
     ------
     RunFolderError
-        When ``trajectory.npz`` is missing or unreadable.
+        When ``trajectory.npz`` is missing, unreadable or damaged, or ``summary.json`` is (one line naming it),
+        or ``out_dir`` holds other files; nothing is written then.
     """
-    run = read_run(run_dir)
+    run = verify_run_folder(run_dir, "episode", figures_in_place=out_dir is None)
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / "figures"
-    written = []
-    for name, draw in FIGURES.items():
-        fig = draw(run)
-        if fig is None:
-            continue
-        written.append(_write_png(fig, out / f"{name}.png"))
-    return written
+    return _draw_staged(FIGURES, run, out)
+
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -546,7 +621,7 @@ MRCLAM_FIGURES: dict[str, Callable[[MrclamRun], Figure | None]] = {
 
 
 def draw_mrclam_figures(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
-    """Draw the figures of a ``cdcl mrclam`` run from its folder alone; each PNG is written atomically.
+    """Draw the figures of a ``cdcl mrclam`` run from its folder alone, checked first, swapped in together.
 
     Parameters
     ----------
@@ -563,13 +638,9 @@ def draw_mrclam_figures(run_dir: str | Path, out_dir: str | Path | None = None) 
     Raises
     ------
     RunFolderError
-        When the folder holds no MRCLAM outputs.
+        When the folder holds no MRCLAM outputs or damaged ones (one line naming the file), or ``out_dir``
+        holds other files; nothing is written then.
     """
-    run = read_mrclam_run(run_dir)
+    run = verify_run_folder(run_dir, "mrclam", figures_in_place=out_dir is None)
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / "figures"
-    written = []
-    for name, draw in MRCLAM_FIGURES.items():
-        fig = draw(run)
-        if fig is not None:
-            written.append(_write_png(fig, out / f"{name}.png"))
-    return written
+    return _draw_staged(MRCLAM_FIGURES, run, out)

@@ -3,7 +3,9 @@
 One job, the viewer side of :mod:`sim.viz.recording`: :func:`record_in_background` writes ``run.rrd`` in a
 worker thread while the run's other outputs are written; :func:`spawn_episode` starts (or finds) a native
 Rerun viewer and streams the run to it (``cdcl run --spawn``); :func:`view` opens a recording in the viewer
-and waits for it to close (``cdcl view``). Their errors are one-line :class:`RecordingError`.
+and waits for it to close (``cdcl view``), once the folder has been checked as ``cdcl plot`` checks it
+(``sim/runs/verify.py``) and ``run.rrd`` starts as a Rerun recording does. Their errors are one-line
+:class:`RecordingError` (or :class:`~sim.runs.RunFolderError` for a damaged folder).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from numpy.typing import NDArray
 from sim.compose import Setup
 from sim.core.errors import CdclError
 from sim.episode import EpisodeResult
+from sim.runs.verify import verify_run_folder
 from sim.viz.recording import (
     ELLIPSE_SCALE,
     default_blueprint,
@@ -70,6 +73,7 @@ def _display_available() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
+RRD_MAGIC = b"RRF"  # how a Rerun recording file starts (then a format digit): rerun's ``RRF2`` today
 VIEWER_PORT = 9876  # rerun's default: a viewer already open there receives the stream
 FLUSH_TIMEOUT_S = 30.0  # [s]
 NO_DISPLAY = "no display to open the Rerun viewer on (DISPLAY and WAYLAND_DISPLAY are unset)"
@@ -143,12 +147,23 @@ def view(run_dir: str | Path) -> int:
     Raises
     ------
     RecordingError
-        When the recording is missing or no viewer can be started (headless machine).
+        When the recording is missing or is not one, or no viewer can be started (headless machine).
+    RunFolderError
+        When the run folder is damaged (``sim/runs/verify.py``): checked before any viewer starts.
     """
     run_dir = Path(run_dir)
     rrd = run_dir if run_dir.suffix == ".rrd" else run_dir / "run.rrd"
     if not rrd.is_file():
         raise RecordingError(f"{rrd}: no recording (run `cdcl run` without --no-rrd first)")
+    try:
+        with open(rrd, "rb") as f:
+            head = f.read(len(RRD_MAGIC))
+    except OSError as err:
+        raise RecordingError(f"{rrd}: cannot be read ({err.strerror or err})") from None
+    if head != RRD_MAGIC:
+        raise RecordingError(f"{rrd}: not a Rerun recording (it starts with {head!r}, expected {RRD_MAGIC!r})")
+    if rrd is not run_dir:  # a run folder, not a recording given alone: the whole folder is checked
+        verify_run_folder(run_dir, figures_in_place=False)
     if not _display_available():
         raise RecordingError(f"{NO_DISPLAY}; copy {rrd} to a machine with a display and run `rerun {rrd.name}`")
     try:

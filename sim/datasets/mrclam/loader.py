@@ -19,6 +19,7 @@ since the first ground-truth sample of any robot) and interpolates ground truth,
 from __future__ import annotations
 
 import codecs
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,8 +28,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from estimator.models import wrap_angle
 from sim.core.errors import CdclError
+from sim.core.files import read_regular
 
 ROBOT_IDS = (1, 2, 3, 4, 5)
+# [bytes] largest table file read: the published files are at most a few MB (about 60 bytes a row); parsing
+# takes some 10 times the file's size in Python objects, so 64 MiB keeps a load under about 1 GB
+MAX_FILE_BYTES = 64 * 2**20
+# [s] longest span of a dataset's times (every stream of every robot): the published datasets last under two
+# hours; the replay keeps a record per 0.1-s sample (some 400 bytes), about 350 MB at a day
+MAX_SPAN_S = 86_400.0
 LANDMARK_IDS = tuple(range(6, 21))
 
 
@@ -52,13 +60,13 @@ _FOLDER = "an MRCLAM dataset folder holds Barcodes.dat, Landmark_Groundtruth.dat
 
 
 def _text(path: Path) -> str:
-    """The text of a file: UTF-8 (a byte-order mark dropped), or a :class:`DatasetError` naming the line."""
-    if not path.is_file():
+    """The text of a file: UTF-8 (a byte-order mark dropped), or a :class:`DatasetError` naming the line.
+
+    Only a regular file of at most :data:`MAX_FILE_BYTES` is read (``sim/core/files.py``): a FIFO, a device
+    or a folder in its place is refused without being opened, so nothing blocks or reads without end."""
+    if not os.path.lexists(path):
         raise DatasetError(f"{path}: missing ({_FOLDER})")
-    try:
-        raw = path.read_bytes()
-    except OSError as err:
-        raise DatasetError(f"{path}: cannot be read ({err.strerror or err})") from None
+    raw = read_regular(path, MAX_FILE_BYTES, "table file of an MRCLAM dataset", DatasetError)
     if raw.startswith(codecs.BOM_UTF8):
         raw = raw[len(codecs.BOM_UTF8) :]
     try:
@@ -174,6 +182,22 @@ def _sorted_by_time(data: NDArray[np.float64]) -> NDArray[np.float64]:
     if np.any(np.diff(data[:, 0]) < 0):  # never seen in the published files; cheap insurance
         data = data[np.argsort(data[:, 0], kind="stable")]
     return data
+
+
+def _check_span(folder: Path, raw: list[tuple[NDArray[np.float64], ...]]) -> None:
+    """Refuse (DatasetError) times that span more than :data:`MAX_SPAN_S`, before anything is sized by them
+    (a span of 1e9 s made the replay ask for 74.5 GiB). ``raw`` is each robot's (ground truth, odometry,
+    measurements), sorted by time; the message names the file holding the latest time."""
+    kinds = ("Groundtruth", "Odometry", "Measurement")
+    first = min((t[0, 0], f"Robot{rid}_{k}.dat") for rid, a in zip(ROBOT_IDS, raw, strict=True)
+                for k, t in zip(kinds, a, strict=True))  # fmt: skip
+    last = max((t[-1, 0], f"Robot{rid}_{k}.dat") for rid, a in zip(ROBOT_IDS, raw, strict=True)
+               for k, t in zip(kinds, a, strict=True))  # fmt: skip
+    if last[0] - first[0] > MAX_SPAN_S:
+        raise DatasetError(
+            f"{folder / last[1]}: times span {last[0] - first[0]:.6g} s (from {first[0]:.17g} s in {first[1]} to "
+            f"{last[0]:.17g} s here); expected at most {MAX_SPAN_S:g} s (a dataset lasts under two hours)"
+        )
 
 
 @dataclass(frozen=True)
@@ -338,6 +362,7 @@ def load_dataset(path: str | Path) -> Dataset:
         m = _read_table(file, MEASUREMENT_COLUMNS)
         _whole(m, file, MEASUREMENT_COLUMNS, (1,))
         raw.append(tuple(_sorted_by_time(a) for a in (g, o, m)))
+    _check_span(path, raw)
     t0 = min(g[0, 0] for g, _, _ in raw)
 
     # Barcode -> subject by binary search in the sorted barcodes (-1: unknown barcode, a misread).

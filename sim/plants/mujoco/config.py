@@ -12,6 +12,22 @@ from dataclasses import dataclass
 ROBOTS = ("diffdrive", "omni")  # folders of models/ (sim/plants/mujoco/scene.py)
 ARENAS = ("floor", "walled")  # files of models/arenas/
 
+SETTLE_TIME = 0.1  # [s] simulated at the plant's construction, in one call, so the wheels are seated at t = 0
+
+# Bounds checked with the scenario (sim/scenario/rules.py), so that no single C call runs long: Ctrl-C is only
+# seen between them. Physics steps per control step, physics_rate_hz * max(time.dt, SETTLE_TIME): a drive tick
+# runs its physics steps in one mj_step call, and the settle runs in one. One mj_step of paper10's ten diffdrive
+# robots takes about 0.3 ms on a loaded 2-core machine (omni: 0.05 ms), so 1,000 steps (20 times the default
+# 500 Hz * 0.1 s) finish in about 0.3 s; the cost grows with the robots (about 30 us per diffdrive robot).
+MAX_PHYSICS_STEPS_PER_STEP = 1_000
+# Rays of one lidar scan: ring_directions and every scan's arrays are (robots, rays) or (rays, 3); per ray of
+# every robot a full scan keeps its distance (8 bytes), geom (4), world direction (24), ray and robot indices
+# (16) and, recorded, its hit point (16 + 8) with temporaries: at most LIDAR_BYTES_PER_RAY_SCANNED, bounded in
+# all by LIDAR_SCAN_BYTES (paper10_mujoco: 10 x 360 rays, 0.5 MB).
+MAX_LIDAR_RAYS = 36_000  # per robot: 0.01 deg resolution (default 360, 1 deg)
+LIDAR_BYTES_PER_RAY_SCANNED = 128
+LIDAR_SCAN_BYTES = 512 * 2**20
+
 
 @dataclass(frozen=True)
 class PlantConfig:

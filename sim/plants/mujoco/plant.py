@@ -45,13 +45,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from sim.plants.mujoco.config import PlantConfig
+from sim.plants.mujoco.config import SETTLE_TIME, PlantConfig
 from sim.plants.mujoco.drive import DiffDriveDrive, Odometry
 from sim.plants.mujoco.physics import Physics
 from sim.plants.mujoco.scene import compose_scene
 from sim.plants.protocol import check_heading, check_initial_state
-
-SETTLE_TIME = 0.1  # [s] simulated at construction so the wheels are seated on the floor at t = 0
 
 
 @dataclass(frozen=True)
