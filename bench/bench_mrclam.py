@@ -63,19 +63,19 @@ def ladder(data: loader.Dataset) -> None:
     steps.append(("+ odometry delay 0.22 s and scales 0.92/0.93",
                   replace(white, odometry_delay=final.odometry_delay, v_scale=final.v_scale,
                           omega_scale=final.omega_scale)))  # fmt: skip
-    steps.append(("+ odometry noise fitted over 16 s, not 1 s",
+    steps.append((f"+ odometry noise fitted over {calibration.FIT_HORIZON:g} s, not 1 s",
                   replace(steps[-1][1], v_noise=final.v_noise, omega_noise=final.omega_noise,
                           omega_drift=final.omega_drift)))  # fmt: skip
     steps.append(("+ repeated measurements weighted (5.1 s)",
                   replace(steps[-1][1], correlation_time=final.correlation_time)))  # fmt: skip
-    steps.append(("+ inflation 2 (= NOISE, the default)", final))
+    steps.append((f"+ inflation {final.inflation:g} (= NOISE, the default)", final))
     print(f"   {'':52s} {'fit 600-900 s':>15s} {'scored 0-600 s':>15s}")
     for label, noise in steps:
         fit = replay.run_mrclam(data, "joint", "all", start=600.0, noise=noise, keep_arrays=False).summary
         scored = replay.run_mrclam(data, "joint", "all", duration=600.0, noise=noise, keep_arrays=False).summary
         print(f"   {label:52s} {fit['mean_rmse_m']:.3f} / {fit['anees']:5.2f}   "
               f"{scored['mean_rmse_m']:.3f} / {scored['anees']:5.2f}")  # fmt: skip
-    for inflation in (4.0,):
+    for inflation in (2.0,):
         noise = replace(final, inflation=inflation)
         fit = replay.run_mrclam(data, "joint", "all", start=600.0, noise=noise, keep_arrays=False).summary
         scored = replay.run_mrclam(data, "joint", "all", duration=600.0, noise=noise, keep_arrays=False).summary

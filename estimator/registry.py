@@ -35,6 +35,9 @@ from estimator.noise import NoiseModel
 MOTION_MODELS = ("double_integrator", "unicycle")  # what a filter assumes of each robot's motion
 FAMILIES = ("central", "per_agent", "reference", "user")
 DEFAULT_KIND = "joint"  # the paper's filter: a scenario without estimator.kind runs it
+# The NIS gate of every filter unless a scenario or caller says otherwise: episodes ([estimator]
+# gate_probability) and real-data replays (cdcl mrclam) alike.
+DEFAULT_GATE_PROBABILITY = 0.9999
 # "package.module:factory" (dotted Python identifiers on both sides of one colon)
 
 
@@ -427,8 +430,9 @@ def _pose_split_ci(kind: str, n_robots: int, landmarks: Any, landmark_cov: Any, 
                    neighbors: Mapping[int, Any] | None) -> Any:  # fmt: skip
     from estimator.unicycle.split_ci import SplitCIUnicycle
 
+    # every robot of a replay can receive what others measured of it (the measurement as a message)
     return SplitCIUnicycle(kind, n_robots=n_robots, landmarks=landmarks, landmark_cov=landmark_cov,
-                           gate_probability=gate_probability)  # fmt: skip
+                           gate_probability=gate_probability, two_way=True)  # fmt: skip
 
 
 _POSE_FILTERS: dict[str, Callable[..., Any]] = {

@@ -38,6 +38,7 @@ from sim.compose.speed import speed_warning
 from sim.core import interrupts
 from sim.core.atomic import to_json, write_json
 from sim.core.errors import CdclError
+from sim.datasets.mrclam.protocols import PROTOCOLS
 from sim.runs.folder import RunFolder
 from sim.runs.mrclam import MEASUREMENT_SETS
 from sim.runs.writes import Source, Target, check_writes, default_run_folder
@@ -206,6 +207,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--anchor", type=_positive(int), metavar="ROBOT", help="GPS-equipped leader fed from its ground truth"
     )
     p.add_argument("--duration", type=_positive(float), metavar="S", help="replay only the first S seconds")
+    p.add_argument("--protocol", choices=tuple(PROTOCOLS),
+                   help="a benchmark protocol: colo = CoLo's (start 5 s, 600 s, robots 4 and 5 landmark-blind); "
+                   "--duration and --landmark-blind override its parts")  # fmt: skip
+    p.add_argument("--landmark-blind", type=_robot_ids, metavar="IDS",
+                   help="robots (ids, comma-separated) whose landmark measurements are dropped before the filter")
+    p.add_argument("--message-loss", type=_loss, default=0.0, metavar="P",
+                   help="probability that each robot-to-robot measurement's messages (the target's broadcast, the "
+                   "measurement sent on) are lost, seeded by --seed (default 0)")  # fmt: skip
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the message loss and the anchor's GPS noise")
+    p.add_argument("--fit-window", type=_window, metavar="A,B",
+                   help="fit the noise model on seconds A to B of this dataset's own ground truth (the default model "
+                   "is fitted on 600-900 s of Dataset 7); keep it apart from the replayed window")  # fmt: skip
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--out", type=Path, help="write summary.json, trajectory.npz, run.rrd and figures/ here")
     p.add_argument("--force", action="store_true", help=FORCE_HELP)
@@ -313,6 +326,36 @@ def _fraction(text: str) -> float:
     return value
 
 
+def _loss(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1), got '{text}'") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1), got '{text}'")
+    return value
+
+
+def _window(text: str) -> tuple[float, float]:
+    try:
+        a, b = (float(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected two times in seconds, A,B with 0 <= A < B, got '{text}'") from None
+    if not (math.isfinite(a) and math.isfinite(b) and 0.0 <= a < b):
+        raise argparse.ArgumentTypeError(f"expected two times in seconds, A,B with 0 <= A < B, got '{text}'")
+    return a, b
+
+
+def _robot_ids(text: str) -> tuple[int, ...]:
+    try:
+        ids = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected robot ids separated by commas (4,5), got '{text}'") from None
+    if any(i < 1 for i in ids) or len(set(ids)) != len(ids):
+        raise argparse.ArgumentTypeError(f"expected distinct robot ids >= 1 separated by commas, got '{text}'")
+    return ids
+
+
 def _add_execution_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=_positive(int), help="local worker processes (default: all cores)")
     p.add_argument(
@@ -349,12 +392,14 @@ def _options(args: argparse.Namespace, noise_default: bool = True) -> RunOptions
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from sim.studies.check import check_report, describe_check
+    from sim.studies.check import check_report, check_warnings, describe_check
 
     setup = Setup.from_scenario(load_scenario(args.scenario))
     check_run_size(setup, RunOptions())  # a valid file must also make a run that fits (steps, agents, memory)
     report = check_report(setup)
     print(to_json(report) if args.json else describe_check(report))
+    for warning in check_warnings(report, setup.scenario.source):  # the predicted noise floor over delta
+        print(warning, file=sys.stderr)
     if (warning := speed_warning(resolve(setup, RunOptions()))) is not None:
         print(warning, file=sys.stderr)
     return 0
@@ -558,14 +603,27 @@ def cmd_mrclam(args: argparse.Namespace) -> int:
     folder = RunFolder(args.out, force=args.force) if args.out else None
     staging = folder.open() if folder else None  # a bad --out is refused before the replay
     try:
+        dataset: Any = args.dataset_dir
+        noise = None
+        if args.fit_window is not None:
+            from sim.datasets.mrclam.calibration import fit_noise
+            from sim.datasets.mrclam.loader import load_dataset
+
+            dataset = load_dataset(args.dataset_dir)
+            noise = fit_noise(dataset, args.fit_window)
         run = run_mrclam(
-            args.dataset_dir,
+            dataset,
             args.estimator,
             args.measurements,
             args.anchor,
             args.duration,
             keep_arrays=args.out is not None,
             show_progress=True,
+            protocol=args.protocol,
+            landmark_blind=args.landmark_blind,
+            message_loss=args.message_loss,
+            seed=args.seed,
+            noise=noise,
         )
         if staging is not None:
             write_mrclam_run(run, staging)

@@ -179,7 +179,7 @@ def test_calibration_reproduces_the_default_noise_model(d7):
     fitted = calibration.calibrate(d7)
     for key, value in calibration.NOISE.as_dict().items():
         if key == "fitted_on":
-            assert fitted.fitted_on == "MRCLAM_Dataset7 600-900 s, odometry horizon 16 s, inflation 2"
+            assert fitted.fitted_on == "MRCLAM_Dataset7 600-900 s, odometry horizon 32 s, inflation 4"
         else:
             assert_allclose(getattr(fitted, key), value, rtol=2e-3, atol=1e-6, err_msg=key)
 

@@ -106,6 +106,13 @@ class MrclamRun(SummaryLookup):
         """One line for people: what ran and how well."""
         s = self.summary
         anchor = f", anchor {s['anchor']}" if s.get("anchor") is not None else ""
+        if s.get("protocol", "standard") != "standard":
+            anchor += f", {s['protocol']} protocol"
+        if s.get("landmark_blind"):
+            anchor += ", landmark-blind " + ",".join(str(i) for i in s["landmark_blind"])
+        loss = (s.get("messages") or {}).get("loss_probability", 0.0)
+        if loss:
+            anchor += f", {loss:.0%} message loss"
         per_robot = " ".join(f"{k}:{v:.3f}" for k, v in s["rmse_m"].items())
         m = s["measurements"]
         return (

@@ -287,7 +287,7 @@ class EstimatorConfig:
     initial_position_std: float = 0.1
     initial_velocity_std: float = 0.05
     gating: bool = True
-    gate_probability: float = 0.9999
+    gate_probability: float = registry.DEFAULT_GATE_PROBABILITY
     motion_model: str = "double_integrator"
     # About 3°: the robots start on surveyed poses, the heading set by hand (unicycle model only).
     initial_heading_std: float = 0.05

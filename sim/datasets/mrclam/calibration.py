@@ -63,35 +63,38 @@ class NoiseModel:
 
 
 FIT_WINDOW = (600.0, 900.0)  # [s] of Dataset 7 the noise is fitted on; the acceptance runs score 0-600 s
-FIT_HORIZON = 16.0  # [s] odometry noise fit horizon (see NOISE)
-FIT_INFLATION = 2.0  # measurement variance inflation (see NOISE)
+FIT_HORIZON = 32.0  # [s] odometry noise fit horizon (see NOISE)
+FIT_INFLATION = 4.0  # measurement variance inflation (see NOISE)
 
 NOISE = NoiseModel(
     odometry_delay=0.22,
     v_scale=0.9194,
     omega_scale=0.9275,
-    v_noise=0.1046,
-    omega_noise=0.1567,
+    v_noise=0.1152,
+    omega_noise=0.1934,
     omega_drift=0.0,
     range_std=0.0,
     range_std_per_m=0.04236,
     bearing_std=(0.02500, 0.008990, 0.008410, 0.01162, 0.005353),
     correlation_time=5.073,
     inflation=FIT_INFLATION,
-    fitted_on="MRCLAM_Dataset7 600-900 s, odometry horizon 16 s, inflation 2",
+    fitted_on="MRCLAM_Dataset7 600-900 s, odometry horizon 32 s, inflation 4",
 )
 """The default noise model: ``calibrate(Dataset 7, FIT_WINDOW, FIT_HORIZON, FIT_INFLATION)``, rounded.
 
 Everything is fitted on 600-900 s of Dataset 7 against its ground truth (:func:`calibrate` says how); the
-acceptance figures are scored on 0-600 s, which no fitted parameter saw. Two settings are choices, made
-on results of the joint filter (all measurements) on the fit window: the odometry-noise horizon, 16 s
-rather than 8 s (the errors are correlated in time, so rates fitted over short intervals understate the
-long stretches without measurements: dead reckoning alone over the fit window has ANEES 4.5 with the
-1 s rates, 2.3 with 8 s, 1.6 with 16 s), and the inflation 2 (fit-window ANEES 2.5 without it, 1.8 with
-it, 1.5 with 4; mean RMSE 0.091, 0.089, 0.091 m), by the rule "ANEES at most 2.5 on the fit window, then
-the smallest error". The correlation time is where the residuals' autocorrelation falls to 1/e. Fitted
-on 0-600 s instead, the parameters move little: delay 0.24 s, scales 0.889 and 0.934, range spread
-3.7% of the range plus 2 cm, correlation time 4.4 s (``bench/bench_mrclam.py`` prints both).
+acceptance figures are scored on 0-600 s, which no fitted parameter saw. Two settings are choices, made on
+the fit window from the grid horizon {16, 32, 60} s x inflation {2, 3, 4} by one rule: the joint filter with
+all measurements has at most 10% of its (sample, robot) NEES values above the chi-square(2) 95% quantile,
+then the smallest mean RMSE. Only horizon 32 s with inflation 4 passes (9.1%; 16 s: 12.5%, 60 s: 10.5% at
+inflation 4; every inflation below 4 fails); mean RMSE 0.089 m, ANEES 1.26. The odometry errors are correlated
+in time, so rates fitted over short intervals understate the long stretches without measurements (dead
+reckoning over the fit window: ANEES 4.5 with 1-s rates, 1.6 with 16 s); the inflation stands for what the
+per-pair correlation time does not capture of repeated measurements' shared errors. The previous rule
+(ANEES at most 2.5, then the smallest error: 16 s, inflation 2) left 18% of the NEES values above the
+95% quantile: its ANEES hid a heavy tail. The correlation time is where the residuals' autocorrelation falls
+to 1/e. Fitted on 0-600 s instead, the parameters move little: delay 0.24 s, scales 0.889 and 0.934, range
+spread 3.7% of the range plus 2 cm, correlation time 4.4 s (``bench/bench_mrclam.py`` prints both).
 """
 
 STRAIGHTFORWARD = replace(
@@ -353,3 +356,26 @@ def calibrate(
         x0, x1, y0, y1 = centres[k - 1], centres[k], mean_corr[k - 1], mean_corr[k]
         tau = float(x0 + (y0 - np.exp(-1.0)) * (x1 - x0) / (y0 - y1))
     return replace(model, correlation_time=tau)
+
+
+def fit_noise(data: Dataset, window: tuple[float, float]) -> NoiseModel:
+    """:func:`calibrate` on ``window`` [s from the start of the common ground-truth span; an end past the
+    dataset's is its end] of ``data``, with the
+    default model's horizon and inflation (the rule of :data:`NOISE`): how a dataset no one has tuned on is
+    calibrated from its own ground truth.
+
+    Raises
+    ------
+    MrclamError
+        When the window is not inside the dataset or too short to fit (under 60 s).
+    """
+    from sim.datasets.mrclam.loader import MrclamError
+
+    a, b = float(window[0]), float(window[1])
+    if not (0.0 <= a < min(b, data.duration)):
+        raise MrclamError(f"{data.name}: fit window {a:g}-{b:g} s: expected 0 <= A < B, A < {data.duration:.1f} s "
+                          "(the dataset's length; B beyond it means its end)")  # fmt: skip
+    b = min(b, data.duration)
+    if b - a < 60.0:
+        raise MrclamError(f"{data.name}: fit window {a:g}-{b:g} s: expected at least 60 s of data to fit on")
+    return calibrate(data, (data.start + a, data.start + b), FIT_HORIZON, FIT_INFLATION)

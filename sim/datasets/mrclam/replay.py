@@ -9,12 +9,14 @@ record of DESIGN.md section 6), returning a typed :class:`~sim.runs.mrclam.Mrcla
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.stats import chi2
 
 from estimator import registry
 from estimator.consistency import average_bounds, nees
@@ -23,6 +25,7 @@ from estimator.unicycle.ekf import UnicycleCL, odometry_increments
 from estimator.unicycle.split_ci import SplitCIUnicycle
 from sim.datasets.mrclam.calibration import NOISE, NoiseModel
 from sim.datasets.mrclam.loader import Dataset, MrclamError, Robot, load_dataset
+from sim.datasets.mrclam.protocols import PROTOCOLS, Protocol
 from sim.episode import LoopProgress
 from sim.runs.mrclam import MEASUREMENT_SETS, MrclamRun
 
@@ -76,7 +79,7 @@ class _Replay:
 
 def _schedule(
     data: Dataset, measurements: str, noise: NoiseModel, t_start: float, t_end: float, sample_period: float,
-    gps_period: float | None,
+    gps_period: float | None, landmark_blind: frozenset[int] = frozenset(),
 ) -> _Replay:  # fmt: skip
     N = len(data.robots)
     lm_row = {int(s): N + k for k, s in enumerate(data.landmark_ids)}
@@ -88,6 +91,8 @@ def _schedule(
         is_robot = np.isin(subject, [x.id for x in data.robots])
         want = {"landmarks": ~is_robot, "robots": is_robot, "all": np.ones_like(is_robot)}[measurements]
         want &= is_robot | np.isin(subject, data.landmark_ids)
+        if r.id in landmark_blind:
+            want &= is_robot
         m, subject, is_robot = m[want], subject[want], is_robot[want]
         target = np.array([s - 1 if rob else lm_row[int(s)] for s, rob in zip(subject, is_robot, strict=True)])
         tables.append(np.column_stack([m[:, 0], np.full(len(m), row), target.reshape(-1), m[:, 2], m[:, 3]]))
@@ -145,18 +150,21 @@ def run_mrclam(
     anchor: int | None = None,
     duration: float | None = None,
     *,
-    start: float = 0.0,
+    start: float | None = None,
     noise: NoiseModel | None = None,
     gps_std: float = GPS_STD,
     gps_period: float = GPS_PERIOD,
     sample_period: float = 0.1,
     initial_position_std: float = 0.02,
     initial_heading_std: float = 0.02,
-    gate_probability: float | None = 0.999,
+    gate_probability: float | None = registry.DEFAULT_GATE_PROBABILITY,
     neighbors: dict[int, list[int]] | None = None,
     seed: int = 0,
     keep_arrays: bool = True,
     show_progress: bool = False,
+    landmark_blind: Sequence[int] | None = None,
+    message_loss: float = 0.0,
+    protocol: str | None = None,
 ) -> MrclamRun:
     """Replay an MRCLAM dataset through a cooperative-localization filter and score it against ground truth.
 
@@ -179,8 +187,9 @@ def run_mrclam(
         axis, every ``gps_period`` [s], drawn from ``numpy.random.default_rng(seed)``.
     duration : float, optional
         Seconds replayed from ``start`` (default: to the end of the dataset).
-    start : float
-        Start of the replay [s] after the start of the dataset's common ground-truth span. The filter
+    start : float, optional
+        Start of the replay [s] after the start of the dataset's common ground-truth span (default 0, or the
+        protocol's). The filter
         starts at the ground-truth poses there, with standard deviations ``initial_position_std`` [m] and
         ``initial_heading_std`` [rad].
     noise : NoiseModel, optional
@@ -188,13 +197,26 @@ def run_mrclam(
     sample_period : float
         Period [s] at which the estimate is recorded and scored against interpolated ground truth.
     gate_probability : float or None
-        NIS gate (chi-square, 2 dof) on each measurement.
+        NIS gate (chi-square, 2 dof) on each measurement; the episodes' default
+        (``estimator.registry.DEFAULT_GATE_PROBABILITY``, 0.9999).
     neighbors : dict, optional
         Robot id -> robot ids whose cross-covariances ``joint_sparse`` keeps (default: none).
     keep_arrays : bool
         Keep the recorded arrays in the result (what ``sim.runs.mrclam.write_mrclam_run`` saves).
     show_progress : bool
         A progress bar on stderr (a terminal only) when the replay turns out to take over 2 s.
+    landmark_blind : sequence of int, optional
+        Robot ids whose landmark measurements are dropped before the filter: they localise through the
+        other robots only (default: none, or the protocol's).
+    message_loss : float
+        Probability in [0, 1) that a message of a robot-to-robot measurement is lost, drawn independently
+        for each measurement and channel from ``numpy.random.default_rng([seed, 1])``: the target's
+        broadcast that its observer fuses it with, and the measurement sent on (to its subject, for the
+        per-robot filters; to the central computer, for the central ones). A lost channel's fusion does not
+        happen; landmark measurements and GPS fixes are never lost.
+    protocol : str, optional
+        A benchmark protocol of :data:`PROTOCOLS` (``"colo"``): its start, duration and landmark-blind
+        robots, each where the argument is not given.
 
     Returns
     -------
@@ -214,12 +236,33 @@ def run_mrclam(
         raise MrclamError(f"unknown estimator {estimator!r}; valid: {', '.join(registry.pose_filter_names())}")
     if measurements not in MEASUREMENT_SETS:
         raise MrclamError(f"unknown measurement set {measurements!r}; valid: {', '.join(MEASUREMENT_SETS)}")
+    if protocol is not None and protocol not in PROTOCOLS:
+        raise MrclamError(f"unknown protocol {protocol!r}; valid: {', '.join(PROTOCOLS)}")
+    if isinstance(message_loss, (bool, np.bool_)) or not (
+        isinstance(message_loss, (int, float, np.integer, np.floating)) and 0.0 <= float(message_loss) < 1.0
+    ):
+        raise MrclamError(f"message_loss must be a probability in [0, 1), got {message_loss!r}")
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise MrclamError(f"seed must be an integer >= 0, got {seed!r}")
+    rules = PROTOCOLS.get(protocol or "", Protocol(0.0, None, ()))
+    start = rules.start if start is None else start
+    duration = rules.duration if duration is None else duration
+    landmark_blind = rules.landmark_blind if landmark_blind is None else landmark_blind
     data = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
     noise = NOISE if noise is None else noise
     ids = np.array([r.id for r in data.robots])
     N = ids.size
     if anchor is not None and int(anchor) not in ids:
         raise MrclamError(f"{data.name}: anchor: expected a robot id in {ids.tolist()}, got {anchor!r}")
+    if isinstance(landmark_blind, (str, bytes)) or not all(
+        isinstance(i, (int, np.integer)) and not isinstance(i, (bool, np.bool_)) for i in landmark_blind
+    ):
+        raise MrclamError(f"landmark_blind: expected a sequence of robot ids (integers), got {landmark_blind!r}")
+    blind = sorted({int(i) for i in landmark_blind})
+    if len(blind) != len(landmark_blind):
+        raise MrclamError(f"landmark_blind: expected distinct robot ids, got {list(landmark_blind)}")
+    if any(i not in ids for i in blind):
+        raise MrclamError(f"{data.name}: landmark-blind robots: expected ids in {ids.tolist()}, got {blind}")
     if duration is not None and not float(duration) > 0:
         raise MrclamError(f"duration must be > 0 s, got {duration!r}")
     if not 0.0 <= float(start) < data.duration:
@@ -232,7 +275,8 @@ def run_mrclam(
 
     wall = time.perf_counter()
     plan = _schedule(
-        data, measurements, noise, t_start, t_end, sample_period, gps_period if anchor is not None else None
+        data, measurements, noise, t_start, t_end, sample_period, gps_period if anchor is not None else None,
+        frozenset(blind),
     )
     if plan.samples.size == 0:
         raise MrclamError(f"the replay ({t_end - t_start:g} s) is shorter than one sample period ({sample_period:g} s)")
@@ -262,14 +306,26 @@ def run_mrclam(
     meas = plan.meas
     observer, target, z = meas[:, 1].astype(np.int64), meas[:, 2].astype(np.int64), meas[:, 3:5]
     accepted = np.zeros(len(meas), dtype=bool)
+    # message loss on robot-to-robot measurements: the target's broadcast, the measurement sent on
+    robot_meas = target < N
+    lose = np.random.default_rng([seed, 1]).random((2, len(meas))) < float(message_loss)
+    broadcast_ok, message_ok = ~(lose[0] & robot_meas), ~(lose[1] & robot_meas)
+    per_robot = isinstance(filt, SplitCIUnicycle)
+    if not per_robot:  # a central filter gets what reaches the central computer
+        broadcast_ok = message_ok
     gps_accepted = np.zeros(plan.gps_t.size, dtype=bool)
     progress = LoopProgress(E, show_progress, unit="event", desc=f"{data.name} ({estimator})")
     for e in range(E):
         progress.update(e)
         filt.predict_increment(deltas[e], covs[e])
         a, b = plan.m_slices[e]
-        if b > a:
-            accepted[a:b] = filt.update(observer[a:b], target[a:b], z[a:b], plan.R[a:b])
+        if b > a and per_robot:
+            accepted[a:b] = filt.update(observer[a:b], target[a:b], z[a:b], plan.R[a:b],
+                                        observer_fuses=broadcast_ok[a:b], subject_fuses=message_ok[a:b])  # fmt: skip
+        elif b > a:
+            k = a + np.flatnonzero(message_ok[a:b])
+            if k.size:
+                accepted[k] = filt.update(observer[k], target[k], z[k], plan.R[k])
         g = plan.gps_event[e]
         if g >= 0:
             gps_accepted[g] = filt.update_position([gps_row], gps_z[g : g + 1], R_gps)[0]
@@ -288,6 +344,8 @@ def run_mrclam(
     e_nees = nees(err, P_rec)  # (K, N)
     low, high = average_bounds(N, dof=2)
     per_sample = e_nees.mean(axis=1)
+    n_nees = int(np.isfinite(e_nees).sum())
+    band = chi2.ppf([0.025, 0.975], 2 * n_nees) / n_nees / 2.0 if n_nees else [np.nan, np.nan]
     summary: dict[str, Any] = {
         "dataset": data.name,
         "duration_s": float(t_end - t_start),
@@ -311,6 +369,19 @@ def run_mrclam(
         # how often the filter is out, it is not an interval for anees.
         "nees_bounds": [low / 2.0, high / 2.0],
         "nees_in_bounds_fraction": float(np.mean((per_sample >= low) & (per_sample <= high))),
+        # ANEES's 95% band if all K*N NEES values were independent (they are not: correlated in time, so a
+        # filter can be consistent and still leave it), and the fraction of (sample, robot) NEES values
+        # above the chi-square(2) 95% quantile (0.05 for a consistent filter)
+        "anees_band": [float(band[0]), float(band[1])],
+        "nees_above_95_fraction": float(np.mean(e_nees > chi2.ppf(0.95, 2))),
+        "protocol": protocol or "standard",
+        "landmark_blind": blind,
+        "messages": {
+            "loss_probability": float(message_loss),
+            "robot_measurements": int(robot_meas.sum()),
+            "broadcasts_lost": int((~broadcast_ok).sum()) if per_robot else 0,
+            "measurements_lost": int((~message_ok).sum()),
+        },
         "heading_rmse_rad": float(np.sqrt(np.mean(heading**2))),
         "max_error_m": float(dist.max()),
         "noise": noise.as_dict(),
