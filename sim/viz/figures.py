@@ -9,6 +9,13 @@ the NEES interval and the titles) and writes PNGs into ``run_dir/figures/``:
 - ``nees.png``: the followers' mean position NEES with its 95% interval (runs with covariances only);
 - ``safety.png``: minimum separation, maximum deviation and minimum containment over time, with 2ε, δ, 0.
 
+Above :data:`MANY_AGENTS` (20) agents the figures scale (issue 28): no per-agent legend and no id labels; the
+errors and the NEES are envelopes over the agents (min to max, 5% to 95%, median) with the :data:`WORST_AGENTS`
+worst by the figure's own metric drawn and named; the map draws every true path thin and light in one
+LineCollection, with the worst agents' three paths highlighted. Every title names the plant and the estimator
+(from the summary). Drawing shows a tqdm bar on stderr when it takes long, on a terminal only
+(:func:`phase_progress`).
+
 ``draw_mrclam_figures(run_dir)`` draws ``paths.png``, ``position_error.png``, ``heading_error.png`` and
 ``nees.png`` of a ``cdcl mrclam`` output folder (``summary.json`` and ``trajectory.npz``).
 
@@ -37,7 +44,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib import patheffects
 from matplotlib.axes import Axes
+from matplotlib.collections import EllipseCollection, LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle
@@ -63,6 +72,17 @@ DPI = 120  # so every figure is 960 x 720 pixels
 # colour of agent row k: sim.core.colors.agent_colors, the same as on the recording's map and in its plots
 THRESHOLD = {"color": "tab:red", "linestyle": "--", "linewidth": 1.2}
 
+# Figures at scale (issue 28): above MANY_AGENTS agents (the recording's BATCH_AGENTS, sim/viz/recording.py)
+# a figure has no per-agent legend and no id labels; per-agent curves become an envelope over the agents
+# (min to max, 5% to 95%, median) with the WORST_AGENTS worst by the figure's own metric drawn and named, and
+# the map draws every path thin and light (one LineCollection) with the worst ones highlighted.
+MANY_AGENTS = 20
+WORST_AGENTS = 3
+QUANTILES = (5.0, 95.0)  # [%] the inner band of an envelope
+MAP_POINTS = 400  # at most this many points of a background path on the map (the worst ones keep every step)
+BACKGROUND = "0.62"  # colour of the light paths at scale
+HALO = [patheffects.Stroke(linewidth=3.2, foreground="white", alpha=0.8), patheffects.Normal()]  # worst agents
+
 
 # --- helpers -----------------------------------------------------------------------------------------------
 def _new_figure(rows: int = 1) -> tuple[Figure, list[Axes]]:
@@ -83,6 +103,70 @@ _PALETTE = agent_colors(256) / 255.0  # rows beyond 256 are not drawn apart (the
 
 def _color(k: int) -> Any:
     return tuple(_PALETTE[int(k) % len(_PALETTE)])
+
+
+def _many(run: EpisodeRun | MrclamRun) -> bool:
+    """Whether the run is drawn at scale: more than :data:`MANY_AGENTS` agents."""
+    return int(run.ids.size) > MANY_AGENTS
+
+
+def _title(run: EpisodeRun, what: str) -> str:
+    """``what`` over one line of the run: scenario, T, the plant, the estimator and the noise (those the
+    summary has), as :meth:`EpisodeRun.title` with the plant added."""
+    s = run.summary or {}
+    parts = [str(s["scenario"])] if "scenario" in s else []
+    if "travel_time" in s:
+        parts.append(f"T = {s['travel_time']:g} s")
+    if "plant" in s:
+        parts.append(f"{s['plant']} plant")
+    if "estimator" in s:
+        parts.append(f"{s['estimator']} estimator")
+    if "noise" in s:
+        parts.append(f"noise {s['noise']}")
+    return what + (f"\n{', '.join(parts)}" if parts else "")
+
+
+def _worst(score: NDArray[np.float64], rows: NDArray[np.int64], n: int = WORST_AGENTS) -> NDArray[np.int64]:
+    """The rows of the ``n`` largest finite scores (``score`` aligned with ``rows``), worst first."""
+    score = np.asarray(score, dtype=np.float64)
+    finite = np.flatnonzero(np.isfinite(score))
+    order = finite[np.argsort(-score[finite], kind="stable")][:n]
+    return np.asarray(rows)[order]
+
+
+def _quiet_nan(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    with warnings.catch_warnings():  # steps (or agents) with no finite value are gaps, not news
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return fn(*args, **kwargs)
+
+
+def _bands(values: NDArray[np.float64]) -> dict[str, NDArray[np.float64]]:
+    """Per step (rows) over agents (columns): min, max, the :data:`QUANTILES` and the median, NaN-aware."""
+    if np.isfinite(values).all():
+        low, q_low, median, q_high, high = np.percentile(values, [0.0, QUANTILES[0], 50.0, QUANTILES[1], 100.0],
+                                                         axis=1)  # fmt: skip
+    else:
+        low, q_low, median, q_high, high = _quiet_nan(
+            np.nanpercentile, values, [0.0, QUANTILES[0], 50.0, QUANTILES[1], 100.0], axis=1
+        )
+    return {"min": low, "max": high, "q_low": q_low, "q_high": q_high, "median": median}
+
+
+def _draw_bands(ax: Axes, t: NDArray[np.float64], b: dict[str, NDArray[np.float64]], n: int, noun: str) -> None:
+    ax.fill_between(t, b["min"], b["max"], color="0.86", linewidth=0, label=f"all {n} {noun}: min to max")
+    ax.fill_between(t, b["q_low"], b["q_high"], color="0.68", linewidth=0,
+                    label=f"{QUANTILES[0]:g}% to {QUANTILES[1]:g}% of them")  # fmt: skip
+    ax.plot(t, b["median"], color="0.3", linewidth=1.0, label="median")
+
+
+def _background_paths(ax: Axes, xy: NDArray[np.float64], **style: Any) -> LineCollection:
+    """Every path of ``xy`` (K, N, 2) as one LineCollection, at most :data:`MAP_POINTS` points each (every
+    s-th step and the last); NaN points are gaps."""
+    K = xy.shape[0]
+    steps = np.unique(np.append(np.arange(0, K, max(1, int(np.ceil(K / MAP_POINTS)))), K - 1))
+    lines = LineCollection(np.swapaxes(xy[steps], 0, 1), **style)
+    ax.add_collection(lines, autolim=False)
+    return lines
 
 
 def _end_of_travel(ax: Axes, run: EpisodeRun | MrclamRun) -> None:
@@ -114,7 +198,11 @@ def _agent_legend(
 
 # --- the figures -------------------------------------------------------------------------------------------
 def figure_paths(run: EpisodeRun) -> Figure:
-    """True (solid), desired (dashed) and estimated (dotted) paths; leading triangle at start and end."""
+    """True (solid), desired (dashed) and estimated (dotted) paths; leading triangle at start and end.
+
+    Above :data:`MANY_AGENTS` agents: :func:`_figure_paths_many` (no ids, no per-agent legend)."""
+    if _many(run):
+        return _figure_paths_many(run)
     fig, (ax,) = _new_figure()
     eps = run.get("thresholds", "collision_m")
     eps = None if eps is None else eps / 2.0
@@ -135,7 +223,7 @@ def figure_paths(run: EpisodeRun) -> Figure:
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(True, alpha=0.3)
-    fig.suptitle(run.title("Paths of all agents"), fontsize=10)
+    fig.suptitle(_title(run, "Paths of all agents"), fontsize=10)
     styles = [
         Line2D([], [], color="k", linewidth=1.4, label="true"),
         Line2D([], [], color="k", linestyle="--", linewidth=0.9, label="desired r_HT"),
@@ -146,6 +234,62 @@ def figure_paths(run: EpisodeRun) -> Figure:
         styles.append(Line2D([], [], marker="o", linestyle="", color="0.5", alpha=0.5, label="ε-disk at the end"))
     _zoom_inset(ax, run)
     _agent_legend(fig, run, np.arange(run.ids.size), styles)
+    return fig
+
+
+def _figure_paths_many(run: EpisodeRun) -> Figure:
+    """The map at scale: every true path thin and light (one LineCollection), the ε-disks at the end (one
+    EllipseCollection), the leading triangle, and the :data:`WORST_AGENTS` agents of largest deviation
+    ``max |r - r_HT|`` highlighted (true, desired, estimated, in their colour) and named in the legend."""
+    fig, (ax,) = _new_figure()
+    N = run.ids.size
+    eps = run.get("thresholds", "collision_m")
+    eps = None if eps is None else eps / 2.0
+    deviation = _quiet_nan(np.nanmax, np.linalg.norm(run.r - run.r_ht, axis=-1), axis=0)  # (N,)
+    worst = _worst(deviation, np.arange(N))
+    _background_paths(ax, run.r, colors=BACKGROUND, linewidths=0.4, alpha=0.7, zorder=1)
+    end = run.r[-1][np.isfinite(run.r[-1]).all(axis=1)]
+    if eps is not None and end.size:
+        ax.add_collection(EllipseCollection(2 * eps, 2 * eps, 0.0, units="xy", offsets=end,
+                                            offset_transform=ax.transData, facecolors=BACKGROUND, alpha=0.45,
+                                            linewidths=0, zorder=2), autolim=False)  # fmt: skip
+    shown = [run.r[np.isfinite(run.r).all(axis=-1)]]
+    handles = []
+    for k in worst:
+        c = _color(k)
+        ax.plot(run.r_ht[:, k, 0], run.r_ht[:, k, 1], color=c, linestyle="--", linewidth=1.0, zorder=4)
+        if k in run.followers:
+            ax.plot(run.r_hat[:, k, 0], run.r_hat[:, k, 1], color=c, linestyle=":", linewidth=1.1, zorder=4)
+        ax.plot(run.r[:, k, 0], run.r[:, k, 1], color=c, linewidth=1.8, zorder=5, path_effects=HALO)
+        for xy in (run.r_ht[:, k], run.r_hat[:, k]):
+            shown.append(xy[np.isfinite(xy).all(axis=-1)])
+        handles.append(Line2D([], [], color=c, linewidth=1.8,
+                              label=f"agent {int(run.ids[k])}: max |r - r_HT| {deviation[k]:.3g} m"))  # fmt: skip
+    L = np.append(run.leaders, run.leaders[:1])
+    for step, alpha in ((0, 0.5), (-1, 0.8)):
+        ax.plot(run.r[step, L, 0], run.r[step, L, 1], color="0.2", linewidth=0.9, alpha=alpha, zorder=3)
+    points = np.concatenate(shown)
+    if points.size:
+        ax.update_datalim(points)
+        ax.autoscale_view()
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.3)
+    fig.suptitle(_title(run, f"Paths of all {N} agents ({worst.size} of largest deviation highlighted)"),
+                 fontsize=10)  # fmt: skip
+    styles = [
+        Line2D([], [], color=BACKGROUND, linewidth=0.8, label=f"true paths of all {N}"),
+        *handles,
+        Line2D([], [], color="k", linewidth=1.4, label="true"),
+        Line2D([], [], color="k", linestyle="--", linewidth=0.9, label="desired r_HT"),
+        Line2D([], [], color="k", linestyle=":", linewidth=1.0, label="estimated"),
+        Line2D([], [], color="0.2", linewidth=0.8, label="leading triangle"),
+    ]
+    if eps is not None:
+        styles.append(Line2D([], [], marker="o", linestyle="", color=BACKGROUND, label="ε-disks at the end"))
+    _zoom_inset(ax, run)
+    fig.legend(handles=styles, loc="outside right center", fontsize=8, frameon=False)
     return fig
 
 
@@ -162,6 +306,10 @@ def _zoom_inset(ax: Axes, run: EpisodeRun) -> None:
     pts = np.concatenate([run.r[window, k], run.r_ht[window, k], run.r_hat[window, k]])
     pts = pts[np.isfinite(pts).all(axis=1)]  # the gap itself is finite at (step, k), so one row is left
     centre, half = pts.mean(axis=0), max(0.25, 0.6 * float(np.ptp(pts, axis=0).max()))
+    everything = np.concatenate([run.r[0], run.r[-1]])
+    everything = everything[np.isfinite(everything).all(axis=1)]
+    if everything.size and 2 * half > 0.5 * float(np.ptp(everything, axis=0).max()):
+        return  # the gap is as large as the map: an inset would not zoom (a diverged run), the map shows it
     inset = ax.inset_axes((0.62, 0.04, 0.36, 0.36))
     c = _color(k)
     inset.plot(run.r_ht[:, k, 0], run.r_ht[:, k, 1], color=c, linestyle="--", linewidth=0.9, alpha=0.8)
@@ -192,10 +340,18 @@ def _envelope_figure(
         worst = int(rows[int(np.nanargmax(np.nanmax(norm, axis=0)))])
         low, high, median = np.nanmin(norm, axis=1), np.nanmax(norm, axis=1), np.nanmedian(norm, axis=1)
     ax = axes[0]
-    ax.fill_between(run.t, low, high, color="0.8", label=f"all {rows.size}: min to max")
-    ax.plot(run.t, median, color="0.45", linewidth=1.0, label="median")
-    ax.plot(run.t, np.linalg.norm(error[:, worst], axis=-1), color=_color(worst), linewidth=1.4,
-            label=f"worst: agent {int(run.ids[worst])}")  # fmt: skip
+    if _many(run):  # at scale: the 5-95% band too, and the few worst agents by their largest norm
+        noun = "followers" if rows.size == run.followers.size < run.ids.size else "agents"
+        _draw_bands(ax, run.t, _bands(norm), rows.size, noun)
+        peak = _quiet_nan(np.nanmax, norm, axis=0)
+        for k in _worst(peak, rows):
+            ax.plot(run.t, np.linalg.norm(error[:, k], axis=-1), color=_color(k), linewidth=1.2, path_effects=HALO,
+                    label=f"agent {int(run.ids[k])} (max {peak[rows == k][0]:.3g} m)")  # fmt: skip
+    else:
+        ax.fill_between(run.t, low, high, color="0.8", label=f"all {rows.size}: min to max")
+        ax.plot(run.t, median, color="0.45", linewidth=1.0, label="median")
+        ax.plot(run.t, np.linalg.norm(error[:, worst], axis=-1), color=_color(worst), linewidth=1.4,
+                label=f"worst: agent {int(run.ids[worst])}")  # fmt: skip
     if bound is not None:
         ax.axhline(bound, **THRESHOLD, label=f"δ = {bound:g} m")
     ax.set_ylabel(f"|{what}| [m]")
@@ -216,7 +372,7 @@ def _envelope_figure(
 def figure_estimation_error(run: EpisodeRun) -> Figure:
     """Followers' position estimation errors ``|r̂ - r|``: their envelope and the worst follower."""
     fig = _envelope_figure(run, run.r_hat - run.r, run.followers, "estimation error")
-    fig.suptitle(run.title("Position estimation errors of the followers"), fontsize=10)
+    fig.suptitle(_title(run, "Position estimation errors of the followers"), fontsize=10)
     return fig
 
 
@@ -224,7 +380,7 @@ def figure_tracking_error(run: EpisodeRun) -> Figure:
     """Every agent's tracking error ``|r - r_HT|``: the envelope, the worst agent, and the margin δ."""
     rows = np.arange(run.ids.size)
     fig = _envelope_figure(run, run.r - run.r_ht, rows, "tracking error", run.get("thresholds", "delta_m"))
-    fig.suptitle(run.title("Tracking errors r - r_HT"), fontsize=10)
+    fig.suptitle(_title(run, "Tracking errors r - r_HT"), fontsize=10)
     return fig
 
 
@@ -248,8 +404,21 @@ def figure_nees(run: EpisodeRun) -> Figure | None:
     mean[defined] = e[defined].mean(axis=1)
     low, high = nees_bounds(run)
     fig, (ax,) = _new_figure()
-    for c, k in enumerate(F):
-        ax.plot(run.t, e[:, c], color=_color(k), linewidth=0.6, alpha=0.35)
+    many = _many(run)
+    worst_lines = []
+    if many:  # at scale: the followers' envelope and the few of largest NEES on average over the run
+        _draw_bands(ax, run.t, _bands(e), F.size, "followers")
+        average = _quiet_nan(np.nanmean, e, axis=0)  # (F,)
+        for k in _worst(average, F):  # one follower's NEES is a χ²₂ sample a step: drawn as its moving average
+            c = int(np.flatnonzero(F == k)[0])
+            smooth = _moving_average(np.nan_to_num(e[:, c], nan=average[c]), run.t, NEES_SMOOTHING_S)
+            ax.plot(run.t, smooth, color=_color(k), linewidth=1.3, path_effects=HALO)
+            worst_lines.append(Line2D([], [], color=_color(k), linewidth=1.3,
+                                      label=f"agent {int(run.ids[k])}: average {average[c]:.3g}\n"
+                                            f"({NEES_SMOOTHING_S:g} s moving average)"))  # fmt: skip
+    else:
+        for c, k in enumerate(F):
+            ax.plot(run.t, e[:, c], color=_color(k), linewidth=0.6, alpha=0.35)
     ax.plot(run.t, mean, color="k", linewidth=1.4)
     ax.axhline(low, **THRESHOLD)
     ax.axhline(high, **THRESHOLD)
@@ -259,14 +428,18 @@ def figure_nees(run: EpisodeRun) -> Figure | None:
     ax.set_ylabel("position NEES  eᵀ P⁻¹ e  [-]")
     _time_axes([ax], run)
     inside = np.mean((mean[defined] >= low) & (mean[defined] <= high)) if defined.any() else 0.0
-    fig.suptitle(run.title(f"Followers' position NEES (mean inside its 95% interval at {100 * inside:.0f}% of steps)"),
-                 fontsize=10)  # fmt: skip
+    fig.suptitle(_title(run, f"Followers' position NEES (mean inside its 95% interval at {100 * inside:.0f}% of "
+                             "steps)"), fontsize=10)  # fmt: skip
     extra = [
         Line2D([], [], color="k", linewidth=1.4, label=f"mean of {F.size} followers"),
         Line2D([], [], **THRESHOLD, label=f"95% interval of the mean\n[{low:.2f}, {high:.2f}]"),
         Line2D([], [], color="0.4", linestyle=":", label="expected value 2"),
     ]
-    _agent_legend(fig, run, F, extra)
+    if many:
+        bands = [h for h in ax.get_legend_handles_labels()[0]]  # the envelope's, labelled by _draw_bands
+        fig.legend(handles=extra + bands + worst_lines, loc="outside right center", fontsize=8, frameon=False)
+    else:
+        _agent_legend(fig, run, F, extra)
     return fig
 
 
@@ -299,7 +472,7 @@ def figure_safety(run: EpisodeRun) -> Figure:
     _time_axes(axes, run)
     verdict = run.get("safe", "all")
     state = "" if verdict is None else (": safe" if verdict else ": UNSAFE")
-    fig.suptitle(run.title("Safety margins" + state), fontsize=10)
+    fig.suptitle(_title(run, "Safety margins" + state), fontsize=10)
     axes[2].annotate("containment: the smallest barycentric coordinate of any follower in the actual leading "
                      "triangle (1 at a vertex, 0 on an edge, < 0 outside)", (0.0, -0.55), xycoords="axes fraction",
                      fontsize=7, color="0.3")  # fmt: skip
@@ -315,12 +488,31 @@ FIGURES: dict[str, Callable[[EpisodeRun], Figure | None]] = {
 }
 
 
-def _draw_staged(table: dict[str, Callable[[Any], Figure | None]], run: Any, out: Path) -> list[Path]:
+PROGRESS_DELAY_S = 1.0  # [s] a phase that takes longer shows a progress bar (on a terminal only)
+
+
+def phase_progress(total: int, desc: str, unit: str, enabled: bool = True, stream: Any = None) -> Any:
+    """A tqdm bar on stderr for a phase after the loop (figures, recording): shown only on a terminal, only
+    once the phase has taken :data:`PROGRESS_DELAY_S`, and cleared when done (as ``sim.episode.LoopProgress``).
+    ``update(1)`` per item; ``close()`` at the end."""
+    import sys
+
+    from tqdm import tqdm
+
+    stream = sys.stderr if stream is None else stream
+    on = bool(enabled) and bool(getattr(stream, "isatty", lambda: False)())
+    return tqdm(total=total, desc=desc, unit=unit, file=stream, leave=False, delay=PROGRESS_DELAY_S, disable=not on)
+
+
+def _draw_staged(
+    table: dict[str, Callable[[Any], Figure | None]], run: Any, out: Path, progress: bool = True
+) -> list[Path]:
     """Draw every figure of ``table`` into a staging folder beside ``out``, then swap it in as ``out``.
 
     All or nothing: a figure that raises (or Ctrl-C) removes the staging folder and leaves ``out`` as it was.
     ``out`` may hold only the table's figures (and temporary files of an interrupted write), since it is
-    replaced whole: anything else is refused, naming it, before a figure is drawn.
+    replaced whole: anything else is refused, naming it, before a figure is drawn. ``progress``: a bar on a
+    terminal when drawing takes long (:func:`phase_progress`).
     """
     if out.is_dir():
         ours = {f"{name}.png" for name in table}
@@ -341,12 +533,15 @@ def _draw_staged(table: dict[str, Callable[[Any], Figure | None]], run: Any, out
     except OSError as err:
         raise RunFolderError(f"{out}: cannot write in {err.filename or out.parent} ({err.strerror or err})") from None
     drawn = []
+    bar = phase_progress(len(table), "figures", "figure", progress)
     try:
         for name, draw in table.items():
+            bar.set_postfix_str(name, refresh=False)
             fig = draw(run)
             if fig is not None:
                 _write_png(fig, staging / f"{name}.png")
                 drawn.append(out / f"{name}.png")
+            bar.update(1)
         try:
             swap_in(staging, out)
         except OSError as err:
@@ -354,11 +549,14 @@ def _draw_staged(table: dict[str, Callable[[Any], Figure | None]], run: Any, out
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
+    finally:
+        bar.close()
     return drawn
 
 
-def draw_run_figures(run_dir: str | Path) -> list[Path]:
-    """``cdcl plot``: check the folder of ``cdcl run`` or ``cdcl mrclam``, then re-draw its ``figures/`` whole.
+def draw_run_figures(run_dir: str | Path, *, progress: bool = True) -> list[Path]:
+    """``cdcl plot``: check the folder of ``cdcl run`` or ``cdcl mrclam``, then re-draw its ``figures/`` whole
+    (``progress``: a bar on a terminal when that takes long).
 
     Raises
     ------
@@ -367,10 +565,10 @@ def draw_run_figures(run_dir: str | Path) -> list[Path]:
     """
     run = verify_run_folder(run_dir)
     table = MRCLAM_FIGURES if isinstance(run, MrclamRun) else FIGURES
-    return _draw_staged(table, run, Path(run_dir) / "figures")
+    return _draw_staged(table, run, Path(run_dir) / "figures", progress)
 
 
-def draw_figures(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
+def draw_figures(run_dir: str | Path, out_dir: str | Path | None = None, *, progress: bool = True) -> list[Path]:
     """Draw every figure of a finished run from its files, checked first, swapped in all together.
 
     Parameters
@@ -379,6 +577,8 @@ def draw_figures(run_dir: str | Path, out_dir: str | Path | None = None) -> list
         Output folder of ``cdcl run`` (``trajectory.npz`` required, ``summary.json`` optional).
     out_dir : str or Path, optional
         Where to write the PNGs (default ``run_dir/figures``).
+    progress : bool
+        A progress bar on stderr when drawing takes long, on a terminal only (:func:`phase_progress`).
 
     Returns
     -------
@@ -393,12 +593,16 @@ def draw_figures(run_dir: str | Path, out_dir: str | Path | None = None) -> list
     """
     run = verify_run_folder(run_dir, "episode", figures_in_place=out_dir is None)
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / "figures"
-    return _draw_staged(FIGURES, run, out)
-
+    return _draw_staged(FIGURES, run, out, progress)
 
 
 # ----------------------------------------------------------------------------------------------------------
 # Monte Carlo statistics (``cdcl montecarlo``): histograms and the error envelope over time
+
+
+def _plant(summary: dict[str, Any]) -> str:
+    """``"point plant, "`` when the study's summary names its plant, else nothing."""
+    return f"{summary['plant']} plant, " if summary.get("plant") else ""
 
 
 def _histogram(ax: Axes, dist: dict[str, Any], label: str, threshold: float | None, threshold_label: str) -> None:
@@ -436,8 +640,9 @@ def figure_mc_histograms(summary: dict[str, Any], thresholds: dict[str, float]) 
                thresholds.get("collision_m"), "2ε")  # fmt: skip
     lo, hi = summary["violation_probability_interval_95"]
     fig.suptitle(
-        f"{summary['scenario']}: {summary['runs']} runs at T = {summary['travel_time']:g} s, {summary['estimator']} "
-        f"estimator\nviolation probability {summary['violation_probability']:.3f} (95% interval [{lo:.3f}, {hi:.3f}])"
+        f"{summary['scenario']}: {summary['runs']} runs at T = {summary['travel_time']:g} s, {_plant(summary)}"
+        f"{summary['estimator']} estimator\nviolation probability {summary['violation_probability']:.3f} "
+        f"(95% interval [{lo:.3f}, {hi:.3f}])"
     )
     fig.tight_layout()
     return fig
@@ -473,7 +678,8 @@ def figure_mc_envelope(
     axes[2].grid(alpha=0.3)
     for ax in axes:
         ax.axvline(summary["travel_time"], color="grey", linestyle=":", linewidth=1.0)
-    fig.suptitle(f"{summary['scenario']}: error envelope over {summary['runs']} runs, T = {summary['travel_time']:g} s")
+    fig.suptitle(f"{summary['scenario']}: error envelope over {summary['runs']} runs, T = {summary['travel_time']:g} s"
+                 f"\n{_plant(summary)}{summary.get('estimator', '?')} estimator")  # fmt: skip
     fig.tight_layout()
     return fig
 

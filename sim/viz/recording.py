@@ -37,7 +37,9 @@ layer's byte budget the map, the paths and the error series are drawn every s-th
 vertices instead of 20; ``run/summary`` then says what was left out. A recording of 1,000 agents stays under
 100 MB (bench/README.md, "Recording at scale").
 
-Adding a stream is one function ``(rec, ctx) -> None`` appended to :data:`STREAMS`.
+Adding a stream is one function ``(rec, ctx) -> None`` appended to :data:`STREAMS`. Recording shows a tqdm bar
+on stderr (a step per stream and one for the file's flush) when it takes long, on a terminal only
+(``record_episode(progress=...)``; :func:`~sim.viz.recording_common.phase_progress`).
 
 The other rooms of ``sim/viz/``: what this recording shares with the MRCLAM one is
 :mod:`sim.viz.recording_common`; the MRCLAM replay's recording is :mod:`sim.viz.recording_mrclam`; writing
@@ -78,6 +80,7 @@ from sim.viz.recording_common import (
     covariance_ellipses,
     log_series,
     log_world_frame,
+    phase_progress,
     plain_json,
     strips_array,
     time_trail,
@@ -858,9 +861,12 @@ def episode_context(
     return Context(setup, result, summary, index, measured, lidar, layout, float(ellipse_scale))
 
 
-def log_episode(rec: rr.RecordingStream, ctx: Context) -> None:
+def log_episode(rec: rr.RecordingStream, ctx: Context, bar: Any = None) -> None:
+    """Every stream of :data:`STREAMS` into ``rec``; ``bar`` (a tqdm bar, optional) advances one a stream."""
     for stream in STREAMS:
         stream(rec, ctx)
+        if bar is not None:
+            bar.update(1)
 
 
 def record_episode(
@@ -872,6 +878,7 @@ def record_episode(
     measured: NDArray[np.bool_] | None = None,
     lidar: Mapping[int, NDArray[np.float64]] | None = None,
     ellipse_scale: float = ELLIPSE_SCALE,
+    progress: bool = True,
 ) -> Path:
     """Write the run's recording to ``path`` (``run.rrd``), atomically, with the default blueprint.
 
@@ -892,6 +899,9 @@ def record_episode(
     ellipse_scale : float
         Also draw the covariance ellipses this many times larger (one entity, ``world/covariance_x<scale>``);
         at most 1: only the true-scale ones.
+    progress : bool
+        A progress bar on stderr (a step per stream, and the file's flush) when recording takes long, on a
+        terminal only (:func:`~sim.viz.recording_common.phase_progress`).
 
     Returns
     -------
@@ -904,10 +914,16 @@ def record_episode(
     blueprint = default_blueprint(
         cameras=result.frames is not None, safety=safety_axes(result), faults=bool(result.faults)
     )
-    with atomic_path(path) as tmp:
-        rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
-        rec.save(str(tmp), default_blueprint=blueprint)
-        with rec:  # leaving the block flushes and finalizes the file sink (footer written)
-            log_episode(rec, ctx)
-        rec.disconnect()
+    bar = phase_progress(len(STREAMS) + 1, "recording", "layer", progress)
+    try:
+        with atomic_path(path) as tmp:
+            rec = rr.RecordingStream(APPLICATION_ID, recording_id=str(uuid.uuid4()))
+            rec.save(str(tmp), default_blueprint=blueprint)
+            with rec:  # leaving the block flushes and finalizes the file sink (footer written)
+                log_episode(rec, ctx, bar)
+                bar.set_postfix_str("writing", refresh=False)
+            rec.disconnect()
+            bar.update(1)
+    finally:
+        bar.close()
     return path

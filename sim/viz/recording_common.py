@@ -4,7 +4,8 @@ One job: the common vocabulary of :mod:`sim.viz.recording` (an episode) and :mod
 (an MRCLAM replay), so that both draw alike: the recording's application id, the colours and marker sizes
 both use, the 95% covariance ellipse, columnar line strips as one Arrow array (batching without the SDK's
 per-strip loop), time series named and coloured by agent, plain JSON for the summary document, the mirror at
-``world`` that shows y upwards (:data:`WORLD_UP`) and the blueprint's trails (:func:`time_trail`).
+``world`` that shows y upwards (:data:`WORLD_UP`), the blueprint's trails (:func:`time_trail`) and the
+recording phase's progress bar (:func:`phase_progress`).
 """
 
 from __future__ import annotations
@@ -29,6 +30,22 @@ VALUE_LOW_HIGH = [(40, 40, 40), (214, 39, 40), (214, 39, 40)]
 DISK_ALPHA = 110  # the ε-disks are translucent so paths and edges under them stay visible
 ESTIMATE_ALPHA = 170  # an estimate is drawn in its agent's colour, a little lighter than the truth
 ESTIMATE_RADIUS = 0.12  # [m] marker of an estimated position
+
+
+PROGRESS_DELAY_S = 1.0  # [s] a recording that takes longer shows a progress bar (on a terminal only)
+
+
+def phase_progress(total: int, desc: str, unit: str, enabled: bool = True, stream: Any = None) -> Any:
+    """A tqdm bar on stderr for the recording phase: shown only on a terminal, only once the phase has taken
+    :data:`PROGRESS_DELAY_S`, cleared when done (as ``sim.episode.LoopProgress``; the figures' twin is
+    ``sim.viz.figures.phase_progress``, kept apart so that neither module imports the other's library)."""
+    import sys
+
+    from tqdm import tqdm
+
+    stream = sys.stderr if stream is None else stream
+    on = bool(enabled) and bool(getattr(stream, "isatty", lambda: False)())
+    return tqdm(total=total, desc=desc, unit=unit, file=stream, leave=False, delay=PROGRESS_DELAY_S, disable=not on)
 
 
 # --- geometry ----------------------------------------------------------------------------------------------
