@@ -27,6 +27,7 @@ from estimator.models import wrap_angle
 from estimator.unicycle.split_ci import SplitCIUnicycle
 from sim.datasets.mrclam import loader, replay
 from sim.datasets.mrclam.protocols import PROTOCOLS, Protocol
+from tests import test_mrclam
 from tests.test_mrclam import DATASET7
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,11 +37,7 @@ CENTRAL = ("joint", "joint_sparse", "naive")
 PER_ROBOT = ("decentralized", "ci")
 
 
-@pytest.fixture(scope="module")
-def d7() -> loader.Dataset:
-    if not DATASET7.is_dir():
-        pytest.skip(f"MRCLAM Dataset 7 not found at {DATASET7} (the project does not copy it)")
-    return loader.load_dataset(DATASET7)
+d7 = test_mrclam.d7  # the same module-scoped fixture: Dataset 7, or a skip saying where it was looked for
 
 
 @pytest.fixture(scope="module")

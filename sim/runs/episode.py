@@ -243,10 +243,14 @@ class EpisodeRun(SummaryLookup):
         return np.flatnonzero(self.roles != "leader")
 
     def title(self, what: str) -> str:
+        """``what`` over one line of the run: scenario, T, the plant, the estimator and the noise (those the
+        summary has)."""
         s = self.summary or {}
         parts = [str(s[k]) for k in ("scenario",) if k in s]
         if "travel_time" in s:
             parts.append(f"T = {s['travel_time']:g} s")
+        if "plant" in s:
+            parts.append(f"{s['plant']} plant")
         if "estimator" in s:
             parts.append(f"{s['estimator']} estimator")
         if "noise" in s:

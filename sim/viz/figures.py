@@ -111,19 +111,8 @@ def _many(run: EpisodeRun | MrclamRun) -> bool:
 
 
 def _title(run: EpisodeRun, what: str) -> str:
-    """``what`` over one line of the run: scenario, T, the plant, the estimator and the noise (those the
-    summary has), as :meth:`EpisodeRun.title` with the plant added."""
-    s = run.summary or {}
-    parts = [str(s["scenario"])] if "scenario" in s else []
-    if "travel_time" in s:
-        parts.append(f"T = {s['travel_time']:g} s")
-    if "plant" in s:
-        parts.append(f"{s['plant']} plant")
-    if "estimator" in s:
-        parts.append(f"{s['estimator']} estimator")
-    if "noise" in s:
-        parts.append(f"noise {s['noise']}")
-    return what + (f"\n{', '.join(parts)}" if parts else "")
+    """``what`` over one line of the run (:meth:`EpisodeRun.title`: scenario, T, plant, estimator, noise)."""
+    return run.title(what)
 
 
 def _worst(score: NDArray[np.float64], rows: NDArray[np.int64], n: int = WORST_AGENTS) -> NDArray[np.int64]:
