@@ -20,6 +20,7 @@ from sim.compose import Setup, localization_pairs
 from sim.compose.run import RUN_LIMITS, run_limit
 from sim.core.blocking import interruptible
 from sim.scenario import ScenarioError
+from sim.studies.floor import GROWTH_PER_HOP, floor_warning, predicted_floor
 
 PLAN_SAMPLES = 1001  # times over [0, T] at which Q(t) and the certificate are evaluated
 
@@ -67,6 +68,7 @@ def check_report(setup: Setup) -> dict[str, Any]:
     lead_rows = np.flatnonzero(np.isin(f.ids, f.leader_ids))
     both = registry.get(s.estimator.kind).capabilities(s.estimator.motion_model).corrects_target
     anchored = chained_to_leaders(f.n_agents, lead_rows, pairs[clear, 0], pairs[clear, 1], both)
+    floor = predicted_floor(setup)  # the noise floor (sim/studies/floor.py): seconds at 1,000 followers
     return {
         "scenario": s.name,
         "agents": f.n_agents,
@@ -96,6 +98,11 @@ def check_report(setup: Setup) -> dict[str, Any]:
         # followers whose every measurement chain to a leader has a pair a third agent may block
         # (none when there are no pairs: then there is no chain to block)
         "without_clear_chain": [int(i) for i in f.ids[~anchored] if i not in set(leaders)] if pairs.size else [],
+        # the steady per-axis spread of each follower's deviation from r_HT under process noise alone (the true
+        # state), which no travel time removes; and the rough localization model by hop depth beside it
+        "predicted_tracking_std_m": floor["tracking_std_m"],
+        "predicted_worst_3sigma_m": floor["worst_3sigma_m"],
+        "predicted_floor": {k: v for k, v in floor.items() if k not in ("tracking_std_m", "worst_3sigma_m")},
     }
 
 
@@ -116,8 +123,45 @@ def describe_check(report: dict[str, Any]) -> str:
                         "every follower", f"needs > 0; tightest: follower {w['follower']} to side "
                         f"{w['side'][0]}-{w['side'][1]} at t = {w['time_s']:.2f} s"),
             _sight_line(report),
+            *_floor_lines(report),
         ]
     )
+
+
+def check_warnings(report: dict[str, Any], source: str) -> list[str]:
+    """The warnings ``cdcl check`` prints on stderr: the predicted noise floor over delta."""
+    floor = {**report["predicted_floor"], "worst_3sigma_m": report["predicted_worst_3sigma_m"]}
+    return [w for w in [floor_warning(floor, source)] if w is not None]
+
+
+def _floor_lines(report: dict[str, Any]) -> list[str]:
+    """The predicted noise floor (``sim/studies/floor.py``), worded as the prediction it is."""
+    p, worst = report["predicted_floor"], report["predicted_worst_3sigma_m"]
+    who = p["worst_follower"]
+    std = report["predicted_tracking_std_m"]
+    over = p["over_delta"]
+    if worst is None:
+        return ["  predicted noise floor: none (the follower loop does not settle: no steady spread)"]
+    lines = [
+        f"  predicted noise floor (process noise alone, the true state; a prediction, not measured): worst 3 sigma "
+        f"{worst:.3f} m (follower {who}, std {std.get(who, std.get(str(who), 0.0)):.3f} m per axis), "
+        + (f"over delta = {p['delta_m']:g} m for {len(over)} follower(s): {_list(over)}" if over
+           else f"within delta = {p['delta_m']:g} m")
+    ]  # fmt: skip
+    if not p["converged"]:
+        lines.append("    (the loop had not decayed when the sum stopped: the floor is an underestimate)")
+    lines += [f"    (the prediction assumes {a})" for a in p["assumptions"]]
+    combined = p["combined_worst_3sigma_m"]
+    if any(p["localization_std_m"].values()) or combined is None:  # a filter: the rough model beside it
+        hops = max((d for d in p["localization_depth"].values() if d is not None), default=0)
+        shown = "undefined (a follower has no chain of measurements to a leader)" if combined is None else (
+            f"{combined:.3f} m")  # fmt: skip
+        n_over = len(p["combined_over_delta"])
+        lines.append(
+            f"    with localization (a rough model: {GROWTH_PER_HOP:g}x per hop from a leader, up to {hops} hops): "
+            f"worst 3 sigma {shown}" + (f", over delta for {n_over} follower(s)" if n_over else "")
+        )
+    return lines
 
 
 def _bound_line(condition: str, holds: bool, bound: str, who: str, needs: str) -> str:
