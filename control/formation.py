@@ -73,6 +73,12 @@ class Formation:
     inactive : iterable of int, optional
         Ids of excluded followers (failed robots, :meth:`without`): they keep their rows, but no follower may
         list one as an in-neighbour. Empty by default.
+    anchor_ids : sequence of int, optional
+        *Anchors*: agents strictly inside the leading triangle with GPS and the leaders' plan. Each tracks
+        ``r_HT`` of its own reference position like a leader (no in-neighbours, no row of ``W``) and is an
+        input of the consensus like a leader: followers may list it. ``leader_index`` stays the triangle's
+        three; ``gps_index`` is leaders then anchors; ``follower_index`` excludes anchors. Empty by default
+        (then everything is as without the key).
     """
 
     ids: NDArray[np.int64]
@@ -80,8 +86,11 @@ class Formation:
     leader_ids: tuple[int, int, int]
     in_neighbors: Mapping[int, tuple[int, int, int]]
     inactive: frozenset[int] = frozenset()
+    anchor_ids: tuple[int, ...] = ()
     # derived, filled in __post_init__
     leader_index: NDArray[np.int64] = field(init=False, repr=False)
+    anchor_index: NDArray[np.int64] = field(init=False, repr=False)
+    gps_index: NDArray[np.int64] = field(init=False, repr=False)
     follower_index: NDArray[np.int64] = field(init=False, repr=False)
     weights: Mapping[int, NDArray[np.float64]] = field(init=False, repr=False)
     W_sparse: sparse.csr_array = field(init=False, repr=False)
@@ -109,7 +118,18 @@ class Formation:
             if a not in row:
                 raise FormationError(f"leader {a} is not an agent", agent_id=a, field="role")
         leader_index = np.array([row[a] for a in leaders])
-        follower_index = np.array([k for k, a in enumerate(ids) if int(a) not in leaders], dtype=np.int64)
+        anchors = tuple(sorted(int(a) for a in self.anchor_ids))
+        if len(set(anchors)) != len(anchors):
+            raise FormationError(f"anchor ids are not unique: {list(anchors)}", field="role")
+        for a in anchors:
+            if a not in row:
+                raise FormationError(f"anchor {a} is not an agent", agent_id=a, field="role")
+            if a in leaders:
+                raise FormationError(f"agent {a} is a leader and an anchor", agent_id=a, field="role")
+        anchor_index = np.array([row[a] for a in anchors], dtype=np.int64)
+        gps_index = np.concatenate([leader_index, anchor_index]).astype(leader_index.dtype)
+        not_follower = set(leaders) | set(anchors)
+        follower_index = np.array([k for k, a in enumerate(ids) if int(a) not in not_follower], dtype=np.int64)
         if follower_index.size == 0:
             raise FormationError("a formation needs at least one follower")
 
@@ -125,9 +145,8 @@ class Formation:
         follower_rows = set(follower_index.tolist())
         for i in neighbors:
             if i not in row or row[i] not in follower_rows:
-                raise FormationError(
-                    f"agent {i} has in-neighbours but is not a follower", agent_id=i, field="in_neighbors"
-                )
+                what = "an anchor (it tracks r_HT like a leader)" if i in anchors else "not a follower"
+                raise FormationError(f"agent {i} has in-neighbours but is {what}", agent_id=i, field="in_neighbors")
         inactive = frozenset(int(a) for a in self.inactive)
         for a in sorted(inactive):
             if a in leaders:
@@ -152,7 +171,19 @@ class Formation:
             if i not in neighbors:
                 raise FormationError(f"follower {i} has no in-neighbours", agent_id=i, field="in_neighbors")
             self._check_neighbor_list(i, neighbors[i], row)
-        self._check_reachable(ids, leader_index, follower_index, neighbors)
+        self._check_reachable(ids, gps_index, follower_index, neighbors)
+
+        if anchors:  # an anchor tracks r_HT = Σ α_j r_j of the leaders: its α must be a strict interior point
+            a_alpha = barycentric(triangle, ref[anchor_index])
+            out = np.flatnonzero(np.min(a_alpha, axis=1) <= INSIDE_TOL)
+            if out.size:
+                i = int(ids[anchor_index[out[0]]])
+                raise FormationError(
+                    f"anchor {i} is not strictly inside the leading triangle "
+                    f"(barycentric coordinates {np.round(a_alpha[out[0]], 6).tolist()})",
+                    agent_id=i,
+                    field="position",
+                )
 
         # implied by the in-neighbour triangles (the hull of all agents is the leading triangle), but
         # checked before them because its message names the actual mistake
@@ -189,6 +220,9 @@ class Formation:
             ("in_neighbors", neighbors),
             ("inactive", inactive),
             ("leader_index", leader_index),
+            ("anchor_ids", anchors),
+            ("anchor_index", anchor_index),
+            ("gps_index", gps_index),
             ("follower_index", follower_index),
             ("weights", weights),
             ("W_sparse", W),
@@ -238,7 +272,7 @@ class Formation:
         follower_index: NDArray[np.int64],
         neighbors: Mapping[int, tuple[int, ...]],
     ) -> None:
-        # Breadth-first from the leaders along communication edges j -> i (i receives from j).
+        # Breadth-first from the leaders (and anchors) along communication edges j -> i (i receives from j).
         reached = {int(ids[k]) for k in leader_index}
         frontier = set(reached)
         while frontier:
@@ -282,8 +316,9 @@ class Formation:
 
     @property
     def B(self) -> NDArray[np.float64]:
-        """(N-3, 3) float: the columns of ``W`` of the leaders, in ``leader_ids`` order."""
-        return self.W[:, self.leader_index]
+        """(F, 3 + M) float: the columns of ``W`` of the inputs, the leaders in ``leader_ids`` order then the
+        anchors (``gps_index``); (N-3, 3) without anchors."""
+        return self.W[:, self.gps_index]
 
     @property
     def A(self) -> NDArray[np.float64]:
@@ -307,6 +342,8 @@ class Formation:
         a = np.zeros((self.n_agents, 3))
         a[self.leader_index, np.arange(3)] = 1.0
         a[self.follower_index] = self.alpha
+        if self.anchor_index.size:
+            a[self.anchor_index] = barycentric(self.reference[self.leader_index], self.reference[self.anchor_index])
         a.setflags(write=False)
         return a
 
@@ -339,10 +376,22 @@ class Formation:
         Returns
         -------
         (..., N-3) float
-            Non-negative exactly when the follower lies in the triangle of the leaders (paper eq. Ω ≥ 0).
+            Non-negative exactly when the follower lies in the triangle of the leaders (paper eq. Ω ≥ 0); over
+            ``contained_index`` (the followers and the anchors).
         """
         r = np.asarray(r, dtype=np.float64)
-        return np.min(barycentric(r[..., self.leader_index, :], r[..., self.follower_index, :]), axis=-1)
+        rows = self.contained_index
+        return np.min(barycentric(r[..., self.leader_index, :], r[..., rows, :]), axis=-1)
+
+    @cached_property
+    def contained_index(self) -> NDArray[np.int64]:
+        """(N-3,) int: rows of every agent that must stay in the leading triangle, the followers and the
+        anchors (every row but the leaders'), ascending; ``follower_index`` without anchors."""
+        if not self.anchor_index.size:
+            return self.follower_index
+        rows = np.setdiff1d(np.arange(self.n_agents), self.leader_index)
+        rows.setflags(write=False)
+        return rows
 
     # --- excluded agents ------------------------------------------------------------------------------
     @property
@@ -401,6 +450,10 @@ class Formation:
             raise FormationError(
                 f"leader {a} cannot be excluded: the leaders' triangle defines the deformation", a, "role"
             )
+        anchors = rows[np.isin(rows, self.anchor_index)]
+        if anchors.size:
+            a = int(self.ids[anchors[0]])
+            raise FormationError(f"anchor {a} cannot be excluded: only followers are reconfigured", a, "role")
         gone = self.inactive | {int(a) for a in self.ids[rows]}
         gone_rows = np.flatnonzero(np.isin(self.ids, list(gone)))
         followers = self.follower_ids
@@ -424,7 +477,9 @@ class Formation:
         for i in sorted(gone - self.inactive):
             changes[i] = (neighbors[i], self.leader_ids)
             neighbors[i] = self.leader_ids
-        formation = Formation(self.ids, self.reference, self.leader_ids, neighbors, inactive=frozenset(gone))
+        formation = Formation(
+            self.ids, self.reference, self.leader_ids, neighbors, inactive=frozenset(gone), anchor_ids=self.anchor_ids
+        )
         return formation, changes
 
     @cached_property
@@ -436,7 +491,7 @@ class Formation:
 
 # --- in-neighbours from the Delaunay link ---------------------------------------------------------------------
 def best_link_triples(
-    points: NDArray[np.float64], followers: NDArray[np.int64], excluded: ArrayLike = ()
+    points: NDArray[np.float64], followers: NDArray[np.int64], excluded: ArrayLike = (), depth: ArrayLike | None = None
 ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """Each follower's best triangle of three vertices of its Delaunay link, and its smallest weight.
 
@@ -453,6 +508,11 @@ def best_link_triples(
         Rows to choose for; none may be in ``excluded``.
     excluded : (E,) int, optional
         Rows left out of the triangulation (they are nobody's in-neighbour).
+    depth : (N,) float, optional
+        Hops of each row from the agents with GPS (``cdcl generate --anchors``): a triangle with a vertex of
+        smaller depth than the follower's comes before any without one (the largest smallest weight within
+        each class), so that every follower listens to an agent nearer the leaders and anchors. None (the
+        default): the weight alone. Not with ``excluded``.
 
     Returns
     -------
@@ -472,6 +532,8 @@ def best_link_triples(
     if np.isin(followers, excluded).any():
         raise ValueError("a follower to choose for is excluded")
     if excluded.size:  # triangulate the others; `keep` maps their rows back
+        if depth is not None:
+            raise ValueError("depth with excluded rows is not supported")
         keep = np.setdiff1d(np.arange(points.shape[0]), excluded)
         local = best_link_triples(points[keep], np.searchsorted(keep, followers))
         return keep[local[0]], local[1]
@@ -492,12 +554,16 @@ def best_link_triples(
     triples, smallest = np.empty((followers.size, 3), dtype=np.int64), np.empty(followers.size)
     for start in range(0, followers.size, chunk):
         part = slice(start, start + chunk)
-        triples[part], smallest[part] = _best_of_link(points, followers[part], link[part], combos)
+        triples[part], smallest[part] = _best_of_link(points, followers[part], link[part], combos, depth)
     return triples, smallest
 
 
 def _best_of_link(
-    points: NDArray[np.float64], followers: NDArray[np.int64], link: NDArray[np.int64], combos: NDArray[np.int64]
+    points: NDArray[np.float64],
+    followers: NDArray[np.int64],
+    link: NDArray[np.int64],
+    combos: NDArray[np.int64],
+    depth: ArrayLike | None = None,
 ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
     """:func:`best_link_triples` for ``followers`` (F,) with their padded Delaunay links ``link`` (F, D) (-1:
     no vertex) and the (C, 3) triples of link slots ``combos``."""
@@ -514,17 +580,23 @@ def _best_of_link(
             (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1]) - (p[..., 0] - a[..., 0]) * (b[..., 1] - a[..., 1])
         ) / det
     smallest = np.where(ok & (np.abs(det) > 1e-12), np.minimum(np.minimum(1.0 - wb - wc, wb), wc), -np.inf)
-    best = np.argmax(smallest, axis=1)
+    if depth is None:
+        best = np.argmax(smallest, axis=1)
+    else:  # a triangle with a vertex nearer the GPS agents first: weights are <= 1/3, so -2 ranks it below
+        d = np.asarray(depth, dtype=np.float64)
+        nearer = (d[np.where(cand >= 0, cand, 0)] < d[followers][:, None, None]).any(axis=-1) & (smallest > INSIDE_TOL)
+        best = np.argmax(np.where(nearer, smallest, smallest - 2.0), axis=1)
     at = np.arange(followers.size)
     return cand[at, best], smallest[at, best]
 
 
 def delaunay_in_neighbors(
-    points: NDArray[np.float64], followers: NDArray[np.int64], excluded: ArrayLike = ()
+    points: NDArray[np.float64], followers: NDArray[np.int64], excluded: ArrayLike = (), depth: ArrayLike | None = None
 ) -> NDArray[np.int64]:
     """(F, 3) rows of each follower's in-neighbours: three vertices of its Delaunay link (in the
     triangulation of the ``points`` not ``excluded``) whose triangle holds it with the largest smallest
-    barycentric weight (:func:`best_link_triples`). ``cdcl generate`` uses it with nothing excluded,
+    barycentric weight (:func:`best_link_triples`; with ``depth``, one with a vertex nearer the GPS agents
+    first). ``cdcl generate`` uses it with nothing excluded,
     :meth:`Formation.without` with the failed agents excluded.
 
     Raises
@@ -532,7 +604,7 @@ def delaunay_in_neighbors(
     FormationError
         When a follower is in no link triangle strictly (smallest weight at or below :data:`INSIDE_TOL`).
     """
-    triples, smallest = best_link_triples(points, followers, excluded)
+    triples, smallest = best_link_triples(points, followers, excluded, depth)
     bad = np.asarray(followers)[~(smallest > INSIDE_TOL)]
     if bad.size:
         raise FormationError(f"followers at rows {bad.tolist()[:5]} are in no triangle of their Delaunay link")

@@ -205,7 +205,7 @@ def monitor(
     if exempt_from is not None:  # excluded failed agents: obstacles from then on, still in the collision check
         after = np.arange(K)[:, None] >= np.asarray(exempt_from)[None, :]  # (K, N)
         deviation = np.where(after, 0.0, deviation)
-        containment = np.where(after[:, formation.follower_index], np.inf, containment)
+        containment = np.where(after[:, formation.contained_index], np.inf, containment)
     separation = min_separation(r)
     pair = None
     hits = np.flatnonzero(separation <= 2.0 * epsilon)
@@ -221,7 +221,7 @@ def monitor(
             d[np.diag_indices_from(d)] = np.inf
             i, j = np.unravel_index(int(np.argmin(d)), d.shape)
             pair = (int(min(i, j)), int(max(i, j)))
-    follower = formation.follower_index
+    follower = formation.contained_index  # the followers and the anchors
     return SafetyReport(
         min_separation=separation,
         max_deviation=np.max(deviation, axis=-1),
@@ -361,7 +361,7 @@ def certificate(formation: Formation, Q: NDArray[np.float64], epsilon: float, de
     """
     ref = formation.reference
     tri = ref[formation.leader_index]
-    followers = ref[formation.follower_index]
+    followers = ref[formation.contained_index]  # the followers and the anchors
     h = np.min([_point_line_distance(followers, tri[a], tri[(a + 1) % 3]) for a in range(3)])
     _, distance = containment_lower_bound(tri, followers, Q, delta)  # (K, F, 3)
     t, f, k = np.unravel_index(np.argmin(distance), distance.shape)
@@ -372,5 +372,5 @@ def certificate(formation: Formation, Q: NDArray[np.float64], epsilon: float, de
         epsilon=float(epsilon),
         delta=float(delta),
         containment_distance=float(distance[t, f, k]),
-        worst=(int(formation.follower_index[f]), int(k), int(t)),
+        worst=(int(formation.contained_index[f]), int(k), int(t)),
     )

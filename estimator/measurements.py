@@ -69,8 +69,9 @@ class Measurements:
 
     Attributes
     ----------
-    gps_r : (3, 2) float, [m]
-        The leaders' GPS position fixes, in ``leader_ids`` order (GPS gives no velocity: each leader
+    gps_r : (L, 2) float, [m]
+        The GPS position fixes of the leaders and then the anchors (``Formation.gps_index`` order; (3, 2)
+        without anchors) (GPS gives no velocity: each leader
         estimates its own, ``estimator/leaders.py``). A row of NaN: that leader has no fix this step (a GPS
         outage, ``[faults] gps_outages``); its filter only predicts, and no relative measurement is anchored
         on it.

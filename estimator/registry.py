@@ -88,8 +88,9 @@ class FilterContext:
         The kind asked for (a registered name, or the ``module:factory`` of a plug-in).
     n_agents : int
         N, the agents; rows 0..N-1 in the scenario's id order.
-    leader_index, follower_index : (3,), (N-3,) int
-        Rows of the leaders (GPS) and of the followers.
+    leader_index, follower_index : (L,), (N-L,) int
+        Rows of the agents with GPS (the three leaders, then any anchors: ``Formation.gps_index``; the filters
+        treat them all as leaders) and of the followers.
     dt : float
         Control step, in seconds.
     noise : NoiseModel

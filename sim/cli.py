@@ -185,6 +185,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"estimator kind (default {registry.first_of_family('per_agent')})")  # fmt: skip
     p.add_argument("--delta", type=float, metavar="D", help="deviation bound δ [m] (default paper10's 0.5)")
     p.add_argument("--epsilon", type=float, metavar="E", help="agent radius ε [m] (default paper10's 0.5)")
+    p.add_argument(
+        "--anchors", type=int, default=0, metavar="K",
+        help="make K followers anchors (GPS and the plan), placed by farthest-first traversal on Delaunay hops "
+        "from the leaders (a greedy k-centre) to lower the graphs' largest hop depth (default 0)",
+    )  # fmt: skip
     p.add_argument("--force", action="store_true", help="overwrite OUT.toml if cdcl generate wrote it")
 
     p = sub.add_parser("render", help="render a still of a scenario's MuJoCo scene at a time of its run (PNG)")
@@ -486,12 +491,22 @@ def cmd_generate(args: argparse.Namespace) -> int:
         stretch=args.stretch, shift=None if args.shift is None else tuple(args.shift), travel_time=args.travel_time,
         sensing_range=args.sensing_range, measure_nearest=args.measure_nearest, toward_leaders=args.toward_leaders,
         plant=args.plant,
-        estimator=args.estimator, delta=args.delta, epsilon=args.epsilon,
+        estimator=args.estimator, delta=args.delta, epsilon=args.epsilon, anchors=args.anchors,
     )  # fmt: skip
     data = write_generated(args.out, options)
     edges = sum(len(a.get("measures", [])) for a in data["agents"])
     print(f"{data['name']}: wrote {args.out} ({len(data['agents'])} agents, {edges} localization pairs, "
           f"travel time {data['time']['travel_time']:g} s); check it with: cdcl check {args.out}")  # fmt: skip
+    if options.anchors:
+        import dataclasses
+
+        from sim.scenario.generate import generate, graph_depths
+
+        after = graph_depths(data)
+        before = graph_depths(generate(dataclasses.replace(options, anchors=0)))
+        print(f"  {options.anchors} anchors: largest hop depth from the leaders and anchors, in-neighbour graph "
+              f"{before['in_neighbor']} -> {after['in_neighbor']}, localization graph {before['localization']} -> "
+              f"{after['localization']} (without -> with anchors)")  # fmt: skip
     return 0
 
 

@@ -218,7 +218,9 @@ def run_episode(setup: Setup | ResolvedRun, options: RunOptions | None = None) -
     if not options.feedforward:
         aL_ht = None
     K, N = t.size, formation.n_agents
-    L, F = formation.leader_index, formation.follower_index
+    L, F, M = formation.leader_index, formation.follower_index, formation.anchor_index
+    # the anchors' planned accelerations (feed-forward), from the leaders' as their r_HT is from the leaders'
+    aM_ht = None if aL_ht is None or not M.size else formation.desired_positions(aL_ht)[:, M]
 
     r, v, r_hat, v_hat, u = (np.empty((K, N, 2)) for _ in range(5))
     P = np.empty((K, N, 2, 2))
@@ -253,6 +255,9 @@ def run_episode(setup: Setup | ResolvedRun, options: RunOptions | None = None) -
             r_hat[k], v_hat[k], P[k] = est.r, est.v, est.P
             # leaders track the plan on their own estimates (from their GPS fixes), as followers act on theirs
             uk[L] = leader_control(est.r[L], est.v[L], rL_ht[k], vL_ht[k], g1, g2, None if aL_ht is None else aL_ht[k])
+            if M.size:  # anchors: the leaders' law on r_HT of their own reference positions (plan known)
+                aM = None if aM_ht is None else aM_ht[k]
+                uk[M] = leader_control(est.r[M], est.v[M], r_ht[k, M], v_ht[k, M], g1, g2, aM)
             # [control] follower_law (the paper's consensus by default) on what each follower received
             uk[F] = law(formation, links.view(k, formation, est.r, est.v))
             if failures is not None:  # a robot excluded after its failure is told to stop

@@ -326,7 +326,7 @@ CASES = [
     (put("agents", 2, "id", value=True), r"agents\[2\]\.id: .*got boolean true$"),
     (
         put("agents", 2, "role", value=1),
-        r'agents\[2\]\.role: expected a string, one of "leader", "follower", got',
+        r'agents\[2\]\.role: expected a string, one of "leader", "follower", "anchor", got',
     ),
     (
         put("leaders", "final_positions", value=FINAL_POSITIONS[:2]),
@@ -402,7 +402,7 @@ CASES = [
     # enumerations
     (
         put("agents", 0, "role", value="Leader"),
-        r'agents\[0\]\.role: expected one of "leader", "follower", got "Leader"',
+        r'agents\[0\]\.role: expected one of "leader", "follower", "anchor", got "Leader"',
     ),
     (
         put("leaders", "trajectory", value="linear"),

@@ -51,9 +51,11 @@ def make_plant(run: ResolvedRun, r0: NDArray[np.float64], v0: NDArray[np.float64
         from sim.core.colors import role_rgba
 
         leader = np.isin(np.arange(formation.n_agents), formation.leader_index)
+        anchor = np.isin(np.arange(formation.n_agents), formation.anchor_index)
         try:
             return MujocoPlant(
-                r0, v0, scenario.time.dt, sigma, rng, scenario.plant, formation.ids, rgba=role_rgba(leader),
+                r0, v0, scenario.time.dt, sigma, rng, scenario.plant, formation.ids,
+                rgba=role_rgba(leader, anchor=anchor),
                 # a drive steers with its robot's belief; only the full-state reference reads the exact heading
                 heading_required=capabilities(scenario).needs_measurements,
             )
@@ -76,7 +78,8 @@ def make_sensors(run: ResolvedRun, plant: Plant, rng: np.random.Generator) -> Se
     noise, formation = scenario.noise, run.formation
     on = run.options.noise
     pairs = localization_pairs(run.setup)
-    gps = LeaderGps(formation.leader_index, gps_std=noise.gps_std if on else 0.0, rng=rng)
+    # every agent with GPS: the leaders, then the anchors (formation.gps_index), the leaders' noise model
+    gps = LeaderGps(formation.gps_index, gps_std=noise.gps_std if on else 0.0, rng=rng)
     association = scenario.sensor.association_for(scenario.plant.kind)
     if scenario.plant.kind == "mujoco":
         from sim.plants.mujoco.plant import MujocoPlant
@@ -146,7 +149,8 @@ def filter_context(run: ResolvedRun, plant: Plant) -> registry.FilterContext:
             raise TypeError("the unicycle model needs the geometry of MuJoCo diffdrive robots")
         geometry = plant.physics.geometry
     return registry.FilterContext(
-        kind=scenario.estimator.kind, n_agents=formation.n_agents, leader_index=formation.leader_index,
+        # the filters' "leaders" are the agents with GPS: the leaders and the anchors (estimator/leaders.py)
+        kind=scenario.estimator.kind, n_agents=formation.n_agents, leader_index=formation.gps_index,
         follower_index=formation.follower_index, dt=scenario.time.dt, noise=noise_model(scenario),
         measures=measures, motion_model=scenario.estimator.motion_model, geometry=geometry,
         **broadcast_options(run),
@@ -378,7 +382,7 @@ def add_faults(
     if isinstance(sensors, SensorSuite):
         parent = rng.spawn(1)[0]
         channel = FaultChannel(
-            faults, n_agents=formation.n_agents, leader_index=formation.leader_index, ids=formation.ids,
+            faults, n_agents=formation.n_agents, leader_index=formation.gps_index, ids=formation.ids,
             pairs=localization_pairs(run.setup), dt=dt, rng=parent, broadcasts=able.fuses_broadcasts,
         )  # fmt: skip
         if any(f.mode == "freeze_sensor" for f in faults.failures):
@@ -399,7 +403,7 @@ def add_faults(
 
         detector = fd.NisDetector(
             formation.n_agents, window_updates=fd.WINDOW_UPDATES, false_alarm=fd.FALSE_ALARM,
-            exempt=formation.leader_index,  # leaders: GPS anchors
+            exempt=formation.gps_index,  # leaders and anchors: GPS
         )  # fmt: skip
     schedule = FailureSchedule(
         faults, agents=scenario.agents, formation=formation, kind=scenario.estimator.kind, dt=dt, plant=plant,

@@ -29,6 +29,7 @@ def build_formation(scenario: Scenario) -> Formation:
             reference=scenario.positions,
             leader_ids=tuple(int(i) for i in scenario.leader_ids),
             in_neighbors={a.id: a.in_neighbors for a in scenario.agents if a.role == "follower"},
+            anchor_ids=tuple(int(i) for i in scenario.anchor_ids),
         )
     except FormationError as err:
         agent = next((a for a in scenario.agents if a.id == err.agent_id), None)

@@ -8,9 +8,18 @@ LEADER = (214, 39, 40)  # matplotlib's tab:red
 FOLLOWER = (31, 119, 180)  # tab:blue
 
 
-def role_rgba(is_leader, alpha: float = 1.0) -> list[tuple[float, float, float, float]]:
-    """MuJoCo ``rgba`` (0-1) of each robot from a sequence of booleans (True: a leader)."""
-    return [(*(c / 255.0 for c in (LEADER if lead else FOLLOWER)), alpha) for lead in is_leader]
+ANCHOR = (117, 0, 170)  # a dark violet: a follower with GPS and the plan (neither red nor blue)
+
+
+def role_rgb(is_leader, anchor=None) -> list[tuple[int, int, int]]:
+    """RGB (0-255) of each robot's role from booleans (True: a leader; ``anchor`` True: an anchor)."""
+    anchor = [False] * len(is_leader) if anchor is None else anchor
+    return [LEADER if lead else ANCHOR if anc else FOLLOWER for lead, anc in zip(is_leader, anchor, strict=True)]
+
+
+def role_rgba(is_leader, alpha: float = 1.0, anchor=None) -> list[tuple[float, float, float, float]]:
+    """MuJoCo ``rgba`` (0-1) of each robot from a sequence of booleans (True: a leader; ``anchor``: an anchor)."""
+    return [(*(c / 255.0 for c in rgb), alpha) for rgb in role_rgb(is_leader, anchor)]
 
 
 # matplotlib's tab10 and tab20's light variants without red, blue and grey, which mean something already

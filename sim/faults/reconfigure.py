@@ -115,6 +115,7 @@ def reconfigure(
             np.array([a.position for a in agents]).reshape(-1, 2),
             tuple(a.id for a in agents if a.role == "leader"),
             {a.id: a.in_neighbors for a in agents if a.role == "follower"},
+            anchor_ids=tuple(a.id for a in agents if a.role == "anchor"),
         )
         formation, _ = before.without([row[i] for i in excluded])
     except FormationError as err:
@@ -182,7 +183,7 @@ def _complete_chains(
         return
     followers = formation.follower_index
     triples = np.array([[row[j] for j in formation.in_neighbors[int(formation.ids[k])]] for k in followers])
-    hops = in_neighbor_depth(formation.n_agents, formation.leader_index, followers, triples)
+    hops = in_neighbor_depth(formation.n_agents, formation.gps_index, followers, triples)
     ref = formation.reference
     for i in sorted(lost, key=lambda i: (hops[row[i]], bool(lost & set(measures[i])), i)):
         if i not in lost_now():

@@ -191,6 +191,7 @@ def write_trajectory(path: str | Path, setup: Setup, result: EpisodeResult) -> P
     f = setup.formation
     roles = np.array(["follower"] * f.n_agents)
     roles[f.leader_index] = "leader"
+    roles[f.anchor_index] = "anchor"
     arrays = {
         "t": result.t,
         "ids": f.ids,
@@ -216,7 +217,7 @@ class EpisodeRun(SummaryLookup):
     t : (K,) float, [s]
     ids : (N,) int
     roles : (N,) str
-        ``"leader"`` or ``"follower"``.
+        ``"leader"``, ``"follower"`` or ``"anchor"``.
     r, r_hat, r_ht : (K, N, 2) float, [m]
         True, estimated and desired positions.
     P : (K, N, 2, 2) float, [m^2]

@@ -154,8 +154,8 @@ def _check_episode(path: Path, run: EpisodeRun) -> None:
     K, N = run.t.size, run.ids.size
     if run.ids.ndim != 1 or run.ids.dtype.kind not in "iu":
         raise RunFolderError(f"{path}: ids: expected (N,) integers, got {run.ids.dtype} of shape {run.ids.shape}")
-    if run.roles.shape != (N,) or not np.isin(run.roles, ("leader", "follower")).all():
-        raise RunFolderError(f"{path}: roles: expected ({N},) of 'leader' or 'follower'")
+    if run.roles.shape != (N,) or not np.isin(run.roles, ("leader", "follower", "anchor")).all():
+        raise RunFolderError(f"{path}: roles: expected ({N},) of 'leader', 'follower' or 'anchor'")
     if run.leaders.size != 3 or run.followers.size < 1:
         raise RunFolderError(f"{path}: roles: expected 3 leaders and at least one follower, got "
                              f"{run.leaders.size} and {run.followers.size}")  # fmt: skip

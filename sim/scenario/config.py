@@ -26,7 +26,11 @@ from estimator import registry
 from sim.core.errors import CdclError
 from sim.plants.mujoco.config import PlantConfig  # the MuJoCo plant's own section
 
-ROLES = ("leader", "follower")
+# An anchor is a follower with GPS (the leaders' noise model) that knows the leaders' plan: it tracks r_HT of
+# its own reference position like a leader and is a local leader for the followers that list it. The
+# leading triangle is the three leaders' alone.
+ROLES = ("leader", "follower", "anchor")
+GPS_ROLES = ("leader", "anchor")  # the agents with GPS that track the plan
 TRAJECTORIES = PLAN_KINDS  # the planner's own list (control/planning.py)
 # Estimator kinds, their motion models and what each can do: the registry (estimator/registry.py)
 PLANTS = ("point", "mujoco")
@@ -197,7 +201,7 @@ class AgentSpec:
     id : int
         The paper's 1-based agent number.
     role : str
-        ``"leader"`` or ``"follower"``.
+        ``"leader"``, ``"follower"`` or ``"anchor"`` (GPS and the plan; no in-neighbours, no measures).
     position : (2,) float, [m]
         Reference position r_i,0, also where the robot starts at rest; read-only.
     in_neighbors : tuple of int
@@ -489,8 +493,13 @@ class Scenario:
 
     @property
     def follower_ids(self) -> NDArray[np.int64]:
-        """(N - 3,) int, follower ids in increasing order."""
+        """(F,) int, ids of the followers that run consensus (anchors excluded), in increasing order."""
         return np.array([a.id for a in self.agents if a.role == "follower"], dtype=np.int64)
+
+    @property
+    def anchor_ids(self) -> NDArray[np.int64]:
+        """(M,) int, anchor ids in increasing order (empty without anchors)."""
+        return np.array([a.id for a in self.agents if a.role == "anchor"], dtype=np.int64)
 
     def agent(self, agent_id: int) -> AgentSpec:
         """The agent with this id; KeyError if there is none."""

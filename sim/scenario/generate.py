@@ -45,6 +45,17 @@ localization graph, written as an editable scenario TOML that ``cdcl check`` acc
   qualifies. The margin carries ``SIGHT_SLACK`` so that ``cdcl check``, which reads the file's rounded
   positions and samples the plan at other times, finds the same pairs clear.
 
+- **Anchors** (``anchors`` K > 0): K followers become anchors (GPS and the leaders' plan; they track ``r_HT``
+  like a leader and neither listen nor measure), chosen by a greedy k-centre: farthest-first traversal
+  (Gonzalez's, within twice the optimal largest distance) on *hop distance in the Delaunay graph* of all
+  agents, from the leaders and the anchors chosen so far; each pick is the follower most hops from them,
+  the farthest in metres from the nearest of them among equals, then the lowest row. The in-neighbour
+  triples are then chosen with a vertex nearer (in those hops) than the follower first (:func:`
+  control.formation.best_link_triples` with ``depth``), so a follower's in-neighbour depth equals its
+  Delaunay hops from the GPS agents, the quantity the traversal minimises the largest of; the localization
+  graph's rules above count hops from the leaders and anchors alike. Without anchors every choice is as
+  before.
+
 The safety margins δ and ε are paper10's unless ``delta``/``epsilon`` are given (δ = 0.5 m does not hold
 for deep formations with localization: README, "T* as the formation grows"). Everything else (gains,
 noise, plant keys) is copied from ``scenarios/paper10.toml`` or, for
@@ -66,7 +77,7 @@ from scipy.spatial import cKDTree
 
 from control.formation import FormationError, delaunay_in_neighbors
 from control.geometry import HomogeneousTransform, sight_clearance
-from control.graphs import chained_to_leaders, in_neighbor_depth, measurement_hops
+from control.graphs import chained_to_leaders, hops_from_leaders, in_neighbor_depth, measurement_hops
 from control.planning import LeaderPlan, make_plan
 from estimator import registry
 from sim.scenario.config import PLANTS, ScenarioError
@@ -103,6 +114,7 @@ class GenerateOptions:
     estimator: str = registry.first_of_family("per_agent")  # a per-agent filter scales to thousands
     delta: float | None = None
     epsilon: float | None = None
+    anchors: int = 0
 
     def checked(self) -> GenerateOptions:
         def need(ok: bool, flag: str, expected: str, got: Any) -> None:
@@ -110,6 +122,9 @@ class GenerateOptions:
                 raise ScenarioError(f"--{flag}: expected {expected}, got {got!r}")
 
         need(1 <= self.followers <= MAX_FOLLOWERS, "followers", f"an integer in [1, {MAX_FOLLOWERS}]", self.followers)
+        need(isinstance(self.anchors, int) and 0 <= self.anchors < self.followers, "anchors",
+             f"an integer in [0, {self.followers - 1}] (at least one follower stays a follower)",
+             self.anchors)  # fmt: skip
         need(self.layout in LAYOUTS, "layout", " or ".join(LAYOUTS), self.layout)
         need(
             math.isfinite(self.spacing) and 0.1 <= self.spacing <= 1e4,
@@ -212,17 +227,55 @@ def place_followers(options: GenerateOptions, margin: float) -> tuple[NDArray[np
     raise ScenarioError(f"--followers {n}: no layout found with spacing {s:g} m (raise the spacing or lower N)")
 
 
-def hop_depth(n_points: int, followers: NDArray[np.int64], in_nbrs: NDArray[np.int64]) -> NDArray[np.int64]:
-    """(n_points,) fewest in-neighbour hops from each row to a leader (rows 0..2 are the leaders, depth 0).
-    Every follower is reached: the formation's check has passed (``control.formation.delaunay_in_neighbors``
-    builds it)."""
-    hops = in_neighbor_depth(n_points, np.arange(3), followers, in_nbrs)
+def delaunay_hops(points: NDArray[np.float64], sources: NDArray[np.int64]) -> NDArray[np.float64]:
+    """(N,) hops of each row from the nearest of ``sources`` in the (undirected) Delaunay graph of ``points``."""
+    from scipy.spatial import Delaunay
+
+    indptr, indices = Delaunay(points).vertex_neighbor_vertices
+    src = np.repeat(np.arange(points.shape[0]), np.diff(indptr))
+    return hops_from_leaders(points.shape[0], np.asarray(sources, dtype=np.int64), src, indices)
+
+
+def choose_anchors(points: NDArray[np.float64], followers: NDArray[np.int64], k: int) -> NDArray[np.int64]:
+    """Rows of ``k`` anchors among ``followers``: farthest-first traversal on Delaunay hops from the leaders
+    (rows 0..2) and the anchors chosen before (module docstring, "Anchors"), in the order chosen."""
+    from scipy.spatial import Delaunay
+
+    n = points.shape[0]
+    indptr, indices = Delaunay(points).vertex_neighbor_vertices
+    src = np.repeat(np.arange(n), np.diff(indptr))
+    hops = hops_from_leaders(n, np.arange(3), src, indices)
+    metres = np.linalg.norm(points[:, None] - points[None, :3], axis=-1).min(axis=1)
+    free = np.zeros(n, dtype=bool)
+    free[followers] = True
+    chosen: list[int] = []
+    for _ in range(k):
+        cand = np.flatnonzero(free)
+        best = int(cand[np.lexsort((cand, -metres[cand], -hops[cand]))[0]])
+        chosen.append(best)
+        free[best] = False
+        hops = np.minimum(hops, hops_from_leaders(n, np.array([best]), src, indices))
+        metres = np.minimum(metres, np.linalg.norm(points - points[best], axis=1))
+    return np.array(chosen, dtype=np.int64)
+
+
+def hop_depth(
+    n_points: int, followers: NDArray[np.int64], in_nbrs: NDArray[np.int64], sources: NDArray[np.int64] | None = None
+) -> NDArray[np.int64]:
+    """(n_points,) fewest in-neighbour hops from each row to a leader or anchor (``sources``; default rows 0..2,
+    the leaders, depth 0). Every follower is reached: the formation's check has passed
+    (``control.formation.delaunay_in_neighbors`` builds it)."""
+    hops = in_neighbor_depth(n_points, np.arange(3) if sources is None else sources, followers, in_nbrs)
     assert np.isfinite(hops).all(), "a follower no in-neighbour chain reaches from the leaders"
     return hops.astype(np.int64)
 
 
 def localization(
-    points: NDArray[np.float64], followers: NDArray[np.int64], in_nbrs: NDArray[np.int64], options: GenerateOptions
+    points: NDArray[np.float64],
+    followers: NDArray[np.int64],
+    in_nbrs: NDArray[np.int64],
+    options: GenerateOptions,
+    sources: NDArray[np.int64] | None = None,
 ) -> tuple[list[list[int]], int]:
     """Rows each follower measures: all within ``sensing_range``, or the ``measure_nearest`` nearest (default
     3), plus the in-neighbour nearer the leaders where none of them is (module docstring); and how many of
@@ -235,12 +288,12 @@ def localization(
             raise ScenarioError(f"--sensing-range {options.sensing_range:g}: a follower would measure nobody "
                                 "(raise the range above the spacing)")  # fmt: skip
         if options.toward_leaders is not None:
-            rows = toward_leaders(points, followers, rows, options.toward_leaders)
+            rows = toward_leaders(points, followers, rows, options.toward_leaders, sources)
     else:
         k = options.measure_nearest or 3
         _, idx = tree.query(points[followers], k=k + 1)
         rows = [sorted(int(j) for j in row if j != f)[:k] for f, row in zip(followers, np.atleast_2d(idx), strict=True)]
-    depth = hop_depth(points.shape[0], followers, in_nbrs)
+    depth = hop_depth(points.shape[0], followers, in_nbrs, sources)
     # The in-neighbour fewest hops from the leaders, the nearest among equals (a lexicographic argmin).
     nd = depth[in_nbrs]
     dist = np.linalg.norm(points[in_nbrs] - points[followers][:, None], axis=-1)
@@ -260,13 +313,17 @@ def _pairs(followers: NDArray[np.int64], rows: list[list[int]]) -> tuple[NDArray
 
 
 def toward_leaders(
-    points: NDArray[np.float64], followers: NDArray[np.int64], rows: list[list[int]], k: int
+    points: NDArray[np.float64],
+    followers: NDArray[np.int64],
+    rows: list[list[int]],
+    k: int,
+    sources: NDArray[np.int64] | None = None,
 ) -> list[list[int]]:
     """Of each follower's ``rows`` (the agents in sensing range), the ``k`` fewest hops from a leader in the
     graph of those rows (information flowing from the measured agent to the observer), the farther first
     among equals, then the lower row (module docstring)."""
     observers, targets = _pairs(followers, rows)
-    hops = measurement_hops(points.shape[0], np.arange(3), observers, targets)
+    hops = measurement_hops(points.shape[0], np.arange(3) if sources is None else sources, observers, targets)
     dist = np.linalg.norm(points[targets] - points[observers], axis=1)
     order = np.lexsort((targets, -dist, hops[targets], observers))  # by observer, then hops, farther, row
     kept, start = [], 0
@@ -297,6 +354,7 @@ def clear_sight_chains(
     rows: list[list[int]],
     sight: float,
     both_ways: bool = False,
+    sources: NDArray[np.int64] | None = None,
 ) -> tuple[list[list[int]], int, NDArray[np.int64]]:
     """``rows`` with measurements added until every follower that can have one has a chain of clear pairs (no
     third point within ``sight`` of the segment) to a leader (module docstring); how many were added; and the
@@ -310,8 +368,9 @@ def clear_sight_chains(
     _, nearest = cKDTree(points).query(points[followers], k=k + 1)  # by distance; the first is the follower
     nearest = np.atleast_2d(nearest)[:, 1:]
     added = 0
+    gps = np.arange(3) if sources is None else sources
     while True:
-        anchored = chained_to_leaders(n, np.arange(3), observers[clear], targets[clear], both_ways)
+        anchored = chained_to_leaders(n, gps, observers[clear], targets[clear], both_ways)
         missing = np.flatnonzero(~anchored[followers])
         c = np.repeat(missing, k)
         j = nearest[missing].ravel()
@@ -347,11 +406,17 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
     n_agents = points.shape[0]
     ids = np.arange(1, n_agents + 1)
     rows_f = np.arange(3, n_agents)
-    try:
-        in_nbrs = delaunay_in_neighbors(points, rows_f)  # control/formation.py, as reconfiguration uses it
+    sources, depth, anchor_rows = None, None, np.empty(0, dtype=np.int64)
+    if options.anchors:  # module docstring, "Anchors"
+        anchor_rows = np.sort(choose_anchors(points, rows_f, options.anchors))
+        rows_f = np.setdiff1d(rows_f, anchor_rows)
+        sources = np.concatenate([np.arange(3), anchor_rows])
+        depth = delaunay_hops(points, sources)
+    try:  # control/formation.py, as reconfiguration uses it
+        in_nbrs = delaunay_in_neighbors(points, rows_f, depth=depth)
     except FormationError as err:
         raise ScenarioError(f"generate: {err}") from None
-    measures, added = localization(points, rows_f, in_nbrs, options)
+    measures, added = localization(points, rows_f, in_nbrs, options, sources)
 
     side = float(triangle[1, 0])
     theta = math.radians(options.rotation)
@@ -368,14 +433,16 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
     plan = make_plan(template["leaders"]["trajectory"], triangle, final, time["travel_time"])
     sight = (eps + 2.0 * float(safety["delta"])) * plan_shrink(plan) + SIGHT_SLACK
     both_ways = registry.get(options.estimator).capabilities().corrects_target
-    measures, clear_added, unclear = clear_sight_chains(points, rows_f, measures, sight, both_ways)
+    measures, clear_added, unclear = clear_sight_chains(points, rows_f, measures, sight, both_ways, sources)
 
     scenario = {k: v for k, v in template.items() if k not in ("agents",)}
     scenario["name"] = f"generated_{options.layout}_{options.followers}f_seed{options.seed}"
     scenario["description"] = (
         f"Generated by cdcl generate: {options.followers} followers on a {options.layout} of spacing "
         f"{options.spacing:g} m (seed {options.seed}) in an equilateral leading triangle of side {side:.3f} m; "
-        f"in-neighbours from the Delaunay link; each follower measures "
+        + (f"{options.anchors} of them anchors (GPS and the plan), chosen by farthest-first traversal on "
+           "Delaunay hops from the leaders; " if options.anchors else "")
+        + "in-neighbours from the Delaunay link; each follower measures "
         + (f"the {options.toward_leaders} agents within {options.sensing_range:g} m fewest hops from the leaders"
            if options.toward_leaders is not None
            else f"every agent within {options.sensing_range:g} m" if options.sensing_range is not None
@@ -397,6 +464,10 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
          "in_neighbors": [int(ids[j]) for j in in_nbrs[c]], "measures": [int(ids[j]) for j in measures[c]]}
         for c, r in enumerate(rows_f)
     ]  # fmt: skip
+    if anchor_rows.size:  # in id order among the followers
+        agents += [{"id": int(ids[r]), "role": "anchor", "position": np.round(points[r], 4).tolist()}
+                   for r in anchor_rows]  # fmt: skip
+        agents.sort(key=lambda a: a["id"])
     scenario["agents"] = agents
     return scenario
 
@@ -424,7 +495,7 @@ def write_generated(path: str | Path, options: GenerateOptions) -> dict[str, Any
     from sim.core.atomic import atomic_write
 
     data = generate(options)
-    given = ", ".join(f"{k}={v}" for k, v in vars(options).items() if v is not None)
+    given = ", ".join(f"{k}={v}" for k, v in vars(options).items() if v is not None and not (k == "anchors" and not v))
     header = (
         f"{GENERATED_HEADER} ({given}).\n"
         "# Edit freely: `cdcl check` validates the result. Keys: DESIGN.md section 5; how it is laid out:\n"
@@ -433,3 +504,22 @@ def write_generated(path: str | Path, options: GenerateOptions) -> dict[str, Any
     text = header + tomli_w.dumps(data)
     atomic_write(path, lambda f: f.write(text.encode("utf-8")))
     return data
+
+
+def graph_depths(data: dict[str, Any]) -> dict[str, int]:
+    """The largest hop depth of a scenario's (TOML data's) in-neighbour and localization graphs, counted from the
+    agents with GPS (leaders and anchors); the localization graph's both ways for the filters that correct the
+    target too (as ``cdcl check`` counts chains)."""
+    agents = sorted(data["agents"], key=lambda a: a["id"])
+    row = {a["id"]: k for k, a in enumerate(agents)}
+    gps = np.array([row[a["id"]] for a in agents if a["role"] in ("leader", "anchor")], dtype=np.int64)
+    fol = [a for a in agents if a["role"] == "follower"]
+    n = len(agents)
+    in_nbrs = np.array([[row[j] for j in a["in_neighbors"]] for a in fol], dtype=np.int64).reshape(-1, 3)
+    depth = in_neighbor_depth(n, gps, np.array([row[a["id"]] for a in fol], dtype=np.int64), in_nbrs)
+    obs = np.array([row[a["id"]] for a in fol for _ in a.get("measures", [])], dtype=np.int64)
+    tgt = np.array([row[j] for a in fol for j in a.get("measures", [])], dtype=np.int64)
+    kind = data.get("estimator", {}).get("kind", registry.DEFAULT_KIND)
+    both = registry.get(kind).capabilities().corrects_target
+    loc = measurement_hops(n, gps, obs, tgt, both)
+    return {"in_neighbor": int(np.max(depth)), "localization": int(np.max(loc))}

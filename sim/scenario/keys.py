@@ -30,6 +30,7 @@ from sim.plants.mujoco.config import ARENAS, ROBOTS
 from sim.scenario.config import (
     ASSOCIATIONS,
     FAILURE_MODES,
+    GPS_ROLES,
     MIN_AGENTS,
     NUM_IN_NEIGHBORS,
     NUM_LEADERS,
@@ -322,11 +323,16 @@ def read_agents(raw: Any, source: str) -> tuple[AgentSpec, ...]:
                 f"duplicate agent id {agent_id} (already used by agents[{first_index[agent_id]}])",
             )
         first_index[agent_id] = index
-        if role == "leader":
-            # Leaders track the planned trajectory and have GPS: they neither listen nor measure.
+        if role in GPS_ROLES:
+            # Leaders track the planned trajectory and have GPS: they neither listen nor measure. An anchor is
+            # a follower with GPS and the plan: it tracks r_HT of its own reference position like a leader.
+            noun = "leaders track their planned trajectory" if role == "leader" else (
+                "an anchor has GPS and tracks r_HT of its reference position like a leader"
+            )
             for key, why in (
-                ("in_neighbors", "leaders track their planned trajectory"),
-                ("measures", "only followers take measurements"),
+                ("in_neighbors", noun),
+                ("measures", "only followers take measurements" if role == "leader" else (
+                    "an anchor localises by GPS and takes no measurements")),
             ):
                 if values.get(key):
                     raise ScenarioError.at(
@@ -367,6 +373,10 @@ def read_agents(raw: Any, source: str) -> tuple[AgentSpec, ...]:
             f'expected exactly {NUM_LEADERS} agents with role "leader", got {len(leaders)}{found}',
         )
 
+    if not any(a.role == "follower" for a in agents):
+        raise ScenarioError.at(
+            source, "agents", 'expected at least one agent with role "follower" (anchors are not enough)'
+        )
     for a in agents:
         _check_id_list(a, "in_neighbors", first_index, source, count=NUM_IN_NEIGHBORS if a.role == "follower" else None)
         _check_id_list(a, "measures", first_index, source)

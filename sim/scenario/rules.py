@@ -27,7 +27,7 @@ from sim.plants.mujoco.config import (
     MAX_PHYSICS_STEPS_PER_STEP,
     SETTLE_TIME,
 )
-from sim.scenario.config import PERIOD_RTOL, AgentSpec, ScenarioError
+from sim.scenario.config import GPS_ROLES, PERIOD_RTOL, AgentSpec, ScenarioError
 
 __all__ = [
     "CROSS_CHECKS", "check_faults", "check_follower_loop", "check_localization", "check_plant_size", "localizable",
@@ -179,7 +179,7 @@ def localizable(agents: tuple[AgentSpec, ...], kind: str, motion_model: str = "d
     row = {a.id: k for k, a in enumerate(agents)}
     observer = np.array([row[a.id] for a in agents for _ in a.measures], dtype=np.int64)
     target = np.array([row[j] for a in agents for j in a.measures], dtype=np.int64)
-    leaders = np.array([row[a.id] for a in agents if a.role == "leader"], dtype=np.int64)
+    leaders = np.array([row[a.id] for a in agents if a.role in GPS_ROLES], dtype=np.int64)  # GPS: anchors too
     both = registry.get(kind).capabilities(motion_model).corrects_target
     return chained_to_leaders(len(agents), leaders, observer, target, both)
 
@@ -315,7 +315,8 @@ def check_faults(
         # these faults act per measured pair, and an unlabelled return names no pair until it is associated
         per_pair = [
             ("burst_enter_probability", faults.burst_enter_probability > 0),
-            ("failures", any(f.mode == "freeze_sensor" and role.get(f.agent) != "leader" for f in faults.failures)),
+            ("failures", any(f.mode == "freeze_sensor" and role.get(f.agent) not in GPS_ROLES
+                             for f in faults.failures)),
             ("reconfigure", faults.reconfigure),
             ("broadcast_*", broadcasting and able.fuses_broadcasts),
         ]
@@ -361,9 +362,11 @@ def check_faults(
         )  # fmt: skip
     for k, outage in enumerate(faults.gps_outages):
         at = f"faults.gps_outages[{k}]"
-        if role.get(outage.agent) != "leader":
+        if role.get(outage.agent) not in GPS_ROLES:
             found = "no such agent" if outage.agent not in role else "a follower"
-            raise ScenarioError.at(source, f"{at}.agent", f"expected a leader's id, got {outage.agent} ({found})")
+            raise ScenarioError.at(
+                source, f"{at}.agent", f"expected a leader's or an anchor's id (GPS), got {outage.agent} ({found})"
+            )
         if not outage.end_s > outage.start_s:
             raise ScenarioError.at(
                 source, f"{at}.end_s", f"expected > start_s = {outage.start_s:g} [s], got {outage.end_s:g}"
@@ -399,6 +402,12 @@ def check_faults(
                 source, at,
                 f"reconfigure = true excludes failed followers only; agent {failure.agent} is a leader (the "
                 "leading triangle has no replacement)",
+            )  # fmt: skip
+        if faults.reconfigure and role[failure.agent] == "anchor":
+            raise ScenarioError.at(
+                source, at,
+                f"reconfigure = true excludes failed followers only; agent {failure.agent} is an anchor (its "
+                "listeners are not re-wired; expected reconfigure = false, or a follower)",
             )  # fmt: skip
     followers = [a.id for a in agents if a.role == "follower"]
     if faults.reconfigure and followers and set(followers) <= set(failed):
@@ -437,6 +446,7 @@ def check_follower_loop(agents: tuple[AgentSpec, ...], sections: Mapping[str, An
             reference=np.array([a.position for a in agents], dtype=np.float64).reshape(-1, 2),
             leader_ids=tuple(a.id for a in agents if a.role == "leader"),
             in_neighbors={a.id: a.in_neighbors for a in agents if a.role == "follower"},
+            anchor_ids=tuple(a.id for a in agents if a.role == "anchor"),
         )
         eigenvalues = formation.eig_A()
     except (FormationError, ValueError, np.linalg.LinAlgError):

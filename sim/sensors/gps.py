@@ -11,8 +11,9 @@ class LeaderGps:
 
     Parameters
     ----------
-    leader_index : (3,) int
-        Rows of the leaders, in ``leader_ids`` order (the order of the fixes).
+    leader_index : (L,) int
+        Rows of the agents with GPS, the order of the fixes: the leaders in ``leader_ids`` order, then the
+        anchors (``Formation.gps_index``).
     gps_std : float
         σ of each fix on each axis, in metres; 0 gives exact fixes.
     rng : numpy.random.Generator
@@ -25,7 +26,7 @@ class LeaderGps:
         self._rng = rng
 
     def fix(self, r: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Position fixes (3, 2) [m] of the leaders at the true positions ``r`` (N, 2) [m]; no velocity."""
+        """Position fixes (L, 2) [m] of the GPS agents at the true positions ``r`` (N, 2) [m]; no velocity."""
         gps_r = r[self.leader_index]
         if self.gps_std > 0:
             gps_r = gps_r + self._rng.normal(0.0, self.gps_std, gps_r.shape)

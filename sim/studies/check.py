@@ -65,7 +65,7 @@ def check_report(setup: Setup) -> dict[str, Any]:
         clear = sight_clearance(f.reference, pairs[:, 0], pairs[:, 1], sight) >= sight
     else:  # the plan collapses the formation at some time: no line of sight can be shown clear
         sight, clear = None, np.zeros(pairs.shape[0], dtype=bool)
-    lead_rows = np.flatnonzero(np.isin(f.ids, f.leader_ids))
+    lead_rows = np.sort(f.gps_index)  # a chain ends at an agent with GPS: a leader or an anchor
     both = registry.get(s.estimator.kind).capabilities(s.estimator.motion_model).corrects_target
     anchored = chained_to_leaders(f.n_agents, lead_rows, pairs[clear, 0], pairs[clear, 1], both)
     floor = predicted_floor(setup)  # the noise floor (sim/studies/floor.py): seconds at 1,000 followers
@@ -74,6 +74,7 @@ def check_report(setup: Setup) -> dict[str, Any]:
         "agents": f.n_agents,
         "leaders": leaders,
         "followers": [int(i) for i in f.follower_ids],
+        "anchors": [int(i) for i in f.anchor_ids],
         "weights": {int(i): w.tolist() for i, w in f.weights.items()},
         "eig_A": [[float(z.real), float(z.imag)] for z in eig],
         "spectral_radius": spectral_radius(f, s.gains.g1, s.gains.g2, s.time.dt, eig),
@@ -97,7 +98,8 @@ def check_report(setup: Setup) -> dict[str, Any]:
         "localization_pairs": int(pairs.shape[0]),
         # followers whose every measurement chain to a leader has a pair a third agent may block
         # (none when there are no pairs: then there is no chain to block)
-        "without_clear_chain": [int(i) for i in f.ids[~anchored] if i not in set(leaders)] if pairs.size else [],
+        "without_clear_chain": [int(i) for i in f.ids[~anchored] if i not in set(f.ids[f.gps_index].tolist())]
+        if pairs.size else [],
         # the steady per-axis spread of each follower's deviation from r_HT under process noise alone (the true
         # state), which no travel time removes; and the rough localization model by hop depth beside it
         "predicted_tracking_std_m": floor["tracking_std_m"],
@@ -111,7 +113,9 @@ def describe_check(report: dict[str, Any]) -> str:
     c, w = report["certificate"], report["containment_worst"]
     return "\n".join(
         [
-            f"{report['scenario']}: {report['agents']} agents, leaders {report['leaders']}: valid",
+            f"{report['scenario']}: {report['agents']} agents, leaders {report['leaders']}"
+            + (f", {len(report['anchors'])} anchors ({_list(report['anchors'])})" if report.get("anchors") else "")
+            + ": valid",
             f"  follower loop spectral radius at dt: {report['spectral_radius']:.4f} (< 1 is stable)",
             f"  lambda_min(U_D) over the {report['leader_trajectory']} plan: {report['lambda_min_UD']:.4f}",
             f"  a-priori certificate (bounds from the plan, not measured), provided every agent stays within "

@@ -65,10 +65,10 @@ SHOWN = 10  # followers named in a warning
 
 def loop_matrix_sparse(formation: Formation) -> sparse.csr_array:
     """(N, N) ``M``: rows in id order; a follower's row of ``W`` (its in-neighbours' weights and -1 on
-    itself), a leader's row -1 on its own column (its tracking law)."""
+    itself), a leader's or an anchor's row -1 on its own column (the leaders' tracking law)."""
     N = formation.n_agents
     W = formation.W_sparse.tocoo()
-    lead = formation.leader_index
+    lead = formation.gps_index
     rows = np.concatenate([formation.follower_index[W.row], lead])
     cols = np.concatenate([W.col, lead])
     vals = np.concatenate([W.data, -np.ones(lead.size)])
@@ -144,11 +144,12 @@ def position_variance(
 
 def localization_depth(setup: Setup) -> NDArray[np.float64]:
     """(N,) hops from a leader along the localization graph (observer learns from target; both ways when
-    the scenario's estimator corrects the target); 0 for the leaders, inf where no chain reaches."""
+    the scenario's estimator corrects the target); 0 for the leaders and anchors (GPS), inf where no chain
+    reaches."""
     f, s = setup.formation, setup.scenario
     pairs = localization_pairs(setup)
     depth = np.full(f.n_agents, np.inf)
-    depth[f.leader_index] = 0.0
+    depth[f.gps_index] = 0.0
     if not pairs.size:
         return depth
     both = registry.get(s.estimator.kind).capabilities(s.estimator.motion_model).corrects_target

@@ -59,7 +59,7 @@ from control.safety import min_separation
 from estimator.consistency import average_bounds
 from estimator.models import wrap_angle
 from sim.core.atomic import atomic_write
-from sim.core.colors import agent_colors
+from sim.core.colors import ANCHOR, agent_colors
 from sim.runs import RunFolderError
 from sim.runs.episode import EpisodeRun, defined_nees
 from sim.runs.folder import clean_stale, swap_in
@@ -221,9 +221,20 @@ def figure_paths(run: EpisodeRun) -> Figure:
     ]
     if eps is not None:
         styles.append(Line2D([], [], marker="o", linestyle="", color="0.5", alpha=0.5, label="ε-disk at the end"))
+    _mark_anchors(ax, run, styles)
     _zoom_inset(ax, run)
     _agent_legend(fig, run, np.arange(run.ids.size), styles)
     return fig
+
+
+def _mark_anchors(ax: Axes, run: EpisodeRun, styles: list[Line2D]) -> None:
+    """The anchors (GPS and the plan) in their own colour: a diamond at each one's end, one legend entry."""
+    M = np.flatnonzero(run.roles == "anchor")
+    if not M.size:
+        return
+    rgb = tuple(c / 255.0 for c in ANCHOR)
+    ax.scatter(run.r[-1, M, 0], run.r[-1, M, 1], marker="D", s=22, color=rgb, zorder=6)
+    styles.append(Line2D([], [], marker="D", linestyle="", color=rgb, label=f"anchors ({M.size})"))
 
 
 def _figure_paths_many(run: EpisodeRun) -> Figure:
@@ -277,6 +288,7 @@ def _figure_paths_many(run: EpisodeRun) -> Figure:
     ]
     if eps is not None:
         styles.append(Line2D([], [], marker="o", linestyle="", color=BACKGROUND, label="ε-disks at the end"))
+    _mark_anchors(ax, run, styles)
     _zoom_inset(ax, run)
     fig.legend(handles=styles, loc="outside right center", fontsize=8, frameon=False)
     return fig

@@ -65,7 +65,7 @@ from estimator import registry
 from estimator.consistency import average_bounds, nees
 from sim.compose import Setup, localization_pairs
 from sim.core.atomic import atomic_path
-from sim.core.colors import LEADER, agent_colors
+from sim.core.colors import ANCHOR, LEADER, agent_colors
 from sim.episode import EpisodeResult
 from sim.scenario.config import ELLIPSE_SCALE as _ELLIPSE_SCALE
 from sim.sensors.range_azimuth import segment_blocked
@@ -361,7 +361,8 @@ def _with_alpha(colors: NDArray[np.uint8], alpha: int) -> NDArray[np.uint8]:
 def log_agents(rec: rr.RecordingStream, ctx: Context) -> None:
     """``world/agents/true`` (ε-disks in each agent's colour, labelled by id; the labels shown up to
     :data:`BATCH_AGENTS` agents, on hover above), ``world/agents/leaders`` (a red halo under each leader, the
-    role colour of the MuJoCo scene and of the leading triangle) and ``world/agents/estimated`` (each agent's
+    role colour of the MuJoCo scene and of the leading triangle), ``world/agents/anchors`` (a violet halo under
+    each anchor, when there are any) and ``world/agents/estimated`` (each agent's
     colour): one point cloud each, at the map steps."""
     res, N, steps = ctx.result, ctx.ids.size, ctx.sampling.map_steps
     S, columns = steps.size, ctx.columns(steps)
@@ -381,6 +382,15 @@ def log_agents(rec: rr.RecordingStream, ctx: Context) -> None:
         columns,
         rr.Points2D.columns(positions=res.r[steps][:, L].reshape(-1, 2)).partition([L.size] * S),
     )
+    M = ctx.setup.formation.anchor_index  # anchors (GPS and the plan): a halo of their own colour
+    if M.size:
+        rec.log("world/agents/anchors",
+                rr.Points2D.from_fields(radii=1.2 * eps, colors=(*ANCHOR, 230), draw_order=5.0), static=True)
+        rec.send_columns(
+            "world/agents/anchors",
+            columns,
+            rr.Points2D.columns(positions=res.r[steps][:, M].reshape(-1, 2)).partition([M.size] * S),
+        )  # fmt: skip
     rec.send_columns(
         "world/agents/true", columns, rr.Points2D.columns(positions=res.r[steps].reshape(-1, 2)).partition([N] * S)
     )
@@ -700,8 +710,9 @@ def log_faults(rec: rr.RecordingStream, ctx: Context) -> None:
     dt = scenario.time.dt
     lines: list[tuple[float, str, str]] = []
     for o in scenario.faults.gps_outages:
-        lines.append((o.start_s, "WARN", f"GPS outage of leader {o.agent} begins (until {o.end_s:g} s)"))
-        lines.append((o.end_s, "INFO", f"GPS outage of leader {o.agent} ends"))
+        who = "anchor" if o.agent in set(ctx.setup.scenario.anchor_ids.tolist()) else "leader"
+        lines.append((o.start_s, "WARN", f"GPS outage of {who} {o.agent} begins (until {o.end_s:g} s)"))
+        lines.append((o.end_s, "INFO", f"GPS outage of {who} {o.agent} ends"))
     failed_from: dict[int, int] = {}
     for e in faults.get("events", []):
         if e["kind"] == "failure":
@@ -734,9 +745,11 @@ def log_faults(rec: rr.RecordingStream, ctx: Context) -> None:
             static=True,
         )  # fmt: skip
     if scenario.faults.gps_outages:
-        L = ctx.setup.formation.leader_index
+        f = ctx.setup.formation
+        L = f.gps_index  # the agents with GPS: the leaders, then the anchors
         sigma = np.sqrt(np.maximum(res.P[:, L, 0, 0], 0.0))
-        style = rr.SeriesLines(names=[f"leader {int(i)} σ [m]" for i in ids[L]], colors=ctx.colors[L])
+        names = [f"{'anchor' if k >= 3 else 'leader'} {int(i)} σ [m]" for k, i in enumerate(ids[L])]
+        style = rr.SeriesLines(names=names, colors=ctx.colors[L])
         log_series(rec, ctx.index, "plots/faults/leader_position_std", sigma, style)
 
 
