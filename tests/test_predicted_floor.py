@@ -38,7 +38,7 @@ def dense_lyapunov(setup: Setup) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     N = f.n_agents
     M = np.zeros((N, N))
     M[f.follower_index] = f.W  # u_F = W (g1 v + g2 r)
-    M[f.leader_index, f.leader_index] = -1.0  # u_L = g1 (v_HT - v) + g2 (r_HT - r)
+    M[f.gps_index, f.gps_index] = -1.0  # leaders and anchors: u = g1 (v_HT - v) + g2 (r_HT - r)
     eye = np.eye(N)
     phi = np.block([[eye, dt * eye], [dt * g2 * M, eye + dt * g1 * M]])
     Q = np.zeros((2 * N, 2 * N))
@@ -53,10 +53,20 @@ def generated(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.fixture(scope="module")
+def generated_anchors(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("floor") / "g60a.toml"
+    assert main(["generate", "--followers", "60", "--anchors", "4", "--seed", "0", str(path)]) == 0
+    return path
+
+
 @pytest.mark.parametrize("chunk", [256, 4])  # one chunk, and several (the O(N)-memory path)
-@pytest.mark.parametrize("which", ["paper10", "generated30"])
-def test_matches_the_dense_lyapunov_equation(which, chunk, generated) -> None:
-    setup = Setup.from_scenario(load_scenario(PAPER10 if which == "paper10" else generated))
+@pytest.mark.parametrize("which", ["paper10", "generated30", "generated60_anchors"])
+def test_matches_the_dense_lyapunov_equation(which, chunk, generated, generated_anchors) -> None:
+    path = {"paper10": PAPER10, "generated30": generated, "generated60_anchors": generated_anchors}[which]
+    setup = Setup.from_scenario(load_scenario(path))
+    if which == "generated60_anchors":
+        assert setup.formation.anchor_index.size == 4
     P, _, F = dense_lyapunov(setup)
     want = np.sqrt(np.diag(P)[F])
     floor = predicted_floor(setup, rtol=1e-14, chunk=chunk)
@@ -66,6 +76,16 @@ def test_matches_the_dense_lyapunov_equation(which, chunk, generated) -> None:
     assert floor["worst_3sigma_m"] == pytest.approx(3 * want.max(), rel=1e-9)
     # the default accuracy (rtol 1e-6 on the variance) is far inside what any use of it needs
     np.testing.assert_allclose(list(predicted_floor(setup)["tracking_std_m"].values()), want, rtol=1e-5)
+
+
+def test_anchors_lower_the_floor(tmp_path) -> None:
+    """Anchors are local leaders: the same 60 followers with 8 of them anchors have a lower worst spread."""
+    worst = []
+    for k in (0, 8):
+        path = tmp_path / f"a{k}.toml"
+        assert main(["generate", "--followers", "60", "--anchors", str(k), "--seed", "0", str(path)]) == 0
+        worst.append(predicted_floor(Setup.from_scenario(load_scenario(path)))["worst_3sigma_m"])
+    assert worst[1] < 0.8 * worst[0]
 
 
 def test_scales_with_the_noise_and_vanishes_without_it() -> None:
