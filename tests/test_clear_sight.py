@@ -146,7 +146,9 @@ def test_chains_of_clear_sight_keep_one_measured_neighbour_per_follower_localise
 
 def test_the_rule_only_adds_measurements_and_says_how_many(monkeypatch):
     data = generate(OCCLUDED_30)
-    monkeypatch.setattr("sim.scenario.generate.clear_sight_chains", lambda p, f, rows, s, both=False, sources=None: (rows, 0, f[:0]))
+    monkeypatch.setattr(
+        "sim.scenario.generate.clear_sight_chains", lambda p, f, rows, s, both=False, sources=None: (rows, 0, f[:0])
+    )
     plain = generate(OCCLUDED_30)
     pairs = [(a["id"], j) for a in data["agents"][3:] for j in a["measures"]]
     plain_pairs = [(a["id"], j) for a in plain["agents"][3:] for j in a["measures"]]
