@@ -77,7 +77,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         lattice = Path(tmp) / "g300.toml"
         subprocess.run([sys.executable, "-m", "sim.cli", "generate", str(lattice), "--followers", "300",
-                        "--estimator", "decentralized"], cwd=ROOT, check=True, capture_output=True)  # fmt: skip
+                        "--estimator", "decentralized", "--anchors", "0", "--force"],
+                       cwd=ROOT, check=True, capture_output=True)  # fmt: skip
         compare("300-follower lattice, decentralized", lattice, None, LATTICE, max(1, args.repeat // 2))
 
 

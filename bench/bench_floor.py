@@ -93,6 +93,7 @@ def main() -> None:
         for n in args.sizes:
             path = Path(tmp) / f"g{n}.toml"
             subprocess.run([sys.executable, "-m", "sim.cli", "generate", "--followers", str(n), "--seed", "0",
+                            "--anchors", "0", "--force",
                             str(path)], cwd=ROOT, check=True, capture_output=True)  # fmt: skip
             case(f"generated {n}", path, args.seeds)
 

@@ -48,7 +48,8 @@ def main() -> None:
         for n in args.sizes:
             path = Path(tmp) / f"f{n}.toml"
             subprocess.run([sys.executable, "-m", "sim.cli", "generate", str(path), "--followers", str(n),
-                            "--sensing-range", str(args.sensing_range)], cwd=ROOT, check=True,
+                            "--sensing-range", str(args.sensing_range), "--anchors", "0", "--force"],
+                           cwd=ROOT, check=True,
                            stdout=subprocess.DEVNULL)  # fmt: skip
             rows = [episode(path, default), episode(path, n + 3)]
             for row in rows:

@@ -167,8 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--shift", type=float, nargs=2, metavar=("X", "Y"), help="final centroid shift [m] (default: scaled paper10's)"
     )
     p.add_argument(
-        "--travel-time", type=float, metavar="T", help="travel time [s] (default: paper10's, scaled with the size)"
-    )
+        "--travel-time", type=float, metavar="T",
+        help="travel time [s] (default: the shortest the safe-defaults rule predicts safe; MuJoCo: paper10's, "
+        "scaled with the size)",
+    )  # fmt: skip
     graph = p.add_mutually_exclusive_group()
     graph.add_argument(
         "--sensing-range", type=float, metavar="R", help="each follower measures every agent within R [m]"
@@ -186,11 +188,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delta", type=float, metavar="D", help="deviation bound δ [m] (default paper10's 0.5)")
     p.add_argument("--epsilon", type=float, metavar="E", help="agent radius ε [m] (default paper10's 0.5)")
     p.add_argument(
-        "--anchors", type=int, default=0, metavar="K",
+        "--anchors", type=int, metavar="K",
         help="make K followers anchors (GPS and the plan), placed by farthest-first traversal on Delaunay hops "
-        "from the leaders (a greedy k-centre) to lower the graphs' largest hop depth (default 0)",
+        "from the leaders (a greedy k-centre) to lower the graphs' largest hop depth (default: the fewest the "
+        "safe-defaults rule predicts safe; MuJoCo: 0)",
     )  # fmt: skip
-    p.add_argument("--force", action="store_true", help="overwrite OUT.toml if cdcl generate wrote it")
+    p.add_argument(
+        "--force", action="store_true",
+        help="overwrite OUT.toml if cdcl generate wrote it; write it even when predicted unsafe",
+    )  # fmt: skip
 
     p = sub.add_parser("render", help="render a still of a scenario's MuJoCo scene at a time of its run (PNG)")
     p.add_argument("scenario", type=Path)
@@ -493,10 +499,22 @@ def cmd_generate(args: argparse.Namespace) -> int:
         plant=args.plant,
         estimator=args.estimator, delta=args.delta, epsilon=args.epsilon, anchors=args.anchors,
     )  # fmt: skip
-    data = write_generated(args.out, options)
+    from sim.studies.defaults import Unsafe, choose
+
+    say = (lambda line: print(f"  {line}", file=sys.stderr, flush=True)) if sys.stderr.isatty() else None
+    try:
+        choice = choose(options, notify=say)
+    except Unsafe as err:
+        if not args.force:
+            raise BadInput(f"cdcl generate: {err}; nothing written (--force writes it anyway)") from None
+        print(f"warning: cdcl generate: {err}; written anyway (--force)", file=sys.stderr)
+        choice = err.choice
+    options = choice.options
+    data = write_generated(args.out, options, note=choice.summary())
     edges = sum(len(a.get("measures", [])) for a in data["agents"])
     print(f"{data['name']}: wrote {args.out} ({len(data['agents'])} agents, {edges} localization pairs, "
           f"travel time {data['time']['travel_time']:g} s); check it with: cdcl check {args.out}")  # fmt: skip
+    print(f"  {choice.summary()}")
     if options.anchors:
         import dataclasses
 

@@ -233,9 +233,11 @@ def test_the_delaunay_link_is_weighed_in_chunks_of_bounded_memory(monkeypatch):
 @pytest.mark.slow
 def test_generate_writes_the_advertised_maximum_within_two_gigabytes(tmp_path):
     """100,000 followers (the maximum of --followers) in a process limited to 2 GB of address space: about
-    360 MB resident and 2 minutes on a loaded 2-core machine; all at once the link took over 6 GB."""
+    360 MB resident and 2 minutes on a loaded 2-core machine; all at once the link took over 6 GB. Above
+    20,000 followers the safe-defaults rule does not run (sim/studies/defaults.py): the choices are given."""
     out = tmp_path / "g.toml"
-    p = cli_process(["generate", str(out), "--followers", "100000"], timeout=1200, gigabytes=2.0)
+    p = cli_process(["generate", str(out), "--followers", "100000", "--anchors", "0", "--travel-time", "900"],
+                    timeout=1200, gigabytes=2.0)  # fmt: skip
     assert p.returncode == 0, p.stderr
     assert "(100003 agents," in p.stdout and out.stat().st_size > 10**7
 

@@ -19,6 +19,7 @@ from scipy.spatial import Delaunay
 from sim.cli import main
 from sim.scenario import ScenarioError
 from sim.scenario.generate import JITTER, GenerateOptions, generate, write_generated
+from sim.studies.defaults import choose
 from tests.conftest import ROOT
 
 
@@ -333,7 +334,9 @@ def test_the_cli_writes_a_toward_leaders_graph_check_accepts(tmp_path):
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     data = tomllib.loads(out.read_text())
-    assert data == generate(GenerateOptions(followers=40, sensing_range=6.0, toward_leaders=2, seed=3))
+    # what the CLI writes is generate() of the request with the safe-defaults rule's anchors and travel time
+    chosen = choose(GenerateOptions(followers=40, sensing_range=6.0, toward_leaders=2, seed=3)).options
+    assert data == generate(chosen)
     assert "the 2 agents within 6 m fewest hops from the leaders" in data["description"]
     check = subprocess.run([sys.executable, "-m", "sim.cli", "check", str(out)], cwd=ROOT, capture_output=True,
                            text=True)  # fmt: skip

@@ -83,7 +83,7 @@ def test_anchors_lower_the_floor(tmp_path) -> None:
     worst = []
     for k in (0, 8):
         path = tmp_path / f"a{k}.toml"
-        assert main(["generate", "--followers", "60", "--anchors", str(k), "--seed", "0", str(path)]) == 0
+        assert main(["generate", "--followers", "60", "--anchors", str(k), "--seed", "0", "--force", str(path)]) == 0
         worst.append(predicted_floor(Setup.from_scenario(load_scenario(path)))["worst_3sigma_m"])
     assert worst[1] < 0.8 * worst[0]
 
@@ -148,8 +148,8 @@ def test_agrees_with_a_monte_carlo_of_the_real_loop_on_paper10() -> None:
 
 @pytest.mark.slow
 def test_agrees_with_a_monte_carlo_of_the_real_loop_on_100_followers(tmp_path) -> None:
-    path = tmp_path / "g100.toml"
-    assert main(["generate", "--followers", "100", "--seed", "0", str(path)]) == 0
+    path = tmp_path / "g100.toml"  # no anchors: 5 hops deep, as bench/bench_floor.py measures it
+    assert main(["generate", "--followers", "100", "--seed", "0", "--anchors", "0", "--force", str(path)]) == 0
     # ρ = 0.987: burn-in 40 s (ρ^(2k) < 1e-4); 8 runs of 2,100 steps
     check_against_monte_carlo(Setup.from_scenario(load_scenario(path)), list(range(8)), 235.0, 40.0)
 
@@ -169,7 +169,8 @@ def test_check_reports_the_floor(capsys) -> None:
 def test_check_warns_on_a_formation_too_deep_for_its_delta(tmp_path, capsys) -> None:
     path = tmp_path / "deep.toml"
     # 100 followers, 5 in-neighbour hops deep: a predicted 3σ of 0.23 m, over δ = 0.15 m for many followers
-    assert main(["generate", "--followers", "100", "--seed", "0", "--delta", "0.15", str(path)]) == 0
+    assert main(["generate", "--followers", "100", "--seed", "0", "--delta", "0.15", "--anchors", "0",
+                 "--force", str(path)]) == 0
     capsys.readouterr()
     report = check_report(Setup.from_scenario(load_scenario(path)))
     over = report["predicted_floor"]["over_delta"]

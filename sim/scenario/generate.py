@@ -114,7 +114,7 @@ class GenerateOptions:
     estimator: str = registry.first_of_family("per_agent")  # a per-agent filter scales to thousands
     delta: float | None = None
     epsilon: float | None = None
-    anchors: int = 0
+    anchors: int | None = None  # None: none here; cdcl generate's rule chooses (sim/studies/defaults.py)
 
     def checked(self) -> GenerateOptions:
         def need(ok: bool, flag: str, expected: str, got: Any) -> None:
@@ -122,7 +122,7 @@ class GenerateOptions:
                 raise ScenarioError(f"--{flag}: expected {expected}, got {got!r}")
 
         need(1 <= self.followers <= MAX_FOLLOWERS, "followers", f"an integer in [1, {MAX_FOLLOWERS}]", self.followers)
-        need(isinstance(self.anchors, int) and 0 <= self.anchors < self.followers, "anchors",
+        need(self.anchors is None or (isinstance(self.anchors, int) and 0 <= self.anchors < self.followers), "anchors",
              f"an integer in [0, {self.followers - 1}] (at least one follower stays a follower)",
              self.anchors)  # fmt: skip
         need(self.layout in LAYOUTS, "layout", " or ".join(LAYOUTS), self.layout)
@@ -239,6 +239,19 @@ def delaunay_hops(points: NDArray[np.float64], sources: NDArray[np.int64]) -> ND
 def choose_anchors(points: NDArray[np.float64], followers: NDArray[np.int64], k: int) -> NDArray[np.int64]:
     """Rows of ``k`` anchors among ``followers``: farthest-first traversal on Delaunay hops from the leaders
     (rows 0..2) and the anchors chosen before (module docstring, "Anchors"), in the order chosen."""
+    return anchor_ladder(points, followers, limit=k)[0]
+
+
+def anchor_ladder(
+    points: NDArray[np.float64], followers: NDArray[np.int64], *, limit: int, until_depth: int = 0
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """The farthest-first traversal of :func:`choose_anchors` and the largest Delaunay hop depth it leaves.
+
+    Returns ``(order, depth)``: ``order[:k]`` are the rows :func:`choose_anchors` gives for ``k``, and
+    ``depth[k]`` is the largest hop distance of a follower from the leaders and ``order[:k]`` (the k-centre
+    radius), for ``k`` from 0 up to ``len(order)``. The traversal stops after ``limit`` picks or once that
+    depth is at most ``until_depth``, whichever comes first.
+    """
     from scipy.spatial import Delaunay
 
     n = points.shape[0]
@@ -249,14 +262,16 @@ def choose_anchors(points: NDArray[np.float64], followers: NDArray[np.int64], k:
     free = np.zeros(n, dtype=bool)
     free[followers] = True
     chosen: list[int] = []
-    for _ in range(k):
+    depth = [int(hops[followers].max()) if followers.size else 0]
+    while len(chosen) < limit and depth[-1] > until_depth:
         cand = np.flatnonzero(free)
         best = int(cand[np.lexsort((cand, -metres[cand], -hops[cand]))[0]])
         chosen.append(best)
         free[best] = False
         hops = np.minimum(hops, hops_from_leaders(n, np.array([best]), src, indices))
         metres = np.minimum(metres, np.linalg.norm(points - points[best], axis=1))
-    return np.array(chosen, dtype=np.int64)
+        depth.append(int(hops[followers].max()))
+    return np.array(chosen, dtype=np.int64), np.array(depth, dtype=np.int64)
 
 
 def hop_depth(
@@ -390,22 +405,52 @@ def clear_sight_chains(
 
 
 # --- the file ------------------------------------------------------------------------------------------------
-def generate(options: GenerateOptions) -> dict[str, Any]:
-    """The scenario as TOML data (a dict ready for ``tomli_w``), deterministic in ``options``."""
-    options = options.checked()
-    template = tomllib.loads((SCENARIOS / TEMPLATES[options.plant]).read_text(encoding="utf-8"))
+def template_for(plant: str) -> dict[str, Any]:
+    """The TOML data of the template scenario of ``plant`` (``TEMPLATES``)."""
+    return tomllib.loads((SCENARIOS / TEMPLATES[plant]).read_text(encoding="utf-8"))
+
+
+def _safety(options: GenerateOptions, template: dict[str, Any]) -> dict[str, Any]:
     safety = {**template["safety"]}
     if options.delta is not None:
         safety["delta"] = float(options.delta)
     if options.epsilon is not None:
         safety["epsilon"] = float(options.epsilon)
-    eps = float(safety["epsilon"])
-    margin = max(0.5 * options.spacing, 2.0 * eps)
+    return safety
+
+
+def layout_points(options: GenerateOptions) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+    """(N, 2) reference positions in row order (the three leaders first) and the followers' rows, before any
+    becomes an anchor: the layout :func:`generate` writes for ``options``."""
+    safety = _safety(options, template_for(options.plant))
+    margin = max(0.5 * options.spacing, 2.0 * float(safety["epsilon"]))
     triangle, followers = place_followers(options, margin)
     points = np.vstack([triangle, followers])
+    return points, np.arange(3, points.shape[0])
+
+
+def default_travel_time(options: GenerateOptions, points: NDArray[np.float64] | None = None) -> float:
+    """The template's travel time scaled with the leading triangle's side (never below the template's):
+    where ``sim/studies/defaults.py`` starts its search, and the MuJoCo plant's default. ``points``: the
+    layout, when the caller has it (:func:`layout_points`)."""
+    if points is None:
+        points, _ = layout_points(options)
+    template = template_for(options.plant)
+    return round(float(template["time"]["travel_time"]) * max(1.0, float(points[1, 0]) / PAPER_SIDE), 3)
+
+
+def generate(options: GenerateOptions) -> dict[str, Any]:
+    """The scenario as TOML data (a dict ready for ``tomli_w``), deterministic in ``options``; ``anchors`` None
+    is none, ``travel_time`` None the template's scaled with the size (:func:`default_travel_time`; the rule
+    of ``sim/studies/defaults.py`` chooses both for ``cdcl generate``)."""
+    options = options.checked()
+    template = template_for(options.plant)
+    safety = _safety(options, template)
+    eps = float(safety["epsilon"])
+    points, rows_f = layout_points(options)
+    triangle = points[:3]
     n_agents = points.shape[0]
     ids = np.arange(1, n_agents + 1)
-    rows_f = np.arange(3, n_agents)
     sources, depth, anchor_rows = None, None, np.empty(0, dtype=np.int64)
     if options.anchors:  # module docstring, "Anchors"
         anchor_rows = np.sort(choose_anchors(points, rows_f, options.anchors))
@@ -426,10 +471,8 @@ def generate(options: GenerateOptions) -> dict[str, Any]:
     shift = np.asarray(options.shift if options.shift is not None else np.multiply(PAPER_SHIFT, side / PAPER_SIDE))
     final = centre + shift + (triangle - centre) @ Q.T
     time = dict(template["time"])
-    if options.travel_time is not None:
-        time["travel_time"] = float(options.travel_time)
-    else:
-        time["travel_time"] = round(float(template["time"]["travel_time"]) * max(1.0, side / PAPER_SIDE), 3)
+    time["travel_time"] = float(options.travel_time) if options.travel_time is not None else (
+        default_travel_time(options, points))  # fmt: skip
     plan = make_plan(template["leaders"]["trajectory"], triangle, final, time["travel_time"])
     sight = (eps + 2.0 * float(safety["delta"])) * plan_shrink(plan) + SIGHT_SLACK
     both_ways = registry.get(options.estimator).capabilities().corrects_target
@@ -488,8 +531,9 @@ def is_generated(path: str | Path) -> bool:
         return False
 
 
-def write_generated(path: str | Path, options: GenerateOptions) -> dict[str, Any]:
-    """Write the generated scenario to ``path`` (TOML, atomically, with a comment header); returns its data."""
+def write_generated(path: str | Path, options: GenerateOptions, note: str | None = None) -> dict[str, Any]:
+    """Write the generated scenario to ``path`` (TOML, atomically, with a comment header, ``note`` one more
+    line of it: what the safe-defaults rule chose); returns its data."""
     import tomli_w
 
     from sim.core.atomic import atomic_write
@@ -499,7 +543,7 @@ def write_generated(path: str | Path, options: GenerateOptions) -> dict[str, Any
     header = (
         f"{GENERATED_HEADER} ({given}).\n"
         "# Edit freely: `cdcl check` validates the result. Keys: DESIGN.md section 5; how it is laid out:\n"
-        "# sim/scenario/generate.py.\n\n"
+        "# sim/scenario/generate.py.\n" + (f"# {note}\n" if note else "") + "\n"
     )
     text = header + tomli_w.dumps(data)
     atomic_write(path, lambda f: f.write(text.encode("utf-8")))

@@ -36,7 +36,9 @@ from sim.scenario.rules import CROSS_CHECKS, check_faults, check_follower_loop, 
 __all__ = ["load_scenario", "parse_scenario"]
 
 
-def _parse(data: Any, source: str, path: Path | None, label: str = "<scenario>") -> Scenario:
+def _parse(
+    data: Any, source: str, path: Path | None, label: str = "<scenario>", loop_check: bool = True
+) -> Scenario:
     if not isinstance(data, Mapping):
         raise ScenarioError.at(source, "", f"expected a table at the top level, got {describe(data)}")
     for k in data:
@@ -52,7 +54,8 @@ def _parse(data: Any, source: str, path: Path | None, label: str = "<scenario>")
     check_localization(agents, sections, source)
     check_plant_size(agents, sections, source)
     check_faults(data, agents, sections, source)
-    check_follower_loop(agents, sections, source)
+    if loop_check:
+        check_follower_loop(agents, sections, source)
     return Scenario(
         path=path,
         name=top["name"],
@@ -63,7 +66,9 @@ def _parse(data: Any, source: str, path: Path | None, label: str = "<scenario>")
     )
 
 
-def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>", *, path: Path | None = None) -> Scenario:
+def parse_scenario(
+    data: Mapping[str, Any], source: str = "<scenario>", *, path: Path | None = None, loop_check: bool = True
+) -> Scenario:
     """Validate scenario data (as ``tomllib`` returns it) and build a :class:`Scenario`.
 
     Parameters
@@ -74,6 +79,10 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>", *, path:
         Name that starts error messages, usually the file name; kept as ``Scenario.label``.
     path : Path, optional
         The file the data came from, kept as ``Scenario.path`` (``Scenario.replace`` passes it on).
+    loop_check : bool
+        False skips the follower loop's spectral-radius rule (``rules.check_follower_loop``, a dense
+        eigen-decomposition of A): for a caller that evaluates the loop itself, as ``sim/studies/defaults.py``
+        does through the predicted floor (an unstable loop has no steady spread there).
 
     Returns
     -------
@@ -84,7 +93,7 @@ def parse_scenario(data: Mapping[str, Any], source: str = "<scenario>", *, path:
     ScenarioError
         On the first violation of the contract, naming ``source`` and the key.
     """
-    return _parse(data, source, path, source)
+    return _parse(data, source, path, source, loop_check)
 
 
 def revise(scenario: Scenario, **changes: Any) -> Scenario:
