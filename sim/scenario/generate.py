@@ -268,10 +268,28 @@ def anchor_ladder(
         best = int(cand[np.lexsort((cand, -metres[cand], -hops[cand]))[0]])
         chosen.append(best)
         free[best] = False
-        hops = np.minimum(hops, hops_from_leaders(n, np.array([best]), src, indices))
+        _lower_hops(hops, best, indptr, indices)
         metres = np.minimum(metres, np.linalg.norm(points - points[best], axis=1))
         depth.append(int(hops[followers].max()))
     return np.array(chosen, dtype=np.int64), np.array(depth, dtype=np.int64)
+
+
+def _lower_hops(hops: NDArray[np.float64], source: int, indptr: NDArray[np.int64], indices: NDArray[np.int64]) -> None:
+    """``hops = min(hops, BFS hops from source)`` in place, visiting only the rows it lowers.
+
+    Exact: if a row's hops drop, so do those of every row on a shortest path to it from ``source`` (the
+    old hops are distances to a set of sources, so they change by at most one per edge), so a breadth-first
+    expansion through the lowered rows alone reaches it. A pick then costs its neighbourhood, not the graph.
+    """
+    hops[source] = 0.0
+    frontier, level = np.array([source]), 0
+    while frontier.size:
+        level += 1
+        starts, counts = indptr[frontier], indptr[frontier + 1] - indptr[frontier]
+        offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+        nb = indices[np.repeat(starts, counts) + offsets]
+        frontier = np.unique(nb[hops[nb] > level])
+        hops[frontier] = level
 
 
 def hop_depth(
