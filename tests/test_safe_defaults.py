@@ -193,3 +193,20 @@ def test_above_the_rules_size_the_choices_must_be_given(tmp_path, capsys, monkey
                    "minutes at 10,000); give --anchors and --travel-time") and not out.exists()  # fmt: skip
     assert main(["generate", str(out), "--followers", "60", "--anchors", "3", "--travel-time", "40"]) == 0
     assert "safe defaults not applied (above 50 followers): 3 anchors, travel time 40 s" in out.read_text()
+
+
+def test_check_reports_the_lag_the_margin_and_the_hop_depths(tmp_path, capsys):
+    path = tmp_path / "g.toml"
+    assert main(["generate", str(path), "--followers", "60", "--seed", "1"]) == 0
+    header = path.read_text().splitlines()[3]
+    capsys.readouterr()
+    assert main(["check", str(path), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    setup = Setup.from_scenario(load_scenario(path))
+    assert report["predicted_lag"]["max_m"] == predicted_lag(setup).max_m
+    # what generate predicted and wrote in the header is what check predicts of the file
+    assert f"= {report['predicted_lag_plus_margin_m']:.3f} m <= delta" in header
+    # the depths as generate counts them from the TOML data (sim.scenario.generate.graph_depths)
+    from sim.scenario.generate import graph_depths
+
+    assert report["hop_depth"] == graph_depths(tomllib.loads(path.read_text()))

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from control.geometry import sight_clearance
-from control.graphs import chained_to_leaders
+from control.graphs import chained_to_leaders, in_neighbor_depth
 from control.laws import spectral_radius
 from control.safety import SIDES, certificate
 from estimator import registry
@@ -20,7 +20,9 @@ from sim.compose import Setup, localization_pairs
 from sim.compose.run import RUN_LIMITS, run_limit
 from sim.core.blocking import interruptible
 from sim.scenario import ScenarioError
+from sim.studies.defaults import NOISE_FACTOR
 from sim.studies.floor import GROWTH_PER_HOP, floor_warning, predicted_floor
+from sim.studies.lag import predicted_lag
 
 PLAN_SAMPLES = 1001  # times over [0, T] at which Q(t) and the certificate are evaluated
 
@@ -69,6 +71,11 @@ def check_report(setup: Setup) -> dict[str, Any]:
     both = registry.get(s.estimator.kind).capabilities(s.estimator.motion_model).corrects_target
     anchored = chained_to_leaders(f.n_agents, lead_rows, pairs[clear, 0], pairs[clear, 1], both)
     floor = predicted_floor(setup)  # the noise floor (sim/studies/floor.py): seconds at 1,000 followers
+    lag = predicted_lag(setup)  # the noise-free lag at the file's travel time (sim/studies/lag.py): O(N) a step
+    combined = floor["combined_worst_3sigma_m"]
+    margin = None if combined is None else NOISE_FACTOR * combined
+    in_depth = in_neighbor_depth(f.n_agents, f.gps_index, f.follower_index, f._neighbor_rows)[f.follower_index]
+    loc_depth = [d for d in floor["localization_depth"].values()]
     return {
         "scenario": s.name,
         "agents": f.n_agents,
@@ -105,6 +112,14 @@ def check_report(setup: Setup) -> dict[str, Any]:
         "predicted_tracking_std_m": floor["tracking_std_m"],
         "predicted_worst_3sigma_m": floor["worst_3sigma_m"],
         "predicted_floor": {k: v for k, v in floor.items() if k not in ("tracking_std_m", "worst_3sigma_m")},
+        # the safe-defaults rule's prediction (sim/studies/defaults.py) of this file: the noise-free lag at its
+        # travel time plus the noise margin; the largest hop depths from the agents with GPS (None: unreached)
+        "predicted_lag": {"max_m": lag.max_m, "agent": lag.agent, "time_s": lag.time_s},
+        "predicted_lag_plus_margin_m": None if margin is None else lag.max_m + margin,
+        "hop_depth": {
+            "in_neighbor": None if not np.isfinite(in_depth).all() else int(in_depth.max(initial=0)),
+            "localization": None if None in loc_depth else max(loc_depth, default=0),
+        },
     }
 
 
@@ -128,12 +143,15 @@ def describe_check(report: dict[str, Any]) -> str:
                         f"{w['side'][0]}-{w['side'][1]} at t = {w['time_s']:.2f} s"),
             _sight_line(report),
             *_floor_lines(report),
+            _lag_line(report),
         ]
     )
 
 
 def check_warnings(report: dict[str, Any], source: str) -> list[str]:
-    """The warnings ``cdcl check`` prints on stderr: the predicted noise floor over delta."""
+    """The warnings ``cdcl check`` prints on stderr: the predicted noise floor over delta. The lag plus the
+    noise margin is reported, not warned about: the margin is the safe-defaults rule's deliberate
+    overestimate (paper10 is over it and runs safe)."""
     floor = {**report["predicted_floor"], "worst_3sigma_m": report["predicted_worst_3sigma_m"]}
     return [w for w in [floor_warning(floor, source)] if w is not None]
 
@@ -166,6 +184,19 @@ def _floor_lines(report: dict[str, Any]) -> list[str]:
             f"worst 3 sigma {shown}" + (f", over delta for {n_over} follower(s)" if n_over else "")
         )
     return lines
+
+
+def _lag_line(report: dict[str, Any]) -> str:
+    """The safe-defaults rule's prediction of this file (``sim/studies/defaults.py``), worded as one."""
+    lag, total, hops = report["predicted_lag"], report["predicted_lag_plus_margin_m"], report["hop_depth"]
+    depth = ", ".join(f"{k.replace('_', '-')} {'unreached' if v is None else v}" for k, v in hops.items())
+    line = (f"  predicted noise-free lag (point plant, a prediction): {lag['max_m']:.3f} m (agent {lag['agent']} at "
+            f"t = {lag['time_s']:.1f} s); largest hop depth from GPS: {depth}")  # fmt: skip
+    if total is None:
+        return line
+    verdict = "within" if total <= report["delta_m"] else "over"
+    return line + (f"; plus the noise margin ({NOISE_FACTOR:g} x the combined 3 sigma): {total:.3f} m, {verdict} "
+                   f"delta = {report['delta_m']:g} m")  # fmt: skip
 
 
 def _bound_line(condition: str, holds: bool, bound: str, who: str, needs: str) -> str:
