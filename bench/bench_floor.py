@@ -10,7 +10,12 @@ measured / predicted (all followers: sqrt(Σ measured var / Σ predicted var)), 
 follower and of the worst 3σ, the 5-50-95% quantiles of the per-follower ratios, and the standard error of a
 per-follower spread from the seed-to-seed scatter. Target (issue 28): within 25%. Printed, never asserted.
 
-    .venv/bin/python bench/bench_floor.py [--sizes 100 1000] [--seeds 4]
+Then the prediction's time at 1,000 and 10,000 followers with 15% anchors (``--anchors``; issue 28 part 6):
+the exact sum and probing at 1,000 (with probing's largest and median relative error of a follower's std,
+and of the worst 3σ), probing at 10,000 (the default there: ``sim.studies.floor.PROBE_FROM``). ``--timing``
+runs that part alone.
+
+    .venv/bin/python bench/bench_floor.py [--sizes 100 1000] [--seeds 4] [--timing]
 """
 
 from __future__ import annotations
@@ -83,13 +88,46 @@ def case(name: str, path: Path, seeds: int) -> None:
     print(f"{'':<14} Monte Carlo: {seeds} seeds x {n} steps after a burn-in of {k0} steps, {wall_mc:.1f} s")
 
 
+def timing(tmp: Path) -> None:
+    """The prediction's wall and CPU time at 1,000 and 10,000 followers with anchors (module docstring)."""
+    for n in (1000, 10000):
+        path = tmp / f"g{n}a.toml"
+        subprocess.run([sys.executable, "-m", "sim.cli", "generate", "--followers", str(n), "--anchors",
+                        str(n * 15 // 100), "--seed", "0", str(path)],
+                       cwd=ROOT, check=True, capture_output=True)  # fmt: skip
+        setup = Setup.from_scenario(load_scenario(path))
+        runs = {"probing": True} if n > 1000 else {"exact": False, "probing": True}
+        got = {}
+        for name, probing in runs.items():
+            cpu = time.process_time()
+            floor = predicted_floor(setup, probing=probing)
+            cpu = time.process_time() - cpu
+            got[name] = floor
+            print(f"floor {n:>6} followers, {setup.formation.n_agents} agents, {name:<7}: "
+                  f"{floor['wall_time_s']:6.2f} s wall, {cpu:6.2f} s CPU, {floor['steps']} steps, "
+                  f"worst 3σ {floor['worst_3sigma_m']:.4f} m")  # fmt: skip
+        if "exact" in got:
+            exact = np.array(list(got["exact"]["tracking_std_m"].values()))
+            probe = np.array(list(got["probing"]["tracking_std_m"].values()))
+            error = np.abs(probe / exact - 1.0)
+            worst = got["probing"]["worst_3sigma_m"] / got["exact"]["worst_3sigma_m"] - 1.0
+            print(f"{'':<14} probing against exact: largest relative error {error.max():.2e}, median "
+                  f"{np.median(error):.2e}, worst 3σ {worst:+.2e}")  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="*", default=[100, 1000])
     parser.add_argument("--seeds", type=int, default=4)
+    parser.add_argument("--timing", action="store_true", help="only the prediction's time at 1,000 and 10,000")
     args = parser.parse_args()
+    if args.timing:
+        with tempfile.TemporaryDirectory() as tmp:
+            timing(Path(tmp))
+        return
     case("paper10", ROOT / "scenarios" / "paper10.toml", max(args.seeds, 6))
     with tempfile.TemporaryDirectory() as tmp:
+        timing(Path(tmp))
         for n in args.sizes:
             path = Path(tmp) / f"g{n}.toml"
             subprocess.run([sys.executable, "-m", "sim.cli", "generate", "--followers", str(n), "--seed", "0",

@@ -10,8 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import sparse
+from scipy.sparse.linalg import eigs
 
 from control.formation import Formation
+
+SPARSE_FROM_STATES = 8  # loop states (2 per follower) from which ARPACK finds the radius (it needs k < n - 1)
+SPARSE_EIGENVALUES = 6  # eigenvalues of largest magnitude ARPACK converges (more than one: a complex pair)
 
 
 def leader_control(
@@ -120,3 +125,30 @@ def spectral_radius(
     """
     lam = formation.eig_A() if eigenvalues is None else np.asarray(eigenvalues)
     return float(np.max(np.abs(np.linalg.eigvals(loop_matrix(lam, g1, g2, dt)))))
+
+
+def follower_loop_sparse(formation: Formation, g1: float, g2: float, dt: float) -> sparse.csr_array:
+    """:func:`follower_loop_matrix` as a sparse array: O(N) memory (``A`` has four entries a row)."""
+    A = formation.W_sparse[:, formation.follower_index]
+    eye = sparse.eye_array(A.shape[0], format="csr")
+    return sparse.block_array([[eye, dt * eye], [dt * g2 * A, eye + dt * g1 * A]], format="csr")
+
+
+def spectral_radius_sparse(formation: Formation, g1: float, g2: float, dt: float, *, tol: float = 0.0) -> float:
+    """:func:`spectral_radius` without the eigenvalues of ``A``: the largest-magnitude eigenvalues of the
+    sparse loop matrix (ARPACK's implicitly restarted Arnoldi, ``scipy.sparse.linalg.eigs``).
+
+    O(N) memory and, on the generated lattices, well under a second at 10,000 agents, where the dense
+    eigenvalues of ``A`` are O(N³) and gigabytes. ``tol = 0`` asks ARPACK for machine precision; agreement with
+    the dense radius is ``tests/test_check_sparse.py``. A loop of a few states is solved densely
+    (ARPACK needs two states more than the eigenvalues it is asked for).
+    """
+    phi = follower_loop_sparse(formation, g1, g2, dt)
+    n = phi.shape[0]
+    if n <= SPARSE_FROM_STATES:
+        return float(np.max(np.abs(np.linalg.eigvals(phi.toarray())), initial=0.0))
+    k = min(SPARSE_EIGENVALUES, n - 2)
+    # a fixed start vector: the same formation gives the same bits
+    start = np.random.default_rng(0).standard_normal(n)
+    lam = eigs(phi, k=k, which="LM", tol=tol, v0=start, maxiter=100 * n, return_eigenvectors=False)
+    return float(np.max(np.abs(lam)))

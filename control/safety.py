@@ -129,6 +129,7 @@ class SafetyReport:
 
 
 DENSE_BUDGET = 1 << 22  # pair distances held at once by min_separation's dense path (32 MB of float64)
+MONITOR_BUDGET = 1 << 21  # agent-steps of deviations and containment :func:`monitor` holds at once (~100 MB)
 TREE_FROM = 64  # agents from which a k-d tree per step beats all pairs (numpy overhead vs N² work)
 
 
@@ -148,7 +149,7 @@ def min_separation(r: NDArray[np.float64]) -> NDArray[np.float64]:
     :data:`DENSE_BUDGET` distances exist at once; larger ones query a k-d tree of each step for every agent's
     nearest neighbour (scipy's ``cKDTree``): O(N log N) time and O(N) memory per step.
     """
-    r = np.asarray(r, dtype=np.float64)
+    r = np.asarray(r)  # float64 a block or a step at a time (a float32 log is not copied whole)
     if r.ndim != 3 or r.shape[-1] != 2:
         raise ValueError(f"r: expected (K, N, 2), got {r.shape}")
     K, N = r.shape[:2]
@@ -160,13 +161,14 @@ def min_separation(r: NDArray[np.float64]) -> NDArray[np.float64]:
         i, j = np.triu_indices(N, 1)
         block = max(1, DENSE_BUDGET // i.size)
         for start in range(0, K, block):  # blocks of steps, not agents
-            part = r[start : start + block]
+            part = r[start : start + block].astype(np.float64, copy=False)
             out[start : start + block] = np.min(np.linalg.norm(part[:, i] - part[:, j], axis=-1), axis=-1)
     else:
         from scipy.spatial import cKDTree
 
         for k in np.flatnonzero(~bad):  # one tree a step: the query is vectorised over the agents
-            distance, _ = cKDTree(r[k]).query(r[k], k=2)
+            rk = r[k].astype(np.float64, copy=False)
+            distance, _ = cKDTree(rk).query(rk, k=2)
             out[k] = distance[:, 1].min()
     out[bad] = np.nan
     return out
@@ -199,13 +201,24 @@ def monitor(
     """
     if r.ndim != 3 or r.shape != r_ht.shape or r.shape[1:] != (formation.n_agents, 2):
         raise ValueError(f"r and r_ht: expected (K, {formation.n_agents}, 2), got {r.shape} and {r_ht.shape}")
-    K = r.shape[0]
-    deviation = np.linalg.norm(r - r_ht, axis=-1)  # (K, N)
-    containment = formation.containment(r)  # (K, F)
-    if exempt_from is not None:  # excluded failed agents: obstacles from then on, still in the collision check
-        after = np.arange(K)[:, None] >= np.asarray(exempt_from)[None, :]  # (K, N)
-        deviation = np.where(after, 0.0, deviation)
-        containment = np.where(after[:, formation.contained_index], np.inf, containment)
+    K, N = r.shape[:2]
+    rows = formation.contained_index
+    max_deviation, worst_deviation = np.empty(K), np.empty(K, dtype=np.int64)
+    min_containment, worst_containment = np.empty(K), np.empty(K, dtype=np.int64)
+    # blocks of steps: the deviations and barycentric coordinates of a whole 10,000-agent run are gigabytes
+    block = max(1, MONITOR_BUDGET // max(N, 1))
+    for start in range(0, K, block):
+        part = slice(start, min(K, start + block))
+        rk = r[part].astype(np.float64, copy=False)  # a float32 log (sim.compose.log_dtype) in float64
+        deviation = np.linalg.norm(rk - r_ht[part], axis=-1)  # (k, N)
+        containment = formation.containment(rk)  # (k, F)
+        if exempt_from is not None:  # excluded failed agents: obstacles from then on, still in the collision check
+            after = np.arange(K)[part, None] >= np.asarray(exempt_from)[None, :]  # (k, N)
+            deviation = np.where(after, 0.0, deviation)
+            containment = np.where(after[:, rows], np.inf, containment)
+        max_deviation[part], worst_deviation[part] = np.max(deviation, axis=-1), np.argmax(deviation, axis=-1)
+        min_containment[part] = np.min(containment, axis=-1)
+        worst_containment[part] = rows[np.argmin(containment, axis=-1)]
     separation = min_separation(r)
     pair = None
     hits = np.flatnonzero(separation <= 2.0 * epsilon)
@@ -221,15 +234,14 @@ def monitor(
             d[np.diag_indices_from(d)] = np.inf
             i, j = np.unravel_index(int(np.argmin(d)), d.shape)
             pair = (int(min(i, j)), int(max(i, j)))
-    follower = formation.contained_index  # the followers and the anchors
     return SafetyReport(
         min_separation=separation,
-        max_deviation=np.max(deviation, axis=-1),
-        min_containment=np.min(containment, axis=-1),
+        max_deviation=max_deviation,
+        min_containment=min_containment,
         epsilon=float(epsilon),
         delta=float(delta),
-        worst_deviation=np.argmax(deviation, axis=-1),
-        worst_containment=follower[np.argmin(containment, axis=-1)],
+        worst_deviation=worst_deviation,
+        worst_containment=worst_containment,  # rows of the followers and the anchors
         first_collision_pair=pair,
     )
 
@@ -363,14 +375,25 @@ def certificate(formation: Formation, Q: NDArray[np.float64], epsilon: float, de
     tri = ref[formation.leader_index]
     followers = ref[formation.contained_index]  # the followers and the anchors
     h = np.min([_point_line_distance(followers, tri[a], tri[(a + 1) % 3]) for a in range(3)])
-    _, distance = containment_lower_bound(tri, followers, Q, delta)  # (K, F, 3)
-    t, f, k = np.unravel_index(np.argmin(distance), distance.shape)
+    # blocks of plan samples (K, F, 3 temporaries are gigabytes at 10,000 agents); the first smallest wins, as
+    # one argmin over all of them would pick
+    best, worst = np.inf, (0, 0, 0)
+    block = max(1, MONITOR_BUDGET // max(3 * followers.shape[0], 1))
+    for start in range(0, Q.shape[0], block):
+        _, distance = containment_lower_bound(tri, followers, Q[start : start + block], delta)  # (k, F, 3)
+        t, f, k = np.unravel_index(np.argmin(distance), distance.shape)
+        if not distance[t, f, k] >= best:  # NaN, as argmin would, or smaller
+            best, worst = distance[t, f, k], (int(formation.contained_index[f]), int(k), start + int(t))
+            if np.isnan(best):
+                break
+    # the smallest reference distance without all N²/2 pairs (min_separation: a k-d tree from TREE_FROM agents)
+    d_min = float(min_separation(ref[None])[0]) if ref.shape[0] >= TREE_FROM else float(np.min(pairwise_distances(ref)))
     return Certificate(
         lambda_min=float(np.min(deformation_eigenvalues(Q)[..., 0])),
-        d_min=float(np.min(pairwise_distances(ref))),
+        d_min=d_min,
         h_min=float(h),
         epsilon=float(epsilon),
         delta=float(delta),
-        containment_distance=float(distance[t, f, k]),
-        worst=(int(formation.contained_index[f]), int(k), int(t)),
+        containment_distance=float(best),
+        worst=worst,
     )

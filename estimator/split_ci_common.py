@@ -258,6 +258,10 @@ def _kernels():
     return split_ci_kernel
 
 
+STAMP = np.int32  # Holdings' clock stamps (its docstring: half the traffic of int64)
+CLOCK_LIMIT = int(np.iinfo(STAMP).max)
+
+
 class Holdings:
     """Which agents' current independent parts each agent's estimate may carry (module docstring, "Cycles").
 
@@ -274,8 +278,11 @@ class Holdings:
     the largest of their stamps: the answer "may carry" can then be true when only another agent of the slot
     is carried, never false when b is. Every wrong answer is a conservative one (an observer moves its
     independent part into its dependent part once more than needed; a neighbour's part is counted as
-    dependent), so the filter stays consistent and memory stays ``8 slots`` bytes per agent (1 KB; the exact
-    bit matrix this replaces needed n²/8 bytes). Row n is the anchors' (leaders, landmarks): it carries nothing.
+    dependent), so the filter stays consistent and memory stays ``4 slots`` bytes per agent (512 B; the exact
+    bit matrix this replaces needed n²/8 bytes). The stamps are int32 (half the memory traffic of copying and
+    merging rows, a sixth of a 10,000-follower step): the clock ticks a few dozen times a step, so 2^31 ticks
+    are some 10^8 steps, ten times ``CDCL_MAX_STEPS``; beyond that :meth:`start_wave` raises. Row n is the
+    anchors' (leaders, landmarks): it carries nothing.
 
     Used step by step and wave by wave: :meth:`start_step` takes a step's measurements (observers, targets),
     :meth:`start_wave` the copies of a wave's targets (made at its start), then each round asks :meth:`holds`
@@ -290,7 +297,7 @@ class Holdings:
         self.n = int(n)
         self.compiled = bool(compiled)
         self.slots = max(1, min(self.n, SLOTS) if slots is None else int(slots))
-        self.stamps = np.zeros((self.n + 1, self.slots), dtype=np.int64)  # row n: the anchors, all zero
+        self.stamps = np.zeros((self.n + 1, self.slots), dtype=STAMP)  # row n: the anchors, all zero
         self.last_move = np.zeros(self.n, dtype=np.int64)
         self.clock = 0
         self.start_step(np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64))
@@ -305,12 +312,14 @@ class Holdings:
         self._observers = np.ascontiguousarray(observers, dtype=np.int64)
         self._raw_targets = np.ascontiguousarray(targets, dtype=np.int64)
         self._targets = np.where(self._raw_targets < 0, self.n, self._raw_targets)  # anchors: the zero row
-        self._rows = np.zeros((observers.size, self.slots), dtype=np.int64)  # the copies' stamps
+        self._rows = np.zeros((observers.size, self.slots), dtype=STAMP)  # the copies' stamps
         self._made = np.zeros(observers.size, dtype=np.int64)  # the clock at which each copy was made
 
     def start_wave(self, wave: NDArray[np.int64]) -> None:
         """The copies of the targets of the step's measurements ``wave``, made now."""
         self.clock += 1
+        if self.clock >= CLOCK_LIMIT - 1:  # fused() may tick once more before the next wave
+            raise OverflowError(f"split CI's cycle clock reached {self.clock}: the stamps are {STAMP.__name__}")
         if self.compiled:
             _kernels().holdings_wave(self.stamps, self._raw_targets, wave, self._rows, self._made, self.clock)
             return

@@ -27,6 +27,7 @@ from sim.compose import (
     Setup,
     check_run_size,
     localization_pairs,
+    log_dtype,
     make_components,
     resolve,
     step_count,
@@ -209,21 +210,24 @@ def run_episode(setup: Setup | ResolvedRun, options: RunOptions | None = None) -
     dt, g1, g2 = scenario.time.dt, scenario.gains.g1, scenario.gains.g2
     t = run.times()
     rL_ht, vL_ht, aL_ht = plan.state(t)  # (K, 3, 2) each
-    r_ht = formation.desired_positions(rL_ht)
-    v_ht = formation.desired_positions(vL_ht)
+    K, N = t.size, formation.n_agents
+    L, F, M = formation.leader_index, formation.follower_index, formation.anchor_index
+    logged = log_dtype(K, N)  # float32 for the largest runs (sim.compose.run.LOG_FLOAT32_ABOVE)
+    r_ht, v_ht = formation.desired_positions(rL_ht), formation.desired_positions(vL_ht)
+    # the start and the anchors' planned states in float64, whatever the logs keep
+    r0, v0, rM_ht, vM_ht = r_ht[0].copy(), v_ht[0].copy(), r_ht[:, M], v_ht[:, M]
+    r_ht, v_ht = r_ht.astype(logged, copy=False), v_ht.astype(logged, copy=False)
     # agents start on their desired state (for rest-to-rest plans: at rest on the reference positions)
-    parts = make_components(run, r_ht[0], v_ht[0], rng_plant, rng_sensor)
+    parts = make_components(run, r0, v0, rng_plant, rng_sensor)
     plant, estimator, sensors, law = parts.plant, parts.estimator, parts.sensors, parts.follower_law
     links = parts.control_links  # what each follower's controller receives of its in-neighbours
     if not options.feedforward:
         aL_ht = None
-    K, N = t.size, formation.n_agents
-    L, F, M = formation.leader_index, formation.follower_index, formation.anchor_index
     # the anchors' planned accelerations (feed-forward), from the leaders' as their r_HT is from the leaders'
     aM_ht = None if aL_ht is None or not M.size else formation.desired_positions(aL_ht)[:, M]
 
-    r, v, r_hat, v_hat, u = (np.empty((K, N, 2)) for _ in range(5))
-    P = np.empty((K, N, 2, 2))
+    r, v, r_hat, v_hat, u = (np.empty((K, N, 2), dtype=logged) for _ in range(5))
+    P = np.empty((K, N, 2, 2), dtype=logged)
     uk = np.zeros((N, 2))
     hits = None
     if options.record_lidar and sensors.scan_rays:
@@ -257,7 +261,7 @@ def run_episode(setup: Setup | ResolvedRun, options: RunOptions | None = None) -
             uk[L] = leader_control(est.r[L], est.v[L], rL_ht[k], vL_ht[k], g1, g2, None if aL_ht is None else aL_ht[k])
             if M.size:  # anchors: the leaders' law on r_HT of their own reference positions (plan known)
                 aM = None if aM_ht is None else aM_ht[k]
-                uk[M] = leader_control(est.r[M], est.v[M], r_ht[k, M], v_ht[k, M], g1, g2, aM)
+                uk[M] = leader_control(est.r[M], est.v[M], rM_ht[k], vM_ht[k], g1, g2, aM)
             # [control] follower_law (the paper's consensus by default) on what each follower received
             uk[F] = law(formation, links.view(k, formation, est.r, est.v))
             if failures is not None:  # a robot excluded after its failure is told to stop

@@ -262,15 +262,19 @@ def test_the_spectral_radius_from_the_modes_of_a_is_that_of_the_loop_matrix(pape
         assert spectral_radius(f, g1, g2, dt, f.eig_A()) == pytest.approx(dense, rel=1e-9)
 
 
-def test_check_refuses_a_formation_whose_dense_eigenvalues_exceed_the_memory_limit(paper10_setup, monkeypatch):
-    from sim.scenario import ScenarioError
+def test_check_skips_the_dense_eigenvalues_over_the_memory_limit(paper10_setup, monkeypatch):
     from sim.studies.check import check_report
 
-    assert check_report(paper10_setup)["agents"] == 10
+    dense = check_report(paper10_setup)
+    assert dense["agents"] == 10 and len(dense["eig_A"]) == 7
+    assert dense["spectral_radius_method"] == "dense eigenvalues of A"
     monkeypatch.setenv("CDCL_MAX_MEMORY_GB", "3e-6")  # 40 x 10² bytes = 4e-6 GB
-    with pytest.raises(ScenarioError, match=r"^paper10\.toml: agents: the eigenvalues of A for 10 agents need "
-                       r"about 4e-06 GB, over the limit of 3e-06 GB \(set CDCL_MAX_MEMORY_GB to raise it\)$"):
-        check_report(paper10_setup)
+    sparse = check_report(paper10_setup)
+    assert "eig_A" not in sparse
+    assert sparse["eig_A_skipped"] == ("the eigenvalues of A were not computed: they need about 4e-06 GB, over "
+                                       "the limit of 3e-06 GB (CDCL_MAX_MEMORY_GB)")  # fmt: skip
+    assert sparse["spectral_radius_method"].startswith("ARPACK")
+    assert sparse["spectral_radius"] == pytest.approx(dense["spectral_radius"], rel=1e-12)
 
 
 def slow_c_call() -> float:
@@ -405,3 +409,62 @@ def test_a_standard_deviation_whose_variance_would_overflow_is_refused(tmp_path,
 def test_a_standard_deviation_at_its_ceiling_is_accepted(tmp_path, capsys):
     path = with_key(tmp_path, ROOT / "scenarios" / "paper10.toml", "azimuth_std", "3.141592653589793")
     assert main(["check", str(path)]) == 0, capsys.readouterr().err
+
+
+def test_the_agent_limit_takes_ten_thousand_followers_and_refuses_more_in_one_line(capsys, monkeypatch, tmp_path):
+    from sim.compose import run_limit
+
+    assert run_limit("agents") >= 10_003  # issue 28's 10,000 followers with 1,500 anchors
+    monkeypatch.setenv("CDCL_MAX_AGENTS", "9")
+    one_line_exit_2(capsys, ["run", str(PAPER10), "--no-rrd", "--no-figures", "--out", str(tmp_path / "o")],
+                    r"^error: .*paper10\.toml: 10 agents, over the limit of 9 \(set CDCL_MAX_AGENTS to raise it\)$")
+
+
+def test_the_largest_runs_log_float32_and_agree_with_float64(paper10_setup, monkeypatch):
+    from sim.compose import RunOptions, run_size
+    from sim.compose import run as run_module
+    from sim.episode import run_episode
+
+    options = RunOptions(seed=3, estimator="decentralized", duration=8.0)
+    full = run_episode(paper10_setup, options)
+    size64 = run_size(paper10_setup, options.resolved(paper10_setup.scenario))[2]
+    monkeypatch.setattr(run_module, "LOG_FLOAT32_ABOVE", 1.0)
+    assert run_size(paper10_setup, options.resolved(paper10_setup.scenario))[2] == size64 / 2
+    half = run_episode(paper10_setup, options)
+    assert full.r.dtype == np.float64 and half.r.dtype == half.P.dtype == half.r_ht.dtype == np.float32
+    # the loop itself is float64 either way: only the logs are rounded
+    for name in ("r", "v", "r_hat", "v_hat", "r_ht", "v_ht", "u", "P"):
+        np.testing.assert_allclose(getattr(half, name), getattr(full, name), rtol=1e-6, atol=1e-6)
+    assert half.safety.safe == full.safety.safe
+    np.testing.assert_allclose(half.safety.max_deviation, full.safety.max_deviation, rtol=1e-4, atol=1e-5)
+
+
+def test_the_monitor_and_the_certificate_in_blocks_agree_with_all_at_once(paper10_setup, monkeypatch):
+    from control import safety
+    from sim.compose import RunOptions
+    from sim.episode import run_episode
+
+    result = run_episode(paper10_setup, RunOptions(seed=1, estimator="decentralized", duration=6.0))
+    f, plan = paper10_setup.formation, paper10_setup.plan
+    r, r_ht, K = result.r, result.r_ht, result.t.size
+    deviation = np.linalg.norm(r - r_ht, axis=-1)
+    worst = int(np.argmax(deviation.max(axis=0)))
+    exempt = np.full(f.n_agents, K)
+    exempt[worst] = K // 3  # the worst agent exempt from a third of the run on (a failed robot)
+    deviation[K // 3 :, worst] = 0.0  # what the monitor must do with it, all steps at once
+    containment = f.containment(r)
+    containment[K // 3 :, f.contained_index == worst] = np.inf  # an exempt agent leaves containment too
+    Q, _ = f.transform.solve(plan.state(np.linspace(0.0, plan.travel_time, 101))[0])
+    Q = Q[::-1]  # the tightest containment (t = 0 on paper10) in the last block
+    _, distance = safety.containment_lower_bound(f.reference[f.leader_index], f.reference[f.contained_index], Q, 0.5)
+    t, row, k = np.unravel_index(np.argmin(distance), distance.shape)
+    monkeypatch.setattr(safety, "MONITOR_BUDGET", 7 * f.n_agents)  # blocks of 7 steps, of 2 plan samples
+    report = safety.monitor(f, r, r_ht, 0.5, 0.5, exempt)
+    np.testing.assert_array_equal(report.max_deviation, deviation.max(axis=-1))
+    np.testing.assert_array_equal(report.worst_deviation, deviation.argmax(axis=-1))
+    np.testing.assert_array_equal(report.min_containment, containment.min(axis=-1))
+    np.testing.assert_array_equal(report.worst_containment, f.contained_index[containment.argmin(axis=-1)])
+    cert = safety.certificate(f, Q, 0.5, 0.5)
+    assert cert.containment_distance == distance[t, row, k] and t > 90
+    assert cert.worst == (int(f.contained_index[row]), int(k), int(t))
+    assert cert.d_min == np.min(safety.pairwise_distances(f.reference))

@@ -184,3 +184,55 @@ def test_check_warns_on_a_formation_too_deep_for_its_delta(tmp_path, capsys) -> 
     assert f"{len(over)} follower(s)" in warning[0]
     assert ", ".join(map(str, over[:10])) in warning[0]  # the worst ten, named
     assert "over delta = 0.15 m" in captured.out
+
+
+@pytest.fixture(scope="module")
+def generated300_anchors(tmp_path_factory) -> Setup:
+    path = tmp_path_factory.mktemp("floor") / "g300a.toml"
+    assert main(["generate", "--followers", "300", "--anchors", "45", "--seed", "0", str(path)]) == 0
+    return Setup.from_scenario(load_scenario(path))
+
+
+def test_probe_colours_reach_no_agent_from_two_of_a_colour(generated300_anchors) -> None:
+    from sim.studies.floor import loop_matrix_sparse, probe_colours
+
+    M = loop_matrix_sparse(generated300_anchors.formation)
+    N = M.shape[0]
+    step = (np.abs(M.toarray()) + np.eye(N)) > 0  # [i, j]: j reaches i in one step of the loop
+    for d, most in ((1, 20), (3, 40), (8, 120)):
+        reach = np.linalg.matrix_power(step.astype(np.int64), d) > 0  # within d steps
+        colour = probe_colours(M, d)
+        for c in range(colour.max() + 1):  # no agent reached from two agents of one colour
+            assert reach[:, colour == c].sum(axis=1).max() <= 1
+        assert colour.max() + 1 <= most  # and far fewer columns than the 303 agents (measured: 101 at 8 steps)
+
+
+@pytest.mark.parametrize("distance, worst_error", [(8, 1e-3), (4, 2e-2)])
+def test_probing_agrees_with_the_exact_sum(generated300_anchors, distance, worst_error) -> None:
+    # measured: the largest relative error of a follower's std is 1.0e-4 at 8 steps, 8.8e-3 at 4 (median 1.5e-6,
+    # 3.5e-4)
+    setup = generated300_anchors
+    exact = np.array(list(predicted_floor(setup, probing=False)["tracking_std_m"].values()))
+    floor = predicted_floor(setup, probing=True, probe_distance=distance)
+    got = np.array(list(floor["tracking_std_m"].values()))
+    error = np.abs(got / exact - 1.0)
+    assert error.max() < worst_error and np.median(error) < worst_error / 10
+    assert error.max() > 1e-9  # not the exact sum: the columns do share impulses
+    assert "probing (agents" in floor["method"] and floor["converged"]
+
+
+def test_probing_matches_the_dense_lyapunov_equation_with_anchors(generated_anchors) -> None:
+    setup = Setup.from_scenario(load_scenario(generated_anchors))
+    P, _, F = dense_lyapunov(setup)
+    want = np.sqrt(np.diag(P)[F])
+    got = np.array(list(predicted_floor(setup, rtol=1e-14, probing=True, probe_distance=3)["tracking_std_m"].values()))
+    np.testing.assert_allclose(got, want, rtol=0.1)  # 3 steps: a rough probe, within 10% of the exact floor
+    assert np.abs(got / want - 1).max() > 1e-6  # and probing, not the exact sum
+
+
+def test_probing_is_the_default_from_probe_from_agents(generated300_anchors, monkeypatch) -> None:
+    from sim.studies import floor
+
+    assert "chunks of" in predicted_floor(generated300_anchors)["method"]
+    monkeypatch.setattr(floor, "PROBE_FROM", 300)
+    assert "probing" in floor.predicted_floor(generated300_anchors)["method"]

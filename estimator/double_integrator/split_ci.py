@@ -530,7 +530,10 @@ class SplitCIFollowers:
         carry it), ``slots`` and ``exact`` (whether every agent had a slot of its own in
         :class:`estimator.split_ci_common.Holdings`, so that no move was a conservative extra).
         """
-        omega = np.concatenate(self.omega) if self.omega else np.empty(0)
+        # per round, not concatenated: at 10,000 followers the ω of a run are half a GB
+        fused = sum(w.size for w in self.omega)
+        omega_mean = sum(float(w.sum()) for w in self.omega) / fused if fused else None
+        exact = sum(int(np.count_nonzero((w == 0.0) | (w == 1.0))) for w in self.omega) / fused if fused else None
         cycles = {} if self.holdings is None else {"cycles": {
             "moves": int(self.moved), "slots": self.holdings.slots, "exact": self.holdings.exact,
         }}  # fmt: skip
@@ -546,8 +549,5 @@ class SplitCIFollowers:
                 "max_age": int(self._age_max) if self._age_count else None,
             },
             "sigma_max_obs": {"mean": None, "max": None},
-            "omega": {
-                "mean": float(omega.mean()) if omega.size else None,
-                "exact_fraction": float(np.mean((omega == 0.0) | (omega == 1.0))) if omega.size else None,
-            },
+            "omega": {"mean": omega_mean, "exact_fraction": exact},
         }  # fmt: skip

@@ -31,9 +31,12 @@ def _wrap(a):
 
 
 @_jit
-def _det(A, n):
-    """Determinant of the leading n x n block of A by Gaussian elimination with partial pivoting."""
-    M = A[:n, :n].copy()
+def _det(A, n, M):
+    """Determinant of the leading n x n block of A by Gaussian elimination with partial pivoting, in the
+    scratch M (at least n x n: no allocation per call, five calls per fusion)."""
+    for i in range(n):
+        for j in range(n):
+            M[i, j] = A[i, j]
     det = 1.0
     for c in range(n):
         p = c
@@ -143,8 +146,8 @@ def fuse_round(
     two = np.empty((12, 2, 2))
     Ha, si, sd, Ri, Rd, Rf, A, C = two[0], two[1], two[2], two[3], two[4], two[5], two[6], two[7]
     R1, Rd1, S1, Sinv = two[8], two[9], two[10], two[11]
-    sq = np.empty((7, n, n))
-    B, P1, Pd1, I_KH, tmp, new_i, new_d = sq[0], sq[1], sq[2], sq[3], sq[4], sq[5], sq[6]
+    sq = np.empty((8, n, n))
+    B, P1, Pd1, I_KH, tmp, new_i, new_d, elim = sq[0], sq[1], sq[2], sq[3], sq[4], sq[5], sq[6], sq[7]
     PHt = np.empty((n, 2))
     K = np.empty((n, 2))
     values = np.empty(n)
@@ -219,8 +222,8 @@ def fuse_round(
                 for i in range(n):
                     for j in range(n):
                         B[i, j] = Pi_k[i, j] + q * Pd_k[i, j]
-                values[q] = _det(B, n)
-            lead = _det(Pd_k, n)
+                values[q] = _det(B, n, elim)
+            lead = _det(Pd_k, n, elim)
             for i in range(n):
                 s = 0.0
                 for j in range(n):

@@ -141,8 +141,9 @@ class RunOptions:
 
 
 # Bounds on one run's size, checked before it starts (cdcl run, tstar, montecarlo, check); each can be raised
-# with its environment variable.
-RUN_LIMITS = {"steps": ("CDCL_MAX_STEPS", 10_000_000), "agents": ("CDCL_MAX_AGENTS", 5_000),
+# with its environment variable. The agents' bound is above issue 28's 10,000 followers with 1,500 anchors
+# (10,003 agents: bench/README.md, "10,000 followers"); the memory bound is the one that matters at that size.
+RUN_LIMITS = {"steps": ("CDCL_MAX_STEPS", 10_000_000), "agents": ("CDCL_MAX_AGENTS", 20_000),
               "memory_gb": ("CDCL_MAX_MEMORY_GB", 8.0)}  # fmt: skip
 # Seeded runs of one `tstar` candidate or one `montecarlo` job (--runs, runs=). Their futures are submitted a
 # bounded window at a time (sim/studies/montecarlo.py), so what grows with the runs is one small record each
@@ -150,6 +151,9 @@ RUN_LIMITS = {"steps": ("CDCL_MAX_STEPS", 10_000_000), "agents": ("CDCL_MAX_AGEN
 # on 1 core, far beyond the few hundred runs a violation probability of a few percent needs.
 MAX_RUNS = 100_000
 BYTES_PER_AGENT_STEP = 8 * (7 * 2 + 4)  # r, v, r_hat, v_hat, r_ht, v_ht, u (2 floats each) and P (4)
+# [bytes] float64 logs above this size are kept in float32 instead (half the memory: 10,003 agents over 2,617 steps
+# are 3.8 GB of float64); 24 bits of mantissa are 0.06 mm at 1 km, far below any error a run reports
+LOG_FLOAT32_ABOVE = 1e9
 LIDAR_BYTES_PER_RAY = 4 * 2  # float32 (x, y) hit points, when a recording keeps the scans
 
 
@@ -186,12 +190,18 @@ def run_span(scenario: Scenario, options: RunOptions) -> float:
     return span if options.duration is None else min(options.duration, span)
 
 
+def log_dtype(steps: int, n_agents: int) -> type[np.floating]:
+    """The dtype of a run's logged arrays (``sim.episode.EpisodeResult``): float64, or float32 when float64 logs
+    would exceed :data:`LOG_FLOAT32_ABOVE` bytes."""
+    return np.float32 if float(steps) * n_agents * BYTES_PER_AGENT_STEP > LOG_FLOAT32_ABOVE else np.float64
+
+
 def run_size(setup: Setup, options: RunOptions) -> tuple[int, int, float]:
     """Steps, agents and the predicted memory [bytes] of the arrays one run keeps."""
     scenario = setup.scenario
     steps = step_count(run_span(scenario, options), scenario.time.dt)
     n = setup.formation.n_agents
-    per_step = n * BYTES_PER_AGENT_STEP
+    per_step = n * BYTES_PER_AGENT_STEP * np.dtype(log_dtype(steps, n)).itemsize // 8
     if options.record_lidar and (options.plant or scenario.plant.kind) == "mujoco":
         per_step += n * scenario.plant.lidar_rays * LIDAR_BYTES_PER_RAY
     return steps, n, float(steps) * per_step

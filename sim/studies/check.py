@@ -1,7 +1,8 @@
 """``cdcl check``: a scenario's formation and plan analysed before any run (DESIGN.md section 6).
 
-The follower loop's spectral radius at dt, the eigenvalues of A, and the a-priori safety certificate of
-the plan (``control/safety.py``, proof in ``docs/certificate.md``): collision and containment hold at every
+The follower loop's spectral radius at dt, the eigenvalues of A (up to :data:`DENSE_EIG_MAX_AGENTS` agents),
+and the a-priori safety certificate of the plan (``control/safety.py``, proof in ``docs/certificate.md``):
+collision and containment hold at every
 sampled time of the plan provided boundedness (every agent within δ of its desired position) holds.
 """
 
@@ -13,13 +14,12 @@ import numpy as np
 
 from control.geometry import sight_clearance
 from control.graphs import chained_to_leaders, in_neighbor_depth
-from control.laws import spectral_radius
+from control.laws import spectral_radius, spectral_radius_sparse
 from control.safety import SIDES, certificate
 from estimator import registry
 from sim.compose import Setup, localization_pairs
 from sim.compose.run import RUN_LIMITS, run_limit
 from sim.core.blocking import interruptible
-from sim.scenario import ScenarioError
 from sim.studies.defaults import NOISE_FACTOR
 from sim.studies.floor import GROWTH_PER_HOP, floor_warning, predicted_floor
 from sim.studies.lag import predicted_lag
@@ -29,33 +29,43 @@ PLAN_SAMPLES = 1001  # times over [0, T] at which Q(t) and the certificate are e
 
 # [bytes per agent²] what the dense eigenvalues of A hold: W (N-3, N), A taken from it, LAPACK's copy and its
 # Hessenberg workspace, and the certificate's temporaries, as measured: `cdcl check` of a 5,000-agent generated
-# scenario (the run limit, CDCL_MAX_AGENTS) peaks at 1.15 GB and takes 8 minutes on a loaded 2-core machine,
-# most of it in LAPACK (O(N³)), interruptible. Over CDCL_MAX_MEMORY_GB (8 GB: about 14,000 agents) it is refused.
+# scenario peaked at 1.15 GB and took 8 minutes on a loaded 2-core machine, most of it in LAPACK (O(N³)). Above
+# DENSE_EIG_MAX_AGENTS agents, or over CDCL_MAX_MEMORY_GB, the eigenvalues are skipped and the spectral radius
+# comes from ARPACK on the sparse loop matrix (control.laws.spectral_radius_sparse: O(N) memory, under a second
+# at 10,000 agents), and the record says so.
 DENSE_BYTES_PER_AGENT2 = 5 * 8
+DENSE_EIG_MAX_AGENTS = 2_000  # about 15 s of LAPACK on this machine; 1,000 agents take 2 s
 
 
 def check_report(setup: Setup) -> dict[str, Any]:
     """The ``cdcl check --json`` record.
 
-    Raises
-    ------
-    ScenarioError
-        When the dense eigenvalues of ``A`` would need more than the ``CDCL_MAX_MEMORY_GB`` limit
-        (``DENSE_BYTES_PER_AGENT2`` N² bytes), before any of it is allocated.
+    ``eig_A`` is there only when the eigenvalues were computed (dense, up to :data:`DENSE_EIG_MAX_AGENTS`
+    agents and within the ``CDCL_MAX_MEMORY_GB`` limit for ``DENSE_BYTES_PER_AGENT2`` N² bytes); otherwise
+    ``eig_A_skipped`` says why, and ``spectral_radius_method`` names the method either way.
     """
     s, f = setup.scenario, setup.formation
     need = DENSE_BYTES_PER_AGENT2 * float(f.n_agents) ** 2
-    if need > run_limit("memory_gb") * 1e9:
+    skipped = None
+    if f.n_agents > DENSE_EIG_MAX_AGENTS:
+        skipped = f"{f.n_agents} agents, over {DENSE_EIG_MAX_AGENTS:,} (O(N^3) time)"
+    elif need > run_limit("memory_gb") * 1e9:
         var = RUN_LIMITS["memory_gb"][0]
-        raise ScenarioError(
-            f"{s.source}: agents: the eigenvalues of A for {f.n_agents} agents need about {need / 1e9:.3g} GB, over "
-            f"the limit of {run_limit('memory_gb'):g} GB (set {var} to raise it)"
-        )
+        skipped = (f"they need about {need / 1e9:.3g} GB, over the limit of {run_limit('memory_gb'):g} GB "
+                   f"({var})")  # fmt: skip
     plan = setup.plan
     t = np.linspace(0.0, plan.travel_time, PLAN_SAMPLES)
     Q, _ = f.transform.solve(plan.state(t)[0])
     cert = certificate(f, Q, s.safety.epsilon, s.safety.delta)
-    eig = interruptible(f.eig_A)  # minutes of LAPACK for thousands of agents: Ctrl-C still stops it
+    g1, g2, dt = s.gains.g1, s.gains.g2, s.time.dt
+    if skipped is None:
+        eig = interruptible(f.eig_A)  # seconds of LAPACK at 1,000 agents: Ctrl-C still stops it
+        radius, method = spectral_radius(f, g1, g2, dt, eig), "dense eigenvalues of A"
+        eigenvalues = {"eig_A": [[float(z.real), float(z.imag)] for z in eig]}
+    else:
+        radius = interruptible(spectral_radius_sparse, f, g1, g2, dt)
+        method = "ARPACK, largest-magnitude eigenvalues of the sparse loop matrix"
+        eigenvalues = {"eig_A_skipped": f"the eigenvalues of A were not computed: {skipped}"}
     row, side, k = cert.worst
     a, b = SIDES[side]
     leaders = [int(i) for i in f.leader_ids]
@@ -83,8 +93,9 @@ def check_report(setup: Setup) -> dict[str, Any]:
         "followers": [int(i) for i in f.follower_ids],
         "anchors": [int(i) for i in f.anchor_ids],
         "weights": {int(i): w.tolist() for i, w in f.weights.items()},
-        "eig_A": [[float(z.real), float(z.imag)] for z in eig],
-        "spectral_radius": spectral_radius(f, s.gains.g1, s.gains.g2, s.time.dt, eig),
+        **eigenvalues,
+        "spectral_radius": radius,
+        "spectral_radius_method": method,
         "lambda_min_UD": cert.lambda_min,
         "certificate": {"collision": cert.collision, "containment": cert.containment},
         "d_min_m": cert.d_min,
@@ -131,7 +142,8 @@ def describe_check(report: dict[str, Any]) -> str:
             f"{report['scenario']}: {report['agents']} agents, leaders {report['leaders']}"
             + (f", {len(report['anchors'])} anchors ({_list(report['anchors'])})" if report.get("anchors") else "")
             + ": valid",
-            f"  follower loop spectral radius at dt: {report['spectral_radius']:.4f} (< 1 is stable)",
+            f"  follower loop spectral radius at dt: {report['spectral_radius']:.4f} (< 1 is stable; "
+            f"{report['spectral_radius_method']})",
             f"  lambda_min(U_D) over the {report['leader_trajectory']} plan: {report['lambda_min_UD']:.4f}",
             f"  a-priori certificate (bounds from the plan, not measured), provided every agent stays within "
             f"delta = {report['delta_m']:g} m of its desired position:",

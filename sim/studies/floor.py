@@ -23,11 +23,23 @@ injected as unit impulses and propagated through the sparse loop (``M`` has five
 step's squared position deviations, until the tail of the chunk's sum, extrapolated geometrically from the
 decay of its last two :data:`WINDOW`-step windows, is below ``rtol`` of it. Memory is four (N, CHUNK) arrays
 and the sparse ``M``: O(N). Time is O(N² K) for K steps to decay (K grows like 1 / (1 - ρ) with the loop's
-spectral radius ρ): 0.01 s for paper10, 0.1 s at 100 followers, 10-15 s at 1,000 (``bench/bench_floor.py``),
-so some minutes at the 5,000-agent run limit, where ``cdcl check``'s dense eigenvalues take minutes too;
-Ctrl-C stops it between windows. The dense alternative, ``scipy.linalg.solve_discrete_lyapunov`` on the
-2N-state loop, is exact but O(N²) memory and O(N³) time (3.6 s at 100 followers already, hopeless at 1,000),
-so it serves only as the test's second implementation (``tests/test_predicted_floor.py``: agreement to 1e-9).
+spectral radius ρ): 0.01 s for paper10, 0.1 s at 100 followers, 10-35 s at 1,000 without anchors
+(``bench/bench_floor.py``); Ctrl-C stops it between windows. The dense alternative,
+``scipy.linalg.solve_discrete_lyapunov`` on the 2N-state loop, is exact but O(N²) memory and O(N³) time (3.6 s
+at 100 followers already, hopeless at 1,000), so it serves only as the test's second implementation
+(``tests/test_predicted_floor.py``: agreement to 1e-9).
+
+**Probing (from :data:`PROBE_FROM` agents: O(N K) time).** An impulse decays as it travels: each step of the
+loop moves it one hop along ``M`` (column to row; a leader's or an anchor's row takes nothing from the others)
+and filters it through that agent's second-order loop with weights below one. So agents whose impulses reach
+no common agent within ``d`` = :data:`PROBE_DISTANCE` steps share a column, each with a random sign
+``s_j = ±1``: a column's squared response at agent i is ``Σ_j h_ij² + Σ_{j≠k} s_j s_k h_ij h_ik``, the exact sum
+plus cross terms of zero mean, and in each cross term one of the two impulses has come more than d hops. The
+columns are the colours of a greedy colouring of that conflict (:func:`probe_colours`), O(1) in N on a
+lattice (101-142 at d = 8 for 300 to 10,000 followers with 15% anchors). Measured against the exact sum
+(``bench/bench_floor.py``, ``tests/test_predicted_floor.py``), largest relative error of a follower's std at
+d = 8: 1.0e-4 (300 followers with 45 anchors), 1.4e-4 (1,000 with 150); without anchors the responses
+travel further: 1.2% (0.3% median, 1,000 followers). The worst 3σ is within 1e-5 with anchors, 0.15% without.
 
 **Localization by depth (a rough model, not validated).** A follower acts on estimates; their error adds to
 the tracking error. Counted as independent of it (a quadrature sum), the estimation error is modelled by the
@@ -61,6 +73,11 @@ MAX_STEPS = 2_000_000  # a loop that has not decayed by then (spectral radius ne
 DIVERGED = 1e12  # a window of squared responses this many times the first: the loop is unstable (spread inf)
 GROWTH_PER_HOP = 1.5  # rough localization model: split CI's σ per hop from a leader (README "Traps")
 SHOWN = 10  # followers named in a warning
+# probing (module docstring, "Probing"): from this many agents, by default, impulses that reach no common agent
+# within PROBE_DISTANCE steps share a column, signs drawn from PROBE_SEED
+PROBE_FROM = 2_000
+PROBE_DISTANCE = 8
+PROBE_SEED = 2028
 
 
 def loop_matrix_sparse(formation: Formation) -> sparse.csr_array:
@@ -75,10 +92,46 @@ def loop_matrix_sparse(formation: Formation) -> sparse.csr_array:
     return sparse.csr_array((vals, (rows, cols)), shape=(N, N))
 
 
+def probe_colours(M: sparse.csr_array, distance: int) -> NDArray[np.int64]:
+    """(N,) colour of each agent such that no agent is reached within ``distance`` steps of the loop from two
+    agents of one colour (reach: ``M``'s pattern, column to row; a leader's or anchor's row reaches nobody):
+    a greedy colouring of that conflict graph, agents in row order.
+
+    The colours are about the size of the largest conflict set, O(1) in N on a lattice: 101 at 8 steps for
+    300 followers, 142 for 10,000 (agents that share an anchor as an in-neighbour do not conflict through it,
+    as they would along the graph's edges both ways: 164 and 706 colours then).
+    """
+    N = M.shape[0]
+    step = (abs(M) + sparse.eye_array(N)).astype(bool).astype(np.int32).tocsr()  # [i, j]: j reaches i
+    reach = step
+    for _ in range(distance - 1):
+        reach = (reach @ step).astype(bool).astype(np.int32)
+    conflict = (reach.T @ reach).tocsr()  # [j, k]: some agent is reached from both
+    colour = np.full(N, -1, dtype=np.int64)
+    indptr, indices = conflict.indptr, conflict.indices
+    for i in range(N):  # O(N x conflicts): half a second at 10,000 agents
+        near = colour[indices[indptr[i] : indptr[i + 1]]]
+        taken = np.zeros(near.size + 2, dtype=bool)
+        taken[near[(near >= 0) & (near < taken.size)]] = True
+        colour[i] = int(np.argmin(taken))
+    return colour
+
+
 def position_variance(
-    M: sparse.csr_array, dt: float, g1: float, g2: float, sigma: float, *, rtol: float = RTOL, chunk: int = CHUNK
+    M: sparse.csr_array,
+    dt: float,
+    g1: float,
+    g2: float,
+    sigma: float,
+    *,
+    rtol: float = RTOL,
+    chunk: int = CHUNK,
+    probe_distance: int | None = None,
 ) -> tuple[NDArray[np.float64], int, bool]:
     """Steady per-axis variance of every agent's position deviation (module docstring, "The method").
+
+    ``probe_distance`` None: one impulse a column, exact. Otherwise the agents of one colour of
+    :func:`probe_colours` share a column, each with a random sign (module docstring, "Probing").
 
     Returns
     -------
@@ -99,12 +152,18 @@ def position_variance(
     if g2 == 0.0:
         Md, c = (dt * g1 * M).tocsr(), None
     total, converged = 0, True
-    for start in range(0, N, chunk):
-        cols = np.arange(start, min(N, start + chunk))
-        b = cols.size
+    if probe_distance is None:
+        colour, sign = np.arange(N), np.ones(N)
+    else:
+        colour = probe_colours(M, probe_distance)
+        sign = np.random.default_rng(PROBE_SEED).choice([-1.0, 1.0], size=N)  # cross terms of zero mean
+    columns = int(colour.max()) + 1 if N else 0
+    for start in range(0, columns, chunk):
+        b = min(columns, start + chunk) - start
+        rows = np.flatnonzero((colour >= start) & (colour < start + b))
         X = np.zeros((N, b))
         Y = np.zeros((N, b))
-        Y[cols, np.arange(b)] = dt * sigma  # m = 0: the disturbance has entered the velocity only
+        Y[rows, colour[rows] - start] = dt * sigma * sign[rows]  # m = 0: the disturbance has entered the velocity
         T = np.empty((N, b))
         part = np.zeros(N)  # this chunk's sum
         window, previous, first, m = 0.0, None, None, 0
@@ -183,9 +242,18 @@ def localization_std(setup: Setup, depth: NDArray[np.float64]) -> NDArray[np.flo
     return np.where(np.isfinite(depth), out, np.inf)
 
 
-def predicted_floor(setup: Setup, *, rtol: float = RTOL, chunk: int = CHUNK) -> dict[str, Any]:
+def predicted_floor(
+    setup: Setup,
+    *,
+    rtol: float = RTOL,
+    chunk: int = CHUNK,
+    probing: bool | None = None,
+    probe_distance: int = PROBE_DISTANCE,
+) -> dict[str, Any]:
     """Each follower's predicted steady tracking-error spread under process noise, and the rough
     localization spread by depth (module docstring).
+
+    ``probing`` None: probing from :data:`PROBE_FROM` agents, the exact sum below; True or False force it.
 
     Returns
     -------
@@ -200,9 +268,11 @@ def predicted_floor(setup: Setup, *, rtol: float = RTOL, chunk: int = CHUNK) -> 
     s, f = setup.scenario, setup.formation
     start = time.perf_counter()
     M = loop_matrix_sparse(f)
+    probe = (f.n_agents >= PROBE_FROM) if probing is None else bool(probing)
     var, steps, converged = position_variance(
-        M, s.time.dt, s.gains.g1, s.gains.g2, s.noise.process_accel_std, rtol=rtol, chunk=chunk
-    )
+        M, s.time.dt, s.gains.g1, s.gains.g2, s.noise.process_accel_std, rtol=rtol, chunk=chunk,
+        probe_distance=probe_distance if probe else None,
+    )  # fmt: skip
     F = f.follower_index
     ids = [int(i) for i in f.ids[F]]
     std = np.sqrt(var[F])
@@ -231,7 +301,10 @@ def predicted_floor(setup: Setup, *, rtol: float = RTOL, chunk: int = CHUNK) -> 
         "method": (
             f"steady covariance of the discrete follower loop (dt = {s.time.dt:g} s, process noise "
             f"{s.noise.process_accel_std:g} m/s^2 on every agent, leaders included): sparse impulse-response sum, "
-            f"chunks of {min(chunk, f.n_agents)} agents, rtol {rtol:g}, O(N) memory"
+            + (f"probing (agents whose impulses reach no common agent in {probe_distance} steps share a column, "
+               "random signs), "
+               if probe else f"chunks of {min(chunk, f.n_agents)} agents, ")
+            + f"rtol {rtol:g}, O(N) memory"
         ),
         "steps": int(steps),
         "converged": bool(converged),
