@@ -435,6 +435,7 @@ def tstar(
     progress: Any = None,
     size_source: str | None = None,
     notify: Callable[[str], None] | None = None,
+    max_travel_time: float | None = None,
 ) -> TStar:
     """The smallest safe travel time T* of ``scenario`` by bisection from its travel time (or ``travel_time``).
 
@@ -444,6 +445,7 @@ def tstar(
     ``estimator`` is given, as the paper's; given either (``runs=1`` too), the scenario's filter with noise.
     ``out``: a folder for the resumable run journal. ``progress``: a tqdm-like bar. ``notify``: called once
     before the first run with one line, the search's mode and the journal it resumes (``summary["mode"]``).
+    ``max_travel_time``: give up bracketing beyond it [s] (default ``sim.studies.tstar.MAX_TRAVEL_TIME``).
     """
     from sim.studies.tstar import MAX_TRAVEL_TIME, find_tstar
 
@@ -452,7 +454,11 @@ def tstar(
     count = 1 if runs is None else _runs(runs)
     options = tstar_options(runs, estimator, noise, seed=_study_seed(seed), plant=plant, travel_time=travel_time,
                             feedforward=feedforward)  # fmt: skip
-    largest = max(float(options.resolved(s).travel_time), MAX_TRAVEL_TIME)  # the longest candidate
+    if max_travel_time is None:
+        max_travel_time = MAX_TRAVEL_TIME
+    elif not (_real(max_travel_time) and max_travel_time > 0):
+        raise ApiError(f"max_travel_time: expected a number of seconds > 0, got {max_travel_time!r}")
+    largest = max(float(options.resolved(s).travel_time), max_travel_time)  # the longest candidate
     check_run_size(setup, dataclasses.replace(options, travel_time=largest), size_source)
     if not (_real(tol) and tol > 0):
         raise ApiError(f"tol: expected a number of seconds > 0, got {tol!r}")
@@ -464,7 +470,7 @@ def tstar(
         bar, close = _bar(progress)
         try:
             record = find_tstar(setup, options, tol=tol, runs=count, executor=executor, rule=rule, out=out,
-                                progress=bar, notify=notify)  # fmt: skip
+                                progress=bar, notify=notify, max_travel_time=float(max_travel_time))  # fmt: skip
         finally:
             close()
     finally:

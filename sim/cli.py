@@ -254,6 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="feasible when the upper Wilson bound (at this confidence) of the violation probability < --max-violation",
     )
     p.add_argument("--max-violation", type=_fraction, default=0.05, help="with --confidence (default 0.05)")
+    p.add_argument("--max-travel-time", type=_positive(float), metavar="T",
+                   help="give up bracketing beyond T [s] (default 2000)")  # fmt: skip
     p.add_argument("--out", type=Path, help="write tstar.json (and the run journal, for resuming) into this folder")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     _add_run_flags(p)
@@ -563,7 +565,7 @@ def cmd_tstar(args: argparse.Namespace) -> int:
         noise=None if args.noise is None else args.noise == "on", travel_time=args.travel_time, seed=args.seed,
         tol=args.tol, workers=args.workers, scheduler=args.scheduler, confidence=args.confidence,
         max_violation=args.max_violation, feedforward=args.feedforward, out=args.out,
-        progress=lambda: _progress(args, None), size_source=_size_sources(args),
+        max_travel_time=args.max_travel_time, progress=lambda: _progress(args, None), size_source=_size_sources(args),
         notify=_notice,  # the mode, and a resumed journal, before any run
     )  # fmt: skip
     record = search.summary

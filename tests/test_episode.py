@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
 
+from sim.cli import main
 from sim.compose import RunOptions, Setup
 from sim.episode import run_episode
 from sim.runs.episode import summarize
-from sim.studies.tstar import find_tstar
+from sim.studies.tstar import NoSafeTravelTime, bisect_travel_time, find_tstar
 from tests.conftest import SCENARIOS
 
 NOISE_FREE = RunOptions(estimator="truth", noise=False)
@@ -97,6 +99,30 @@ def test_tstar_lies_between_and_history_shows_bisection(paper10_setup):
     assert not just_below.safety.safe
     at = run_episode(paper10_setup, dataclasses.replace(NOISE_FREE, travel_time=tstar))
     assert at.safety.safe
+
+
+def test_bisection_gives_up_beyond_its_ceiling():
+    tried = []
+
+    def feasible(T):
+        tried.append(T)
+        return {"travel_time": T, "safe": T >= 50.0}
+
+    with pytest.raises(NoSafeTravelTime, match="up to 30 s") as none:
+        bisect_travel_time(feasible, start=10.0, tol=0.5, floor=0.1, ceiling=30.0)
+    assert tried == [10.0, 20.0] and [h["travel_time"] for h in none.value.history] == tried
+    tried.clear()  # a ceiling the doubling lands on exactly is tried
+    tstar, _ = bisect_travel_time(feasible, start=12.5, tol=0.5, floor=0.1, ceiling=50.0)
+    assert tried[:3] == [12.5, 25.0, 50.0] and 50.0 - 0.5 <= tstar <= 50.0
+
+
+def test_tstar_with_a_ceiling_reports_none(paper10_setup, capsys):
+    record = find_tstar(paper10_setup, dataclasses.replace(NOISE_FREE, travel_time=2.0), tol=0.5, max_travel_time=5.0)
+    assert record["tstar"] is None and record["max_travel_time"] == 5.0
+    assert [h["travel_time"] for h in record["history"]] == [2.0, 4.0]
+    args = ["tstar", str(SCENARIOS / "paper10.toml"), "--travel-time", "2", "--max-travel-time", "5", "--json"]
+    assert main(args) == 0
+    assert json.loads(capsys.readouterr().out)["tstar"] is None
 
 
 @pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)

@@ -26,28 +26,34 @@ MAX_TRAVEL_TIME = 2000.0  # [s] give up bracketing beyond this: the plan is unsa
 
 
 class NoSafeTravelTime(Exception):
-    """No candidate up to ``MAX_TRAVEL_TIME`` was feasible; ``history`` holds the candidates tried."""
+    """No candidate up to the ceiling (``MAX_TRAVEL_TIME`` unless given) was feasible; ``history`` holds the
+    candidates tried."""
 
-    def __init__(self, history: list[dict[str, Any]]):
-        super().__init__(f"no safe travel time up to {MAX_TRAVEL_TIME:g} s")
+    def __init__(self, history: list[dict[str, Any]], ceiling: float = MAX_TRAVEL_TIME):
+        super().__init__(f"no safe travel time up to {ceiling:g} s")
         self.history = history
 
 
 def bisect_travel_time(
-    feasible: Callable[[float], dict[str, Any]], start: float, tol: float, floor: float
+    feasible: Callable[[float], dict[str, Any]],
+    start: float,
+    tol: float,
+    floor: float,
+    ceiling: float = MAX_TRAVEL_TIME,
 ) -> tuple[float, list[dict[str, Any]]]:
     """Smallest feasible travel time to within ``tol`` [s].
 
-    Brackets from ``start`` by doubling (while infeasible) or halving (while feasible, down to ``floor``),
-    then bisects. Returns T* (the smallest candidate found feasible) and the history of candidates.
+    Brackets from ``start`` by doubling (while infeasible, up to ``ceiling``) or halving (while feasible, down
+    to ``floor``), then bisects. Returns T* (the smallest candidate found feasible) and the history of
+    candidates.
 
     Raises
     ------
     NoSafeTravelTime
-        When no travel time up to ``MAX_TRAVEL_TIME`` is feasible.
+        When no travel time up to ``ceiling`` is feasible (``start`` is tried even when above it).
     """
-    if not (tol > 0 and start > 0 and floor > 0):
-        raise ValueError(f"tol, start and floor must be > 0, got {tol}, {start}, {floor}")
+    if not (tol > 0 and start > 0 and floor > 0 and ceiling > 0):
+        raise ValueError(f"tol, start, floor and ceiling must be > 0, got {tol}, {start}, {floor}, {ceiling}")
     history: list[dict[str, Any]] = []
 
     def check(T: float) -> bool:
@@ -71,8 +77,8 @@ def bisect_travel_time(
         lo = T
         while hi is None:
             T = 2 * T
-            if T > MAX_TRAVEL_TIME:
-                raise NoSafeTravelTime(history)
+            if T > ceiling:
+                raise NoSafeTravelTime(history, ceiling)
             if check(T):
                 hi = T
             else:
@@ -115,6 +121,7 @@ def find_tstar(
     out: Path | None = None,
     progress: Any = None,
     notify: Callable[[str], None] | None = None,
+    max_travel_time: float = MAX_TRAVEL_TIME,
 ) -> dict[str, Any]:
     """T* search from the scenario's travel time; the ``tstar.json`` record.
 
@@ -138,11 +145,13 @@ def find_tstar(
     notify : callable, optional
         Called once, before the first run, with one line: the search's mode (:func:`search_mode`), its first
         candidate and, when ``out`` holds a journal of this search, that it resumes it (how many runs are done).
+    max_travel_time : float
+        Give up bracketing beyond this travel time [s] (a shorter search when only T up to it matter).
 
     Returns
     -------
     dict
-        ``tstar`` (None when the plan is unsafe at every travel time up to ``MAX_TRAVEL_TIME``),
+        ``tstar`` (None when the plan is unsafe at every travel time up to ``max_travel_time``),
         ``runs_per_candidate`` and ``history`` (one record per candidate, in the order tried).
     """
     if runs < 1:
@@ -171,7 +180,7 @@ def find_tstar(
     history_box: list[dict[str, Any]] = []
     try:
         tstar, history = bisect_travel_time(
-            feasible, start=float(options.travel_time), tol=tol, floor=setup.scenario.time.dt
+            feasible, start=float(options.travel_time), tol=tol, floor=setup.scenario.time.dt, ceiling=max_travel_time
         )
     except NoSafeTravelTime as none:
         tstar, history = None, none.history
@@ -180,6 +189,7 @@ def find_tstar(
         "tstar": tstar,
         "runs_per_candidate": runs,
         "tol": tol,
+        "max_travel_time": max_travel_time,
         "feasibility": "all runs safe"
         if rule.confidence is None
         else f"upper {rule.confidence:g} Wilson bound of the violation probability < {rule.max_violation:g}",
