@@ -67,10 +67,14 @@ def ladder(n: int) -> list[int]:
 
 def attempt(path: Path, n: int, anchors: int, case: str, runs: int, workers: int) -> dict:
     """Generate ``n`` followers with ``anchors`` anchors and search T*: one rung of the ladder."""
-    from sim.scenario.generate import graph_depths
+    from sim.scenario.generate import GenerateOptions, default_travel_time, graph_depths
 
     graph, estimator = CASES[case]
-    _run([*CDCL, "generate", str(path), "--followers", str(n), *graph, "--anchors", str(anchors), "--force"])
+    # the search starts at paper10's travel time scaled with the size (given, so that generate's safe-defaults
+    # rule, which would choose one, does not; --force writes it even where the rule predicts it unsafe)
+    t_start = default_travel_time(GenerateOptions(followers=n))
+    _run([*CDCL, "generate", str(path), "--followers", str(n), *graph, "--anchors", str(anchors),
+          "--travel-time", f"{t_start:g}", "--force"])  # fmt: skip
     data = tomllib.loads(path.read_text())
     depths = graph_depths(data)
     t0 = float(data["time"]["travel_time"])
