@@ -1,6 +1,6 @@
 """MuJoCo at scale (issue 13): the lidar's cost per robot as N grows, and the closed loop on generated lattices.
 
-    .venv/bin/python bench/bench_mujoco_scale.py [--quick] [--skip-episodes | --skip-lidar] [--moonshot]
+    .venv/bin/python bench/bench_mujoco_scale.py [--quick] [--skip-episodes | --skip-lidar] [--moonshot] [--anchored]
 
 Printed:
 
@@ -15,9 +15,16 @@ Printed:
   the loop's wall time over its own time in ``mj_step`` (``bench_mujoco_episode.timed_physics``; the
   issue asks that this not grow past paper10's) and whether the run was safe;
 - with ``--moonshot``: 1,000 ``omni`` followers at 250 Hz, the same lidar and filter, the first 20 s of the
-  generated plan (211 s of travel; a short travel time would drive the robots past their force limits).
+  generated plan (211 s of travel; a short travel time would drive the robots past their force limits);
+- with ``--anchored`` (issue 28): 100 MuJoCo robots, 97 generated followers (``cdcl generate --followers 97
+  --plant mujoco --anchors K [--travel-time T]``, each follower measuring its 3 nearest agents, diffdrive,
+  500 Hz, ``decentralized``, paper noise) of which ``--anchors`` K are anchors, over seeds 0-4: per seed the
+  largest tracking and estimation errors, the smallest separation and containment (barycentric), the
+  verdict and the wall time, as ``cdcl run FILE --seed S`` gives them. ``--skip-lidar --skip-episodes
+  --anchored`` runs only that.
 
-Targets (issue 13): 100 robots >= 1x real time and safe, 30 robots >= 5x. Nothing is asserted.
+Targets (issue 13): 100 robots >= 1x real time and safe, 30 robots >= 5x; (issue 28) 100 robots safe in 5 of 5
+seeds. Nothing is asserted.
 """
 
 from __future__ import annotations
@@ -47,6 +54,12 @@ from sim.sensors.lidar_rays import Lidar  # noqa: E402
 RAYS, MAX_RANGE = PlantConfig().lidar_rays, PlantConfig().lidar_max_range
 SENSING_RANGE = 4.5  # [m] 1.5 lattice spacings: every first-ring neighbour
 MOONSHOT_SECONDS = 20.0  # [s] simulated
+ANCHORED_FOLLOWERS = 97  # with the three leaders, 100 robots
+ANCHORED_SEEDS = range(5)
+# the figures' case (bench/README.md, "MuJoCo at scale"); 4 anchors are safe in 5 of 5 there too, and at the
+# generator's 69.7 s. At 60 s the fastest robot needs about 1.84 of the diffdrive's 2 m/s
+ANCHORS = 5
+TRAVEL_TIME = 60.0  # [s]
 
 
 def lattice(n: int, spacing: float = 3.0, seed: int = 0) -> np.ndarray:
@@ -109,24 +122,51 @@ def episode(followers: int, physics_rate_hz: float, robot: str = "diffdrive", du
           f"(max tracking {track:.3f} m, estimation {est:.3f} m)")  # fmt: skip
 
 
+def anchored(anchors: int, travel_time: float | None, tmp: Path) -> None:
+    """The issue-28 case: 97 followers, ``anchors`` of them anchors, ``cdcl run`` over seeds 0-4."""
+    path = tmp / f"a{ANCHORED_FOLLOWERS}_{anchors}.toml"
+    write_generated(path, GenerateOptions(followers=ANCHORED_FOLLOWERS, plant="mujoco", anchors=anchors,
+                                          travel_time=travel_time))  # fmt: skip
+    setup = Setup.from_scenario(load_scenario(path))
+    print(f"\n{setup.formation.n_agents} MuJoCo robots ({ANCHORED_FOLLOWERS} followers, {anchors} of them anchors), "
+          f"T = {setup.scenario.time.travel_time:g} s, decentralized, paper noise, each follower measuring its 3 "
+          "nearest:")  # fmt: skip
+    print(f"  {'seed':>4}  {'tracking':>8}  {'estimation':>10}  {'separation':>10}  {'containment':>11}  "
+          f"{'safe':>5}  {'wall':>6}  {'real time':>9}")  # fmt: skip
+    safe = 0
+    for seed in ANCHORED_SEEDS:
+        summary = summarize(setup, run_episode(setup, RunOptions(seed=seed)))
+        safe += summary["safe"]["all"]
+        print(f"  {seed:4d}  {summary['max_tracking_error_m']:6.3f} m  {summary['max_estimation_error_m']:8.3f} m  "
+              f"{summary['min_separation_m']:8.3f} m  {summary['min_containment']:11.3f}  "
+              f"{summary['safe']['all']!s:>5}  {summary['wall_time_s']:4.0f} s  "
+              f"{summary['real_time_factor']:8.2f}x", flush=True)  # fmt: skip
+    print(f"  safe in {safe} of {len(ANCHORED_SEEDS)} seeds")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="lidar scaling up to 100 robots only")
     parser.add_argument("--skip-episodes", action="store_true")
     parser.add_argument("--skip-lidar", action="store_true", help="the episodes only")
     parser.add_argument("--moonshot", action="store_true", help="also 1,000 omni followers, the first 20 s")
+    parser.add_argument("--anchored", action="store_true", help="also 100 robots with anchors, seeds 0-4")
+    parser.add_argument("--anchors", type=int, default=ANCHORS, help=f"with --anchored (default {ANCHORS})")
+    parser.add_argument("--travel-time", type=float, default=TRAVEL_TIME,
+                        help=f"with --anchored, [s] (default {TRAVEL_TIME:g})")  # fmt: skip
     args = parser.parse_args()
     if not args.skip_lidar:
         lidar_scaling((10, 100) if args.quick else (10, 100, 1000))
-    if args.skip_episodes:
-        return
-    print("\ncdcl run of generated lattices (sensing range 4.5 m, decentralized, paper noise, seed 0):")
     with tempfile.TemporaryDirectory() as tmp:
-        for followers in (30, 100):
-            for hz in (500.0, 250.0):
-                episode(followers, hz, tmp=Path(tmp))
-        if args.moonshot:
-            episode(1000, 250.0, robot="omni", duration=MOONSHOT_SECONDS, tmp=Path(tmp))
+        if not args.skip_episodes:
+            print("\ncdcl run of generated lattices (sensing range 4.5 m, decentralized, paper noise, seed 0):")
+            for followers in (30, 100):
+                for hz in (500.0, 250.0):
+                    episode(followers, hz, tmp=Path(tmp))
+            if args.moonshot:
+                episode(1000, 250.0, robot="omni", duration=MOONSHOT_SECONDS, tmp=Path(tmp))
+        if args.anchored:
+            anchored(args.anchors, args.travel_time, Path(tmp))
 
 
 if __name__ == "__main__":
