@@ -10,15 +10,15 @@ leaders), every agent within 7 m, and the 3 agents within 7 m fewest hops from t
 Targets (issue 13): 1,000 followers with CL at >= 10x real time; cost per agent-step at 1,000 within 1.5x of
 that at 100; peak RSS <= 1 GB with CL, <= 500 MB noise-free. Printed, never asserted.
 
-``--ten-thousand`` (issue 28 part 6) measures instead, in one run, 10,000 followers with 1,500 anchors
-(``--anchors``) on the point plant with ``decentralized``: ``cdcl generate``, ``cdcl check`` (sparse spectral
-radius, probed noise floor), the episode alone (as above) and ``cdcl run`` end to end with its outputs
-(``run.rrd``, figures), each in its own process: wall time, CPU time, real-time factor (simulated time over
-wall, and over CPU: the loop is one thread, so the CPU figure is what a dedicated core gives on a shared
-machine), peak RSS, safety. Targets: each finishes; the run >= 1x real time, <= 4 GB peak RSS, safe.
+``--ten-thousand`` (issue 28 part 6) measures instead, in one run, 10,000 followers with the anchors of the
+generator's safe-defaults rule (or ``--anchors N``) on the point plant with ``decentralized``: ``cdcl generate``,
+``cdcl check`` (sparse spectral radius, probed noise floor), the episode alone (as above) and ``cdcl run`` end to
+end with its outputs (``run.rrd``, figures), each in its own process: wall time, CPU time, real-time factor
+(simulated time over wall, and over CPU: the loop is one thread, so the CPU figure is what a dedicated core gives
+on a shared machine), peak RSS, safety. Targets: each finishes; the run >= 1x real time, <= 4 GB peak RSS, safe.
 
     .venv/bin/python bench/bench_scale.py [--sizes 100 1000]
-    .venv/bin/python bench/bench_scale.py --ten-thousand [--anchors 1500] [--no-end-to-end]
+    .venv/bin/python bench/bench_scale.py --ten-thousand [--anchors N] [--no-end-to-end]
 """
 
 from __future__ import annotations
@@ -90,11 +90,12 @@ def command(*args: str) -> dict:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def ten_thousand(anchors: int, end_to_end: bool) -> int:
-    """The 10,000-follower case (module docstring), printed line by line."""
+def ten_thousand(anchors: int | None, end_to_end: bool) -> int:
+    """The 10,000-follower case (module docstring), printed line by line; ``anchors`` None: the generator's rule."""
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "g10k.toml"
-        g = command("generate", str(path), "--followers", "10000", "--anchors", str(anchors))
+        chosen = [] if anchors is None else ["--anchors", str(anchors)]
+        g = command("generate", str(path), "--followers", "10000", *chosen)
         print(f"generate: {g['wall_s']:.1f} s wall, {g['cpu_s']:.1f} s CPU, peak RSS {g['peak_rss_mb']:.0f} MB; "
               f"{g['stdout'].strip().splitlines()[-1] if g['stdout'].strip() else ''}", flush=True)  # fmt: skip
         c = command("check", str(path), "--json")
@@ -105,7 +106,7 @@ def ten_thousand(anchors: int, end_to_end: bool) -> int:
               f"({report['spectral_radius_method']}), noise floor {floor['wall_time_s']:.1f} s "
               f"(worst 3σ {report['predicted_worst_3sigma_m']:.3f} m), certificate {report['certificate']}",
               flush=True)  # fmt: skip
-        r = run_case(Path(tmp), 10000, ["--anchors", str(anchors)], "decentralized", "on", path)
+        r = run_case(Path(tmp), 10000, chosen, "decentralized", "on", path)
         print(f"episode: {r['wall_s']:.1f} s wall ({r['sim_s'] / r['wall_s']:.2f}x real time), {r['cpu_s']:.1f} s "
               f"CPU ({r['sim_s'] / r['cpu_s']:.2f}x), loop alone {r['loop_s']:.1f} s, {r['sim_s']:.1f} s simulated, "
               f"{r['steps']} steps of {r['agents']} agents ({1e6 * r['cpu_s'] / (r['steps'] * r['agents']):.2f} us CPU "
@@ -117,9 +118,13 @@ def ten_thousand(anchors: int, end_to_end: bool) -> int:
             e = command("run", str(path), "--estimator", "decentralized", "--json", "--out", str(out))
             summary = json.loads(e["stdout"])
             files = {p.name: p.stat().st_size for p in out.iterdir()}
-            print(f"cdcl run (with run.rrd and figures): {e['wall_s']:.1f} s wall, {e['cpu_s']:.1f} s CPU, peak RSS "
-                  f"{e['peak_rss_mb']:.0f} MB, safe {summary.get('safe')}; run.rrd "
-                  f"{files.get('run.rrd', 0) / 1e6:.0f} MB", flush=True)  # fmt: skip
+            simulated = (summary["steps"] - 1) * summary["dt"]  # [s] the summary's t[-1] - t[0]
+            npz, rrd = files.get("trajectory.npz", 0) / 1e6, files.get("run.rrd", 0) / 1e6
+            print(f"cdcl run (with run.rrd and figures): {e['wall_s']:.1f} s wall ({simulated / e['wall_s']:.2f}x real "
+                  f"time; the loop {summary['wall_time_s']:.1f} s, {summary['real_time_factor']:.2f}x), "
+                  f"{e['cpu_s']:.1f} s CPU ({simulated / e['cpu_s']:.2f}x), peak RSS {e['peak_rss_mb']:.0f} MB "
+                  f"(target 4,096), safe {summary.get('safe')}; trajectory.npz {npz:.0f} MB, run.rrd {rrd:.0f} MB",
+                  flush=True)  # fmt: skip
     return 0
 
 
@@ -127,7 +132,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000])
     parser.add_argument("--ten-thousand", action="store_true", help="10,000 followers: generate, check and run")
-    parser.add_argument("--anchors", type=int, default=1500, help="with --ten-thousand (default 1500)")
+    parser.add_argument("--anchors", type=int, default=None,
+                        help="with --ten-thousand (default: the generator's safe-defaults rule)")  # fmt: skip
     parser.add_argument("--no-end-to-end", action="store_true", help="with --ten-thousand: no cdcl run with outputs")
     args = parser.parse_args()
     if args.ten_thousand:

@@ -147,7 +147,9 @@ def min_separation(r: NDArray[np.float64]) -> NDArray[np.float64]:
 
     Small teams (N < :data:`TREE_FROM`) take all pairs, a block of steps at a time so that at most
     :data:`DENSE_BUDGET` distances exist at once; larger ones query a k-d tree of each step for every agent's
-    nearest neighbour (scipy's ``cKDTree``): O(N log N) time and O(N) memory per step.
+    nearest neighbour (scipy's ``cKDTree``): O(N log N) time and O(N) memory per step. The search is bounded just
+    above the smallest distance, at this step, of the step before's nearest pairs (a pair's distance, so the
+    closest pair is within it): about half the work of an unbounded one at 10,000 agents, the same values.
     """
     r = np.asarray(r)  # float64 a block or a step at a time (a float32 log is not copied whole)
     if r.ndim != 3 or r.shape[-1] != 2:
@@ -166,10 +168,21 @@ def min_separation(r: NDArray[np.float64]) -> NDArray[np.float64]:
     else:
         from scipy.spatial import cKDTree
 
+        nearest = None  # each agent's nearest neighbour at the step before (N: none found within the bound)
         for k in np.flatnonzero(~bad):  # one tree a step: the query is vectorised over the agents
             rk = r[k].astype(np.float64, copy=False)
-            distance, _ = cKDTree(rk).query(rk, k=2)
+            tree = cKDTree(rk, balanced_tree=False, compact_nodes=False)  # faster to build, the same answers
+            bound = np.inf
+            if nearest is not None:  # the step before's nearest pairs, now: the smallest is a distance at this step,
+                found = nearest < N  # so no closer pair is missed by a search bounded just above it (half the work)
+                if found.any():
+                    gap = float(np.linalg.norm(rk[found] - rk[nearest[found]], axis=-1).min())
+                    bound = max(gap * (1.0 + 1e-9), 1e-150)
+            distance, index = tree.query(rk, k=2, distance_upper_bound=bound)
+            if not np.isfinite(distance[:, 1]).any():  # cannot happen (the bound is a pair's distance); to be safe
+                distance, index = tree.query(rk, k=2)
             out[k] = distance[:, 1].min()
+            nearest = index[:, 1]
     out[bad] = np.nan
     return out
 

@@ -19,6 +19,7 @@ command line does before it exits with code 2.
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -34,7 +35,7 @@ from sim.compose.run import MAX_RUNS
 from sim.core.atomic import write_json
 from sim.core.errors import CdclError
 from sim.episode import EpisodeResult, run_episode
-from sim.runs.episode import summarize, write_trajectory
+from sim.runs.episode import episode_run, figures_from_memory, summarize, write_trajectory
 from sim.runs.folder import RunFolder
 from sim.runs.writes import Source, Target, check_writes
 from sim.scenario import Scenario, load_scenario, schema
@@ -232,7 +233,12 @@ class Run:
 
                 spawn_episode(self.setup, self.result, self.summary, lidar=lidar)
             drawn = []
-            if figures:
+            if figures and figures_from_memory(self.result):  # a large run: no second copy of its logs
+                from sim.viz.figures import draw_episode_figures
+
+                summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))  # as read_run reads it
+                drawn = draw_episode_figures(episode_run(self.setup, self.result, summary), folder / "figures")
+            elif figures:
                 from sim.viz.figures import draw_figures
 
                 drawn = draw_figures(folder)

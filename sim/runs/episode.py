@@ -30,16 +30,55 @@ def path_lengths(r: np.ndarray) -> np.ndarray:
     return np.sum(np.linalg.norm(np.diff(r, axis=0), axis=-1), axis=0)
 
 
+# agent-steps of the logs a post-loop pass (NEES, errors) handles at once: its float64 temporaries stay near 30 MB
+# whatever the run's length (a 10,000-agent run's whole (K, N, 2, 2) covariances in float64 are 0.5 GB)
+STEP_BLOCK = 1 << 19
+
+
+def step_blocks(K: int, n: int, budget: int | None = None) -> list[slice]:
+    """Slices of consecutive steps of a (K, n, ...) log holding at most ``budget`` agent-steps each (at least one
+    step each; default :data:`STEP_BLOCK`): one slice over everything for a small run."""
+    block = max(1, int(STEP_BLOCK if budget is None else budget) // max(int(n), 1))
+    return [slice(start, min(K, start + block)) for start in range(0, K, block)]
+
+
+def error_norm(a: np.ndarray, b: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+    """(K, R) ``|a - b|`` of (K, N, 2) logs at the agents ``rows`` (default all), a block of steps at a time
+    (:func:`step_blocks`): the values of ``np.linalg.norm(a - b, axis=-1)[:, rows]`` without its (K, N, 2)
+    temporaries."""
+    K = a.shape[0]
+    cols = slice(None) if rows is None else rows
+    n = a.shape[1] if rows is None else np.size(rows)
+    out = np.empty((K, n), dtype=np.result_type(a.dtype, b.dtype))
+    for part in step_blocks(K, n):
+        out[part] = np.linalg.norm(a[part, cols] - b[part, cols], axis=-1)
+    return out
+
+
+def follower_nees(r_hat: np.ndarray, r: np.ndarray, P: np.ndarray, rows: np.ndarray) -> np.ndarray | None:
+    """(K, R) :func:`defined_nees` of the position estimates of the agents ``rows`` (logs (K, N, 2) and
+    (K, N, 2, 2)), or None when their covariances are all NaN (no filter: truth).
+
+    A block of steps at a time (:func:`step_blocks`): the same values as on the whole run, each step's NEES
+    depending on that step only, without the (K, R, 2, 2) copies and float64 temporaries of the whole run.
+    """
+    K = r.shape[0]
+    out = np.empty((K, np.size(rows)))
+    defined = False
+    for part in step_blocks(K, np.size(rows)):
+        Pb = P[part, rows]
+        defined |= not np.isnan(Pb).all()
+        out[part] = defined_nees(r_hat[part, rows] - r[part, rows], Pb)
+    return out if defined else None
+
+
 def position_nees(result: EpisodeResult, follower_index: np.ndarray) -> np.ndarray | None:
     """(K, F) NEES of each follower's 2-D position estimate, or None without covariances (truth: all NaN).
 
     NaN where the error is not finite or the block is not a finite positive definite matrix (a filter whose
     covariance lost its definiteness, a diverged run): ``eᵀ P⁻¹ e`` has no meaning there.
     """
-    P = result.P[:, follower_index]
-    if np.isnan(P).all():
-        return None
-    return defined_nees(result.r_hat[:, follower_index] - result.r[:, follower_index], P)
+    return follower_nees(result.r_hat, result.r, result.P, follower_index)
 
 
 def defined_nees(error: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -111,10 +150,10 @@ def non_finite(result: EpisodeResult) -> dict[str, Any] | None:
 def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
     """The ``summary.json`` record of a run (contract keys of DESIGN.md section 6, then extras)."""
     scenario, formation, o = setup.scenario, setup.formation, result.options
-    tracking = np.linalg.norm(result.r - result.r_ht, axis=-1)  # (K, N)
+    tracking = error_norm(result.r, result.r_ht)  # (K, N)
     F = formation.follower_index
     estimation = np.zeros_like(tracking)
-    estimation[:, F] = np.linalg.norm(result.r_hat[:, F] - result.r[:, F], axis=-1)
+    estimation[:, F] = error_norm(result.r_hat, result.r, F)
     row = {int(i): k for k, i in enumerate(formation.ids)}
     excluded = set()
     for e in result.faults.get("events", []):  # an excluded robot is no longer localised: not an error
@@ -186,12 +225,37 @@ def summarize(setup: Setup, result: EpisodeResult) -> dict[str, Any]:
     return summary
 
 
+def agent_roles(formation: Any) -> np.ndarray:
+    """(N,) ``"leader"``, ``"follower"`` or ``"anchor"`` of each agent (row order), as ``trajectory.npz`` holds."""
+    roles = np.array(["follower"] * formation.n_agents)
+    roles[formation.leader_index] = "leader"
+    roles[formation.anchor_index] = "anchor"
+    return roles
+
+
+# [bytes] logs (r, r_hat, r_ht, P) from which `cdcl run` draws its figures from the arrays in memory rather than
+# from trajectory.npz read back: the same values (the file is lossless), without a second copy of the logs (0.7 GB
+# for 10,000 agents over 1,700 steps) while the run's own are alive
+FIGURES_FROM_MEMORY_ABOVE = 256 << 20
+
+
+def figures_from_memory(result: EpisodeResult) -> bool:
+    """Whether :data:`FIGURES_FROM_MEMORY_ABOVE` says to draw ``result``'s figures from memory."""
+    return sum(a.nbytes for a in (result.r, result.r_hat, result.r_ht, result.P)) > FIGURES_FROM_MEMORY_ABOVE
+
+
+def episode_run(setup: Setup, result: EpisodeResult, summary: dict[str, Any] | None) -> EpisodeRun:
+    """The :class:`EpisodeRun` :func:`read_run` would read from the files :func:`write_trajectory` writes (and
+    ``summary``, as read back from ``summary.json``), on the arrays in memory (no copy)."""
+    f = setup.formation
+    return EpisodeRun(t=result.t, ids=f.ids, roles=agent_roles(f).astype(str), r=result.r, r_hat=result.r_hat,
+                      r_ht=result.r_ht, P=result.P, summary=summary)  # fmt: skip
+
+
 def write_trajectory(path: str | Path, setup: Setup, result: EpisodeResult) -> Path:
     """``trajectory.npz``: t, ids, r, r_hat, r_ht, P (contract) plus v, v_hat, v_ht, u, roles."""
     f = setup.formation
-    roles = np.array(["follower"] * f.n_agents)
-    roles[f.leader_index] = "leader"
-    roles[f.anchor_index] = "anchor"
+    roles = agent_roles(f)
     arrays = {
         "t": result.t,
         "ids": f.ids,

@@ -61,7 +61,7 @@ from estimator.models import wrap_angle
 from sim.core.atomic import atomic_write
 from sim.core.colors import ANCHOR, agent_colors
 from sim.runs import RunFolderError
-from sim.runs.episode import EpisodeRun, defined_nees
+from sim.runs.episode import EpisodeRun, error_norm, follower_nees, step_blocks
 from sim.runs.folder import clean_stale, swap_in
 from sim.runs.montecarlo import read_montecarlo_run
 from sim.runs.mrclam import MrclamRun
@@ -146,6 +146,26 @@ def _draw_bands(ax: Axes, t: NDArray[np.float64], b: dict[str, NDArray[np.float6
     ax.fill_between(t, b["q_low"], b["q_high"], color="0.68", linewidth=0,
                     label=f"{QUANTILES[0]:g}% to {QUANTILES[1]:g}% of them")  # fmt: skip
     ax.plot(t, b["median"], color="0.3", linewidth=1.0, label="median")
+
+
+def _extent_points(xy: NDArray[np.floating]) -> NDArray[np.floating]:
+    """A few points of the finite rows of ``xy`` (K, N, 2) with the same extent (the smallest and largest x and
+    y) and the same smallest positive x and y, which is all ``Axes.update_datalim`` takes from them: without the
+    (K·N, 2) copy of a large run's finite points. (0, 2) when none is finite."""
+    found = []
+    for part in step_blocks(xy.shape[0], xy.shape[1]):
+        pts = xy[part].reshape(-1, 2)
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        if pts.size:
+            low, high = pts.min(axis=0), pts.max(axis=0)
+            found += [low, high]
+            for axis in (0, 1):  # the smallest positive value of each axis, with the other axis inside the extent
+                positive = pts[pts[:, axis] > 0, axis]
+                if positive.size:
+                    p = low.copy()
+                    p[axis] = positive.min()
+                    found.append(p)
+    return np.array(found, dtype=xy.dtype).reshape(-1, 2)
 
 
 def _background_paths(ax: Axes, xy: NDArray[np.float64], **style: Any) -> LineCollection:
@@ -245,7 +265,7 @@ def _figure_paths_many(run: EpisodeRun) -> Figure:
     N = run.ids.size
     eps = run.get("thresholds", "collision_m")
     eps = None if eps is None else eps / 2.0
-    deviation = _quiet_nan(np.nanmax, np.linalg.norm(run.r - run.r_ht, axis=-1), axis=0)  # (N,)
+    deviation = _quiet_nan(np.nanmax, error_norm(run.r, run.r_ht), axis=0)  # (N,)
     worst = _worst(deviation, np.arange(N))
     _background_paths(ax, run.r, colors=BACKGROUND, linewidths=0.4, alpha=0.7, zorder=1)
     end = run.r[-1][np.isfinite(run.r[-1]).all(axis=1)]
@@ -253,7 +273,7 @@ def _figure_paths_many(run: EpisodeRun) -> Figure:
         ax.add_collection(EllipseCollection(2 * eps, 2 * eps, 0.0, units="xy", offsets=end,
                                             offset_transform=ax.transData, facecolors=BACKGROUND, alpha=0.45,
                                             linewidths=0, zorder=2), autolim=False)  # fmt: skip
-    shown = [run.r[np.isfinite(run.r).all(axis=-1)]]
+    shown = [_extent_points(run.r)]
     handles = []
     for k in worst:
         c = _color(k)
@@ -262,7 +282,7 @@ def _figure_paths_many(run: EpisodeRun) -> Figure:
             ax.plot(run.r_hat[:, k, 0], run.r_hat[:, k, 1], color=c, linestyle=":", linewidth=1.1, zorder=4)
         ax.plot(run.r[:, k, 0], run.r[:, k, 1], color=c, linewidth=1.8, zorder=5, path_effects=HALO)
         for xy in (run.r_ht[:, k], run.r_hat[:, k]):
-            shown.append(xy[np.isfinite(xy).all(axis=-1)])
+            shown.append(_extent_points(xy[:, None]))
         handles.append(Line2D([], [], color=c, linewidth=1.8,
                               label=f"agent {int(run.ids[k])}: max |r - r_HT| {deviation[k]:.3g} m"))  # fmt: skip
     L = np.append(run.leaders, run.leaders[:1])
@@ -298,7 +318,7 @@ def _zoom_inset(ax: Axes, run: EpisodeRun) -> None:
     """Where the three paths of an agent overlap at the map's scale, a zoomed inset shows them apart: the
     agent (a follower when there are estimates) whose estimate strays most, around the time it does."""
     rows = run.followers if run.followers.size else np.arange(run.ids.size)
-    gap = np.maximum(np.linalg.norm(run.r_hat - run.r, axis=-1), np.linalg.norm(run.r - run.r_ht, axis=-1))[:, rows]
+    gap = np.maximum(error_norm(run.r_hat, run.r, rows), error_norm(run.r, run.r_ht, rows))
     if not np.isfinite(gap).any():
         return
     step, col = np.unravel_index(np.nanargmax(gap), gap.shape)
@@ -326,12 +346,15 @@ def _zoom_inset(ax: Axes, run: EpisodeRun) -> None:
 
 
 def _envelope_figure(
-    run: EpisodeRun, error: NDArray[np.float64], rows: NDArray[np.int64], what: str, bound: float | None = None
+    run: EpisodeRun, a: NDArray[np.float64], b: NDArray[np.float64], rows: NDArray[np.int64], what: str,
+    bound: float | None = None,
 ) -> Figure:
-    """The error norm of every agent in ``rows`` as an envelope (min to max, median line) with the worst agent
-    (largest norm over the run) highlighted in its colour; below, that agent's x and y components."""
+    """The norm of the error ``a - b`` (logs (K, N, 2)) of every agent in ``rows`` as an envelope (min to max,
+    median line) with the worst agent (largest norm over the run) highlighted in its colour; below, that agent's
+    x and y components. The error of the whole run is never formed (a block of steps at a time, then one agent
+    at a time)."""
     fig, axes = _new_figure(2)
-    norm = np.linalg.norm(error[:, rows], axis=-1)  # (K, R)
+    norm = error_norm(a, b, rows)  # (K, R)
     if not np.isfinite(norm).any():  # a run that diverged at once: nothing to draw
         axes[0].text(0.5, 0.5, "no finite values", ha="center", va="center", transform=axes[0].transAxes)
         _time_axes(axes, run)
@@ -346,12 +369,12 @@ def _envelope_figure(
         _draw_bands(ax, run.t, _bands(norm), rows.size, noun)
         peak = _quiet_nan(np.nanmax, norm, axis=0)
         for k in _worst(peak, rows):
-            ax.plot(run.t, np.linalg.norm(error[:, k], axis=-1), color=_color(k), linewidth=1.2, path_effects=HALO,
-                    label=f"agent {int(run.ids[k])} (max {peak[rows == k][0]:.3g} m)")  # fmt: skip
+            ax.plot(run.t, np.linalg.norm(a[:, k] - b[:, k], axis=-1), color=_color(k), linewidth=1.2,
+                    path_effects=HALO, label=f"agent {int(run.ids[k])} (max {peak[rows == k][0]:.3g} m)")  # fmt: skip
     else:
         ax.fill_between(run.t, low, high, color="0.8", label=f"all {rows.size}: min to max")
         ax.plot(run.t, median, color="0.45", linewidth=1.0, label="median")
-        ax.plot(run.t, np.linalg.norm(error[:, worst], axis=-1), color=_color(worst), linewidth=1.4,
+        ax.plot(run.t, np.linalg.norm(a[:, worst] - b[:, worst], axis=-1), color=_color(worst), linewidth=1.4,
                 label=f"worst: agent {int(run.ids[worst])}")  # fmt: skip
     if bound is not None:
         ax.axhline(bound, **THRESHOLD, label=f"δ = {bound:g} m")
@@ -359,8 +382,9 @@ def _envelope_figure(
     ax.set_ylim(bottom=0.0)
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
     ax = axes[1]
+    error = a[:, worst] - b[:, worst]  # (K, 2)
     for axis, (name, style) in enumerate((("x", "-"), ("y", "--"))):
-        ax.plot(run.t, error[:, worst, axis], color=_color(worst), linestyle=style, linewidth=1.0, label=name)
+        ax.plot(run.t, error[:, axis], color=_color(worst), linestyle=style, linewidth=1.0, label=name)
     if bound is not None:
         ax.axhline(bound, **THRESHOLD)
         ax.axhline(-bound, **THRESHOLD)
@@ -372,7 +396,7 @@ def _envelope_figure(
 
 def figure_estimation_error(run: EpisodeRun) -> Figure:
     """Followers' position estimation errors ``|r̂ - r|``: their envelope and the worst follower."""
-    fig = _envelope_figure(run, run.r_hat - run.r, run.followers, "estimation error")
+    fig = _envelope_figure(run, run.r_hat, run.r, run.followers, "estimation error")
     fig.suptitle(_title(run, "Position estimation errors of the followers"), fontsize=10)
     return fig
 
@@ -380,7 +404,7 @@ def figure_estimation_error(run: EpisodeRun) -> Figure:
 def figure_tracking_error(run: EpisodeRun) -> Figure:
     """Every agent's tracking error ``|r - r_HT|``: the envelope, the worst agent, and the margin δ."""
     rows = np.arange(run.ids.size)
-    fig = _envelope_figure(run, run.r - run.r_ht, rows, "tracking error", run.get("thresholds", "delta_m"))
+    fig = _envelope_figure(run, run.r, run.r_ht, rows, "tracking error", run.get("thresholds", "delta_m"))
     fig.suptitle(_title(run, "Tracking errors r - r_HT"), fontsize=10)
     return fig
 
@@ -396,10 +420,9 @@ def nees_bounds(run: EpisodeRun) -> tuple[float, float]:
 def figure_nees(run: EpisodeRun) -> Figure | None:
     """The followers' NEES (each, faint; and their mean) with the 95% interval; None without covariances."""
     F = run.followers
-    P = run.P[:, F]
-    if np.isnan(P).all():
+    e = follower_nees(run.r_hat, run.r, run.P, F)  # (K, F), NaN where a covariance is not positive definite
+    if e is None:
         return None
-    e = defined_nees(run.r_hat[:, F] - run.r[:, F], P)  # (K, F), NaN where a covariance is not positive definite
     defined = np.isfinite(e).all(axis=1)
     mean = np.full(e.shape[0], np.nan)
     mean[defined] = e[defined].mean(axis=1)
@@ -447,11 +470,15 @@ def figure_nees(run: EpisodeRun) -> Figure | None:
 def safety_margins(run: EpisodeRun) -> dict[str, NDArray[np.float64]]:
     """Per-step margins of DESIGN.md section 3 recomputed from the trajectory: (K,) each."""
     L, F = run.leaders, run.followers
-    alpha = barycentric(run.r[:, L], run.r[:, F])  # (K, F, 3)
+    K = run.t.size
+    containment = np.empty(K, dtype=np.result_type(run.r.dtype, np.float64))
+    for part in step_blocks(K, F.size):  # a block of steps at a time: (K, F, 3) coordinates of a large run are GB
+        alpha = barycentric(run.r[part, L], run.r[part, F])  # (k, F, 3)
+        containment[part] = np.min(alpha, axis=(-1, -2))
     return {
         "min_separation": min_separation(run.r),
-        "max_deviation": np.max(np.linalg.norm(run.r - run.r_ht, axis=-1), axis=-1),
-        "min_containment": np.min(alpha, axis=(-1, -2)),
+        "max_deviation": np.max(error_norm(run.r, run.r_ht), axis=-1),
+        "min_containment": containment,
     }
 
 
@@ -595,6 +622,12 @@ def draw_figures(run_dir: str | Path, out_dir: str | Path | None = None, *, prog
     run = verify_run_folder(run_dir, "episode", figures_in_place=out_dir is None)
     out = Path(out_dir) if out_dir is not None else Path(run_dir) / "figures"
     return _draw_staged(FIGURES, run, out, progress)
+
+
+def draw_episode_figures(run: EpisodeRun, out_dir: str | Path, *, progress: bool = True) -> list[Path]:
+    """:func:`draw_figures` of a run already in memory (``sim.runs.episode.episode_run``: a large run's arrays,
+    not read back from its files), into ``out_dir``, swapped in all together."""
+    return _draw_staged(FIGURES, run, Path(out_dir), progress)
 
 
 # ----------------------------------------------------------------------------------------------------------

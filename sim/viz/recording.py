@@ -67,6 +67,7 @@ from sim.compose import Setup, localization_pairs
 from sim.core.atomic import atomic_path
 from sim.core.colors import ANCHOR, LEADER, agent_colors
 from sim.episode import EpisodeResult
+from sim.runs.episode import step_blocks
 from sim.scenario.config import ELLIPSE_SCALE as _ELLIPSE_SCALE
 from sim.sensors.range_azimuth import segment_blocked
 from sim.viz.recording_common import (
@@ -631,10 +632,13 @@ def log_errors(rec: rr.RecordingStream, ctx: Context) -> None:
 def log_nees(rec: rr.RecordingStream, ctx: Context) -> None:
     """``plots/nees``: the followers' mean position NEES and its two-sided 95% interval."""
     F, res = ctx.setup.formation.follower_index, ctx.result
-    P = res.P[:, F]
-    if np.isnan(P).any():
-        return
-    mean = nees(res.r_hat[:, F] - res.r[:, F], P).mean(axis=1)
+    K = res.t.size
+    mean = np.empty(K)
+    for part in step_blocks(K, F.size):  # a block of steps at a time: no (K, F, 2, 2) copy in float64
+        P = res.P[part, F]
+        if np.isnan(P).any():
+            return
+        mean[part] = nees(res.r_hat[part, F] - res.r[part, F], P).mean(axis=1)
     low, high = average_bounds(F.size, dof=2)
     values = np.column_stack([mean, np.full_like(mean, low), np.full_like(mean, high)])
     style = rr.SeriesLines(names=["mean NEES of followers", "95% low", "95% high"], colors=VALUE_LOW_HIGH)
