@@ -175,9 +175,10 @@ def test_with_room_to_write_the_same_run_succeeds(tmp_path: Path, short: Path) -
 
 @pytest.mark.slow
 def test_out_of_memory_under_an_address_space_limit(tmp_path: Path) -> None:
-    # a real shortage: 2e6 steps of paper10 (about 2.9 GB of arrays, under the 8 GB run limit) in a process
-    # allowed 3 GiB of address space; about 14 s on a busy machine, most of it importing
-    text = PAPER10.read_text(encoding="utf-8").replace("settle_time = 15.0", "settle_time = 200000.0", 1)
+    # a real shortage: 4e6 steps of paper10 (about 5.8 GB of arrays in float64, under the 8 GB run limit;
+    # logs over 1 GB are kept in float32, 2.9 GB) in a process allowed 3 GiB of address space; about 14 s on a
+    # busy machine, most of it importing
+    text = PAPER10.read_text(encoding="utf-8").replace("settle_time = 15.0", "settle_time = 400000.0", 1)
     (tmp_path / "long.toml").write_text(text, encoding="utf-8")
     out = old_run(tmp_path / "out")
 
