@@ -251,3 +251,20 @@ def test_min_separation_searches_each_step_once_bounded_by_the_step_befores_pair
     assert len(bounds) == r.shape[0]
     assert np.isinf(bounds[0]) and np.isfinite(bounds[1:]).all()
     assert all(b < 1.5 * d for b, d in zip(bounds[1:], got[1:], strict=True))  # tight: about the smallest distance
+
+
+def test_a_large_trajectory_is_stored_uncompressed_with_the_same_arrays(big, tmp_path, monkeypatch):
+    # deflate costs a large run most of its output time for a third of the size: above COMPRESS_UP_TO the
+    # arrays are stored as they are, and read back the same
+    import zipfile
+
+    setup, result, _, folder = big
+    monkeypatch.setattr(episode_mod, "COMPRESS_UP_TO", 0)
+    stored = write_trajectory(tmp_path / "trajectory.npz", setup, result)
+    with zipfile.ZipFile(stored) as z, zipfile.ZipFile(folder / "trajectory.npz") as small:
+        assert {i.compress_type for i in z.infolist()} == {zipfile.ZIP_STORED}
+        assert {i.compress_type for i in small.infolist()} == {zipfile.ZIP_DEFLATED}  # the fixture's: deflated
+    with np.load(stored) as a, np.load(folder / "trajectory.npz") as b:
+        assert sorted(a.files) == sorted(b.files)
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], b[k])

@@ -237,6 +237,7 @@ def agent_roles(formation: Any) -> np.ndarray:
 # from trajectory.npz read back: the same values (the file is lossless), without a second copy of the logs (0.7 GB
 # for 10,000 agents over 1,700 steps) while the run's own are alive
 FIGURES_FROM_MEMORY_ABOVE = 256 << 20
+COMPRESS_UP_TO = 256 << 20  # [bytes] of arrays: trajectory.npz is deflated up to this size (write_trajectory)
 
 
 def figures_from_memory(result: EpisodeResult) -> bool:
@@ -269,7 +270,10 @@ def write_trajectory(path: str | Path, setup: Setup, result: EpisodeResult) -> P
         "u": result.u,
         "roles": roles,
     }
-    return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays))
+    # float logs barely compress (a third at best) and deflate is the slowest step after a large run (55 s of
+    # 987 MB at 10,000 followers): above COMPRESS_UP_TO the arrays are stored as they are; np.load reads both
+    save = np.savez_compressed if sum(a.nbytes for a in arrays.values()) <= COMPRESS_UP_TO else np.savez
+    return atomic_write(path, lambda fh: save(fh, **arrays))
 
 
 @dataclass(frozen=True)

@@ -247,13 +247,18 @@ def figure_paths(run: EpisodeRun) -> Figure:
     return fig
 
 
+ANCHORS_FULL_SIZE = 50  # anchors drawn at full marker size; more shrink in proportion
+
+
 def _mark_anchors(ax: Axes, run: EpisodeRun, styles: list[Line2D]) -> None:
     """The anchors (GPS and the plan) in their own colour: a diamond at each one's end, one legend entry."""
     M = np.flatnonzero(run.roles == "anchor")
     if not M.size:
         return
     rgb = tuple(c / 255.0 for c in ANCHOR)
-    ax.scatter(run.r[-1, M, 0], run.r[-1, M, 1], marker="D", s=22, color=rgb, zorder=6)
+    # a few dozen diamonds at full size; thousands (10,000 followers: 2,159) shrink so the map shows through
+    size = 22.0 if M.size <= ANCHORS_FULL_SIZE else max(1.0, 22.0 * ANCHORS_FULL_SIZE / M.size)
+    ax.scatter(run.r[-1, M, 0], run.r[-1, M, 1], marker="D", s=size, color=rgb, zorder=6, linewidths=0)
     styles.append(Line2D([], [], marker="D", linestyle="", color=rgb, label=f"anchors ({M.size})"))
 
 
