@@ -560,7 +560,7 @@ def write_generated(path: str | Path, options: GenerateOptions, note: str | None
     given = ", ".join(f"{k}={v}" for k, v in vars(options).items() if v is not None and not (k == "anchors" and not v))
     header = (
         f"{GENERATED_HEADER} ({given}).\n"
-        "# Edit freely: `cdcl check` validates the result. Keys: DESIGN.md section 5; how it is laid out:\n"
+        "# Edit freely: `cdcl check` validates the result. Keys: README.md, 'Scenario files'; how it is laid out:\n"
         "# sim/scenario/generate.py.\n" + (f"# {note}\n" if note else "") + "\n"
     )
     text = header + tomli_w.dumps(data)
